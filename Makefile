@@ -1,0 +1,38 @@
+# Each target does its own setup: a fresh machine needs only python3.11 and make.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+CODE := common edge trainer bench tests
+
+.PHONY: demo test lint typecheck pytest bench-sim clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# The CPU build on this disk; on a GPU box the same pin takes the CUDA build.
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/rangeteach sim --preset jrdb-like --sequences 1 --seconds 20 --seed 7 \
+		--out out/demo --plot out/demo/frame.png
+
+test: lint typecheck pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check $(CODE)
+	$(BIN)/ruff format --check $(CODE)
+
+typecheck: $(STAMP)
+	$(BIN)/mypy common edge trainer
+
+pytest: $(STAMP)
+	$(BIN)/pytest -W error
+
+bench-sim: $(STAMP)
+	$(BIN)/python -m bench.sim_speed
+
+clean:
+	rm -rf $(VENV) out .mypy_cache .ruff_cache .pytest_cache

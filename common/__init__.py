@@ -1,0 +1,1 @@
+"""What the edge agent and the trainer share: conventions, sensors, data, simulator."""

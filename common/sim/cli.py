@@ -1,0 +1,161 @@
+"""``rangeteach sim``: simulate sequences of a preset and write them as MCAP datasets."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.config import deep_merge, load_config
+from common.dataset import DatasetWriter
+from common.plotting import plot_frame
+from common.sim.scenarios import PRESET_NAMES, Preset, PresetName, preset
+from common.sim.simulation import (
+    Record,
+    ScanRecord,
+    SequenceSimulator,
+    frames_from_records,
+    record_stamp,
+)
+from common.sim.stats import DatasetStats
+
+log = logging.getLogger("rangeteach.sim")
+
+
+class SimConfig(BaseModel):
+    """What ``rangeteach sim`` makes; ``preset_overrides`` patches any preset field."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    preset: PresetName = "jrdb-like"
+    sequences: int = Field(default=4, ge=1, le=10_000)
+    seconds: float = Field(default=60.0, gt=0.0)
+    seed: int = 7
+    first_sequence: int = Field(default=0, ge=0)
+    out: Path = Path("out/sim")
+    plot: Path | None = None
+    preset_overrides: dict[str, Any] = Field(default_factory=dict)
+
+
+def resolve_preset(config: SimConfig) -> Preset:
+    base = preset(config.preset)
+    return Preset.model_validate(deep_merge(base.model_dump(), config.preset_overrides))
+
+
+def sequence_path(out: Path, config: SimConfig, sequence: int) -> Path:
+    return out / f"{config.preset}-seed{config.seed}-seq{sequence:03d}.mcap"
+
+
+def write_sequence(path: Path, preset: Preset, records: list[Record], info: dict[str, str]) -> None:
+    # Simulated data is reproducible from its seed: rerunning replaces it.
+    with DatasetWriter(path, preset.rig, info, overwrite=True) as writer:
+        for record in sorted(records, key=record_stamp):
+            if isinstance(record, ScanRecord):
+                writer.write_scan(record.scan)
+                writer.write_odometry(record.odometry)
+                writer.write_truth(record.truth)
+            else:
+                writer.write_boxes(record)
+
+
+def run_config(config: SimConfig) -> DatasetStats:
+    """Simulate, write one MCAP per sequence, optionally draw one frame; return statistics."""
+    log.info("resolved config: %s", config.model_dump_json())
+    resolved = resolve_preset(config)
+    total = DatasetStats()
+    for seq in range(config.first_sequence, config.first_sequence + config.sequences):
+        started = time.perf_counter()
+        simulator = SequenceSimulator(resolved, config.seed, seq)
+        records = list(simulator.run(config.seconds))
+        stats = DatasetStats()
+        for record in records:
+            stats.add(record)
+        total = total.merge(stats)
+        path = sequence_path(config.out, config, seq)
+        info = {
+            "preset": resolved.name,
+            "seed": str(config.seed),
+            "sequence": str(seq),
+            "place": simulator.place,
+            "seconds": str(config.seconds),
+            "people": str(len(simulator.crowd.centres()[0])),
+            "faults": resolved.faults.model_dump_json(),
+        }
+        write_sequence(path, resolved, records, info)
+        log.info(
+            "wrote %s (%s, %.1f s): %s",
+            path,
+            simulator.place,
+            time.perf_counter() - started,
+            json.dumps(stats.summary()),
+        )
+        if config.plot is not None and seq == config.first_sequence:
+            _plot_busiest(records, resolved, config.plot)
+    return total
+
+
+def _plot_busiest(records: list[Record], resolved: Preset, path: Path) -> None:
+    """Draw the frame where the LiDAR sees the most people: the most telling picture."""
+    frames = frames_from_records(records, tuple(c.name for c in resolved.rig.cameras))
+    with_boxes = [f for f in frames if f.boxes] or frames
+    frame = max(with_boxes, key=lambda f: int(f.truth.visible.sum()) if f.truth else 0)
+    t = (frame.scan.stamp_ns - frames[0].scan.stamp_ns) / 1e9
+    title = f"{resolved.name}: scan at t = {t:.2f} s"
+    plot_frame(frame, resolved.rig, path, title=title)
+    log.info("drew %s", path)
+
+
+def register(subparsers: Any) -> None:
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "sim", help="simulate a robot and write MCAP datasets", description=__doc__
+    )
+    parser.add_argument("--config", type=Path, help="YAML overrides (see deploy/sim.yaml)")
+    parser.add_argument("--preset", choices=PRESET_NAMES)
+    parser.add_argument("--sequences", type=int)
+    parser.add_argument("--first-sequence", type=int)
+    parser.add_argument("--seconds", type=float)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--out", type=Path)
+    parser.add_argument("--plot", type=Path, help="draw one frame of the first sequence here")
+    parser.add_argument(
+        "--time-offset-s", type=float, help="fault: camera stamps minus true capture times"
+    )
+    parser.add_argument(
+        "--calib-error-deg",
+        type=float,
+        nargs=3,
+        metavar=("ROLL", "PITCH", "YAW"),
+        help="fault: rotation of the true camera against its calibration",
+    )
+    parser.set_defaults(run=_run)
+
+
+def _fault_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    faults: dict[str, Any] = {}
+    if args.time_offset_s is not None:
+        faults["time_offset_s"] = args.time_offset_s
+    if args.calib_error_deg is not None:
+        faults["calib_rpy_deg"] = tuple(args.calib_error_deg)
+    return {"faults": faults} if faults else {}
+
+
+def _run(args: argparse.Namespace) -> int:
+    cli = {
+        "preset": args.preset,
+        "sequences": args.sequences,
+        "first_sequence": args.first_sequence,
+        "seconds": args.seconds,
+        "seed": args.seed,
+        "out": args.out,
+        "plot": args.plot,
+        "preset_overrides": _fault_overrides(args) or None,
+    }
+    config = load_config(SimConfig, path=args.config, env_prefix="RANGETEACH_SIM_", cli=cli)
+    stats = run_config(config)
+    print(json.dumps({"preset": config.preset, **stats.summary()}, indent=2))
+    return 0

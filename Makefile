@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/rangeteach sim --preset jrdb-like --sequences 1 --seconds 20 --seed 7 \
+	$(BIN)/rangeteach sim --preset jrdb-like --sequences 1 --seconds 30 --seed 1 \
 		--out out/demo --plot out/demo/frame.png
 
 test: lint typecheck pytest
@@ -26,7 +26,7 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check $(CODE)
 
 typecheck: $(STAMP)
-	$(BIN)/mypy common edge trainer
+	$(BIN)/mypy $(CODE)
 
 pytest: $(STAMP)
 	$(BIN)/pytest -W error

@@ -51,6 +51,10 @@ Rows = Sequence[Sequence[float]]
 CameraT = TypeVar("CameraT", PinholeCamera, CylindricalCamera)
 
 
+def exact(**changes: float) -> DetectorModel:
+    return DetectorModel.model_validate(EXACT.model_dump() | changes)
+
+
 def rebuilt(camera: CameraT, **changes: object) -> CameraT:
     """A validated copy (``model_copy`` would keep the cached projection of the original)."""
     return type(camera).model_validate(camera.model_dump() | changes)
@@ -128,13 +132,29 @@ def test_person_in_front_of_pinhole_stands_on_the_box_bottom() -> None:
     feet = project_world(PINHOLE, [4.0, 0.0, 0.0])
     assert (x1 + x2) / 2 == pytest.approx(feet[0], abs=0.5)
     assert y2 == pytest.approx(feet[1], abs=0.5)
-    # The nearest body points stand at 4 m - r: the box is a touch taller than f h / d.
-    assert y2 - y1 == pytest.approx(320.0 * 1.75 / 4.0, rel=0.03)
-    assert x2 - x1 == pytest.approx(320.0 * 2 * 0.22 / 4.0, rel=0.03)
+    assert y2 - y1 == pytest.approx(320.0 * 1.75 / 4.0, rel=1e-3)  # f h / d
+    assert x2 - x1 == pytest.approx(320.0 * 2 * 0.22 / 4.0, rel=1e-3)
     assert out.truth.visible_fraction.tolist() == [1.0]
     np.testing.assert_allclose(out.truth.person_boxes[0], out.boxes[0])
     assert out.scores[0] > 0.9
     assert out.stamp_ns == 7 and out.camera == "front"
+
+
+def test_each_camera_of_a_rig_sees_its_own_side() -> None:
+    rear = rebuilt(
+        PINHOLE, name="rear", T_camera_lidar=mount_camera(-0.2, 0, 0.6, yaw=np.pi, optical=True)
+    )
+    robot = Pose2D(1.0, 2.0, 0.5)
+    behind = robot.transform().apply(np.array([[-4.0, 0.0, 0.0]]))[0, :2].tolist()
+    people = make_bodies([behind])
+    front_view = detect(PINHOLE, make_world(), people, robot=robot)
+    rear_view = detect(rear, make_world(), people, robot=robot)
+    assert front_view.truth is not None and rear_view.truth is not None
+    assert len(front_view.truth.person_ids) == 0
+    assert rear_view.truth.person_ids.tolist() == [100] and rear_view.camera == "rear"
+    x1, _, x2, y2 = rear_view.boxes[0]
+    assert (x1 + x2) / 2 == pytest.approx(320.0, abs=0.5)
+    assert y2 == pytest.approx(240.0 + 320.0 * 1.05 / 3.8, abs=1.0)  # feet 3.8 m ahead
 
 
 def test_person_behind_a_wall_is_not_seen() -> None:
@@ -250,7 +270,7 @@ def test_person_across_the_panorama_cut_keeps_the_wider_side() -> None:
 
 
 def test_false_positives_come_at_the_expected_rate_some_with_high_scores() -> None:
-    model = EXACT.model_copy(update={"false_positives_per_frame": 2.0})
+    model = exact(false_positives_per_frame=2.0)
     world = make_world(walls=[[6.0, -20.0, 6.0, 20.0]])
     for camera in (PINHOLE, PANORAMA):
         counts, scores = [], []
@@ -266,7 +286,7 @@ def test_false_positives_come_at_the_expected_rate_some_with_high_scores() -> No
 
 
 def test_person_like_objects_are_persistent_confident_false_positives() -> None:
-    model = EXACT.model_copy(update={"confuser_probability": 0.6})
+    model = exact(confuser_probability=0.6)
     mannequin = make_world(person_like=[[4.0, 0.5, 1.8]])
     found = []
     for seed in range(200):
@@ -283,9 +303,7 @@ def test_person_like_objects_are_persistent_confident_false_positives() -> None:
 
 def test_duplicates_only_when_enabled() -> None:
     people = make_bodies([[4.0, -1.0], [5.0, 1.5]])
-    twice = detect(
-        PINHOLE, make_world(), people, EXACT.model_copy(update={"duplicate_probability": 1.0})
-    )
+    twice = detect(PINHOLE, make_world(), people, exact(duplicate_probability=1.0))
     assert twice.truth is not None
     ids = twice.truth.box_person_ids.tolist()
     assert sorted(ids) == [100, 100, 101, 101]
@@ -301,25 +319,25 @@ def test_duplicates_only_when_enabled() -> None:
 
 
 def test_group_merges_only_when_enabled() -> None:
+    # The second person stands half behind the first, at about the same depth.
     pair = make_bodies([[4.0, 0.0], [4.3, 0.25]])
-    merged = detect(
-        PINHOLE, make_world(), pair, EXACT.model_copy(update={"merge_probability": 1.0})
-    )
+    merged = detect(PINHOLE, make_world(), pair, exact(merge_probability=1.0))
     assert merged.truth is not None
     assert merged.truth.box_person_ids.tolist() == [100]  # the nearer person
     union = merged.truth.person_boxes
     np.testing.assert_allclose(merged.boxes[0, :2], union[:, :2].min(axis=0))
     np.testing.assert_allclose(merged.boxes[0, 2:], union[:, 2:].max(axis=0))
-    never = DetectorModel(merge_probability=0.0, false_positives_per_frame=0.0)
-    for seed in range(100):
-        out = detect(PINHOLE, make_world(), pair, never, seed)
+
+    def ids(model: DetectorModel, seed: int) -> list[int]:
+        out = detect(PINHOLE, make_world(), pair, model, seed)
         assert out.truth is not None
-        assert len(out.boxes) == 0 or np.all(out.boxes[:, 2] - out.boxes[:, 0] < 50.0)
+        return sorted(out.truth.box_person_ids.tolist())
+
+    assert all(ids(exact(), seed) == [100, 101] for seed in range(50))
+    sometimes = [ids(exact(merge_probability=0.5), seed) for seed in range(50)]
+    assert [100] in sometimes and [100, 101] in sometimes
     apart = make_bodies([[4.0, -1.0], [4.0, 1.0]])
-    split = detect(
-        PINHOLE, make_world(), apart, EXACT.model_copy(update={"merge_probability": 1.0})
-    )
-    assert len(split.boxes) == 2
+    assert len(detect(PINHOLE, make_world(), apart, exact(merge_probability=1.0)).boxes) == 2
 
 
 def crowd(seed: int) -> tuple[World, Bodies]:

@@ -115,15 +115,9 @@ class DetectorModel(BaseModel):
         0.3, ge=0.0, le=1.0, description="overlapping people at similar depth get one box"
     )
     merge_overlap: float = Field(
-        0.4, gt=0.0, le=1.0, description="intersection / smaller box area that allows a merge"
+        0.4, gt=0.0, le=1.0, description="amodal intersection / smaller box area for a merge"
     )
     merge_depth_m: float = Field(0.8, ge=0.0, description="depth difference that allows a merge")
-    latency_s: float = Field(
-        0.08,
-        ge=0.0,
-        le=2.0,
-        description="exposure to boxes available; the caller delays delivery, stamps stay",
-    )
 
     @model_validator(mode="after")
     def _ordered(self) -> DetectorModel:
@@ -224,8 +218,7 @@ def detect_people(
 ) -> CameraBoxes:
     """The detector's boxes for one image, with the truth behind them.
 
-    ``T_world_camera`` is the true camera pose; boxes keep the exposure stamp
-    (``model.latency_s`` is for the caller to apply to delivery).
+    ``T_world_camera`` is the true camera pose; boxes carry the exposure stamp.
     """
     view = _View(camera, lidar_from_world(camera, T_world_camera), T_world_camera.translation)
     n_people = len(bodies.ids)
@@ -282,21 +275,23 @@ def _sight_bodies(
     occluded[candidate] = _occluded(occ, view.eye, grid[candidate], candidate)
     visible = in_view & ~occluded  # (B, S)
 
-    edge_owner, edge_uv, exits = _refine_boundaries(view, occ, grid, visible, in_view, occluded, uv)
-    owner = np.broadcast_to(np.arange(n)[:, None], (n, samples))
-    boxes, split = _pixel_boxes(
-        np.concatenate([uv[visible], edge_uv]),
-        np.concatenate([owner[visible], edge_owner]),
-        n,
-        view,
-    )
+    edges, exits = _refine_boundaries(view, occ, grid, visible, in_view, occluded, uv)
+    boxes, split = _pixel_boxes(np.concatenate([_masked(uv, visible), edges], axis=2), view)
     return _Sightings(
         boxes=boxes,
-        amodal=_pixel_boxes(uv[in_view], owner[in_view], n, view)[0],
+        amodal=_pixel_boxes(_masked(uv, in_view), view)[0],
         visible_fraction=visible.mean(axis=1) if n else np.zeros(0),
         depth=np.linalg.norm(xy - view.eye[:2], axis=1),
-        truncated=split | (np.bincount(exits, minlength=n) > 0),
+        truncated=split | exits,
     )
+
+
+def _masked(uv: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Pixels (B, S, 2) -> (B, 2, S), NaN where keep (B, S) is false.
+
+    Pixel sets keep the samples on the last axis, where numpy reduces fast.
+    """
+    return np.where(keep[:, None, :], uv.transpose(0, 2, 1), np.nan)
 
 
 def _body_grid(
@@ -512,17 +507,21 @@ def _refine_boundaries(
     in_view: np.ndarray,
     occluded: np.ndarray,
     uv: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray]:
     """Where visibility changes between neighbouring samples, find where the body ends.
 
-    Inputs are per body and sample (B, S[, k]). Returns the extra pixels' owners (E,) and
-    pixels (E, 2), and the owners of border exits (X,): bodies that leave the image there,
-    i.e. are truncated. Exit pixels lie just outside the image; clipping puts them on it.
+    Inputs are per body and sample (B, S[, k]). Returns per body and neighbour pair the
+    last visible pixel and, where the body leaves the image, the first pixel outside
+    (B, 2, 2J), NaN elsewhere; and (B,) whether the body leaves the image (truncated).
+    Clipping the boxes puts the outside pixels on the image border.
     """
+    n, pairs = len(grid), len(_NEIGHBOURS)
+    edges = np.full((n, 2, 2 * pairs), np.nan)
+    truncated = np.zeros(n, dtype=bool)
     first, second = _NEIGHBOURS[:, 0], _NEIGHBOURS[:, 1]
     body, pair = np.nonzero(visible[:, first] != visible[:, second])  # (E,)
     if len(body) == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+        return edges, truncated
     first_seen = visible[body, first[pair]]
     seen = np.where(first_seen, first[pair], second[pair])  # (E,)
     unseen = np.where(first_seen, second[pair], first[pair])
@@ -539,68 +538,44 @@ def _refine_boundaries(
     run_occ = np.concatenate([sub_occ, occluded[body, unseen][:, None]], axis=1)
     stop = np.argmax(~run_in | run_occ, axis=1)  # (E,) first invisible step
     rows = np.arange(e)
-    last_seen = stop > 0
+    last = stop > 0
+    edges[body[last], :, pair[last]] = run_uv[rows[last], stop[last] - 1]
     exits = ~run_in[rows, stop] & ~run_occ[rows, stop]  # left the image, nothing in the way
-    owners = np.concatenate([body[last_seen], body[exits]])
-    pixels = np.concatenate(
-        [run_uv[rows[last_seen], stop[last_seen] - 1], run_uv[rows[exits], stop[exits]]]
-    )
-    return owners, pixels, body[exits]
+    edges[body[exits], :, pairs + pair[exits]] = run_uv[rows[exits], stop[exits]]
+    truncated[body[exits]] = True
+    return edges, truncated
 
 
-def _pixel_boxes(
-    uv: np.ndarray, owner: np.ndarray, n: int, view: _View
-) -> tuple[np.ndarray, np.ndarray]:
-    """Boxes (B, 4) around each body's pixels (N, 2), clipped; NaN for bodies with none.
+def _pixel_boxes(uv: np.ndarray, view: _View) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (B, 4) around each body's pixels (B, 2, X; NaN = none), clipped; NaN if none.
 
     Also returns (B,) bool: the body straddled the panorama cut and lost its smaller side.
     """
-    order = np.argsort(owner, kind="stable")
-    uv, owner = uv[order], owner[order]
-    split = lower_kept = np.zeros(n, dtype=bool)
+    split = lower_kept = np.zeros(len(uv), dtype=bool)
     if view.wraps:
-        keep, split, lower_kept = _wider_side(uv[:, 0], owner, n, view.width)
-        uv, owner = uv[keep], owner[keep]
-    lo, hi = _sorted_extents(uv, owner, n)  # (B, 2) each
+        uv, split, lower_kept = _wider_side(uv, view.width)
+    lo, hi = np.fmin.reduce(uv, axis=2), np.fmax.reduce(uv, axis=2)  # (B, 2), NaN-blind
     lo[split & lower_kept, 0] = 0.0
     hi[split & ~lower_kept, 0] = view.width
-    boxes = np.concatenate([lo, hi], axis=1)
-    boxes[~np.isfinite(boxes).all(axis=1)] = np.nan
     limits = np.array([view.width, view.height, view.width, view.height], dtype=float)
-    return np.minimum(np.maximum(boxes, 0.0), limits), split
+    return np.minimum(np.maximum(np.concatenate([lo, hi], axis=1), 0.0), limits), split
 
 
-def _wider_side(
-    u: np.ndarray, owner: np.ndarray, n: int, width: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Which pixels (N,) to keep so that bodies across the panorama cut keep their wider side.
+def _wider_side(uv: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels (B, 2, X) with the narrower side of bodies across the panorama cut dropped.
 
-    ``owner`` (N,) must be sorted. Also returns per body (B,) whether it was split and
-    whether its low-u side was kept.
+    Also returns per body (B,) whether it was split and whether its low-u side was kept.
     """
-    lo, hi = _sorted_extents(u[:, None], owner, n)
-    split = hi[:, 0] - lo[:, 0] > width / 2.0  # no body spans half the panorama
-    if not split.any():
-        return np.ones(len(u), dtype=bool), split, split
+    u = uv[:, 0]  # (B, X)
+    split = np.fmax.reduce(u, axis=1) - np.fmin.reduce(u, axis=1) > width / 2.0
+    if not split.any():  # no body spans half the panorama: only a cut makes it look so
+        return uv, split, split
     low_side = u < width / 2.0
-    reach = np.stack([np.where(low_side, u, 0.0), np.where(low_side, 0.0, width - u)], axis=1)
-    widths = _sorted_extents(reach, owner, n)[1]  # (B, 2) low side, high side
-    lower_kept = split & (widths[:, 0] >= widths[:, 1])
-    return ~split[owner] | (low_side == lower_kept[owner]), split, lower_kept
-
-
-def _sorted_extents(values: np.ndarray, owner: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-owner minimum and maximum (n, k) of values (N, k) with sorted owners (N,).
-
-    Owners with no values get +inf / -inf.
-    """
-    lo = np.full((n, values.shape[1]), np.inf)
-    hi = np.full((n, values.shape[1]), -np.inf)
-    if len(owner):
-        starts = np.flatnonzero(np.concatenate([[True], owner[1:] != owner[:-1]]))
-        lo[owner[starts]] = np.minimum.reduceat(values, starts, axis=0)
-        hi[owner[starts]] = np.maximum.reduceat(values, starts, axis=0)
-    return lo, hi
+    low_reach = np.fmax.reduce(np.where(low_side, u, np.nan), axis=1)
+    high_reach = width - np.fmin.reduce(np.where(low_side, np.nan, u), axis=1)
+    lower_kept = split & (low_reach >= high_reach)
+    drop = split[:, None] & (low_side != lower_kept[:, None])
+    return np.where(drop[:, None, :], np.nan, uv), split, lower_kept
 
 
 # --- the detector ---------------------------------------------------------------------
@@ -696,8 +671,15 @@ def _merge(
     g = len(groups)
     nearest = np.lexsort((depth, group_of))  # members by group, nearest first
     rep = nearest[np.searchsorted(group_of[nearest], np.arange(g))]
-    lo, hi = _sorted_extents(boxes[nearest], group_of[nearest], g)
-    union = np.concatenate([lo[:, :2], hi[:, 2:]], axis=1)
+    starts = np.flatnonzero(np.concatenate([[True], np.diff(group_of[nearest]) != 0]))
+    members = boxes[nearest]
+    union = np.concatenate(
+        [
+            np.minimum.reduceat(members[:, :2], starts, axis=0),
+            np.maximum.reduceat(members[:, 2:], starts, axis=0),
+        ],
+        axis=1,
+    )
     return rep, union, np.bincount(group_of, weights=truncated, minlength=g) > 0
 
 

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import deep_merge, load_config
 from common.dataset import DatasetWriter
+from common.frame import Frame
 from common.plotting import plot_frame
 from common.sim.scenarios import PRESET_NAMES, Preset, PresetName, preset
 from common.sim.simulation import (
@@ -99,11 +100,16 @@ def run_config(config: SimConfig) -> DatasetStats:
     return total
 
 
+def _busyness(frame: Frame) -> int:
+    """People the LiDAR sees plus boxes the cameras saw."""
+    visible = int(frame.truth.visible.sum()) if frame.truth is not None else 0
+    return visible + sum(len(b.boxes) for b in frame.boxes)
+
+
 def _plot_busiest(records: list[Record], resolved: Preset, path: Path) -> None:
-    """Draw the frame where the LiDAR sees the most people: the most telling picture."""
+    """Draw the busiest frame: the most telling picture."""
     frames = frames_from_records(records, tuple(c.name for c in resolved.rig.cameras))
-    with_boxes = [f for f in frames if f.boxes] or frames
-    frame = max(with_boxes, key=lambda f: int(f.truth.visible.sum()) if f.truth else 0)
+    frame = max(frames, key=_busyness)
     t = (frame.scan.stamp_ns - frames[0].scan.stamp_ns) / 1e9
     title = f"{resolved.name}: scan at t = {t:.2f} s"
     plot_frame(frame, resolved.rig, path, title=title)

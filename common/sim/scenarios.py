@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.sensors import CylindricalCamera, LidarSpec, PinholeCamera, Rig, mount_camera
 from common.sim.camera import DetectorModel
@@ -56,6 +56,19 @@ class Preset(BaseModel):
     detector: DetectorModel = DetectorModel()
     robot: RobotConfig = RobotConfig()
     faults: Faults = Faults()
+    camera_lead_s: tuple[float, float] = Field(
+        default=(0.0, 0.03),
+        description="range of how long each camera exposes before the scan, drawn per sequence",
+    )
+
+    @model_validator(mode="after")
+    def _ranges(self) -> Preset:
+        if self.people_max < self.people_min:
+            raise ValueError(f"people_max ({self.people_max}) < people_min ({self.people_min})")
+        lo, hi = self.camera_lead_s
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"camera_lead_s must be 0 <= low <= high <= 1 s, got {lo}, {hi}")
+        return self
 
 
 def build_world(place: Place, rng: np.random.Generator) -> World:

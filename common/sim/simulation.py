@@ -1,8 +1,8 @@
 """One simulated sequence: the world advances from sensor trigger to sensor trigger.
 
-The LiDAR and each camera trigger on their own clocks (a random phase per camera, as
-on a robot without hardware sync); each record carries the stamp the sensor would
-report. Ground truth is taken at the scan's instant.
+The LiDAR and each camera trigger on their own clocks (each camera a few
+milliseconds ahead of the LiDAR, drawn per sequence, as on a robot without hardware
+sync); each record carries the stamp the sensor would report. Ground truth is taken at the scan's instant.
 """
 
 from __future__ import annotations
@@ -66,8 +66,11 @@ class SequenceSimulator:
         keep_clear = [(self.robot.pose.x, self.robot.pose.y, 1.0)]
         self.crowd = Crowd.spawn(self.world, preset.crowd, count, rng, keep_clear=keep_clear)
         self._true_cameras = tuple(true_camera(c, preset.faults) for c in preset.rig.cameras)
-        # Cameras free-run: each starts at a random phase of its own period.
-        self._camera_phase = [float(rng.uniform(0.0, 1.0 / c.rate_hz)) for c in preset.rig.cameras]
+        # Each camera exposes a little before the scan it goes with (loosely locked clocks).
+        lead = preset.camera_lead_s
+        self._camera_phase = [
+            float(-rng.uniform(*lead) % (1.0 / c.rate_hz)) for c in preset.rig.cameras
+        ]
         self.time = 0.0
 
     def run(self, seconds: float) -> Iterator[Record]:

@@ -2,7 +2,8 @@
 
 The LiDAR and each camera trigger on their own clocks (each camera a few
 milliseconds ahead of the LiDAR, drawn per sequence, as on a robot without hardware
-sync); each record carries the stamp the sensor would report. Ground truth is taken at the scan's instant.
+sync); each record carries the stamp the sensor would report. Ground truth is taken
+at the scan's instant.
 """
 
 from __future__ import annotations

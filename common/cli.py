@@ -14,6 +14,8 @@ import sys
 from collections.abc import Sequence
 from importlib.metadata import entry_points
 
+from common.mcaplog import DatasetError
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -36,6 +38,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         code: int = args.run(args)
     except KeyboardInterrupt:
         return 130
+    except (ValueError, OSError, DatasetError) as exc:
+        # Bad configs, files and data are the user's to fix: say what, not where in the code.
+        logging.getLogger("rangeteach").debug("failed", exc_info=True)
+        print(f"rangeteach {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     return code
 
 

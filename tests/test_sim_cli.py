@@ -54,3 +54,12 @@ def test_preset_overrides_are_validated() -> None:
     assert resolved.people_max == 3 and resolved.noise.dropout == 0.2
     with pytest.raises(ValueError, match="people_max"):
         resolve_preset(SimConfig(preset_overrides={"people_min": 5, "people_max": 2}))
+
+
+def test_bad_arguments_give_a_clear_error_not_a_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["sim", "--seconds", "-1", "--out", str(tmp_path)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "rangeteach sim: error:" in err and "seconds" in err and "Traceback" not in err

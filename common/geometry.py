@@ -97,3 +97,25 @@ def polar_to_xy(ranges: FloatArray, angles: FloatArray) -> np.ndarray:
 def wrap_angle(angle: npt.ArrayLike) -> np.ndarray:
     """Wrap into [-pi, pi)."""
     return (np.asarray(angle, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def canonical_to_global(
+    scan_r: npt.ArrayLike, scan_phi: npt.ArrayLike, dx: npt.ArrayLike, dy: npt.ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
+    """Canonical offsets (dx across the ray, dy along it) of scan points -> polar (r, phi).
+
+    SPEC 4; arguments broadcast against each other, e.g. (N,) points with (N,) offsets.
+    """
+    along = np.asarray(scan_r, dtype=float) + np.asarray(dy, dtype=float)  # (...)
+    # atan2(dx, along), not (along, dx): the canonical y axis is the ray itself.
+    bearing = np.arctan2(np.asarray(dx, dtype=float), along)  # (...)
+    return along / np.cos(bearing), bearing + np.asarray(scan_phi, dtype=float)
+
+
+def global_to_canonical(
+    scan_r: npt.ArrayLike, scan_phi: npt.ArrayLike, r_a: npt.ArrayLike, phi_a: npt.ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
+    """Polar targets (r_a, phi_a) -> canonical offsets (dx, dy) from scan points; broadcasts."""
+    relative = np.asarray(phi_a, dtype=float) - np.asarray(scan_phi, dtype=float)  # (...)
+    r = np.asarray(r_a, dtype=float)
+    return r * np.sin(relative), r * np.cos(relative) - np.asarray(scan_r, dtype=float)

@@ -1,0 +1,256 @@
+"""The detector facade: a real scan in, people out (REP-103, with scores).
+
+It applies SPEC section 1 on the way in: no-returns become the padding value, beams are
+fed in the order the model was trained with, any ``angle_min`` works (the scan is
+re-centred on 0, which cutouts and the network cannot see: they are rotation
+invariant). DR-SPAAM's memory is kept across calls and reset when the scan geometry or
+the model changes. ``swap`` installs new weights between two calls without a pause.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple, Protocol
+
+import numpy as np
+import torch
+
+from common.cutout import CutoutParams, sanitize_ranges, scans_to_cutout_torch
+from common.detection import postprocess
+from common.frame import Scan
+from common.models import DRSPAAM
+from common.models.checkpoints import DRSPAAMParams
+from common.weights import BeamOrder, Manifest, ScanGeometry, load_weights
+
+FULL_CIRCLE_TOLERANCE = 1.5  # beams: a scan this close to 360 degrees counts as panoramic
+ANGLE_TOLERANCE = 1e-6  # rad, when comparing a scan's geometry with the configured one
+
+
+@dataclass(frozen=True)
+class ScanDetections:
+    """People found in one scan, in the scan's REP-103 frame."""
+
+    stamp_ns: int
+    xy: np.ndarray  # (D, 2) float32, sorted by score, descending
+    scores: np.ndarray  # (D,) float32
+    instance_mask: np.ndarray  # (N,) int32, per input beam: 1 + index of its detection, 0 none
+    model_version: str
+
+
+class Runner(Protocol):
+    """Runs a network on one scan's cutouts; DR-SPAAM runners carry an explicit state."""
+
+    def __call__(
+        self, cutouts: torch.Tensor, state: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """cutouts (N, L) -> cls_prob (N,), reg (N, 2), new state (None when stateless)."""
+        ...
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A ready-to-run model: its runner and what it needs to be fed correctly."""
+
+    runner: Runner
+    cutout: CutoutParams
+    beam_order: BeamOrder
+    version: str
+    panoramic_only: bool = False  # DR-SPAAM with wrapped attention needs a 360-degree scan
+
+
+class StreamKey(NamedTuple):
+    """What must stay the same for DR-SPAAM's memory to stay meaningful."""
+
+    beams: int
+    angle_min: float
+    angle_increment: float
+
+    @staticmethod
+    def of(scan: Scan) -> StreamKey:
+        return StreamKey(len(scan.ranges), scan.angle_min, scan.angle_increment)
+
+    @property
+    def is_full_circle(self) -> bool:
+        span = self.beams * self.angle_increment
+        return abs(span - 2 * math.pi) < FULL_CIRCLE_TOLERANCE * self.angle_increment
+
+
+class ScanError(ValueError):
+    """A scan the detector cannot use as it is."""
+
+
+def check_scan(scan: Scan, expected: ScanGeometry | None) -> None:
+    """Clear errors for scans that would silently give wrong detections."""
+    n = len(scan.ranges)
+    if scan.ranges.ndim != 1 or n < 2:
+        raise ScanError(f"a scan needs a 1-D array of at least 2 ranges, got {scan.ranges.shape}")
+    if not (math.isfinite(scan.angle_min) and math.isfinite(scan.angle_increment)):
+        raise ScanError("scan angles must be finite")
+    if scan.angle_increment <= 0:
+        raise ScanError(
+            f"angle_increment must be positive (got {scan.angle_increment}); "
+            "reverse a clockwise scan's ranges and negate its angles"
+        )
+    if (n - 1) * scan.angle_increment > 2 * math.pi + 1e-6:
+        raise ScanError(f"{n} beams at {scan.angle_increment} rad span more than 360 degrees")
+    if expected is not None and not _matches(scan, expected):
+        raise ScanError(
+            f"scan of {n} beams from {scan.angle_min:.6f} rad every {scan.angle_increment:.6f} "
+            f"rad does not match the configured LiDAR ({expected.beams} beams from "
+            f"{expected.angle_min:.6f} every {expected.angle_increment:.6f}): wrong driver "
+            "settings, or another sensor on this topic?"
+        )
+
+
+def _matches(scan: Scan, expected: ScanGeometry) -> bool:
+    return (
+        len(scan.ranges) == expected.beams
+        and abs(scan.angle_min - expected.angle_min) < ANGLE_TOLERANCE
+        and abs(scan.angle_increment - expected.angle_increment) < ANGLE_TOLERANCE
+    )
+
+
+def network_view(
+    scan: Scan, beam_order: BeamOrder, padding: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Ranges (N,) and ascending angles (N,) as the network expects them, and the offset.
+
+    The scan is re-centred on 0 so that every angle lies in [-pi, pi) as the cutouts
+    require; ``offset`` rotates results back. A clockwise model gets the beams reversed
+    and mirrored angles.
+    """
+    ranges = sanitize_ranges(scan.ranges, scan.range_min, scan.range_max, padding)
+    n = len(ranges)
+    half_span = 0.5 * (n - 1) * scan.angle_increment
+    offset = scan.angle_min + half_span
+    phi = -half_span + np.arange(n) * scan.angle_increment  # (N,) ascending, centred
+    if beam_order == "cw":
+        ranges = ranges[::-1].copy()
+    return ranges.astype(np.float32), phi, float(offset)
+
+
+def to_scan_frame(xy_net: np.ndarray, beam_order: BeamOrder, offset: float) -> np.ndarray:
+    """Network-frame positions (D, 2) -> REP-103 positions in the scan's frame (D, 2)."""
+    xy = xy_net.astype(np.float64)
+    if beam_order == "cw":
+        xy = xy * np.array([1.0, -1.0])
+    c, s = math.cos(offset), math.sin(offset)
+    return (xy @ np.array([[c, s], [-s, c]])).astype(np.float32)
+
+
+class Detector:
+    """Stateful per sensor stream: feed it the scans of one LiDAR in order."""
+
+    def __init__(
+        self,
+        model: LoadedModel,
+        *,
+        expected: ScanGeometry | None = None,
+        min_dist: float = 0.5,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self._model = model
+        self._expected = expected
+        self._min_dist = min_dist
+        self._device = torch.device(device)
+        self._state: tuple[LoadedModel, StreamKey, torch.Tensor] | None = None
+
+    @property
+    def model(self) -> LoadedModel:
+        return self._model
+
+    def swap(self, model: LoadedModel) -> None:
+        """Use ``model`` from the next scan on: one reference assignment, no pause."""
+        self._model = model
+
+    def reset(self) -> None:
+        """Forget DR-SPAAM's memory (e.g. after a gap in the scan stream)."""
+        self._state = None
+
+    def __call__(self, scan: Scan) -> ScanDetections:
+        model = self._model  # read once: a concurrent swap takes effect at the next scan
+        check_scan(scan, self._expected)
+        key = StreamKey.of(scan)
+        if model.panoramic_only and not key.is_full_circle:
+            raise ScanError(
+                f"model {model.version} attends across the 0/360 seam and needs a 360-degree "
+                f"scan; got {key.beams} beams over "
+                f"{math.degrees(key.beams * key.angle_increment):.1f} degrees"
+            )
+        p = model.cutout
+        ranges, phi, offset = network_view(scan, model.beam_order, p.padding_val)
+        r_t = torch.from_numpy(ranges).to(self._device)
+        cutouts = scans_to_cutout_torch(
+            r_t.unsqueeze(0),
+            torch.from_numpy(phi).to(self._device),
+            fixed=p.fixed,
+            window_width=p.window_width,
+            window_depth=p.window_depth,
+            num_cutout_pts=p.num_cutout_pts,
+            padding_val=p.padding_val,
+            area_mode=p.area_mode,
+        )[:, 0, :]  # (N, L)
+        state = self._carried_state(model, key)
+        with torch.inference_mode():
+            prob, reg, new_state = model.runner(cutouts, state)
+        self._state = None if new_state is None else (model, key, new_state)
+        xy_net, scores, mask = postprocess(
+            ranges, phi, prob.float().cpu().numpy(), reg.float().cpu().numpy(), self._min_dist
+        )
+        if model.beam_order == "cw":
+            mask = mask[::-1].copy()
+        return ScanDetections(
+            stamp_ns=scan.stamp_ns,
+            xy=to_scan_frame(np.asarray(xy_net), model.beam_order, offset),
+            scores=np.asarray(scores, dtype=np.float32),
+            instance_mask=mask,
+            model_version=model.version,
+        )
+
+    def _carried_state(self, model: LoadedModel, key: StreamKey) -> torch.Tensor | None:
+        if self._state is None:
+            return None
+        state_model, state_key, state = self._state
+        if state_model is not model or state_key != key:
+            return None  # memory of other weights or another sensor layout means nothing
+        return state
+
+
+def eager_runner(network: torch.nn.Module) -> Runner:
+    """The plain fp32 path: DROW3 on (1, N, 1, L); DR-SPAAM stepping its memory."""
+    network.eval()
+
+    def run(
+        cutouts: torch.Tensor, state: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        if isinstance(network, DRSPAAM):
+            out = network.step(cutouts.unsqueeze(0), state)
+            return out.cls_logits[0, :, 0].sigmoid(), out.reg[0], out.memory
+        res = network(cutouts[None, :, None, :])
+        return res.cls_logits[0, :, 0].sigmoid(), res.reg[0], None
+
+    return run
+
+
+def loaded_model(
+    network: torch.nn.Module, manifest: Manifest, *, version: str, runner: Runner | None = None
+) -> LoadedModel:
+    """A LoadedModel fed as its manifest says; the plain fp32 runner unless one is given."""
+    arch = manifest.arch.root
+    return LoadedModel(
+        runner=runner if runner is not None else eager_runner(network),
+        cutout=manifest.cutout,
+        beam_order=manifest.beam_order,
+        version=version,
+        panoramic_only=isinstance(arch, DRSPAAMParams) and arch.panoramic_scan,
+    )
+
+
+def load_model(
+    directory: Path | str, *, version: str | None = None, expected_sha256: str | None = None
+) -> LoadedModel:
+    """Load a weights directory (verified, see ``common.weights``) for the plain runner."""
+    network, manifest = load_weights(directory, expected_sha256=expected_sha256)
+    return loaded_model(network, manifest, version=version or manifest.sha256[:12])

@@ -1,0 +1,29 @@
+"""Person detectors for 2D range data: DROW3 and DR-SPAAM (SPEC section 3).
+
+Networks only: no loss, optimiser or device logic. Parameter names are the release's,
+so its state_dicts load unchanged.
+"""
+
+from common.models.blocks import DetectorOutput
+from common.models.checkpoints import (
+    ArchConfig,
+    CheckpointError,
+    Network,
+    build_model,
+    from_reference_checkpoint,
+)
+from common.models.dr_spaam import DRSPAAM, SpatialAttentionMemory, StreamOutput
+from common.models.drow3 import DROW3
+
+__all__ = [
+    "DROW3",
+    "DRSPAAM",
+    "ArchConfig",
+    "CheckpointError",
+    "DetectorOutput",
+    "Network",
+    "SpatialAttentionMemory",
+    "StreamOutput",
+    "build_model",
+    "from_reference_checkpoint",
+]

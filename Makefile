@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer bench tests
 
-.PHONY: demo test lint typecheck pytest bench-sim clean
+.PHONY: demo test lint typecheck pytest bench-sim bench-inference clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,9 @@ pytest: $(STAMP)
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim_speed
+
+bench-inference: $(STAMP)
+	$(BIN)/python -m bench.inference_speed --scans 30
 
 clean:
 	rm -rf $(VENV) out .mypy_cache .ruff_cache .pytest_cache

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple, Protocol
+from typing import Literal, NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -20,8 +20,9 @@ import torch
 from common.cutout import CutoutParams, sanitize_ranges, scans_to_cutout_torch
 from common.detection import postprocess
 from common.frame import Scan
-from common.models import DRSPAAM
+from common.models import DROW3, DRSPAAM
 from common.models.checkpoints import DRSPAAMParams
+from common.models.fast import compile_for_inference
 from common.weights import BeamOrder, Manifest, ScanGeometry, load_weights
 
 FULL_CIRCLE_TOLERANCE = 1.5  # beams: a scan this close to 360 degrees counts as panoramic
@@ -248,9 +249,52 @@ def loaded_model(
     )
 
 
+Precision = Literal["auto", "fp32", "bf16", "eager"]
+
+
+def inference_dtype(precision: Precision, device: torch.device) -> torch.dtype | None:
+    """The fast path's dtype; None means the plain eager fp32 network."""
+    if precision == "eager":
+        return None
+    if precision == "fp32":
+        return torch.float32
+    if precision == "bf16":
+        return torch.bfloat16
+    bf16_fast = device.type == "cuda" or torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    return torch.bfloat16 if bf16_fast else torch.float32
+
+
+def fast_runner(network: torch.nn.Module, dtype: torch.dtype) -> Runner:
+    """The fast path (common/models/fast.py) as a Runner."""
+    if not isinstance(network, DROW3 | DRSPAAM):
+        raise TypeError(f"no fast path for {type(network).__name__}")
+    fast = compile_for_inference(network.eval(), dtype)
+
+    def run(
+        cutouts: torch.Tensor, state: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        out = fast.step(cutouts, state)
+        return out.cls_prob, out.reg, out.memory
+
+    return run
+
+
 def load_model(
-    directory: Path | str, *, version: str | None = None, expected_sha256: str | None = None
+    directory: Path | str,
+    *,
+    version: str | None = None,
+    expected_sha256: str | None = None,
+    precision: Precision = "auto",
+    device: str | torch.device = "cpu",
 ) -> LoadedModel:
-    """Load a weights directory (verified, see ``common.weights``) for the plain runner."""
+    """Load a weights directory (verified, see ``common.weights``) ready to run.
+
+    ``auto`` takes the fast bf16 path where the CPU has bf16 units (or on CUDA), the fast
+    fp32 path otherwise; ``eager`` is the plain network, the reference for correctness.
+    """
     network, manifest = load_weights(directory, expected_sha256=expected_sha256)
-    return loaded_model(network, manifest, version=version or manifest.sha256[:12])
+    dev = torch.device(device)
+    network = network.to(dev).eval()
+    dtype = inference_dtype(precision, dev)
+    runner = None if dtype is None else fast_runner(network, dtype)
+    return loaded_model(network, manifest, version=version or manifest.sha256[:12], runner=runner)

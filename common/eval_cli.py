@@ -13,12 +13,12 @@ import math
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 
 from common.dataset import read_frames
-from common.detector import Detector, LoadedModel, load_model
+from common.detector import Detector, LoadedModel, Precision, load_model
 from common.evaluation import (
     REPORT_RADII,
     EvalResult,
@@ -89,11 +89,17 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--model", type=Path, required=True, help="weights directory")
     parser.add_argument("--data", type=Path, nargs="+", required=True, help="MCAP datasets")
     parser.add_argument("--plot", type=Path, help="write the precision-recall curves here")
+    parser.add_argument(
+        "--precision",
+        choices=get_args(Precision),
+        default="auto",
+        help="inference path: auto (bf16 where the CPU has it), fp32, bf16, eager (reference)",
+    )
     parser.set_defaults(run=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    model = load_model(args.model)
+    model = load_model(args.model, precision=args.precision)
     started = time.perf_counter()
     curves, bands, frames = evaluate_files(model, args.data)
     log.info("evaluated %d frames in %.1f s", frames, time.perf_counter() - started)

@@ -163,7 +163,11 @@ def test_swap_takes_effect_at_the_next_scan(drow: DROW3) -> None:
 def test_loads_the_project_weights_format(tmp_path: Path, drow: DROW3) -> None:
     info = ModelInfo(arch=ArchConfig.of("drow3"), beam_order="cw")
     manifest = save_weights(tmp_path / "m", drow, info, created_at=datetime(2026, 1, 1, tzinfo=UTC))
-    from_disk = Detector(load_model(tmp_path / "m"))(person_scan(-math.pi, 1.0))
-    in_memory = Detector(loaded_model(drow, manifest, version="x"))(person_scan(-math.pi, 1.0))
+    scan = person_scan(-math.pi, 1.0)
+    from_disk = Detector(load_model(tmp_path / "m", precision="eager"))(scan)
+    in_memory = Detector(loaded_model(drow, manifest, version="x"))(scan)
     np.testing.assert_allclose(from_disk.scores, in_memory.scores, atol=1e-6)
     assert from_disk.model_version == manifest.sha256[:12]
+    for precision, tol in (("fp32", 1e-4), ("auto", 2e-2)):
+        fast = Detector(load_model(tmp_path / "m", precision=precision))(scan)  # type: ignore[arg-type]
+        np.testing.assert_allclose(np.sort(fast.scores), np.sort(in_memory.scores), atol=tol)

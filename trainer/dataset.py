@@ -1,0 +1,316 @@
+"""Training samples from recorded or simulated frames: cutouts and per-point targets.
+
+A recording (one sensor stream) is turned once into its network view: ranges padded as
+SPEC 1 says, in the beam order the model is trained with, and cls/reg targets (SPEC 5)
+from ground truth or from pseudo-labels. The view is exactly the detector facade's
+(``common.detector.network_view``), so a model trained here and run by ``Detector``
+reports people where they are: for clockwise models (the release's DROW frame) the beams
+are reversed and targets are built for mirrored positions, which is what
+``to_scan_frame`` undoes at inference.
+
+Targets are precomputed per frame (a few kB each); cutouts are cut per sample
+(about 2 ms for a 1091-beam scan, 16 ms for ten), which keeps memory flat for DR-SPAAM's
+ten-scan sequences and lets augmentation act on the scans.
+
+``cutouts_per_scan`` deviates from the paper, which trains on every point of a scan: it
+keeps a balanced sample of K points per scan (up to half positives) so that DROW3 trains
+on a CPU in minutes. Positives are then over-represented, which shifts scores but not
+their order, and so not the AP.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.cutout import CutoutParams, scans_to_cutout
+from common.dataset import open_dataset, read_frames
+from common.detector import StreamKey, network_view
+from common.frame import Frame
+from common.sensors import Rig
+from common.weights import BeamOrder
+from trainer.mixup import TrainBatch
+from trainer.pseudo_labels import PseudoLabelParams, PseudoLabels, pseudo_labels_for_frame
+from trainer.targets import (
+    IGNORED,
+    NEGATIVE,
+    POSITIVE,
+    REGRESSION_ONLY,
+    TargetParams,
+    Targets,
+    make_pseudo_targets,
+    make_targets,
+)
+
+LabelSource = Literal["gt", "pseudo"]
+FLIP_PROBABILITY = 0.5
+
+
+class SampleConfig(BaseModel):
+    """How frames become training samples; defaults are the release's (DROW3, T = 1)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    labels: LabelSource = "gt"
+    beam_order: BeamOrder = Field("cw", description="the release's networks see beams clockwise")
+    num_scans: int = Field(1, gt=0, description="T: the newest scan and T - 1 before it")
+    crop_points: int | None = Field(
+        None, gt=0, description="random crop of this many consecutive points per sample"
+    )
+    cutouts_per_scan: int | None = Field(
+        None, gt=0, description="balanced sample of K points per scan (not the paper's: all)"
+    )
+    flip: bool = Field(False, description="mirror half of the samples left-right")
+    cutout: CutoutParams = CutoutParams()
+    targets: TargetParams = TargetParams()
+    pseudo_labels: PseudoLabelParams = PseudoLabelParams()
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One sensor stream: its frames in time order and the rig that recorded them."""
+
+    name: str
+    frames: Sequence[Frame]
+    rig: Rig
+
+
+def load_recording(path: str | os.PathLike[str]) -> Recording:
+    """All frames of a dataset file, in memory (a few MB per thousand frames)."""
+    rig = open_dataset(path).rig
+    return Recording(name=str(path), frames=list(read_frames(path)), rig=rig)
+
+
+class NetworkView(NamedTuple):
+    """A scan as the network sees it (``common.detector.network_view``)."""
+
+    ranges: np.ndarray  # (N,) float32, padded, in the model's beam order
+    phi: np.ndarray  # (N,) float64, ascending, centred on 0
+    offset: float  # rad, rotates network-frame results back (with the mirror for "cw")
+
+
+def view_of(frame: Frame, beam_order: BeamOrder, padding: float) -> NetworkView:
+    return NetworkView(*network_view(frame.scan, beam_order, padding))
+
+
+def to_network_frame(xy: np.ndarray, beam_order: BeamOrder, offset: float) -> np.ndarray:
+    """REP-103 positions in the scan's frame (P, 2) -> network frame (P, 2) float64.
+
+    The inverse of ``common.detector.to_scan_frame``: rotate by -offset, then mirror y for
+    clockwise models.
+    """
+    c, s = math.cos(offset), math.sin(offset)
+    rotated = np.asarray(xy, dtype=np.float64).reshape(-1, 2) @ np.array([[c, -s], [s, c]])
+    return rotated * np.array([1.0, -1.0]) if beam_order == "cw" else rotated
+
+
+def truth_targets(
+    frame: Frame, view: NetworkView, beam_order: BeamOrder, params: TargetParams
+) -> Targets:
+    """Targets (network beam order) from every annotated person: ``make_targets`` applies
+    SPEC 5's valid-person rule, so people with too few points never become positives."""
+    if frame.truth is None:
+        raise ValueError(
+            f"the scan at {frame.scan.stamp_ns} ns has no ground truth: train on "
+            "labels='pseudo' or on annotated data"
+        )
+    people = to_network_frame(frame.truth.xy, beam_order, view.offset)  # (P, 2)
+    return make_targets(view.ranges, view.phi, people, params=params)
+
+
+def pseudo_targets(
+    labels: PseudoLabels, view: NetworkView, beam_order: BeamOrder, params: TargetParams
+) -> Targets:
+    """Targets (network beam order) from a frame's pseudo-labels (scan frame, SPEC 5)."""
+    negative = labels.negative[::-1] if beam_order == "cw" else labels.negative  # (N,)
+    in_view = labels._replace(
+        locations=to_network_frame(labels.locations, beam_order, view.offset),
+        negative=np.ascontiguousarray(negative),
+    )
+    return make_pseudo_targets(view.ranges, view.phi, in_view, params=params)
+
+
+@dataclass(frozen=True)
+class Stream:
+    """A recording in the network's view, with the targets of every frame."""
+
+    name: str
+    ranges: np.ndarray  # (F, N) float32, padded, network beam order
+    phi: np.ndarray  # (N,) float64, ascending, centred on 0
+    cls: np.ndarray  # (F, N) int8 target codes
+    reg: np.ndarray  # (F, N, 2) float32 canonical offsets
+
+    @property
+    def beams(self) -> int:
+        return self.ranges.shape[1]
+
+    def trainable(self) -> np.ndarray:
+        """(F,) True for frames with at least one point some loss applies to."""
+        return np.any(self.cls != IGNORED, axis=1)
+
+
+def prepare_stream(recording: Recording, config: SampleConfig) -> Stream:
+    """Network view and targets of every frame; one scan geometry per recording."""
+    frames = recording.frames
+    if not frames:
+        raise ValueError(f"{recording.name} holds no frames")
+    keys = {StreamKey.of(f.scan) for f in frames}
+    if len(keys) > 1:
+        raise ValueError(
+            f"{recording.name} changes scan geometry ({len(keys)} layouts): split it into "
+            "one recording per layout"
+        )
+    views = [view_of(f, config.beam_order, config.cutout.padding_val) for f in frames]
+    targets = [
+        _frame_targets(f, v, recording.rig, config) for f, v in zip(frames, views, strict=True)
+    ]
+    return Stream(
+        name=recording.name,
+        ranges=np.stack([v.ranges for v in views]),
+        phi=views[0].phi,
+        cls=np.stack([t.cls for t in targets]),
+        reg=np.stack([t.reg for t in targets]),
+    )
+
+
+def _frame_targets(frame: Frame, view: NetworkView, rig: Rig, config: SampleConfig) -> Targets:
+    if config.labels == "gt":
+        return truth_targets(frame, view, config.beam_order, config.targets)
+    labels = pseudo_labels_for_frame(frame, rig, params=config.pseudo_labels)
+    return pseudo_targets(labels, view, config.beam_order, config.targets)
+
+
+class Sample(NamedTuple):
+    cutouts: np.ndarray  # (K, T, L) float32
+    cls: np.ndarray  # (K,) int8
+    reg: np.ndarray  # (K, 2) float32
+
+
+def mirror(
+    scans: np.ndarray, cls: np.ndarray, reg: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Left-right mirror of scans (T, N) on bearings symmetric about 0, with their targets.
+
+    Reversing the beams mirrors the scene; offsets across the ray (dx) change sign.
+    """
+    flipped_reg = reg[::-1] * np.array([-1.0, 1.0], dtype=np.float32)  # (N, 2)
+    return scans[:, ::-1], cls[::-1], flipped_reg
+
+
+def balanced_points(cls: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """k point indices (sorted) of a scan's targets (N,): up to half positives, the rest
+    other points with a loss, topped up with positives, then with ignored points."""
+    positive = np.flatnonzero(cls == POSITIVE)
+    other = np.flatnonzero((cls != POSITIVE) & (cls != IGNORED))
+    ignored = np.flatnonzero(cls == IGNORED)
+    if k > len(cls):
+        raise ValueError(f"cannot sample {k} points of a {len(cls)}-point scan")
+    n_other = min(len(other), k - min(len(positive), k // 2))
+    n_positive = min(len(positive), k - n_other)
+    n_ignored = k - n_other - n_positive
+    chosen = np.concatenate(
+        [
+            rng.choice(positive, n_positive, replace=False),
+            rng.choice(other, n_other, replace=False),
+            rng.choice(ignored, n_ignored, replace=False),
+        ]
+    )
+    return np.sort(chosen)
+
+
+class TrainingSet:
+    """Samples of one or more streams: every frame with something to learn from."""
+
+    def __init__(self, streams: Sequence[Stream], config: SampleConfig) -> None:
+        if not streams:
+            raise ValueError("no training data")
+        sizes = {self._points_per_sample(s.beams, config) for s in streams}
+        if len(sizes) > 1:
+            raise ValueError(
+                f"samples would hold {sorted(sizes)} points: scans of different sizes batch "
+                "only with cutouts_per_scan or a crop no larger than the smallest scan"
+            )
+        self.streams = tuple(streams)
+        self.config = config
+        self._index = np.array(
+            [(i, f) for i, s in enumerate(streams) for f in np.flatnonzero(s.trainable())],
+            dtype=np.int64,
+        ).reshape(-1, 2)  # (S, 2) stream, frame
+        if len(self._index) == 0:
+            raise ValueError(f"no frame of the data has {config.labels!r} targets to train on")
+
+    @staticmethod
+    def _points_per_sample(beams: int, config: SampleConfig) -> int:
+        if config.cutouts_per_scan is not None:
+            return config.cutouts_per_scan
+        return min(beams, config.crop_points or beams)
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def sample(self, index: int, rng: np.random.Generator) -> Sample:
+        """Sample ``index``: its newest scan's targets, T scans of cutouts."""
+        stream_id, frame = self._index[index]
+        stream = self.streams[stream_id]
+        p = self.config
+        # Oldest first; at the start of a stream the first scan repeats, as the release does.
+        history = np.maximum(np.arange(frame - p.num_scans + 1, frame + 1), 0)  # (T,)
+        scans, cls, reg = stream.ranges[history], stream.cls[frame], stream.reg[frame]
+        if p.flip and rng.random() < FLIP_PROBABILITY:
+            scans, cls, reg = mirror(scans, cls, reg)
+        cutouts = scans_to_cutout(scans, stream.phi, **p.cutout.model_dump())  # (N, T, L)
+        points = self._choose_points(cls, rng)
+        return Sample(cutouts[points], cls[points], reg[points])
+
+    def _choose_points(self, cls: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        n, p = len(cls), self.config
+        if p.cutouts_per_scan is not None:
+            return balanced_points(cls, p.cutouts_per_scan, rng)
+        if p.crop_points is not None and p.crop_points < n:
+            start = int(rng.integers(0, n - p.crop_points + 1))
+            return np.arange(start, start + p.crop_points)
+        return np.arange(n)
+
+    def batch(
+        self, indices: np.ndarray, rng: np.random.Generator, device: torch.device
+    ) -> TrainBatch:
+        """Samples indices (B,) stacked: cutouts (B, K, T, L), cls (B, K) int64, reg (B, K, 2)."""
+        samples = [self.sample(int(i), rng) for i in indices]
+        return TrainBatch(
+            cutouts=torch.from_numpy(np.stack([s.cutouts for s in samples])).to(device),
+            cls_target=torch.from_numpy(np.stack([s.cls for s in samples]).astype(np.int64)).to(
+                device
+            ),
+            reg_target=torch.from_numpy(np.stack([s.reg for s in samples])).to(device),
+        )
+
+    def summary(self) -> list[dict[str, Any]]:
+        """Per stream: frames, samples and target counts (for manifests and logs)."""
+        per_stream = np.bincount(self._index[:, 0], minlength=len(self.streams))
+        return [
+            {
+                "name": s.name,
+                "beams": s.beams,
+                "frames": len(s.ranges),
+                "samples": int(per_stream[i]),
+                "targets": target_counts(s.cls),
+            }
+            for i, s in enumerate(self.streams)
+        ]
+
+
+def target_counts(cls: np.ndarray) -> dict[str, int]:
+    codes = {
+        "positive": POSITIVE,
+        "negative": NEGATIVE,
+        "regression_only": REGRESSION_ONLY,
+        "ignored": IGNORED,
+    }
+    return {name: int(np.count_nonzero(cls == code)) for name, code in codes.items()}

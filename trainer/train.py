@@ -1,0 +1,433 @@
+"""Training a detector (SPEC 6), one loop to read top to bottom: ``train``.
+
+Randomness: numpy draws come from generators seeded by (seed, epoch) for the sample order
+and by (seed, step) for sampling, augmentation and mixup, so a resumed run draws exactly
+what the uninterrupted run would, with no numpy state to carry. Torch draws the initial
+weights and dropout masks from its default generator (dropout takes no generator
+argument): it is seeded once per process and its state travels in the resume file.
+
+The resume file (``resume.safetensors`` in the output directory) holds the model and
+optimizer tensors and torch's generator state as safetensors, and everything else (step,
+optimizer hyper-parameters, a fingerprint of the run) as JSON in the file's metadata:
+nothing is pickled, so a resume file from anywhere cannot run code. It is replaced
+atomically every ``checkpoint_every`` steps and at the end.
+
+Final weights go to ``out/model`` in the project format (``common.weights``), with the
+training data, labels, seeds and command line in the manifest and, given validation data,
+AP0.3/AP0.5 measured through the detector facade as the edge will run the model.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from safetensors import safe_open
+from safetensors.torch import save as safetensors_save
+from tqdm import tqdm
+
+from common.cutout import CutoutParams
+from common.detector import Detector, loaded_model
+from common.evaluation import ap_report
+from common.frame import GroundTruth
+from common.models import ArchConfig
+from common.models.checkpoints import ArchName, DRSPAAMParams
+from common.weights import (
+    BeamOrder,
+    Manifest,
+    ModelInfo,
+    load_weights,
+    parse_manifest,
+    save_weights,
+    weights_to_bytes,
+)
+from trainer.dataset import LabelSource, Recording, SampleConfig, TrainingSet, prepare_stream
+from trainer.losses import ClsLossKind, cls_loss, detection_loss
+from trainer.mixup import MixupConfig, TrainBatch, mixup_step
+from trainer.schedule import TrainSchedule, fractional_epoch, make_optimizer, set_learning_rate
+
+log = logging.getLogger("rangeteach.train")
+
+RESUME_FILE = "resume.safetensors"
+MODEL_DIR = "model"
+RESUME_FORMAT = 1
+# Streams of the numpy seed sequence, one per purpose, so order and sampling never overlap.
+SHUFFLE_STREAM = 0
+STEP_STREAM = 1
+# Config fields that do not change what a step computes: a resume may differ in them.
+RESUMABLE_CHANGES = {"out", "max_steps", "checkpoint_every", "device", "data", "val"}
+
+
+class TrainConfig(BaseModel):
+    """One training run; ``None`` fields take the architecture's recipe (TrainSchedule)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    arch: ArchConfig = ArchConfig.of("drow3")
+    labels: LabelSource = "gt"
+    loss: ClsLossKind | None = Field(None, description="overrides the schedule's cls loss")
+    mixup: bool | None = Field(None, description="overrides the schedule's mixup")
+    schedule: TrainSchedule | None = None
+    init: Path | None = Field(None, description="weights directory to start from")
+    seed: int = Field(0, ge=0)
+    device: str = "cpu"
+    epochs: int | None = Field(None, gt=0, description="stretches the schedule to this")
+    max_steps: int | None = Field(None, gt=0, description="stop early (the schedule runs on)")
+    cutouts_per_scan: int | None = Field(None, gt=0, description="see trainer.dataset")
+    flip: bool = False
+    beam_order: BeamOrder = "cw"
+    checkpoint_every: int = Field(500, gt=0, description="steps between resume files")
+    out: Path = Path("out/train")
+    data: tuple[Path, ...] = ()
+    val: tuple[Path, ...] = ()
+
+    @model_validator(mode="after")
+    def _sampling_fits_arch(self) -> TrainConfig:
+        if self.cutouts_per_scan is not None and isinstance(self.arch.root, DRSPAAMParams):
+            raise ValueError("cutouts_per_scan needs DROW3: DR-SPAAM attends to neighbours")
+        return self
+
+
+def release_arch(name: ArchName, panoramic: bool) -> ArchConfig:
+    """The release's arguments for data like these (SPEC 3: attention window 17 on
+    360-degree scans, wrapping at the seam; 11 otherwise)."""
+    if name == "drow3":
+        return ArchConfig.of("drow3")
+    return ArchConfig.of("dr_spaam", window_size=17 if panoramic else 11, panoramic_scan=panoramic)
+
+
+def resolve_schedule(config: TrainConfig) -> TrainSchedule:
+    """The recipe with the config's overrides; ``epochs`` keeps the decay's share of it."""
+    arch = config.arch.name
+    base = config.schedule or (
+        TrainSchedule.dr_spaam() if arch == "dr_spaam" else TrainSchedule.drow3()
+    )
+    updates: dict[str, Any] = {}
+    if config.loss is not None:
+        updates["cls_loss"] = config.loss
+    if config.mixup is not None:
+        updates["mixup"] = MixupConfig() if config.mixup else None
+    if config.epochs is not None:
+        updates["epochs"] = config.epochs
+        updates["decay_start_epoch"] = base.decay_start_epoch * config.epochs / base.epochs
+    return TrainSchedule.model_validate({**base.model_dump(), **updates})
+
+
+def sample_config(config: TrainConfig, schedule: TrainSchedule) -> SampleConfig:
+    return SampleConfig(
+        labels=config.labels,
+        beam_order=config.beam_order,
+        num_scans=schedule.num_scans,
+        crop_points=schedule.crop_points,
+        cutouts_per_scan=config.cutouts_per_scan,
+        flip=config.flip,
+    )
+
+
+def initial_model(config: TrainConfig) -> tuple[torch.nn.Module, str | None]:
+    """A fresh network (drawing from torch's generator) or the init weights, and the
+    parent's sha256."""
+    if config.init is None:
+        return config.arch.build(), None
+    network, manifest = load_weights(config.init)
+    if manifest.arch != config.arch:
+        raise ValueError(
+            f"{config.init} is {manifest.arch.model_dump()}, not {config.arch.model_dump()}"
+        )
+    if manifest.cutout != CutoutParams():
+        raise ValueError(f"{config.init} takes other cutouts than the release's: {manifest.cutout}")
+    if manifest.beam_order != config.beam_order:
+        raise ValueError(
+            f"{config.init} was trained on {manifest.beam_order!r} beams, this run feeds "
+            f"{config.beam_order!r}"
+        )
+    return network, manifest.sha256
+
+
+def epoch_order(seed: int, epoch: int, size: int) -> np.ndarray:
+    """The sample order (size,) of one epoch."""
+    return np.random.default_rng((seed, SHUFFLE_STREAM, epoch)).permutation(size)
+
+
+def step_generator(seed: int, step: int) -> np.random.Generator:
+    """The generator of one step's sampling, augmentation and mixup."""
+    return np.random.default_rng((seed, STEP_STREAM, step))
+
+
+class StepLosses(NamedTuple):
+    total: torch.Tensor  # () reg + cls on the clean batch, detached
+    cls: torch.Tensor  # ()
+    reg: torch.Tensor  # ()
+
+
+def train_step(
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: TrainBatch,
+    lr: float,
+    schedule: TrainSchedule,
+    rng: np.random.Generator,
+) -> StepLosses:
+    """One iteration at learning rate lr: forward, loss, backward, update (two updates with
+    mixup). Everything it depends on is an argument, bar torch's dropout generator."""
+    set_learning_rate(optimizer, lr)
+    if schedule.mixup is not None:
+        cls_fn = partial(cls_loss, kind=schedule.cls_loss, tau=schedule.huber_tau)
+        mixed = mixup_step(model, batch, optimizer, cls_fn, rng, schedule.mixup)
+        return StepLosses(mixed.reg + mixed.cls, mixed.cls, mixed.reg)
+    output = model(batch.cutouts)
+    loss = detection_loss(
+        output.cls_logits,
+        output.reg,
+        batch.cls_target,
+        batch.reg_target,
+        schedule.cls_loss,
+        schedule.huber_tau,
+    )
+    optimizer.zero_grad(set_to_none=True)
+    torch.autograd.backward(loss.total)
+    optimizer.step()
+    return StepLosses(loss.total.detach(), loss.cls.detach(), loss.reg.detach())
+
+
+class StepLog(NamedTuple):
+    step: int
+    lr: float
+    loss: float
+    cls: float
+    reg: float
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    manifest: Manifest
+    model_dir: Path
+    first_step: int  # 0, or where a resume file let this call start
+    history: list[StepLog]  # the steps this call ran
+
+
+def train(
+    config: TrainConfig,
+    data: Sequence[Recording],
+    val: Sequence[Recording] = (),
+    *,
+    command: str = "",
+    progress: bool = True,
+) -> TrainResult:
+    """Train on ``data``, resuming from ``config.out`` when it holds this run's resume file."""
+    schedule = resolve_schedule(config)
+    samples = sample_config(config, schedule)
+    dataset = TrainingSet([prepare_stream(r, samples) for r in data], samples)
+    device = torch.device(config.device)
+    log.info("training on %d samples: %s", len(dataset), json.dumps(dataset.summary()))
+
+    torch.manual_seed(config.seed)
+    model, parent = initial_model(config)
+    model.to(device).train()
+    optimizer = make_optimizer(model.parameters(), schedule.lr0)
+
+    batches_per_epoch = math.ceil(len(dataset) / schedule.batch_size)
+    total_steps = schedule.epochs * batches_per_epoch
+    last_step = min(total_steps, config.max_steps or total_steps)
+    resume_path = config.out / RESUME_FILE
+    fingerprint = run_fingerprint(config, dataset)
+    first_step = 0
+    if resume_path.exists():
+        first_step = load_resume(resume_path, model, optimizer, fingerprint)
+        log.info("resuming at step %d from %s", first_step, resume_path)
+
+    history: list[StepLog] = []
+    bar = tqdm(
+        range(first_step, last_step), initial=first_step, total=last_step, disable=not progress
+    )
+    for step in bar:
+        epoch, batch_index = divmod(step, batches_per_epoch)
+        lr = schedule.learning_rate(fractional_epoch(epoch, batch_index, batches_per_epoch))
+        rng = step_generator(config.seed, step)
+        first = batch_index * schedule.batch_size
+        indices = epoch_order(config.seed, epoch, len(dataset))[first : first + schedule.batch_size]
+        batch = dataset.batch(indices, rng, device)
+        losses = train_step(model, optimizer, batch, lr, schedule, rng)
+
+        record = StepLog(step, lr, *(float(x) for x in losses))
+        history.append(record)
+        bar.set_postfix(loss=f"{record.loss:.4f}", lr=f"{lr:.2e}", epoch=epoch)
+        if (step + 1) % config.checkpoint_every == 0 or step + 1 == last_step:
+            save_resume(
+                resume_path, model, optimizer, step + 1, fingerprint, cuda=device.type == "cuda"
+            )
+    bar.close()
+
+    info = model_info(config, schedule, dataset, parent, last_step, command, val)
+    if val:
+        info = info.model_copy(update={"metrics": validation_metrics(model, info, val, device)})
+    model_dir = config.out / MODEL_DIR
+    manifest = save_weights(model_dir, model, info, overwrite=True)
+    log.info("wrote %s (sha256 %s) %s", model_dir, manifest.sha256[:12], manifest.metrics)
+    return TrainResult(manifest, model_dir, first_step, history)
+
+
+# ---------------------------------------------------------------- manifest and validation
+
+
+def model_info(
+    config: TrainConfig,
+    schedule: TrainSchedule,
+    dataset: TrainingSet,
+    parent: str | None,
+    steps: int,
+    command: str,
+    val: Sequence[Recording],
+) -> ModelInfo:
+    """What the manifest says about the run: enough to repeat it."""
+    training = {
+        "data": dataset.summary(),
+        "labels": config.labels,
+        "seed": config.seed,
+        "steps": steps,
+        "schedule": schedule.model_dump(mode="json"),
+        "cutouts_per_scan": config.cutouts_per_scan,
+        "flip": config.flip,
+        "init": None if config.init is None else str(config.init),
+        "val": [r.name for r in val],
+        "command": command,
+    }
+    return ModelInfo(
+        arch=config.arch,
+        cutout=dataset.config.cutout,
+        num_scans=schedule.num_scans,
+        beam_order=config.beam_order,
+        training=json.loads(json.dumps(training)),
+        parent=parent,
+    )
+
+
+def validation_metrics(
+    model: torch.nn.Module,
+    info: ModelInfo,
+    recordings: Sequence[Recording],
+    device: torch.device | str = "cpu",
+) -> dict[str, float]:
+    """AP0.3, AP0.5, peak F1 and EER of ``model`` as the edge would run it (a copy through
+    the project format and the detector facade, a fresh detector per recording)."""
+    manifest = parse_manifest(weights_to_bytes(model, info).manifest)
+    loaded = loaded_model(copy.deepcopy(model), manifest, version="validation")
+    detections: list[tuple[np.ndarray, np.ndarray]] = []
+    truths: list[GroundTruth] = []
+    for recording in recordings:
+        detector = Detector(loaded, device=device)
+        for frame in recording.frames:
+            found = detector(frame.scan)
+            if frame.truth is not None:
+                detections.append((found.xy, found.scores))
+                truths.append(frame.truth)
+    if not truths:
+        raise ValueError("no validation frame has ground truth")
+    report = ap_report(detections, truths)
+    return {key: value for key, value in report.items() if math.isfinite(value)}
+
+
+# ---------------------------------------------------------------- resume files
+
+
+def run_fingerprint(config: TrainConfig, dataset: TrainingSet) -> str:
+    """sha256 of what decides every step: the config (bar RESUMABLE_CHANGES) and the data."""
+    identity = {
+        "config": config.model_dump(mode="json", exclude=RESUMABLE_CHANGES),
+        "data": dataset.summary(),
+    }
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+
+
+def save_resume(
+    path: Path,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    step: int,
+    fingerprint: str,
+    *,
+    cuda: bool = False,
+) -> None:
+    """Write the resume file atomically: a crash leaves the previous one intact."""
+    tensors = {f"model/{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    optim = optimizer.state_dict()
+    scalars: dict[str, dict[str, Any]] = {}
+    for param, state in optim["state"].items():
+        for name, value in state.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"optimizer/{param}/{name}"] = value.detach().cpu().contiguous()
+            else:
+                scalars.setdefault(str(param), {})[name] = value
+    tensors["rng/torch"] = torch.get_rng_state()
+    if cuda:
+        for i, state in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"rng/cuda/{i}"] = state
+    meta = {
+        "format": RESUME_FORMAT,
+        "step": step,
+        "fingerprint": fingerprint,
+        "param_groups": optim["param_groups"],
+        "optimizer_scalars": scalars,
+    }
+    data = safetensors_save(tensors, metadata={"resume": json.dumps(meta)})
+    _write_atomically(path, data)
+
+
+def load_resume(
+    path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, fingerprint: str
+) -> int:
+    """Restore model, optimizer and torch's generators from a resume file; its step."""
+    with safe_open(str(path), framework="pt", device="cpu") as f:
+        meta = json.loads((f.metadata() or {}).get("resume", "{}"))
+        tensors = {key: f.get_tensor(key) for key in f.keys()}  # noqa: SIM118 (not a dict)
+    if meta.get("format") != RESUME_FORMAT:
+        raise ValueError(f"{path} is not a resume file this version reads")
+    if meta["fingerprint"] != fingerprint:
+        raise ValueError(
+            f"{path} belongs to another run (config or data differ): delete it or train into "
+            "another output directory"
+        )
+    model.load_state_dict(_with_prefix(tensors, "model/"), strict=True)
+    state: dict[int, dict[str, Any]] = {}
+    for key, value in _with_prefix(tensors, "optimizer/").items():
+        param, name = key.split("/", 1)
+        state.setdefault(int(param), {})[name] = value
+    for param, values in meta["optimizer_scalars"].items():
+        state.setdefault(int(param), {}).update(values)
+    optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    torch.set_rng_state(tensors["rng/torch"])
+    cuda_states = _with_prefix(tensors, "rng/cuda/")
+    if cuda_states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([cuda_states[str(i)] for i in range(len(cuda_states))])
+    return int(meta["step"])
+
+
+def _with_prefix(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    return {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -14,8 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Literal, NamedTuple
@@ -36,6 +34,7 @@ from safetensors.torch import load as safetensors_load
 from safetensors.torch import save as safetensors_save
 from torch import nn
 
+from common.atomicfile import replace_file
 from common.cutout import CutoutParams
 from common.models.checkpoints import ArchConfig, DRSPAAMParams, Network, state_dict_mismatch
 
@@ -154,8 +153,8 @@ def save_weights(
     directory.mkdir(parents=True, exist_ok=True)
     # Weights first: a reader between the two renames finds new weights under the old
     # manifest, whose sha256 rejects them, never a manifest describing absent weights.
-    _replace_file(directory / WEIGHTS_FILE, payload.weights)
-    _replace_file(manifest_path, payload.manifest)
+    replace_file(directory / WEIGHTS_FILE, payload.weights)
+    replace_file(manifest_path, payload.manifest)
     return parse_manifest(payload.manifest)
 
 
@@ -230,20 +229,6 @@ def _float32_state(model: nn.Module) -> dict[str, torch.Tensor]:
         key: (t.float() if t.is_floating_point() else t).detach().cpu().contiguous()
         for key, t in model.state_dict().items()
     }
-
-
-def _replace_file(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary sibling, fsync it and rename it over ``path``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _describe(exc: ValidationError) -> str:

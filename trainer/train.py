@@ -24,8 +24,6 @@ import hashlib
 import json
 import logging
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -39,6 +37,7 @@ from safetensors import safe_open
 from safetensors.torch import save as safetensors_save
 from tqdm import tqdm
 
+from common.atomicfile import replace_file
 from common.cutout import CutoutParams
 from common.detector import Detector, loaded_model
 from common.evaluation import ap_report
@@ -383,7 +382,7 @@ def save_resume(
         "optimizer_scalars": scalars,
     }
     data = safetensors_save(tensors, metadata={"resume": json.dumps(meta)})
-    _write_atomically(path, data)
+    replace_file(path, data)
 
 
 def load_resume(
@@ -417,17 +416,3 @@ def load_resume(
 
 def _with_prefix(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
     return {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
-
-
-def _write_atomically(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

@@ -183,16 +183,8 @@ class Detector:
         p = model.cutout
         ranges, phi, offset = network_view(scan, model.beam_order, p.padding_val)
         r_t = torch.from_numpy(ranges).to(self._device)
-        cutouts = scans_to_cutout_torch(
-            r_t.unsqueeze(0),
-            torch.from_numpy(phi).to(self._device),
-            fixed=p.fixed,
-            window_width=p.window_width,
-            window_depth=p.window_depth,
-            num_cutout_pts=p.num_cutout_pts,
-            padding_val=p.padding_val,
-            area_mode=p.area_mode,
-        )[:, 0, :]  # (N, L)
+        phi_t = torch.from_numpy(phi).to(self._device)
+        cutouts = scans_to_cutout_torch(r_t.unsqueeze(0), phi_t, **p.model_dump())[:, 0]  # (N, L)
         state = self._carried_state(model, key)
         with torch.inference_mode():
             prob, reg, new_state = model.runner(cutouts, state)

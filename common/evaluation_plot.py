@@ -13,6 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from common.evaluation import EvalResult
+from common.figures import save_figure
 
 
 def plot_pr(results: Mapping[str, EvalResult], path: Path, *, title: str = "") -> None:
@@ -35,7 +36,4 @@ def plot_pr(results: Mapping[str, EvalResult], path: Path, *, title: str = "") -
         ax.legend(loc="lower left")
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)

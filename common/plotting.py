@@ -13,6 +13,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.patches import Rectangle
 
+from common.figures import save_figure
 from common.frame import CameraBoxes, Frame
 from common.sensors import CameraModel, CylindricalCamera, Rig, scan_points_3d
 
@@ -30,10 +31,7 @@ def plot_frame(frame: Frame, rig: Rig, path: Path, *, title: str = "") -> None:
         _draw_image_plane(fig.add_subplot(grid[1 + i]), frame, cam, boxes)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def _scan_xyz(frame: Frame) -> tuple[np.ndarray, np.ndarray]:

@@ -217,10 +217,9 @@ def _percent(value: float) -> float | None:
 def plot_distances(stats: LabelStats, path: Path, *, title: str = "") -> None:
     """Distance distributions of pseudo-labels and annotations as a PNG (paper Fig. 3)."""
     # Imported here: only this command draws, so the others start faster.
-    import matplotlib
-
-    matplotlib.use("Agg")  # headless: robots and CI have no display
     import matplotlib.pyplot as plt
+
+    from common.figures import save_figure
 
     top = max(HISTOGRAM_RANGE, float(np.max(stats.annotations, initial=0.0)))
     bins = np.arange(0.0, top + HISTOGRAM_BIN, HISTOGRAM_BIN)
@@ -240,10 +239,7 @@ def plot_distances(stats: LabelStats, path: Path, *, title: str = "") -> None:
     ax.legend()
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 def register_pseudo_labels(subparsers: Any) -> None:

@@ -3,9 +3,9 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-CODE := common edge trainer bench tests
+CODE := common edge trainer demo bench tests
 
-.PHONY: demo test lint typecheck pytest bench-sim bench-inference clean
+.PHONY: demo test lint typecheck pytest bench-sim bench-inference experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,8 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/rangeteach sim --preset jrdb-like --sequences 1 --seconds 30 --seed 1 \
-		--out out/demo --plot out/demo/frame.png
+	$(BIN)/rangeteach demo --out out/demo
 
 test: lint typecheck pytest
 
@@ -36,6 +35,9 @@ bench-sim: $(STAMP)
 
 bench-inference: $(STAMP)
 	$(BIN)/python -m bench.inference_speed --scans 30
+
+experiment-small: $(STAMP)
+	$(BIN)/rangeteach experiment paper --scale small
 
 clean:
 	rm -rf $(VENV) out .mypy_cache .ruff_cache .pytest_cache

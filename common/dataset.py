@@ -592,6 +592,11 @@ class DatasetWriter:
         """The final ``.mcap`` path (exists once closed)."""
         return self._mcap.path
 
+    @property
+    def mcap(self) -> McapWriter:
+        """The file itself, for channels beside the dataset layout (a run log's events)."""
+        return self._mcap
+
     def __enter__(self) -> Self:
         return self
 

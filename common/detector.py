@@ -285,6 +285,18 @@ def load_model(
     fp32 path otherwise; ``eager`` is the plain network, the reference for correctness.
     """
     network, manifest = load_weights(directory, expected_sha256=expected_sha256)
+    return prepare_model(network, manifest, version=version, precision=precision, device=device)
+
+
+def prepare_model(
+    network: torch.nn.Module,
+    manifest: Manifest,
+    *,
+    version: str | None = None,
+    precision: Precision = "auto",
+    device: str | torch.device = "cpu",
+) -> LoadedModel:
+    """A verified network (``common.weights``) on ``device``, on the path ``precision`` picks."""
     dev = torch.device(device)
     network = network.to(dev).eval()
     dtype = inference_dtype(precision, dev)

@@ -22,13 +22,13 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.cutout import CutoutParams, scans_to_cutout
 from common.dataset import open_dataset, read_frames
@@ -36,6 +36,7 @@ from common.detector import StreamKey, network_view
 from common.frame import Frame
 from common.sensors import Rig
 from common.weights import BeamOrder
+from trainer.corrections import LabelCorrections, correct_targets
 from trainer.mixup import TrainBatch
 from trainer.pseudo_labels import PseudoLabelParams, PseudoLabels, pseudo_labels_for_frame
 from trainer.targets import (
@@ -71,6 +72,15 @@ class SampleConfig(BaseModel):
     cutout: CutoutParams = CutoutParams()
     targets: TargetParams = TargetParams()
     pseudo_labels: PseudoLabelParams = PseudoLabelParams()
+    corrections: LabelCorrections = Field(
+        LabelCorrections(), description="pseudo-label errors corrected from the truth (ablation)"
+    )
+
+    @model_validator(mode="after")
+    def _corrections_need_pseudo_labels(self) -> SampleConfig:
+        if self.corrections.any and self.labels != "pseudo":
+            raise ValueError("label corrections apply to pseudo-labels only")
+        return self
 
 
 @dataclass(frozen=True)
@@ -80,12 +90,15 @@ class Recording:
     name: str
     frames: Sequence[Frame]
     rig: Rig
+    source: Mapping[str, str] = field(default_factory=dict)  # the dataset's provenance
 
 
 def load_recording(path: str | os.PathLike[str]) -> Recording:
     """All frames of a dataset file, in memory (a few MB per thousand frames)."""
-    rig = open_dataset(path).rig
-    return Recording(name=str(path), frames=list(read_frames(path)), rig=rig)
+    info = open_dataset(path)
+    return Recording(
+        name=str(path), frames=list(read_frames(path)), rig=info.rig, source=dict(info.info)
+    )
 
 
 class NetworkView(NamedTuple):
@@ -142,6 +155,7 @@ class Stream:
     """A recording in the network's view, with the targets of every frame."""
 
     name: str
+    source: Mapping[str, str]  # the recording's provenance (simulator preset, seed, ...)
     ranges: np.ndarray  # (F, N) float32, padded, network beam order
     phi: np.ndarray  # (N,) float64, ascending, centred on 0
     cls: np.ndarray  # (F, N) int8 target codes
@@ -173,6 +187,7 @@ def prepare_stream(recording: Recording, config: SampleConfig) -> Stream:
     ]
     return Stream(
         name=recording.name,
+        source=recording.source,
         ranges=np.stack([v.ranges for v in views]),
         phi=views[0].phi,
         cls=np.stack([t.cls for t in targets]),
@@ -184,7 +199,11 @@ def _frame_targets(frame: Frame, view: NetworkView, rig: Rig, config: SampleConf
     if config.labels == "gt":
         return truth_targets(frame, view, config.beam_order, config.targets)
     labels = pseudo_labels_for_frame(frame, rig, params=config.pseudo_labels)
-    return pseudo_targets(labels, view, config.beam_order, config.targets)
+    targets = pseudo_targets(labels, view, config.beam_order, config.targets)
+    if not config.corrections.any:
+        return targets
+    truth = truth_targets(frame, view, config.beam_order, config.targets)
+    return correct_targets(targets, truth, config.corrections)
 
 
 class Sample(NamedTuple):
@@ -255,6 +274,10 @@ class TrainingSet:
     def __len__(self) -> int:
         return len(self._index)
 
+    def sample_streams(self) -> np.ndarray:
+        """(S,) the stream (index into ``streams``) of every sample."""
+        return self._index[:, 0].copy()
+
     def sample(self, index: int, rng: np.random.Generator) -> Sample:
         """Sample ``index``: its newest scan's targets, T scans of cutouts."""
         stream_id, frame = self._index[index]
@@ -297,6 +320,7 @@ class TrainingSet:
         return [
             {
                 "name": s.name,
+                "source": dict(s.source),
                 "beams": s.beams,
                 "frames": len(s.ranges),
                 "samples": int(per_stream[i]),

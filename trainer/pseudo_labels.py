@@ -40,6 +40,11 @@ class PseudoLabelParams(BaseModel):
     widen: float = Field(0.1, ge=0.0, description="negatives: box widened by this * w each side")
     tolerance: float = Field(0.1, gt=0.0, description="2-means and mean shift converge, m")
     max_iterations: int = Field(100, ge=1, description="of 2-means and mean shift, then fail")
+    unseen_negative: bool = Field(
+        False,
+        description="the release's rule: points no camera sees are negatives too (right only "
+        "for a 360-degree panorama; kept to measure what it costs a forward camera)",
+    )
 
 
 DEFAULT_PARAMS = PseudoLabelParams()
@@ -286,10 +291,12 @@ def generate_pseudo_labels_multi(
         camera.append(np.full(len(found), c, dtype=np.int64))
         seen |= view.in_view
         claimed |= view.in_view & in_widened_boxes(view.pixel_uv[:, 0], view.boxes, params.widen)
+    # Without any view nothing is known about the frame, under either rule.
+    negative = ~claimed if params.unseen_negative and len(views) else seen & ~claimed
     labels = PseudoLabels(
         locations=np.concatenate(locations).astype(np.float32),
         boxes=np.concatenate(boxes).astype(np.float32),
-        negative=seen & ~claimed,
+        negative=negative,
         scores=np.concatenate(scores).astype(np.float32),
         camera=np.concatenate(camera),
     )

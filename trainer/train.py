@@ -1,10 +1,12 @@
 """Training a detector (SPEC 6), one loop to read top to bottom: ``train``.
 
 Randomness: numpy draws come from generators seeded by (seed, epoch) for the sample order
-and by (seed, step) for sampling, augmentation and mixup, so a resumed run draws exactly
-what the uninterrupted run would, with no numpy state to carry. Torch draws the initial
-weights and dropout masks from its default generator (dropout takes no generator
-argument): it is seeded once per process and its state travels in the resume file.
+(``epoch_batches``: shuffled over all the data, or within each recording as a robot
+fine-tuning on what it just recorded would) and by (seed, step) for sampling, augmentation
+and mixup, so a resumed run draws exactly what the uninterrupted run would, with no numpy
+state to carry. Torch draws the initial weights and dropout masks from its default
+generator (dropout takes no generator argument): it is seeded once per process and its
+state travels in the resume file.
 
 The resume file (``resume.safetensors`` in the output directory) holds the model and
 optimizer tensors and torch's generator state as safetensors, and everything else (step,
@@ -24,11 +26,11 @@ import hashlib
 import json
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -39,7 +41,7 @@ from tqdm import tqdm
 
 from common.atomicfile import replace_file
 from common.cutout import CutoutParams
-from common.detector import Detector, loaded_model
+from common.detector import Detector, prepare_model
 from common.evaluation import ap_report
 from common.frame import GroundTruth
 from common.models import ArchConfig
@@ -53,9 +55,11 @@ from common.weights import (
     save_weights,
     weights_to_bytes,
 )
+from trainer.corrections import LabelCorrections
 from trainer.dataset import LabelSource, Recording, SampleConfig, TrainingSet, prepare_stream
 from trainer.losses import ClsLossKind, cls_loss, detection_loss
 from trainer.mixup import MixupConfig, TrainBatch, mixup_step
+from trainer.pseudo_labels import PseudoLabelParams
 from trainer.schedule import TrainSchedule, fractional_epoch, make_optimizer, set_learning_rate
 
 log = logging.getLogger("rangeteach.train")
@@ -68,6 +72,10 @@ SHUFFLE_STREAM = 0
 STEP_STREAM = 1
 # Config fields that do not change what a step computes: a resume may differ in them.
 RESUMABLE_CHANGES = {"out", "max_steps", "checkpoint_every", "device", "data", "val"}
+
+SampleOrder = Literal["shuffle", "sequence"]
+# Called after every update with the number of updates done and the model (training mode).
+StepCallback = Callable[[int, torch.nn.Module], None]
 
 
 class TrainConfig(BaseModel):
@@ -87,6 +95,13 @@ class TrainConfig(BaseModel):
     max_steps: int | None = Field(None, gt=0, description="stop early (the schedule runs on)")
     cutouts_per_scan: int | None = Field(None, gt=0, description="see trainer.dataset")
     flip: bool = False
+    order: SampleOrder = Field(
+        "shuffle", description="shuffle over all data, or within each recording in turn"
+    )
+    pseudo_labels: PseudoLabelParams = PseudoLabelParams()
+    corrections: LabelCorrections = Field(
+        LabelCorrections(), description="pseudo-label errors corrected from the truth (ablation)"
+    )
     beam_order: BeamOrder = "cw"
     checkpoint_every: int = Field(500, gt=0, description="steps between resume files")
     out: Path = Path("out/train")
@@ -133,6 +148,8 @@ def sample_config(config: TrainConfig, schedule: TrainSchedule) -> SampleConfig:
         crop_points=schedule.crop_points,
         cutouts_per_scan=config.cutouts_per_scan,
         flip=config.flip,
+        pseudo_labels=config.pseudo_labels,
+        corrections=config.corrections,
     )
 
 
@@ -159,6 +176,24 @@ def initial_model(config: TrainConfig) -> tuple[torch.nn.Module, str | None]:
 def epoch_order(seed: int, epoch: int, size: int) -> np.ndarray:
     """The sample order (size,) of one epoch."""
     return np.random.default_rng((seed, SHUFFLE_STREAM, epoch)).permutation(size)
+
+
+def epoch_batches(
+    order: SampleOrder, seed: int, epoch: int, streams: np.ndarray, batch_size: int
+) -> list[np.ndarray]:
+    """The batches of one epoch over samples whose streams are ``streams`` (S,).
+
+    "shuffle": one permutation of all samples cut into batches. "sequence": the streams one
+    after another in their given order, each shuffled within itself and cut into its own
+    batches, so no batch mixes streams (the paper's V-D: a robot in a new place).
+    """
+    permutation = epoch_order(seed, epoch, len(streams))  # (S,)
+    if order == "shuffle":
+        return [permutation[i : i + batch_size] for i in range(0, len(permutation), batch_size)]
+    # A stable sort of a permutation by stream: each stream's samples in random order.
+    grouped = permutation[np.argsort(streams[permutation], kind="stable")]
+    runs = np.split(grouped, np.flatnonzero(np.diff(streams[grouped])) + 1)
+    return [run[i : i + batch_size] for run in runs for i in range(0, len(run), batch_size)]
 
 
 def step_generator(seed: int, step: int) -> np.random.Generator:
@@ -225,8 +260,13 @@ def train(
     *,
     command: str = "",
     progress: bool = True,
+    on_step: StepCallback | None = None,
 ) -> TrainResult:
-    """Train on ``data``, resuming from ``config.out`` when it holds this run's resume file."""
+    """Train on ``data``, resuming from ``config.out`` when it holds this run's resume file.
+
+    ``on_step`` sees the model after every update (to evaluate it as it learns; copy the
+    model before changing it).
+    """
     schedule = resolve_schedule(config)
     samples = sample_config(config, schedule)
     dataset = TrainingSet([prepare_stream(r, samples) for r in data], samples)
@@ -238,7 +278,10 @@ def train(
     model.to(device).train()
     optimizer = make_optimizer(model.parameters(), schedule.lr0)
 
-    batches_per_epoch = math.ceil(len(dataset) / schedule.batch_size)
+    streams = dataset.sample_streams()  # (S,)
+    batches_per_epoch = len(
+        epoch_batches(config.order, config.seed, 0, streams, schedule.batch_size)
+    )
     total_steps = schedule.epochs * batches_per_epoch
     last_step = min(total_steps, config.max_steps or total_steps)
     resume_path = config.out / RESUME_FILE
@@ -256,9 +299,8 @@ def train(
         epoch, batch_index = divmod(step, batches_per_epoch)
         lr = schedule.learning_rate(fractional_epoch(epoch, batch_index, batches_per_epoch))
         rng = step_generator(config.seed, step)
-        first = batch_index * schedule.batch_size
-        indices = epoch_order(config.seed, epoch, len(dataset))[first : first + schedule.batch_size]
-        batch = dataset.batch(indices, rng, device)
+        indices = epoch_batches(config.order, config.seed, epoch, streams, schedule.batch_size)
+        batch = dataset.batch(indices[batch_index], rng, device)
         losses = train_step(model, optimizer, batch, lr, schedule, rng)
 
         record = StepLog(step, lr, *(float(x) for x in losses))
@@ -268,6 +310,8 @@ def train(
             save_resume(
                 resume_path, model, optimizer, step + 1, fingerprint, cuda=device.type == "cuda"
             )
+        if on_step is not None:
+            on_step(step + 1, model)
     bar.close()
 
     info = model_info(config, schedule, dataset, parent, last_step, command, val)
@@ -300,6 +344,9 @@ def model_info(
         "schedule": schedule.model_dump(mode="json"),
         "cutouts_per_scan": config.cutouts_per_scan,
         "flip": config.flip,
+        "order": config.order,
+        "pseudo_labels": config.pseudo_labels.model_dump(mode="json"),
+        "corrections": config.corrections.model_dump(mode="json"),
         "init": None if config.init is None else str(config.init),
         "val": [r.name for r in val],
         "command": command,
@@ -323,7 +370,8 @@ def validation_metrics(
     """AP0.3, AP0.5, peak F1 and EER of ``model`` as the edge would run it (a copy through
     the project format and the detector facade, a fresh detector per recording)."""
     manifest = parse_manifest(weights_to_bytes(model, info).manifest)
-    loaded = loaded_model(copy.deepcopy(model), manifest, version="validation")
+    # The fast path the edge runs: validation is ~6x cheaper and measures what deploys.
+    loaded = prepare_model(copy.deepcopy(model), manifest, version="validation", device=device)
     detections: list[tuple[np.ndarray, np.ndarray]] = []
     truths: list[GroundTruth] = []
     for recording in recordings:

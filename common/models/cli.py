@@ -1,5 +1,8 @@
 """``rangeteach models``: detector weights in the project's format.
 
+The registry actions (``list``, ``show``, ``rollback``, ``pin``, ``unpin``) query a
+trainer's model registry over Zenoh (``common.models.registry_cli``).
+
 ``import-reference`` converts a checkpoint released with the paper's code (a torch pickle,
 read with ``weights_only``: it cannot run code) into a weights directory
 (``model.safetensors`` + ``manifest.json``), the only format the edge accepts.
@@ -21,6 +24,7 @@ from common.models.checkpoints import (
     load_state,
     read_reference_checkpoint,
 )
+from common.models.registry_cli import register_actions as register_registry_actions
 from common.weights import BeamOrder, Manifest, ModelInfo, ScanGeometry, save_weights
 
 ReleaseDataset = Literal["drow", "jrdb"]
@@ -119,6 +123,7 @@ def register(subparsers: Any) -> None:
     )
     imp.add_argument("--overwrite", action="store_true", help="replace a model in --out")
     imp.set_defaults(run=_run_import)
+    register_registry_actions(actions)
 
 
 def _arch_from_args(args: argparse.Namespace) -> ArchConfig:

@@ -8,7 +8,7 @@ at the scan's instant.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -179,6 +179,25 @@ def record_stamp(record: Record) -> int:
     return record.scan.stamp_ns if isinstance(record, ScanRecord) else record.stamp_ns
 
 
+def assemble_frames(
+    records: Iterable[Record], camera_names: tuple[str, ...], *, tolerance_s: float = 0.05
+) -> Iterator[Frame]:
+    """Frames of records that arrive in stamp order, each as soon as its pairing is final.
+
+    The streaming form of ``frames_from_records``, for a simulated robot that runs live.
+    """
+    assembler = FrameAssembler(camera_names, round(tolerance_s * NS), causal=True)
+    for record in records:
+        yield from assembler.advance(record_stamp(record))
+        if isinstance(record, ScanRecord):
+            assembler.add_scan(record.scan)
+            assembler.add_odometry(record.odometry)
+            assembler.add_truth(record.truth)
+        else:
+            assembler.add_boxes(record)
+    yield from assembler.drain()
+
+
 def frames_from_records(
     records: list[Record], camera_names: tuple[str, ...], *, tolerance_s: float = 0.05
 ) -> list[Frame]:
@@ -186,17 +205,8 @@ def frames_from_records(
 
     The same assembler pairs frames read from a file, so both paths agree.
     """
-    assembler = FrameAssembler(camera_names, round(tolerance_s * NS), causal=True)
-    frames: list[Frame] = []
-    for record in sorted(records, key=record_stamp):
-        frames += assembler.advance(record_stamp(record))
-        if isinstance(record, ScanRecord):
-            assembler.add_scan(record.scan)
-            assembler.add_odometry(record.odometry)
-            assembler.add_truth(record.truth)
-        else:
-            assembler.add_boxes(record)
-    return frames + assembler.drain()
+    ordered = sorted(records, key=record_stamp)
+    return list(assemble_frames(ordered, camera_names, tolerance_s=tolerance_s))
 
 
 def simulate_frames(

@@ -1,0 +1,114 @@
+"""Opening Zenoh sessions and putting messages: the one place that knows Zenoh's knobs.
+
+``ZenohSettings`` names a Zenoh JSON5 file (``deploy/zenoh-*.json5``) and the few fields a
+deployment overrides; ``open_session`` builds the config, opens the session and logs who it
+is. ``put`` picks congestion control and priority by what is sent: sensor streams drop when
+the link is full (only the newest scan matters), bulk data (keyframes, weights) blocks at
+low priority so it never delays scans and is never silently lost.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated, Literal
+
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+_log = logging.getLogger(__name__)
+
+Mode = Literal["peer", "client", "router"]
+# zenoh locators: tcp/127.0.0.1:7447, udp/[::1]:7447, tls/host:7447, ...
+Endpoint = Annotated[str, StringConstraints(pattern=r"^[a-z0-9]+/\S+$")]
+
+
+class ZenohSettings(BaseModel):
+    """How a service joins Zenoh: a JSON5 file, then these overrides (None = keep the file's)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    config_file: Path | None = None
+    mode: Mode | None = None
+    connect: tuple[Endpoint, ...] = Field(default=(), description="e.g. tcp/127.0.0.1:7447")
+    listen: tuple[Endpoint, ...] = ()
+    multicast_scouting: bool | None = None
+    gossip_scouting: bool | None = None
+    shared_memory: bool | None = None
+
+
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """The zenoh.Config of ``settings``: the file (or Zenoh's defaults), then the overrides."""
+    config = zenoh.Config() if settings.config_file is None else _read_config(settings.config_file)
+    overrides: dict[str, object] = {
+        "mode": settings.mode,
+        "connect/endpoints": list(settings.connect) if settings.connect else None,
+        "listen/endpoints": list(settings.listen) if settings.listen else None,
+        "scouting/multicast/enabled": settings.multicast_scouting,
+        "scouting/gossip/enabled": settings.gossip_scouting,
+        "transport/shared_memory/enabled": settings.shared_memory,
+    }
+    for path, value in overrides.items():
+        if value is not None:
+            config.insert_json5(path, json.dumps(value))
+    return config
+
+
+def _read_config(path: Path) -> zenoh.Config:
+    if not path.is_file():
+        raise FileNotFoundError(f"zenoh config {path} does not exist")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as err:
+        raise ValueError(f"invalid zenoh config {path}: {err}") from err
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """An open session (close it, or use it as a context manager); logs its identity."""
+    config = zenoh_config(settings)
+    session = zenoh.open(config)
+    _log.info(
+        "zenoh session open: mode=%s listen=%s connect=%s %s",
+        _json_value(config, "mode") or "peer",
+        _json_value(config, "listen/endpoints"),
+        _json_value(config, "connect/endpoints"),
+        session_identity(session),
+    )
+    return session
+
+
+def _json_value(config: zenoh.Config, path: str) -> object:
+    try:
+        return json.loads(config.get_json(path))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def session_identity(session: zenoh.Session) -> dict[str, object]:
+    """zid, connected routers and peers, and links, for start-up logs."""
+    info = session.info
+    return {
+        "zid": str(info.zid()),
+        "routers": [str(z) for z in info.routers_zid()],
+        "peers": [str(z) for z in info.peers_zid()],
+        "links": [f"{link.src}->{link.dst}" for link in info.links()],
+    }
+
+
+def encoding(name: str) -> zenoh.Encoding:
+    """The zenoh.Encoding of a message's ``ENCODING`` string."""
+    return zenoh.Encoding(name)
+
+
+def put(
+    session: zenoh.Session, key: str, payload: bytes, encoding_name: str, *, bulk: bool = False
+) -> None:
+    """Put ``payload``: bulk=True blocks at DATA_LOW (keyframes, weights), else drops at DATA."""
+    session.put(
+        key,
+        payload,
+        encoding=encoding(encoding_name),
+        congestion_control=zenoh.CongestionControl.BLOCK if bulk else zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.DATA_LOW if bulk else zenoh.Priority.DATA,
+    )

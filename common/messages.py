@@ -1,0 +1,659 @@
+"""The messages rangeteach sends over Zenoh: versioned, with explicit encodings; no Zenoh here.
+
+Each message class has ``ENCODING`` (the Zenoh encoding string to send it with),
+``encode() -> bytes`` and ``decode(data) -> message``. Decoders raise ``MessageError`` with
+the reason on any bad input, never another exception: a garbage payload is a counted drop
+for the receiver, not a crash.
+
+Binary messages (``Keyframe``, ``WeightsBundle``) start with a 4-byte magic, a u16 version
+and a u32 length of the part after it (little-endian). ``ScanMsg`` is the dataset's
+``/scan/raw`` payload byte for byte (it carries its own u16 version), so a received scan
+can be logged without re-encoding. JSON messages are objects with ``"v": 1``; decoders
+reject other versions and unknown fields. Nested dataset payloads (boxes, odometry, truth)
+are embedded verbatim as the dataset writes them (``common.dataset``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import struct
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar
+from urllib.parse import quote, unquote
+
+import numpy as np
+import orjson
+from pydantic import (
+    AfterValidator,
+    AwareDatetime,
+    BaseModel,
+    ConfigDict,
+    Field,
+    FiniteFloat,
+    JsonValue,
+    StringConstraints,
+    ValidationError,
+    model_validator,
+)
+from pydantic.dataclasses import dataclass as pydantic_dataclass
+from pydantic_core import SchemaSerializer, SchemaValidator
+
+from common.dataset import (
+    decode_box_truth,
+    decode_boxes,
+    decode_odometry,
+    decode_people_truth,
+    decode_scan_raw,
+    encode_box_truth,
+    encode_boxes,
+    encode_odometry,
+    encode_people_truth,
+    encode_scan_raw,
+)
+from common.frame import CameraBoxes, Frame, Scan
+from common.keys import check_name
+from common.sensors import Rig
+
+WIRE_VERSION = 1
+
+_BINARY = "application/octet-stream"
+_JSON = "application/json"
+# magic, version, length of the first part (header or manifest) that follows
+_FRAMING = struct.Struct("<4sHI")
+_KEYFRAME_MAGIC = b"RTKF"
+_BUNDLE_MAGIC = b"RTWB"
+_KEYFRAME_FIELDS = frozenset({"robot", "boot", "seq", "rig", "boxes", "odometry", "truth"})
+_JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
+_DIGITS = re.compile(r"[0-9]{1,18}")
+_T = TypeVar("_T")
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message (or a message that cannot be encoded)."""
+
+
+def _encoding(base: str, name: str) -> str:
+    return f"{base};rangeteach.{name}/{WIRE_VERSION}"
+
+
+# ---------------------------------------------------------------- shared decoding
+
+
+@contextmanager
+def _decoding(what: str) -> Iterator[None]:
+    """Turn whatever malformed input raises into MessageError naming the message."""
+    try:
+        yield
+    except MessageError as err:
+        if str(err).startswith(f"{what}:"):
+            raise
+        raise MessageError(f"{what}: {err}") from err
+    except ValidationError as err:
+        raise MessageError(f"{what}: {_describe(err)}") from err
+    except Exception as err:  # bad bytes must never escape as anything but MessageError
+        raise MessageError(f"{what}: {type(err).__name__}: {err}") from err
+
+
+def _describe(err: ValidationError) -> str:
+    return "; ".join(
+        f"{'.'.join(str(part) for part in e['loc']) or 'value'}: {e['msg']}" for e in err.errors()
+    )
+
+
+def _as_bytes(data: object) -> bytes:
+    if isinstance(data, bytes):
+        return data
+    if isinstance(data, (bytearray, memoryview)):
+        return bytes(data)
+    raise MessageError(f"payload must be bytes, got {type(data).__name__}")
+
+
+def _load_object(data: object) -> dict[str, Any]:
+    """A JSON object of this wire version, without its ``v``."""
+    obj = orjson.loads(_as_bytes(data))
+    if not isinstance(obj, dict):
+        raise MessageError(f"expected a JSON object, got {type(obj).__name__}")
+    version = obj.pop("v", None)
+    if version != WIRE_VERSION or isinstance(version, bool):
+        raise MessageError(f"unsupported version {version!r} (this reader knows {WIRE_VERSION})")
+    return obj
+
+
+def _frame_binary(magic: bytes, first: bytes, rest: bytes) -> bytes:
+    return _FRAMING.pack(magic, WIRE_VERSION, len(first)) + first + rest
+
+
+def _unframe_binary(data: object, magic: bytes) -> tuple[bytes, bytes]:
+    """(first part, rest) of a framed binary message."""
+    raw = _as_bytes(data)
+    if len(raw) < _FRAMING.size:
+        raise MessageError(f"{len(raw)} bytes is shorter than the {_FRAMING.size}-byte framing")
+    found, version, first_len = _FRAMING.unpack_from(raw)
+    if found != magic:
+        raise MessageError(f"magic {found!r} is not {magic!r}")
+    if version != WIRE_VERSION:
+        raise MessageError(f"unsupported version {version} (this reader knows {WIRE_VERSION})")
+    end = _FRAMING.size + first_len
+    if end > len(raw):
+        raise MessageError(f"truncated: header of {first_len} bytes, {len(raw)} bytes in all")
+    return raw[_FRAMING.size : end], raw[end:]
+
+
+def _require_int(obj: Mapping[str, Any], key: str, *, minimum: int = 0) -> int:
+    value = obj[key]
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise MessageError(f"{key} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _require_str(obj: Mapping[str, Any], key: str) -> str:
+    value = obj[key]
+    if not isinstance(value, str):
+        raise MessageError(f"{key} must be a string, got {type(value).__name__}")
+    return value
+
+
+def _exact_fields(obj: Mapping[str, Any], expected: frozenset[str]) -> None:
+    missing, unknown = expected - obj.keys(), obj.keys() - expected
+    if missing or unknown:
+        raise MessageError(f"missing fields {sorted(missing)}, unknown fields {sorted(unknown)}")
+
+
+def _check_scan(scan: Scan) -> None:
+    if not (math.isfinite(scan.angle_min) and math.isfinite(scan.angle_increment)):
+        raise MessageError("scan angles must be finite")
+    if not scan.angle_increment > 0 or len(scan.ranges) == 0:
+        raise MessageError("scan needs angle_increment > 0 and at least one beam")
+    if not (scan.range_max > scan.range_min >= 0) or math.isnan(scan.range_max):
+        raise MessageError(f"scan range limits [{scan.range_min}, {scan.range_max}] are invalid")
+    if scan.stamp_ns < 0:
+        raise MessageError(f"scan stamp {scan.stamp_ns} is negative")
+
+
+def _embedded(obj: object, decoder: Callable[[bytes], _T]) -> _T:
+    """Decode a dataset payload embedded in a message with the dataset's own decoder."""
+    return decoder(orjson.dumps(obj))
+
+
+# ---------------------------------------------------------------- sensor streams
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ScanMsg:
+    """One scan, every scan: exactly the dataset's ``/scan/raw`` bytes."""
+
+    ENCODING: ClassVar[str] = _encoding(_BINARY, "ScanRaw")
+
+    scan: Scan
+
+    def encode(self) -> bytes:
+        with _decoding("ScanMsg"):
+            _check_scan(self.scan)
+            return encode_scan_raw(self.scan)
+
+    @classmethod
+    def decode(cls, data: bytes, *, frame_id: str = "laser") -> Self:
+        """``frame_id`` is not on the wire: the receiver knows the robot's rig."""
+        with _decoding("ScanMsg"):
+            scan = decode_scan_raw(_as_bytes(data), frame_id)
+            _check_scan(scan)
+            return cls(scan)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BoxesMsg:
+    """One camera frame's person boxes: exactly the dataset's CameraBoxes payload."""
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "CameraBoxes")
+
+    boxes: CameraBoxes
+
+    def encode(self) -> bytes:
+        with _decoding("BoxesMsg"):
+            return encode_boxes(self.boxes)
+
+    @classmethod
+    def decode(cls, data: bytes) -> Self:
+        with _decoding("BoxesMsg"):
+            return cls(decode_boxes(_as_bytes(data)))
+
+
+_DETECTION_FIELDS = frozenset({"robot", "stamp_ns", "model_version", "xy", "scores", "latency_ms"})
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DetectionsMsg:
+    """The detector's output for one scan, in the LiDAR frame (REP-103), sorted by score."""
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "Detections")
+
+    robot: str
+    stamp_ns: int
+    model_version: int | None
+    xy: np.ndarray  # (D, 2) float32, m
+    scores: np.ndarray  # (D,) float32, [0, 1]
+    latency_ms: float  # scan stamp to detections out
+
+    def __post_init__(self) -> None:
+        check_name(self.robot, "robot")
+        xy = np.ascontiguousarray(self.xy, dtype=np.float32).reshape(-1, 2)  # (D, 2)
+        scores = np.ascontiguousarray(self.scores, dtype=np.float32).reshape(-1)  # (D,)
+        if len(xy) != len(scores):
+            raise MessageError(f"{len(xy)} positions but {len(scores)} scores")
+        if not (np.isfinite(xy).all() and np.isfinite(scores).all()):
+            raise MessageError("detections must be finite")
+        if not (math.isfinite(self.latency_ms) and self.latency_ms >= 0):
+            raise MessageError(f"latency_ms must be finite and >= 0, got {self.latency_ms}")
+        if self.stamp_ns < 0 or (self.model_version is not None and self.model_version < 0):
+            raise MessageError("stamp_ns and model_version must be >= 0")
+        object.__setattr__(self, "xy", xy)
+        object.__setattr__(self, "scores", scores)
+
+    def encode(self) -> bytes:
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return orjson.dumps({"v": WIRE_VERSION, **fields}, option=_JSON_OPTIONS)
+
+    @classmethod
+    def decode(cls, data: bytes) -> Self:
+        with _decoding("DetectionsMsg"):
+            obj = _load_object(data)
+            _exact_fields(obj, _DETECTION_FIELDS)
+            version = obj["model_version"]
+            latency = obj["latency_ms"]
+            if not isinstance(latency, (int, float)) or isinstance(latency, bool):
+                raise MessageError(f"latency_ms must be a number, got {latency!r}")
+            xy = np.array(obj["xy"] if obj["xy"] else np.empty((0, 2)), dtype=np.float32)
+            if xy.ndim != 2 or xy.shape[1] != 2:
+                raise MessageError(f"xy has shape {xy.shape}, expected (D, 2)")
+            return cls(
+                robot=_require_str(obj, "robot"),
+                stamp_ns=_require_int(obj, "stamp_ns"),
+                model_version=None if version is None else _require_int(obj, "model_version"),
+                xy=xy,
+                scores=np.array(obj["scores"], dtype=np.float32),
+                latency_ms=float(latency),
+            )
+
+
+# ---------------------------------------------------------------- uplink
+
+
+class RigCache:
+    """Validated rigs by their JSON, so a stream of keyframes validates each rig once.
+
+    A pinhole camera's validation costs milliseconds (the fold-back search); the rig of a
+    robot rarely changes. Bounded, thread-safe.
+    """
+
+    def __init__(self, max_entries: int = 32) -> None:
+        if max_entries < 1:
+            raise ValueError(f"max_entries must be >= 1, got {max_entries}")
+        self._max = max_entries
+        self._rigs: OrderedDict[bytes, Rig] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def rig(self, obj: object) -> Rig:
+        """The Rig of a parsed JSON object (pydantic's ValidationError if it is none)."""
+        key = orjson.dumps(obj, option=orjson.OPT_SORT_KEYS)
+        with self._lock:
+            known = self._rigs.get(key)
+            if known is not None:
+                self._rigs.move_to_end(key)
+                return known
+        rig = Rig.model_validate(obj)
+        with self._lock:
+            self._rigs[key] = rig
+            while len(self._rigs) > self._max:
+                self._rigs.popitem(last=False)
+        return rig
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Keyframe:
+    """One frame uplinked to the trainer: scan, paired boxes, odometry, calibration.
+
+    ``(robot, boot, seq)`` is unique forever (``boot`` is random per edge start), so the
+    trainer dedupes resends by it. ``frame.truth`` is set only by the simulator.
+    Wire layout: b"RTKF", u16 version, u32 header length, JSON header
+    ``{robot, boot, seq, rig, boxes: [{boxes, truth}], odometry, truth}``, ScanRaw bytes.
+    """
+
+    ENCODING: ClassVar[str] = _encoding(_BINARY, "Keyframe")
+
+    robot: str
+    boot: str
+    seq: int
+    rig: Rig
+    frame: Frame
+
+    def __post_init__(self) -> None:
+        check_name(self.robot, "robot")
+        check_name(self.boot, "boot")
+        if isinstance(self.seq, bool) or not isinstance(self.seq, int) or self.seq < 0:
+            raise MessageError(f"seq must be an integer >= 0, got {self.seq!r}")
+        scan, lidar = self.frame.scan, self.rig.lidar
+        _check_scan(scan)
+        if scan.frame_id != lidar.frame_id or len(scan.ranges) != lidar.beams:
+            raise MessageError(
+                f"scan ({scan.frame_id!r}, {len(scan.ranges)} beams) does not match the rig's "
+                f"LiDAR ({lidar.frame_id!r}, {lidar.beams} beams)"
+            )
+        cameras = {c.name for c in self.rig.cameras}
+        unknown = [b.camera for b in self.frame.boxes if b.camera not in cameras]
+        if unknown:
+            raise MessageError(f"boxes of cameras {unknown} not in the rig {sorted(cameras)}")
+
+    def encode(self) -> bytes:
+        with _decoding("Keyframe"):
+            frame = self.frame
+            header = {
+                "robot": self.robot,
+                "boot": self.boot,
+                "seq": self.seq,
+                "rig": orjson.Fragment(self.rig.model_dump_json()),
+                "boxes": [_boxes_entry(b) for b in frame.boxes],
+                "odometry": None
+                if frame.odometry is None
+                else orjson.Fragment(encode_odometry(frame.odometry)),
+                "truth": None
+                if frame.truth is None
+                else orjson.Fragment(encode_people_truth(frame.truth)),
+            }
+            scan_raw = encode_scan_raw(frame.scan)
+            return _frame_binary(_KEYFRAME_MAGIC, orjson.dumps(header), scan_raw)
+
+    @classmethod
+    def decode(cls, data: bytes, *, rigs: RigCache | None = None) -> Self:
+        """Pass a ``RigCache`` when decoding a stream (validating a rig can take ms)."""
+        with _decoding("Keyframe"):
+            head, scan_raw = _unframe_binary(data, _KEYFRAME_MAGIC)
+            obj = orjson.loads(head)
+            if not isinstance(obj, dict):
+                raise MessageError("header is not a JSON object")
+            _exact_fields(obj, _KEYFRAME_FIELDS)
+            rig = Rig.model_validate(obj["rig"]) if rigs is None else rigs.rig(obj["rig"])
+            if not isinstance(obj["boxes"], list):
+                raise MessageError("boxes must be a list")
+            frame = Frame(
+                scan=decode_scan_raw(scan_raw, rig.lidar.frame_id),
+                boxes=tuple(_boxes_from_entry(entry) for entry in obj["boxes"]),
+                odometry=None
+                if obj["odometry"] is None
+                else _embedded(obj["odometry"], decode_odometry),
+                truth=None
+                if obj["truth"] is None
+                else _embedded(obj["truth"], decode_people_truth),
+            )
+            return cls(
+                robot=_require_str(obj, "robot"),
+                boot=_require_str(obj, "boot"),
+                seq=_require_int(obj, "seq"),
+                rig=rig,
+                frame=frame,
+            )
+
+
+def _boxes_entry(boxes: CameraBoxes) -> dict[str, orjson.Fragment | None]:
+    truth = boxes.truth
+    return {
+        "boxes": orjson.Fragment(encode_boxes(boxes)),
+        "truth": None
+        if truth is None
+        else orjson.Fragment(encode_box_truth(boxes.stamp_ns, truth)),
+    }
+
+
+def _boxes_from_entry(entry: object) -> CameraBoxes:
+    if not isinstance(entry, dict) or entry.keys() != {"boxes", "truth"}:
+        raise MessageError("each boxes entry must be {boxes, truth}")
+    boxes = _embedded(entry["boxes"], decode_boxes)
+    if entry["truth"] is None:
+        return boxes
+    stamp_ns, truth = _embedded(entry["truth"], decode_box_truth)
+    if stamp_ns != boxes.stamp_ns or len(truth.box_person_ids) != len(boxes.boxes):
+        raise MessageError(f"box truth of camera {boxes.camera!r} does not match its boxes")
+    return dataclasses.replace(boxes, truth=truth)
+
+
+# ---------------------------------------------------------------- JSON control messages
+
+_STRICT_JSON = ConfigDict(extra="forbid")
+
+
+def _name(what: str) -> AfterValidator:
+    return AfterValidator(lambda value: check_name(value, what))
+
+
+RobotName = Annotated[str, _name("robot")]
+ChannelName = Annotated[str, _name("channel")]
+TrainerName = Annotated[str, _name("trainer")]
+BootId = Annotated[str, _name("boot")]
+Sha256 = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$")]
+Version = Annotated[int, Field(ge=0)]
+Stamp = Annotated[int, Field(ge=0)]
+MAX_TEXT = 2000
+# Free text (reasons, errors) is cut, not refused: a long exception text must not turn a
+# report of a failure into a second failure.
+Text = Annotated[str, AfterValidator(lambda text: text[:MAX_TEXT])]
+
+
+class _JsonMessage:
+    """encode/decode of a pydantic dataclass as a versioned JSON object."""
+
+    ENCODING: ClassVar[str]
+    __pydantic_validator__: ClassVar[SchemaValidator]
+    __pydantic_serializer__: ClassVar[SchemaSerializer]
+
+    def encode(self) -> bytes:
+        fields = self.__pydantic_serializer__.to_python(self, mode="json")
+        return orjson.dumps({"v": WIRE_VERSION, **fields})
+
+    @classmethod
+    def decode(cls, data: bytes) -> Self:
+        with _decoding(cls.__name__):
+            message = cls.__pydantic_validator__.validate_python(_load_object(data))
+            if not isinstance(message, cls):
+                raise MessageError(f"decoded {type(message).__name__}, not {cls.__name__}")
+            return message
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class FrameAck(_JsonMessage):
+    """Trainer -> edge: these keyframes of this boot are on the trainer's disk."""
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "FrameAck")
+
+    robot: RobotName
+    boot: BootId
+    seqs: tuple[Annotated[int, Field(ge=0)], ...]
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class PinnedVersion:
+    version: Version
+    sha256: Sha256
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class Announce(_JsonMessage):
+    """A channel's whole state: any one announcement suffices to catch up.
+
+    ``activation`` increases with every activation, rollback and pin change, so an edge
+    can ignore an announcement older than the one it acted on.
+    """
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "Announce")
+
+    channel: ChannelName
+    active: Version
+    sha256: Sha256
+    pins: Mapping[RobotName, PinnedVersion]
+    activation: Annotated[int, Field(ge=0)]
+    stamp_ns: Stamp
+    trainer: TrainerName
+
+    def wanted(self, robot: str) -> tuple[int, str]:
+        """(version, sha256) that ``robot`` must run: its pin if any, else the active one."""
+        pin = self.pins.get(robot)
+        return (pin.version, pin.sha256) if pin is not None else (self.active, self.sha256)
+
+
+EventKind = Literal["started", "activated", "refused", "fallback", "fetch_failed"]
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class ModelEvent(_JsonMessage):
+    """Edge -> anyone: what the edge runs, and what it refused and why."""
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "ModelEvent")
+
+    robot: RobotName
+    stamp_ns: Stamp
+    kind: EventKind
+    version: Version | None
+    sha256: Sha256 | None
+    reason: Text
+
+
+# ---------------------------------------------------------------- weights
+
+
+@dataclasses.dataclass(frozen=True)
+class WeightsBundle:
+    """A model as it travels: manifest.json bytes (signed) and model.safetensors bytes.
+
+    Decoding checks only the framing; ``common.signing`` and ``common.weights`` verify.
+    """
+
+    ENCODING: ClassVar[str] = _encoding(_BINARY, "WeightsBundle")
+
+    manifest: bytes
+    weights: bytes
+
+    def encode(self) -> bytes:
+        if not self.manifest or not self.weights:
+            raise MessageError("WeightsBundle: manifest and weights must be non-empty")
+        return _frame_binary(_BUNDLE_MAGIC, self.manifest, self.weights)
+
+    @classmethod
+    def decode(cls, data: bytes) -> Self:
+        with _decoding("WeightsBundle"):
+            manifest, weights = _unframe_binary(data, _BUNDLE_MAGIC)
+            if not manifest or not weights:
+                raise MessageError("manifest and weights must be non-empty")
+            return cls(manifest, weights)
+
+
+# ---------------------------------------------------------------- registry queries
+
+RegistryOp = Literal["list", "show", "rollback", "pin", "unpin"]
+AuditAction = Literal["activate", "rollback", "pin", "unpin"]
+_NEEDS_VERSION = frozenset({"show", "rollback", "pin"})
+_NEEDS_ROBOT = frozenset({"pin", "unpin"})
+
+
+class RegistryRequest(BaseModel):
+    """An operator's query on ``rt/models/{channel}/registry``, as zenoh query parameters."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    op: RegistryOp
+    version: Version | None = None
+    robot: RobotName | None = None
+    by: Annotated[str, StringConstraints(min_length=1, max_length=64)] = "anonymous"
+    reason: Annotated[str, StringConstraints(max_length=500)] = ""
+
+    @model_validator(mode="after")
+    def _arguments_of_op(self) -> Self:
+        if self.op in _NEEDS_VERSION and self.version is None:
+            raise ValueError(f"op={self.op} needs version=<int>")
+        if self.op in _NEEDS_ROBOT and self.robot is None:
+            raise ValueError(f"op={self.op} needs robot=<name>")
+        return self
+
+    @classmethod
+    def from_parameters(cls, params: Mapping[str, str] | Iterable[tuple[str, str]]) -> Self:
+        """Parse query parameters as pairs, values still percent-encoded as zenoh gives them."""
+        with _decoding("RegistryRequest"):
+            pairs = params.items() if isinstance(params, Mapping) else params
+            raw = {str(k): unquote(str(v), errors="strict") for k, v in pairs}
+            unknown = raw.keys() - cls.model_fields.keys()
+            if unknown:
+                raise MessageError(f"unknown parameters {sorted(unknown)}")
+            if "version" in raw and not _DIGITS.fullmatch(raw["version"]):
+                raise MessageError(f"version {raw['version']!r} is not a non-negative integer")
+            return cls.model_validate(raw)
+
+    @classmethod
+    def from_parameters_text(cls, text: str) -> Self:
+        """Parse ``str(query.parameters)``: ``;``-separated ``k=v`` pairs (zenoh's syntax)."""
+        with _decoding("RegistryRequest"):
+            pairs = [part.partition("=") for part in str(text).split(";") if part]
+            names = [k for k, _, _ in pairs]
+            if len(set(names)) != len(names):
+                raise MessageError(f"repeated parameters in {text!r}")
+            return cls.from_parameters((k, v) for k, _, v in pairs)
+
+    def to_parameters(self) -> str:
+        """``op=rollback;version=2;by=alice``: zenoh's ``;``-separated pairs, values quoted."""
+        values = self.model_dump(exclude_none=True, exclude_defaults=True)
+        values["op"] = self.op
+        order = [k for k in type(self).model_fields if k in values]
+        return ";".join(f"{k}={quote(str(values[k]), safe='')}" for k in order)
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class VersionSummary:
+    """One registry version as ``list`` shows it."""
+
+    version: Version
+    sha256: Sha256
+    parent: Version | None
+    created_at: AwareDatetime
+    metrics: Mapping[str, FiniteFloat]
+    # {"robots": [...], "frames": n, "first_stamp_ns": t0, "last_stamp_ns": t1}
+    data_window: Mapping[str, JsonValue]
+    active: bool
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class AuditEntry:
+    """One line of the channel's audit log: who changed what runs, when, and why."""
+
+    activation: Annotated[int, Field(ge=0)]
+    stamp_ns: Stamp
+    by: str
+    action: AuditAction
+    from_version: Version | None
+    to_version: Version
+    robot: RobotName | None
+    reason: Text
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class RegistryReply(_JsonMessage):
+    """The registry's answer to any op: the channel's state after it."""
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "RegistryReply")
+
+    channel: ChannelName
+    active: Version
+    pins: Mapping[RobotName, Version]
+    versions: Sequence[VersionSummary]
+    audit: Sequence[AuditEntry] | None = None
+    manifest: Mapping[str, JsonValue] | None = None  # op=show: that version's manifest.json
+    note: str = ""  # e.g. "version 3 is already active": a request that changed nothing
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class RegistryError(_JsonMessage):
+    """Sent with ``query.reply_err`` for a bad request, an unknown channel or version."""
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "RegistryError")
+
+    error: Text

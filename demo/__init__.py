@@ -1,0 +1,1 @@
+"""The one-command demo: both services as processes, driven as an operator would."""

@@ -1,0 +1,362 @@
+"""``rangeteach demo``: the whole system on one machine, as a user would run it.
+
+trainer-service and edge-agent start as two processes talking Zenoh over loopback; the
+edge drives the simulated ``jrdb-like`` robot from the shipped ``drow-like`` checkpoint.
+This process plays the operator: it watches the registry and the edge's model events,
+waits for the fine-tuning rounds, rolls back one version and forward again through
+registry queries, and finally scores every version on held-out simulated ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field
+
+from common import keys
+from common.bus import ZenohSettings, open_session
+from common.config import load_config
+from common.messages import (
+    MessageError,
+    ModelEvent,
+    RegistryError,
+    RegistryReply,
+    RegistryRequest,
+    WeightsBundle,
+)
+from common.models.registry_cli import RegistryQueryError, query_registry
+from common.signing import load_public_key, write_keypair
+from demo.report import VersionScore, plot_versions, score_version, version_table
+from demo.session import free_port, query_one
+
+log = logging.getLogger("rangeteach.demo")
+
+T = TypeVar("T")
+MARKER = ".rangeteach-demo"  # only a directory holding this is wiped on a rerun
+LOOPBACK_ZENOH = Path("deploy/zenoh-peer-loopback.json5")
+
+
+class DemoConfig(BaseModel):
+    """Every setting of the demo; the services' own settings are in deploy/demo-*.yaml."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    out: Path = Path("out/demo")
+    init_model: Path = Path("models/drow3-drow-like/model")
+    trainer_config: Path = Path("deploy/demo-trainer.yaml")
+    edge_config: Path = Path("deploy/demo-edge.yaml")
+    channel: str = "demo"
+    robot: str = "sim-jrdb"
+    rounds: int = Field(2, ge=1, description="fine-tuning rounds to wait for")
+    heldout_seed: int = Field(1000, description="never the edge's seed: unseen places and crowds")
+    heldout_sequences: int = Field(2, ge=1)
+    heldout_seconds: float = Field(15.0, gt=0.0)
+    threads_per_service: int = Field(1, ge=1, description="torch threads of each service")
+    timeout_s: float = Field(540.0, gt=0.0, description="give up waiting for the rounds")
+    query_timeout_s: float = Field(10.0, gt=0.0)
+
+
+@dataclass
+class Activation:
+    version: int
+    seen_at: float  # time.monotonic() when the edge reported it
+
+
+class EdgeEvents:
+    """The edge's ModelEvents as they arrive (a callback that only records)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._activations: list[Activation] = []
+        self.garbage = 0
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            event = ModelEvent.decode(sample.payload.to_bytes())
+        except MessageError:
+            self.garbage += 1
+            return
+        if event.kind in ("activated", "started") and event.version is not None:
+            with self._lock:
+                self._activations.append(Activation(event.version, time.monotonic()))
+        if event.kind in ("refused", "fetch_failed"):
+            log.warning(
+                "edge %s %s version %s: %s", event.robot, event.kind, event.version, event.reason
+            )
+
+    def running(self) -> int | None:
+        with self._lock:
+            return self._activations[-1].version if self._activations else None
+
+    def activated_since(self, version: int, since: float) -> float | None:
+        """Seconds from ``since`` to the edge activating ``version`` (None: not yet)."""
+        with self._lock:
+            for a in self._activations:
+                if a.version == version and a.seen_at >= since:
+                    return a.seen_at - since
+        return None
+
+
+def registry(session: zenoh.Session, config: DemoConfig, request: RegistryRequest) -> RegistryReply:
+    return query_registry(session, config.channel, request, config.query_timeout_s)
+
+
+def fetch_bundle(session: zenoh.Session, config: DemoConfig, version: int) -> WeightsBundle:
+    ok, payload = query_one(session, keys.model_weights(config.channel, version), 60.0)
+    if not ok:
+        raise RuntimeError(f"weights {version}: {RegistryError.decode(payload).error}")
+    return WeightsBundle.decode(payload)
+
+
+class Services:
+    """The two service processes, their logs, and a clean stop (SIGINT, then SIGKILL)."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self._procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(self, name: str, args: Sequence[str], threads: int) -> None:
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONUNBUFFERED": "1"}
+        logfile = open(self.out / f"{name}.log", "wb")  # noqa: SIM115 - lives with the process
+        self._procs[name] = subprocess.Popen(
+            [sys.executable, *args], stdout=logfile, stderr=subprocess.STDOUT, env=env
+        )
+        log.info("started %s (pid %d), log %s", name, self._procs[name].pid, logfile.name)
+
+    def check_alive(self) -> None:
+        for name, proc in self._procs.items():
+            if proc.poll() is not None:
+                raise RuntimeError(
+                    f"{name} exited with {proc.returncode}; see {self.out / (name + '.log')}"
+                )
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        for proc in self._procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for name, proc in self._procs.items():
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop in %.0f s: killing it", name, timeout_s)
+                proc.kill()
+                proc.wait()
+
+
+def prepare_out(out: Path) -> None:
+    if out.exists():
+        if not (out / MARKER).exists() and any(out.iterdir()):
+            raise ValueError(f"{out} exists and is not a demo directory: choose another --out")
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    (out / MARKER).write_text("made by rangeteach demo\n")
+
+
+@dataclass(frozen=True)
+class Link:
+    """Loopback endpoints. Peers do not relay for each other (a fleet puts a router in
+    between), so the edge connects to the trainer and to the operator, which is up first."""
+
+    trainer: str
+    operator: str
+
+    @classmethod
+    def on_free_ports(cls) -> Link:
+        return cls(f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}")
+
+    def operator_settings(self) -> ZenohSettings:
+        return ZenohSettings(
+            config_file=LOOPBACK_ZENOH, listen=(self.operator,), connect=(self.trainer,)
+        )
+
+
+def trainer_args(config: DemoConfig, endpoint: str, key: Path) -> list[str]:
+    return [
+        "-m", "trainer.service_main",
+        "--config", str(config.trainer_config),
+        "--channel", config.channel,
+        "--data-dir", str(config.out / "trainer"),
+        "--signing-key", str(key),
+        "--init-model", str(config.init_model),
+        "--listen", endpoint,
+    ]  # fmt: skip
+
+
+def edge_args(config: DemoConfig, link: Link, public_key: Path) -> list[str]:
+    return [
+        "-m", "edge.main",
+        "--config", str(config.edge_config),
+        "--robot", config.robot,
+        "--channel", config.channel,
+        "--connect", link.trainer, link.operator,
+        "--trusted-key", str(public_key),
+        "--log-dir", str(config.out / "edge" / "logs"),
+        "--cache-dir", str(config.out / "edge" / "models"),
+        "--initial-model", str(config.init_model),
+    ]  # fmt: skip
+
+
+class Operator:
+    """What a person at the console does, through the same queries they would send."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        config: DemoConfig,
+        services: Services,
+        events: EdgeEvents,
+    ) -> None:
+        self.session = session
+        self.config = config
+        self.services = services
+        self.events = events
+        self.deadline = time.monotonic() + config.timeout_s
+        self._last_state: tuple[list[int], int, int | None] | None = None
+
+    def wait_for(
+        self, what: str, predicate: Callable[[], T | None], timeout_s: float | None = None
+    ) -> T:
+        """Poll ``predicate`` every second until it gives a value (services must stay up)."""
+        deadline = self.deadline if timeout_s is None else time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.services.check_alive()
+            value = predicate()
+            if value is not None:
+                return value
+            time.sleep(1.0)
+        raise TimeoutError(f"gave up waiting for {what}: see the logs in {self.config.out}")
+
+    def listing(self) -> RegistryReply | None:
+        try:
+            return registry(self.session, self.config, RegistryRequest(op="list"))
+        except RegistryQueryError:
+            return None
+
+    def rounds_done(self) -> bool | None:
+        """True once the channel's newest version is active and the edge runs it."""
+        listing = self.listing()
+        if listing is None:
+            return None
+        running = self.events.running()
+        state = ([v.version for v in listing.versions], listing.active, running)
+        if state != self._last_state:
+            log.info("versions %s, active %d, edge runs %s", *state)
+            self._last_state = state
+        done = listing.active >= 1 + self.config.rounds and running == listing.active
+        return True if done else None
+
+    def rollback(self, version: int) -> float:
+        """Roll the channel to ``version``; seconds until the edge reported running it."""
+        sent = time.monotonic()
+        request = RegistryRequest(
+            op="rollback", version=version, by="demo", reason="operator checks rollback"
+        )
+        reply = registry(self.session, self.config, request)
+        log.info("rollback to %d: active is now %d", version, reply.active)
+        return self.wait_for(
+            f"the edge to run version {version}",
+            lambda: self.events.activated_since(version, sent),
+            timeout_s=30.0,
+        )
+
+    def fetch_all(self, listing: RegistryReply) -> list[WeightsBundle]:
+        return [fetch_bundle(self.session, self.config, v.version) for v in listing.versions]
+
+
+def drive(
+    operator: Operator, edge: list[str]
+) -> tuple[RegistryReply, list[WeightsBundle], dict[str, float]]:
+    """Start the edge once the registry answers, wait for the rounds, roll back and forth."""
+    start = time.monotonic()
+    timings: dict[str, float] = {}
+    operator.wait_for("the trainer's registry", operator.listing)
+    operator.services.start("edge-agent", edge, operator.config.threads_per_service)
+    operator.wait_for("the edge's first model", operator.events.running)
+    timings["edge running"] = time.monotonic() - start
+    operator.wait_for(f"{operator.config.rounds} fine-tuning rounds", operator.rounds_done)
+    timings["rounds done"] = time.monotonic() - start
+    newest = 1 + operator.config.rounds
+    for version in (newest - 1, newest):
+        timings[f"rollback to v{version} running on the edge"] = operator.rollback(version)
+    listing = registry(operator.session, operator.config, RegistryRequest(op="list"))
+    return listing, operator.fetch_all(listing), timings
+
+
+def run(config: DemoConfig) -> int:
+    start = time.monotonic()
+    prepare_out(config.out)
+    private_key, public_key = write_keypair(config.out / "keys", "trainer")
+    link = Link.on_free_ports()
+    services = Services(config.out)
+    events = EdgeEvents()
+    try:
+        trainer = trainer_args(config, link.trainer, private_key)
+        services.start("trainer-service", trainer, config.threads_per_service)
+        with open_session(link.operator_settings()) as session:
+            session.declare_subscriber(keys.robot_events(config.robot), events.on_sample)
+            operator = Operator(session, config, services, events)
+            listing, bundles, timings = drive(operator, edge_args(config, link, public_key))
+    finally:
+        services.stop()
+    trusted = [load_public_key(public_key)]
+    held_out = (config.heldout_seed, config.heldout_sequences, config.heldout_seconds)
+    scores = [score_version(listing, bundle, trusted, *held_out) for bundle in bundles]
+    timings["total"] = time.monotonic() - start
+    return report(config, listing, scores, timings)
+
+
+def report(
+    config: DemoConfig,
+    listing: RegistryReply,
+    scores: list[VersionScore],
+    timings: dict[str, float],
+) -> int:
+    table = version_table(listing, scores)
+    print(table)
+    (config.out / "versions.md").write_text(table + "\n")
+    plot_versions(scores, config.out / "ap_per_version.png")
+    shipped, final = scores[0].ap05, scores[-1].ap05
+    summary = {
+        "versions": [s.as_json() for s in scores],
+        "improvement_ap05": round(final - shipped, 2),
+        "timings_s": {k: round(v, 1) for k, v in timings.items()},
+    }
+    (config.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"\nAP0.5 on held-out ground truth: shipped {shipped:.1f} -> latest {final:.1f} "
+          f"({final - shipped:+.1f} points)")  # fmt: skip
+    print("timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
+    print(f"MCAP logs: {config.out}/edge/logs, {config.out}/trainer/logs; plot "
+          f"{config.out}/ap_per_version.png")  # fmt: skip
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "demo", help="trainer-service and edge-agent on loopback", description=__doc__
+    )
+    parser.add_argument("--config", type=Path, help="YAML overrides of DemoConfig")
+    parser.add_argument("--out", type=Path, help="demo directory (wiped on a rerun)")
+    parser.add_argument("--rounds", type=int)
+    parser.add_argument("--timeout", type=float, dest="timeout_s")
+    parser.set_defaults(run=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    cli = {"out": args.out, "rounds": args.rounds, "timeout_s": args.timeout_s}
+    config = load_config(DemoConfig, path=args.config, env_prefix="RANGETEACH_DEMO_", cli=cli)
+    log.info("resolved config: %s", config.model_dump_json())
+    return run(config)

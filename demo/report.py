@@ -1,0 +1,114 @@
+"""Scoring the demo's versions on held-out simulated ground truth, and showing them."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+from common.detector import prepare_model
+from common.eval_cli import detect_frames
+from common.evaluation import ap_report
+from common.figures import save_figure
+from common.frame import Frame
+from common.messages import RegistryReply, VersionSummary, WeightsBundle
+from common.signing import verify_manifest
+from common.sim.scenarios import jrdb_like
+from common.sim.simulation import simulate_frames
+from common.weights import load_weights_bytes
+
+
+@dataclass(frozen=True)
+class VersionScore:
+    version: int
+    parent: int | None
+    frames_trained: int | None  # keyframes in the round's data window; None for the seed
+    val_ap05: float | None  # the trainer's own gate metric on its held-out keyframes
+    ap03: float
+    ap05: float
+
+    def as_json(self) -> dict[str, float | int | None]:
+        return dict(self.__dict__)
+
+
+@cache
+def heldout_frames(seed: int, sequences: int, seconds: float) -> tuple[tuple[Frame, ...], ...]:
+    """Simulated jrdb-like sequences no service has seen (other places, crowds and routes)."""
+    return tuple(
+        tuple(simulate_frames(jrdb_like(), seed, seconds, sequence=i)) for i in range(sequences)
+    )
+
+
+def score_version(
+    listing: RegistryReply,
+    bundle: WeightsBundle,
+    trusted: Sequence[Ed25519PublicKey],
+    seed: int,
+    sequences: int,
+    seconds: float,
+) -> VersionScore:
+    """Verify a fetched version as an edge would, then evaluate it (SPEC 7)."""
+    network, manifest = load_weights_bytes(bundle.manifest, bundle.weights)
+    verify_manifest(manifest, trusted)
+    summary = _summary_of(listing, manifest.sha256)
+    model = prepare_model(network, manifest, version=str(summary.version))
+    detections, truths = [], []
+    for stream in heldout_frames(seed, sequences, seconds):
+        d, t = detect_frames(model, stream)
+        detections += d
+        truths += t
+    report = ap_report(detections, truths)
+    frames = summary.data_window.get("frames")
+    return VersionScore(
+        version=summary.version,
+        parent=summary.parent,
+        frames_trained=frames if isinstance(frames, int) else None,
+        val_ap05=summary.metrics.get("AP0.5"),
+        ap03=100.0 * report["AP0.3"],
+        ap05=100.0 * report["AP0.5"],
+    )
+
+
+def _summary_of(listing: RegistryReply, sha256: str) -> VersionSummary:
+    for summary in listing.versions:
+        if summary.sha256 == sha256:
+            return summary
+    raise ValueError(f"weights {sha256[:12]} are not a version of channel {listing.channel}")
+
+
+def version_table(listing: RegistryReply, scores: Sequence[VersionScore]) -> str:
+    """Markdown: one row per version, the active one marked."""
+    rows = [
+        "| version | parent | keyframes trained on | trainer's val AP0.5 | held-out AP0.3 | "
+        "held-out AP0.5 | active |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s in scores:
+        val = "—" if s.val_ap05 is None else f"{_percent(s.val_ap05):.1f}"
+        rows.append(
+            f"| {s.version} | {s.parent or '—'} | {s.frames_trained or '—'} | {val} | "
+            f"{s.ap03:.1f} | {s.ap05:.1f} | {'yes' if s.version == listing.active else ''} |"
+        )
+    return "\n".join(rows)
+
+
+def _percent(metric: float) -> float:
+    # Training metrics are fractions (ap_report), held-out ones are shown in percent.
+    return 100.0 * metric if metric <= 1.0 else metric
+
+
+def plot_versions(scores: Sequence[VersionScore], path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    versions = [s.version for s in scores]
+    ax.plot(versions, [s.ap05 for s in scores], "o-", label="AP0.5")
+    ax.plot(versions, [s.ap03 for s in scores], "s--", label="AP0.3")
+    ax.set_xticks(versions)
+    ax.set_xlabel("model version (1 = shipped drow-like checkpoint)")
+    ax.set_ylabel("held-out jrdb-like AP (%)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    save_figure(fig, path)

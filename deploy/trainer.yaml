@@ -1,0 +1,25 @@
+# Overrides for `trainer-service --config deploy/trainer.yaml`; every default lives in
+# trainer/service_config.py (TrainerServiceConfig) and trainer/rounds.py (RoundConfig).
+# Environment variables override this file (RANGETEACH_TRAINER_DEVICE=cuda,
+# RANGETEACH_TRAINER_ROUNDS__MAX_STEPS=200), flags override both.
+name: trainer
+channels: [jrdb-like]
+channel_robots: {}                     # channel -> [robots]; a channel not listed takes all
+data_dir: var/trainer                  # registry/, spool/, logs/, rounds/
+signing_key: var/keys/trainer.key      # create with: trainer-service --generate-key var/keys
+init_model: models/drow3-drow-like/model   # version 1 of a channel that has none
+device: auto                           # CUDA when present
+zenoh:
+  config_file: deploy/zenoh-peer-loopback.json5   # listens on tcp/127.0.0.1:7447
+rounds:
+  min_new_frames: 600                  # a round after this many new keyframes ...
+  max_interval_s: 600                  # ... or this long, given min_frames new ones
+  min_frames: 100
+  window_frames: 5000                  # newest keyframes trained on
+  max_steps: null                      # null: one pass over the window (paper V-D)
+  cutouts_per_scan: auto               # DROW3 on CPU: 16 per scan; CUDA: all
+  validation_block: 20                 # every 10th block of 20 keyframes is held out
+  validation_every: 10
+  regression_tolerance: 0.0            # publish only if AP0.5 >= active's - this
+announce_interval_s: 2.0
+ack_interval_s: 0.2

@@ -1,0 +1,518 @@
+"""The edge agent: sensor source -> detector on the newest scan -> bus, uplink and log.
+
+Threads, and why each exists:
+
+- ``source``: reads frames as the sensors produce them and does the cheap per-frame work
+  that must see every frame: the newest-scan slot for the detector, the scan and boxes
+  streams (``DROP``: only the newest matters), the run log's queue, and keyframe
+  decimation into the outbox. Nothing here waits on the network or the disk.
+- ``detect``: takes the newest scan (older ones are counted as dropped, never queued),
+  installs a model handed over by the follower between two scans, runs the detector,
+  publishes and logs the detections. A bad scan, a failing model or a garbage message is
+  counted and logged; nothing stops this loop.
+- ``uplink``: sends keyframes (``BLOCK``, ``DATA_LOW``) and resends those the trainer has
+  not acknowledged; applies acknowledgements.
+- the follower's worker (``edge.follower``): announcements, fetch, verification, loading.
+- the recorder (``edge.recorder``): the MCAP run log, whose fsyncs nobody else waits for.
+
+Zenoh callbacks only enqueue raw payloads; workers decode them.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Literal, Self
+
+import numpy as np
+import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+from common import bus, keys
+from common.detector import Detector, ScanDetections, ScanError, check_scan
+from common.frame import Frame
+from common.inbox import BoundedQueue, DropCounter, LatestSlot
+from common.messages import (
+    BoxesMsg,
+    DetectionsMsg,
+    FrameAck,
+    Keyframe,
+    MessageError,
+    ModelEvent,
+    ScanMsg,
+)
+from common.runlog import RunLog
+from common.sensors import LidarSpec, Rig
+from common.signing import load_public_key
+from common.weights import ScanGeometry
+from edge.cache import ModelCache
+from edge.config import EdgeConfig
+from edge.follower import ModelFollower, RunningModel
+from edge.recorder import Recorder
+from edge.sources.base import Source, SourceFrame
+from edge.uplink import KeyframeDecimator, Outbox
+
+_log = logging.getLogger("rangeteach.edge")
+
+READ_TIMEOUT_S = 0.1  # how often idle threads look at the stop flag
+ACK_INBOX_SIZE = 256
+TIMING_WINDOW = 1000  # scans over which loop timings are summarised
+
+
+@dataclass(frozen=True)
+class _TakenScan:
+    item: SourceFrame
+    arrived: float  # perf_counter s when the source gave it
+
+
+@dataclass(frozen=True)
+class _Trial:
+    """A model swapped in whose first scan has not run yet."""
+
+    model: RunningModel
+    previous: RunningModel | None
+
+
+@dataclass(frozen=True)
+class EdgeStats:
+    """Counters of a running agent (a snapshot)."""
+
+    frames_read: int
+    scans_taken: int  # by the detector loop: each detected, an error, or without a model
+    scans_detected: int
+    scans_dropped: int  # overwritten in the newest-scan slot before the detector took them
+    scans_without_model: int
+    scan_errors: int
+    detector_errors: int
+    keyframes: int
+    keyframes_sent: int
+    keyframes_resent: int
+    keyframes_acked: int
+    keyframes_evicted: int
+    outbox_pending: int
+    model_version: int | None
+    model_sha256: str | None
+    swaps: int
+    last_activation_ms: float | None  # hand-off to the first detections with the new model
+    loop_overhead_ms_p50: float | None  # per scan, everything but the detector call
+    loop_overhead_ms_p99: float | None
+    detector_ms_p50: float | None  # cutouts + network + NMS
+    drops: dict[str, int] = field(default_factory=dict)  # garbage and other drops by reason
+
+
+def load_trusted_keys(paths: Sequence[Path]) -> list[Ed25519PublicKey]:
+    """The public keys whose signatures this edge accepts (SigningKeyError on a bad file)."""
+    return [load_public_key(p) for p in paths]
+
+
+class EdgeAgent:
+    """One robot's agent; ``start`` it, then ``close`` it (or use it as a context manager).
+
+    The caller owns the Zenoh session and the source: the agent closes neither.
+    """
+
+    def __init__(self, config: EdgeConfig, session: zenoh.Session, source: Source) -> None:
+        self.config = config
+        self.boot = secrets.token_hex(8)
+        self._session = session
+        self._source = source
+        self._rig: Rig = source.rig
+        self._stop = threading.Event()
+        self._source_done = threading.Event()
+        self._finished = threading.Event()
+        self._drops = DropCounter(f"edge {config.robot}")
+        self._latest: LatestSlot[_TakenScan] = LatestSlot()
+        self._handoff: LatestSlot[RunningModel] = LatestSlot()
+        self._acks: BoundedQueue[bytes] = BoundedQueue(ACK_INBOX_SIZE)
+        self._outbox = Outbox(config.outbox_size, config.ack_timeout_s)
+        self._decimator = KeyframeDecimator(config.keyframe_hz)
+        self._recorder: Recorder | None = None
+        self._cache = ModelCache(config.cache_dir, keep=config.keep_versions)
+        trusted = load_trusted_keys(config.trusted_keys)
+        if not trusted:
+            _log.warning("no trusted keys configured: every version the channel offers is refused")
+        self._follower = ModelFollower(
+            session,
+            config,
+            self._cache,
+            trusted,
+            lidar=self._lidar,
+            handoff=self._handoff.put,
+            emit=self._emit,
+            drops=self._drops,
+        )
+        self._running: RunningModel | None = None
+        self._detector: Detector | None = None
+        self._trial: _Trial | None = None
+        self._geometry: tuple[LidarSpec, ScanGeometry] | None = None
+        self._last_sensor_ns = 0
+        self._last_boxes: dict[str, int] = {}
+        self._keyframe_seq = 0
+        self._declared: list[zenoh.Subscriber[None] | zenoh.LivelinessToken] = []
+        self._threads = [
+            threading.Thread(target=self._read_source, name="edge-source", daemon=True),
+            threading.Thread(target=self._detect_loop, name="edge-detect", daemon=True),
+            threading.Thread(target=self._uplink_loop, name="edge-uplink", daemon=True),
+        ]
+        # Counters, each written by one thread only.
+        self._frames_read = 0
+        self._scans_taken = 0
+        self._scans_detected = 0
+        self._scans_without_model = 0
+        self._scan_errors = 0
+        self._detector_errors = 0
+        self._keyframes = 0
+        self._keyframes_sent = 0
+        self._keyframes_resent = 0
+        self._swaps = 0
+        self._last_activation_ms: float | None = None
+        self._overhead_ms: deque[float] = deque(maxlen=TIMING_WINDOW)
+        self._detector_ms: deque[float] = deque(maxlen=TIMING_WINDOW)
+
+    # ------------------------------------------------------------ lifecycle
+
+    def __enter__(self) -> Self:
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def start(self) -> None:
+        """Start from the cached or initial model, then follow the channel."""
+        config = self.config
+        _log.info("edge %s (boot %s) on channel %r", config.robot, self.boot, config.channel)
+        self._recorder = self._open_recorder()
+        self._install(self._follower.startup_model())
+        model = self._running
+        if model is None:
+            self._follower.event("started", None, None, "no model yet: waiting for the channel")
+        else:
+            self._follower.event("started", model.version, model.sha256, model.describe())
+        self._declared = [
+            self._session.liveliness().declare_token(keys.alive_robot(config.robot)),
+            self._session.declare_subscriber(
+                keys.robot_acks(config.robot),
+                lambda sample: self._acks.put(sample.payload.to_bytes()),
+            ),
+        ]
+        self._follower.start(model)
+        for thread in self._threads:
+            thread.start()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the source is exhausted and its last scan processed (True) or timeout."""
+        return self._finished.wait(timeout)
+
+    def close(self) -> None:
+        """Stop the threads, finish the log; the session and source stay the caller's."""
+        self._stop.set()
+        for thread in self._threads:
+            if thread.is_alive():
+                thread.join()
+        self._follower.close()
+        for declared in self._declared:
+            declared.undeclare()  # type: ignore[no-untyped-call]  # unannotated in zenoh 1.10
+        self._declared = []
+        if self._recorder is not None:
+            self._recorder.close()
+        _log.info("edge %s stopped: %s", self.config.robot, self.stats())
+
+    def stats(self) -> EdgeStats:
+        model = self._running
+        return EdgeStats(
+            frames_read=self._frames_read,
+            scans_taken=self._scans_taken,
+            scans_detected=self._scans_detected,
+            scans_dropped=self._latest.overwritten,
+            scans_without_model=self._scans_without_model,
+            scan_errors=self._scan_errors,
+            detector_errors=self._detector_errors,
+            keyframes=self._keyframes,
+            keyframes_sent=self._keyframes_sent,
+            keyframes_resent=self._keyframes_resent,
+            keyframes_acked=self._outbox.acked,
+            keyframes_evicted=self._outbox.dropped,
+            outbox_pending=len(self._outbox),
+            model_version=None if model is None else model.version,
+            model_sha256=None if model is None else model.sha256,
+            swaps=self._swaps,
+            last_activation_ms=self._last_activation_ms,
+            loop_overhead_ms_p50=_percentile(self._overhead_ms, 50),
+            loop_overhead_ms_p99=_percentile(self._overhead_ms, 99),
+            detector_ms_p50=_percentile(self._detector_ms, 50),
+            drops=self._drops.counts(),
+        )
+
+    @property
+    def log_segments(self) -> list[Path]:
+        """Finished MCAP segments of the run log (all of them once closed)."""
+        return [] if self._recorder is None else self._recorder.segments
+
+    def _open_recorder(self) -> Recorder | None:
+        log = self.config.log
+        if log.directory is None:
+            return None
+        run_log = RunLog(
+            log.directory,
+            self.config.robot,
+            self._rig,
+            max_bytes=log.max_bytes,
+            max_seconds=log.max_seconds,
+            flush_interval_s=log.flush_interval_s,
+        )
+        return Recorder(run_log, self._drops)
+
+    def _lidar(self) -> LidarSpec:
+        return self._rig.lidar
+
+    # ------------------------------------------------------------ source thread
+
+    def _read_source(self) -> None:
+        try:
+            while not self._stop.is_set():
+                item = self._source.read(timeout=READ_TIMEOUT_S)
+                if item is not None:
+                    self._ingest(item)
+                elif self._source.exhausted:
+                    _log.info("source exhausted after %d frames", self._frames_read)
+                    break
+        finally:
+            self._source_done.set()
+
+    def _ingest(self, item: SourceFrame) -> None:
+        """Per frame, all of it cheap: hand to the detector, stream, log, pick keyframes."""
+        self._latest.put(_TakenScan(item, time.perf_counter()))
+        self._frames_read += 1
+        frame = item.frame
+        self._rig = item.rig
+        self._last_sensor_ns = frame.scan.stamp_ns
+        self._publish_frame(frame)
+        if self._recorder is not None:
+            self._recorder.frame(item)
+        if self._decimator.due(frame.scan.stamp_ns):
+            self._queue_keyframe(item)
+
+    def _publish_frame(self, frame: Frame) -> None:
+        robot = self.config.robot
+        self._publish(keys.robot_scan(robot), ScanMsg(frame.scan), "scan")
+        for boxes in frame.boxes:
+            if self._last_boxes.get(boxes.camera) == boxes.stamp_ns:
+                continue  # the same camera frame paired with the previous scan too
+            self._last_boxes[boxes.camera] = boxes.stamp_ns
+            self._publish(keys.robot_boxes(robot, boxes.camera), BoxesMsg(boxes), "boxes")
+
+    def _queue_keyframe(self, item: SourceFrame) -> None:
+        seq = self._keyframe_seq
+        try:
+            payload = Keyframe(self.config.robot, self.boot, seq, item.rig, item.frame).encode()
+        except MessageError as err:
+            self._drops.drop("keyframe_invalid", str(err))
+            return
+        self._keyframe_seq += 1
+        self._keyframes += 1
+        evicted = self._outbox.add(seq, payload)
+        if evicted is not None:
+            self._drops.drop("outbox_full", f"keyframe {evicted} never acknowledged")
+
+    # ------------------------------------------------------------ detect thread
+
+    def _detect_loop(self) -> None:
+        try:
+            while not self._stop.is_set():
+                taken = self._latest.take(timeout=READ_TIMEOUT_S)
+                if taken is not None:
+                    self._detect_guarded(taken)
+                elif self._source_done.is_set():
+                    break  # the source put its last scan before it said so: all taken
+        finally:
+            self._finished.set()
+
+    def _detect_guarded(self, taken: _TakenScan) -> None:
+        try:
+            self._detect(taken)
+        except Exception as err:  # last resort: the scan loop outlives any one scan
+            _log.exception("scan at %d ns: unexpected error", taken.item.frame.scan.stamp_ns)
+            self._drops.drop("loop_error", repr(err))
+
+    def _detect(self, taken: _TakenScan) -> None:
+        started = time.perf_counter()
+        self._scans_taken += 1
+        self._install_handed_over()
+        if self._run_model(taken, started) == "rolled_back":
+            self._run_model(taken, started)  # the restored model takes the scan: none is missed
+
+    def _run_model(self, taken: _TakenScan, started: float) -> Literal["done", "rolled_back"]:
+        """Detect, publish and log one scan with the running model."""
+        detector, model = self._detector, self._running
+        if detector is None or model is None:
+            self._scans_without_model += 1
+            return "done"
+        scan = taken.item.frame.scan
+        expected = self._expected_geometry(taken.item.rig.lidar)
+        called = time.perf_counter()
+        try:
+            check_scan(scan, expected)
+            detections = detector(scan)
+            if not (np.isfinite(detections.xy).all() and np.isfinite(detections.scores).all()):
+                raise ArithmeticError("non-finite detections")
+        except ScanError as err:
+            self._scan_errors += 1
+            self._drops.drop("bad_scan", str(err))
+            return "done"
+        except Exception as err:  # a model failing at run time must not stop the loop
+            return self._model_failed(model, err)
+        returned = time.perf_counter()
+        self._confirm_trial(model, returned)
+        self._scans_detected += 1
+        self._output(detections, model, latency_s=returned - taken.arrived)
+        done = time.perf_counter()
+        self._detector_ms.append(1e3 * (returned - called))
+        self._overhead_ms.append(1e3 * ((called - started) + (done - returned)))
+        return "done"
+
+    def _output(self, detections: ScanDetections, model: RunningModel, latency_s: float) -> None:
+        robot = self.config.robot
+        try:
+            message = DetectionsMsg(
+                robot=robot,
+                stamp_ns=detections.stamp_ns,
+                model_version=model.version,
+                xy=detections.xy,
+                scores=detections.scores,
+                latency_ms=1e3 * latency_s,
+            )
+        except MessageError as err:
+            self._drops.drop("detections_invalid", str(err))
+            return
+        self._publish(keys.robot_detections(robot), message, "detections")
+        if self._recorder is not None:
+            self._recorder.detections(
+                detections.stamp_ns, message.xy, message.scores, model.version
+            )
+
+    def _expected_geometry(self, lidar: LidarSpec) -> ScanGeometry:
+        """What every scan must look like: the rig's LiDAR (a driver glitch is a ScanError)."""
+        known = self._geometry
+        if known is None or known[0] is not lidar:
+            span = (lidar.beams - 1) * lidar.angle_increment
+            geometry = ScanGeometry(
+                beams=lidar.beams,
+                angle_min=lidar.angle_min,
+                angle_increment=lidar.angle_increment,
+                fov=span,
+            )
+            known = self._geometry = (lidar, geometry)
+        return known[1]
+
+    def _install_handed_over(self) -> None:
+        """Swap in a model the follower loaded: between two scans, one reference assignment."""
+        model = self._handoff.take(timeout=0)
+        if model is not None:
+            self._trial = _Trial(model, self._running)
+            self._install(model)
+            self._swaps += 1
+
+    def _install(self, model: RunningModel | None) -> None:
+        self._running = model
+        if model is None:
+            self._detector = None
+        elif self._detector is None:
+            self._detector = Detector(model.loaded, device=self.config.device)
+        else:
+            self._detector.swap(model.loaded)
+
+    def _confirm_trial(self, model: RunningModel, now: float) -> None:
+        trial = self._trial
+        if trial is None or trial.model is not model:
+            return
+        self._trial = None
+        activation_s = now - model.ready_at
+        self._last_activation_ms = 1e3 * activation_s
+        self._follower.activated(model, activation_s)
+
+    def _model_failed(self, model: RunningModel, err: Exception) -> Literal["done", "rolled_back"]:
+        """A model that fails its first scan is rolled back; later failures are counted."""
+        self._detector_errors += 1
+        trial = self._trial
+        if trial is None or trial.model is not model:
+            self._drops.drop("detector_error", repr(err))
+            return "done"
+        self._trial = None
+        self._install(trial.previous)
+        self._follower.failed(model, trial.previous, f"failed on its first scan: {err!r}")
+        return "rolled_back"
+
+    # ------------------------------------------------------------ uplink thread
+
+    def _uplink_loop(self) -> None:
+        key = keys.robot_frames(self.config.robot)
+        while not self._stop.is_set():
+            for data in self._acks.drain():
+                self._apply_ack(data)
+            for outgoing in self._outbox.take_due():
+                try:
+                    bus.put(self._session, key, outgoing.payload, Keyframe.ENCODING, bulk=True)
+                except zenoh.ZError as err:
+                    self._drops.drop("publish_failed", f"{key}: {err}")
+                    continue
+                self._keyframes_sent += 1
+                self._keyframes_resent += outgoing.resend
+            self._outbox.wait(READ_TIMEOUT_S)
+
+    def _apply_ack(self, data: bytes) -> None:
+        try:
+            ack = FrameAck.decode(data)
+        except MessageError as err:
+            self._drops.drop("garbage_ack", str(err))
+            return
+        if ack.robot != self.config.robot or ack.boot != self.boot:
+            self._drops.drop("ack_of_other_boot", f"{ack.robot}/{ack.boot}")
+            return
+        self._outbox.ack(ack.seqs)
+
+    # ------------------------------------------------------------ shared
+
+    def _publish(
+        self, key: str, message: ScanMsg | BoxesMsg | DetectionsMsg | ModelEvent, what: str
+    ) -> None:
+        try:
+            bus.put(self._session, key, message.encode(), message.ENCODING)
+        except MessageError as err:
+            self._drops.drop(f"{what}_invalid", str(err))
+        except zenoh.ZError as err:
+            self._drops.drop("publish_failed", f"{key}: {err}")
+
+    def _emit(self, event: ModelEvent) -> None:
+        """A model event on the bus and, at the current sensor time, in the run log."""
+        self._publish(keys.robot_events(self.config.robot), event, "event")
+        if self._recorder is not None:
+            payload = {
+                "robot": event.robot,
+                "wall_stamp_ns": event.stamp_ns,
+                "version": event.version,
+                "sha256": event.sha256,
+                "reason": event.reason,
+            }
+            self._recorder.event(self._last_sensor_ns, event.kind, payload)
+
+
+def _percentile(values: deque[float], q: float) -> float | None:
+    snapshot = values.copy()  # one C call: safe while the detect thread appends
+    return float(np.percentile(np.asarray(snapshot), q)) if snapshot else None

@@ -1,0 +1,505 @@
+"""Following a model channel: announcements in, verified and loaded models out.
+
+The follower's worker thread reacts to announcements (subscribed, and asked for at start
+and whenever a trainer's liveliness token appears), works out the version this robot
+must run (``Announce.wanted``), takes it from the local cache or fetches it from the
+trainer's queryable (timeout, retries with backoff), verifies it (sha256, the Ed25519
+signature of a trusted key, compatibility with this LiDAR and with the running model),
+stores it in the cache, loads it beside the running model and hands it to the agent, which
+swaps it in between two scans and reports back. Only then is it committed as the version
+to start from. Every outcome is a ``ModelEvent``; refused weights never reach the detector.
+None of this runs on the scan loop or in a Zenoh callback.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+from common import keys
+from common.detector import ANGLE_TOLERANCE, FULL_CIRCLE_TOLERANCE, LoadedModel, load_model
+from common.inbox import BoundedQueue, DropCounter
+from common.messages import Announce, EventKind, MessageError, ModelEvent, WeightsBundle
+from common.models.checkpoints import DRSPAAMParams
+from common.sensors import LidarSpec
+from common.signing import verify_manifest
+from common.weights import (
+    MANIFEST_FILE,
+    WEIGHTS_FILE,
+    Manifest,
+    WeightsError,
+    load_weights_bytes,
+    read_manifest,
+)
+from edge.cache import CachedVersion, ModelCache
+from edge.config import EdgeConfig
+
+_log = logging.getLogger("rangeteach.edge.follower")
+
+INBOX_SIZE = 64
+ANNOUNCE_QUERY_TIMEOUT_S = 2.0
+# After a failed fetch the channel's heartbeats would retry every 2 s: back off instead.
+FETCH_RETRY_BASE_S = 2.0
+FETCH_RETRY_MAX_S = 60.0
+
+Origin = Literal["cache", "initial", "channel"]
+
+
+@dataclass(frozen=True)
+class RunningModel:
+    """A loaded model with what the edge knows about it."""
+
+    loaded: LoadedModel
+    manifest: Manifest
+    version: int | None  # registry version; None for an explicit --initial-model
+    sha256: str
+    origin: Origin
+    cached: CachedVersion | None = None
+    ready_at: float = 0.0  # monotonic s when it was handed to the agent
+    prepare_s: float = 0.0  # announcement to loaded: cache or fetch, verify, load
+
+    @property
+    def key(self) -> tuple[int | None, str]:
+        return (self.version, self.sha256)
+
+    def describe(self) -> str:
+        if self.version is None:
+            return f"initial model {self.sha256[:12]}"
+        return f"v{self.version} ({self.sha256[:12]}, from the {self.origin})"
+
+
+class FetchError(RuntimeError):
+    """The weights could not be fetched (no reply, error replies, garbage): retried later."""
+
+
+# ---------------------------------------------------------------- verification (pure)
+
+
+def compatibility_problem(
+    manifest: Manifest, lidar: LidarSpec, running: Manifest | None
+) -> str | None:
+    """Why ``manifest`` cannot replace ``running`` on this LiDAR, or None if it can.
+
+    The beams, their angles and the cutout feed must be what the model expects: a model
+    for another sensor would run and give wrong detections without any error.
+    """
+    geometry = manifest.scan_geometry
+    if geometry is not None and not (
+        geometry.beams == lidar.beams
+        and abs(geometry.angle_min - lidar.angle_min) < ANGLE_TOLERANCE
+        and abs(geometry.angle_increment - lidar.angle_increment) < ANGLE_TOLERANCE
+    ):
+        return (
+            f"trained for {geometry.beams} beams from {geometry.angle_min:.6f} rad every "
+            f"{geometry.angle_increment:.6f} rad; this LiDAR has {lidar.beams} beams from "
+            f"{lidar.angle_min:.6f} every {lidar.angle_increment:.6f}"
+        )
+    arch = manifest.arch.root
+    span = lidar.beams * lidar.angle_increment
+    if (
+        isinstance(arch, DRSPAAMParams)
+        and arch.panoramic_scan
+        and abs(span - 2 * math.pi) >= FULL_CIRCLE_TOLERANCE * lidar.angle_increment
+    ):
+        return f"panoramic DR-SPAAM needs a 360-degree scan; this LiDAR covers {span:.3f} rad"
+    if running is not None and manifest.cutout != running.cutout:
+        return (
+            f"cutout parameters {manifest.cutout.model_dump()} differ from the running "
+            f"model's {running.cutout.model_dump()}: a model of another line?"
+        )
+    if running is not None and manifest.num_scans != running.num_scans:
+        return (
+            f"num_scans {manifest.num_scans} differs from the running model's {running.num_scans}"
+        )
+    return None
+
+
+def verify_weights(
+    manifest_bytes: bytes,
+    weights_bytes: bytes,
+    *,
+    sha256: str,
+    trusted: Sequence[Ed25519PublicKey],
+    lidar: LidarSpec,
+    running: Manifest | None,
+) -> Manifest:
+    """The manifest of weights that may run here; WeightsError with the reason otherwise."""
+    _, manifest = load_weights_bytes(manifest_bytes, weights_bytes, expected_sha256=sha256)
+    verify_manifest(manifest, trusted)
+    problem = compatibility_problem(manifest, lidar, running)
+    if problem is not None:
+        raise WeightsError(f"incompatible: {problem}")
+    return manifest
+
+
+# ---------------------------------------------------------------- worker inbox items
+
+
+@dataclass(frozen=True)
+class _AnnouncePayload:
+    data: bytes
+
+
+@dataclass(frozen=True)
+class _Ask:
+    why: str
+
+
+@dataclass(frozen=True)
+class _Activated:
+    model: RunningModel
+    activation_s: float
+
+
+@dataclass(frozen=True)
+class _Failed:
+    model: RunningModel
+    restored: RunningModel | None
+    reason: str
+
+
+_Item = _AnnouncePayload | _Ask | _Activated | _Failed
+
+
+class ModelFollower:
+    """Owns the model lifecycle of one robot on one channel (see the module docstring)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        config: EdgeConfig,
+        cache: ModelCache,
+        trusted: Sequence[Ed25519PublicKey],
+        *,
+        lidar: Callable[[], LidarSpec],
+        handoff: Callable[[RunningModel], None],
+        emit: Callable[[ModelEvent], None],
+        drops: DropCounter,
+    ) -> None:
+        self._session = session
+        self._config = config
+        self._cache = cache
+        self._trusted = tuple(trusted)
+        self._lidar = lidar
+        self._handoff = handoff
+        self._emit = emit
+        self._drops = drops
+        self._inbox: BoundedQueue[_Item] = BoundedQueue(INBOX_SIZE)
+        self._stop = threading.Event()
+        self._cancel = zenoh.CancellationToken()  # interrupts a get in flight on close
+        self._worker = threading.Thread(target=self._work, name="edge-follower", daemon=True)
+        self._running: RunningModel | None = None
+        self._pending: RunningModel | None = None
+        self._refused: set[tuple[int, str]] = set()
+        self._failures: dict[tuple[int, str], tuple[int, float]] = {}  # (count, retry at)
+        self._activation_seen = -1
+        self._declared: list[zenoh.Subscriber[None]] = []
+
+    # ------------------------------------------------------------ start-up
+
+    def startup_model(self) -> RunningModel | None:
+        """What to run before the channel answers: the committed cache, else --initial-model."""
+        committed = self._cache.committed()
+        if committed is not None:
+            try:
+                return self._load_cached(committed)
+            except (WeightsError, OSError) as err:
+                self.event("refused", committed.version, committed.sha256, f"cached: {err}")
+        if self._config.initial_model is not None:
+            try:
+                return self._load_initial()
+            except (WeightsError, OSError) as err:
+                self.event("refused", None, None, f"initial model: {err}")
+        return None
+
+    def _load_cached(self, entry: CachedVersion) -> RunningModel:
+        manifest_bytes = (entry.directory / MANIFEST_FILE).read_bytes()
+        weights_bytes = (entry.directory / WEIGHTS_FILE).read_bytes()
+        manifest = verify_weights(
+            manifest_bytes,
+            weights_bytes,
+            sha256=entry.sha256,
+            trusted=self._trusted,
+            lidar=self._lidar(),
+            running=None if self._running is None else self._running.manifest,
+        )
+        return RunningModel(
+            loaded=self._load(entry.directory, f"v{entry.version}", entry.sha256),
+            manifest=manifest,
+            version=entry.version,
+            sha256=entry.sha256,
+            origin="cache",
+            cached=entry,
+        )
+
+    def _load_initial(self) -> RunningModel:
+        """An operator's explicit weights directory: signed ones must verify, unsigned ones run."""
+        directory = self._config.initial_model
+        assert directory is not None
+        manifest = read_manifest(directory)
+        if manifest.signature is None:
+            _log.warning("initial model %s is unsigned: running it as explicitly given", directory)
+        elif self._trusted:
+            verify_manifest(manifest, self._trusted)
+        else:
+            _log.warning("initial model %s is signed but no key is trusted to check it", directory)
+        problem = compatibility_problem(manifest, self._lidar(), None)
+        if problem is not None:
+            raise WeightsError(f"incompatible: {problem}")
+        loaded = self._load(directory, f"initial-{manifest.sha256[:12]}", manifest.sha256)
+        return RunningModel(loaded, manifest, None, manifest.sha256, origin="initial")
+
+    def _load(self, directory: Path, label: str, sha256: str) -> LoadedModel:
+        return load_model(
+            directory,
+            version=label,
+            expected_sha256=sha256,
+            precision=self._config.precision,
+            device=self._config.device,
+        )
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self, running: RunningModel | None) -> None:
+        """Follow the channel from now on; ``running`` is what the agent starts with."""
+        self._running = running
+        channel = self._config.channel
+        self._declared = [
+            self._session.declare_subscriber(
+                keys.model_announce(channel),
+                lambda sample: self._inbox.put(_AnnouncePayload(sample.payload.to_bytes())),
+            ),
+            self._session.liveliness().declare_subscriber(
+                keys.ALL_ALIVE_TRAINERS, self._on_trainer_liveliness, history=True
+            ),
+        ]
+        self._inbox.put(_Ask("start"))
+        self._worker.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._cancel.cancel()  # type: ignore[no-untyped-call]  # unannotated in zenoh 1.10
+        for declared in self._declared:
+            declared.undeclare()  # type: ignore[no-untyped-call]  # unannotated in zenoh 1.10
+        self._declared = []
+        if self._worker.is_alive():
+            self._worker.join()
+
+    def activated(self, model: RunningModel, activation_s: float) -> None:
+        """The agent ran ``model`` on its first scan (called from the scan loop: no waiting)."""
+        self._inbox.put(_Activated(model, activation_s))
+
+    def failed(self, model: RunningModel, restored: RunningModel | None, reason: str) -> None:
+        """``model`` failed on its first scan and the agent went back to ``restored``."""
+        self._inbox.put(_Failed(model, restored, reason))
+
+    def event(self, kind: EventKind, version: int | None, sha256: str | None, reason: str) -> None:
+        log = _log.info if kind in ("started", "activated") else _log.warning
+        label = "(no version)" if version is None else f"v{version}"
+        log("model %s %s: %s", kind, label, reason)
+        event = ModelEvent(
+            robot=self._config.robot,
+            stamp_ns=time.time_ns(),
+            kind=kind,
+            version=version,
+            sha256=sha256,
+            reason=reason[:2000],
+        )
+        self._emit(event)
+
+    def _on_trainer_liveliness(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._inbox.put(_Ask(f"trainer {sample.key_expr} appeared"))
+
+    # ------------------------------------------------------------ worker
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            item = self._inbox.get(timeout=0.2)
+            try:
+                self._handle(item)
+            except Exception:  # the follower must outlive any one bad announcement
+                _log.exception("model follower: unexpected error handling %r", item)
+
+    def _handle(self, item: _Item | None) -> None:
+        match item:
+            case _AnnouncePayload(data):
+                announce = self._decode_announce(data, "announce")
+                if announce is not None:
+                    self._follow(announce)
+            case _Ask(why):
+                _log.info("asking for the announcement of %r (%s)", self._config.channel, why)
+                for announce in self._query_announces():
+                    self._follow(announce)
+            case _Activated(model, activation_s):
+                self._commit(model, activation_s)
+            case _Failed(model, restored, reason):
+                self._fall_back(model, restored, reason)
+
+    def _decode_announce(self, data: bytes, source: str) -> Announce | None:
+        try:
+            announce = Announce.decode(data)
+        except MessageError as err:
+            self._drops.drop(f"garbage_{source}", str(err))
+            return None
+        if announce.channel != self._config.channel:
+            self._drops.drop(f"{source}_other_channel", announce.channel)
+            return None
+        return announce
+
+    def _query_announces(self) -> list[Announce]:
+        key = keys.model_announce(self._config.channel)
+        announces: list[Announce] = []
+        try:
+            replies = list(
+                self._session.get(
+                    key,
+                    # Every trainer replies on the same key: keep all, not zenoh's latest one.
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                    timeout=ANNOUNCE_QUERY_TIMEOUT_S,
+                    cancellation_token=self._cancel,
+                )
+            )
+        except zenoh.ZError as err:
+            _log.warning("announcement query %s failed: %s", key, err)
+            return []
+        for reply in replies:
+            if reply.ok is None:
+                continue  # e.g. a trainer that does not serve this channel
+            announce = self._decode_announce(reply.ok.payload.to_bytes(), "announce_reply")
+            if announce is not None:
+                announces.append(announce)
+        return sorted(announces, key=lambda a: a.activation)
+
+    def _follow(self, announce: Announce) -> None:
+        if announce.activation < self._activation_seen:
+            return  # an older state than one already acted on (reordered or late reply)
+        self._activation_seen = announce.activation
+        version, sha256 = announce.wanted(self._config.robot)
+        wanted = (version, sha256)
+        busy = [m.key for m in (self._running, self._pending) if m is not None]
+        if wanted in busy or wanted in self._refused or self._backing_off(wanted):
+            return
+        started = time.monotonic()
+        try:
+            model = self._prepare(version, sha256)
+        except FetchError as err:
+            if self._stop.is_set():
+                return  # cancelled by close, not a failure to report
+            retry_s = self._failed_fetch(wanted)
+            self.event("fetch_failed", version, sha256, f"{err}; next try in {retry_s:.0f} s")
+            return
+        except WeightsError as err:
+            self._refused.add(wanted)
+            self.event("refused", version, sha256, str(err))
+            return
+        self._failures.pop(wanted, None)
+        ready = time.monotonic()
+        self._pending = _with_timing(model, ready_at=ready, prepare_s=ready - started)
+        self._handoff(self._pending)
+
+    def _backing_off(self, wanted: tuple[int, str]) -> bool:
+        failure = self._failures.get(wanted)
+        return failure is not None and time.monotonic() < failure[1]
+
+    def _failed_fetch(self, wanted: tuple[int, str]) -> float:
+        """Note a failed fetch; seconds until heartbeats may trigger the next one."""
+        count = self._failures.get(wanted, (0, 0.0))[0] + 1
+        retry_s = min(FETCH_RETRY_MAX_S, FETCH_RETRY_BASE_S * 2 ** (count - 1))
+        self._failures[wanted] = (count, time.monotonic() + retry_s)
+        return retry_s
+
+    def _prepare(self, version: int, sha256: str) -> RunningModel:
+        """A loaded, verified model of (version, sha256) from the cache or the trainer."""
+        cached = self._cache.get(version, sha256)
+        if cached is not None:
+            return self._load_cached(cached)
+        bundle = self._fetch(version)
+        manifest = verify_weights(
+            bundle.manifest,
+            bundle.weights,
+            sha256=sha256,
+            trusted=self._trusted,
+            lidar=self._lidar(),
+            running=None if self._running is None else self._running.manifest,
+        )
+        entry = self._cache.store(version, sha256, bundle.manifest, bundle.weights)
+        try:
+            loaded = self._load(entry.directory, f"v{version}", sha256)
+        except WeightsError:
+            self._cache.discard(entry)
+            raise
+        return RunningModel(loaded, manifest, version, sha256, origin="channel", cached=entry)
+
+    def _fetch(self, version: int) -> WeightsBundle:
+        """The bundle from the trainer's queryable, with retries; FetchError after the last."""
+        fetch = self._config.fetch
+        key = keys.model_weights(self._config.channel, version)
+        problem = "no reply"
+        for attempt in range(fetch.retries + 1):
+            if attempt and self._stop.wait(fetch.backoff_s * 2 ** (attempt - 1)):
+                break
+            try:
+                # Replies take the query's QoS (zenoh 1.10): weights travel blocking and
+                # below the scans, which must never wait behind a multi-MB blob.
+                replies = list(
+                    self._session.get(
+                        key,
+                        timeout=fetch.timeout_s,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        priority=zenoh.Priority.DATA_LOW,
+                        cancellation_token=self._cancel,
+                    )
+                )
+            except zenoh.ZError as err:
+                problem = f"query failed: {err}"
+                continue
+            problem = "no reply" if not replies else problem
+            for reply in replies:
+                if reply.ok is None:
+                    assert reply.err is not None
+                    problem = f"error reply: {reply.err.payload.to_bytes()[:500]!r}"
+                    continue
+                try:
+                    return WeightsBundle.decode(reply.ok.payload.to_bytes())
+                except MessageError as err:
+                    self._drops.drop("garbage_weights_reply", str(err))
+                    problem = str(err)
+        raise FetchError(f"{key}: {fetch.retries + 1} tries, last: {problem}")
+
+    def _commit(self, model: RunningModel, activation_s: float) -> None:
+        self._running = model
+        if self._pending is not None and self._pending.key == model.key:
+            self._pending = None
+        if model.cached is not None:
+            self._cache.commit(model.cached)
+        self.event(
+            "activated",
+            model.version,
+            model.sha256,
+            f"{model.describe()}: ready in {model.prepare_s:.3f} s, "
+            f"first detections {1e3 * activation_s:.1f} ms after the hand-off",
+        )
+
+    def _fall_back(self, model: RunningModel, restored: RunningModel | None, reason: str) -> None:
+        if model.version is not None:
+            self._refused.add((model.version, model.sha256))
+        if self._pending is not None and self._pending.key == model.key:
+            self._pending = None
+        if model.cached is not None:
+            self._cache.discard(model.cached)
+        back = "no model" if restored is None else restored.describe()
+        self.event("fallback", model.version, model.sha256, f"{reason}; back to {back}")
+
+
+def _with_timing(model: RunningModel, *, ready_at: float, prepare_s: float) -> RunningModel:
+    return replace(model, ready_at=ready_at, prepare_s=prepare_s)

@@ -1,0 +1,108 @@
+"""The agent's MCAP run log, written on its own thread.
+
+Writing a segment means encoding JSON views and, every flush interval, an fsync that can
+take tens of milliseconds on a busy disk: neither the sensor thread nor the scan loop may
+wait for that. They enqueue what to log; the recorder writes it in order. If the disk falls
+so far behind that the queue fills, the oldest entries are dropped and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.inbox import BoundedQueue, DropCounter
+from common.runlog import RunLog
+from common.sensors import Rig
+from edge.sources.base import SourceFrame
+
+_log = logging.getLogger("rangeteach.edge.recorder")
+
+QUEUE_SIZE = 2048
+POLL_S = 0.1
+
+
+@dataclass(frozen=True)
+class _Detections:
+    stamp_ns: int
+    xy: np.ndarray  # (D, 2) float32
+    scores: np.ndarray  # (D,) float32
+    model_version: int | None
+
+
+@dataclass(frozen=True)
+class _Event:
+    stamp_ns: int
+    kind: str
+    payload: Mapping[str, Any]
+
+
+_Entry = SourceFrame | _Detections | _Event
+
+
+class Recorder:
+    """Queues log entries from any thread; one thread writes them to a ``RunLog``."""
+
+    def __init__(self, log: RunLog, drops: DropCounter) -> None:
+        self._log = log
+        self._drops = drops
+        self._queue: BoundedQueue[_Entry] = BoundedQueue(QUEUE_SIZE)
+        self._stop = threading.Event()
+        self._rig: Rig | None = log.rig
+        self._thread = threading.Thread(target=self._write_loop, name="edge-recorder", daemon=True)
+        self._thread.start()
+
+    @property
+    def segments(self) -> list[Path]:
+        """Finished MCAP segments, oldest first (all of them once closed)."""
+        return self._log.segments
+
+    def frame(self, item: SourceFrame) -> None:
+        self._enqueue(item)
+
+    def detections(
+        self, stamp_ns: int, xy: np.ndarray, scores: np.ndarray, model_version: int | None
+    ) -> None:
+        self._enqueue(_Detections(stamp_ns, xy, scores, model_version))
+
+    def event(self, stamp_ns: int, kind: str, payload: Mapping[str, Any]) -> None:
+        self._enqueue(_Event(stamp_ns, kind, payload))
+
+    def close(self) -> None:
+        """Write what is queued, then finish the open segment."""
+        self._stop.set()
+        self._thread.join()
+        self._log.close()
+
+    def _enqueue(self, entry: _Entry) -> None:
+        if not self._queue.put(entry):
+            self._drops.drop("log_queue_full", "the disk cannot keep up")
+
+    def _write_loop(self) -> None:
+        while not self._stop.is_set():
+            entry = self._queue.get(timeout=POLL_S)
+            if entry is not None:
+                self._write(entry)
+        for entry in self._queue.drain():
+            self._write(entry)
+
+    def _write(self, entry: _Entry) -> None:
+        try:
+            match entry:
+                case SourceFrame(frame, rig):
+                    if rig is not self._rig:
+                        self._rig = rig
+                        self._log.set_rig(rig)
+                    self._log.write_frame(frame)
+                case _Detections(stamp_ns, xy, scores, version):
+                    self._log.write_detections(stamp_ns, xy, scores, version)
+                case _Event(stamp_ns, kind, payload):
+                    self._log.write_event(stamp_ns, kind, payload)
+        except (OSError, ValueError) as err:  # a full disk must not stop the robot
+            self._drops.drop("log_write_failed", str(err))

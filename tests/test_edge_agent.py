@@ -1,0 +1,438 @@
+"""The edge agent over real Zenoh on 127.0.0.1 against a test trainer: swaps, refusals, uplink.
+
+The test trainer is a Zenoh session in the test that serves an Announce and WeightsBundles
+from queryables, puts announcements, and listens to what the edge publishes.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from functools import partial
+from pathlib import Path
+
+import pytest
+import zenoh
+from conftest import ZenohLink, wait_until
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from edge_models import TinyModel, geometry_of, tiny_model
+from pydantic import ValidationError
+
+from common import bus, keys
+from common.dataset import read_frames
+from common.mcaplog import McapLog
+from common.messages import (
+    Announce,
+    DetectionsMsg,
+    FrameAck,
+    Keyframe,
+    ModelEvent,
+    WeightsBundle,
+)
+from common.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS
+from common.sensors import Rig
+from common.signing import load_private_key, write_keypair
+from common.sim.scenarios import budget_robot, drow_like
+from edge.agent import EdgeAgent
+from edge.cache import ModelCache
+from edge.config import EdgeConfig, FetchConfig, LogConfig, SourceConfig
+from edge.main import open_source, resolve_config, run
+from edge.sources import SimSource, Source, SourceFrame
+from edge.uplink import KeyframeDecimator, Outbox
+
+ROBOT = "r1"
+CHANNEL = "test"
+
+
+class StubTrainer:
+    """Serves one channel like trainer-service does and records what the edge sends."""
+
+    def __init__(self, session: zenoh.Session, name: str = "test-trainer") -> None:
+        self.session = session
+        self.name = name
+        self.bundles: dict[int, bytes] = {}
+        self.state: Announce | None = None
+        self.announce_queries = 0
+        self.events: list[ModelEvent] = []
+        self.detections: list[DetectionsMsg] = []
+        self.keyframes: list[Keyframe] = []
+        self._activation = itertools.count(1)
+        self._declared: list[
+            zenoh.Queryable[None] | zenoh.Subscriber[None] | zenoh.LivelinessToken
+        ] = [
+            session.declare_queryable(keys.ALL_ANNOUNCES, self._on_announce_query),
+            session.declare_queryable(keys.model_weights_all(CHANNEL), self._on_weights_query),
+            session.declare_subscriber(keys.robot_events(ROBOT), self._event),
+            session.declare_subscriber(keys.robot_detections(ROBOT), self._detection),
+            session.declare_subscriber(keys.robot_frames(ROBOT), self._keyframe),
+            session.liveliness().declare_token(keys.alive_trainer(name)),
+        ]
+
+    def close(self) -> None:
+        for declared in self._declared:
+            declared.undeclare()  # type: ignore[no-untyped-call]
+
+    def serve(self, version: int, model: TinyModel) -> None:
+        self.bundles[version] = WeightsBundle(model.manifest, model.weights).encode()
+
+    def announce(self, version: int, sha256: str) -> None:
+        self.state = Announce(
+            channel=CHANNEL,
+            active=version,
+            sha256=sha256,
+            pins={},
+            activation=next(self._activation),
+            stamp_ns=time.time_ns(),
+            trainer=self.name,
+        )
+        bus.put(self.session, keys.model_announce(CHANNEL), self.state.encode(), Announce.ENCODING)
+
+    def ack(self, boot: str, seqs: tuple[int, ...]) -> None:
+        ack = FrameAck(robot=ROBOT, boot=boot, seqs=seqs)
+        bus.put(self.session, keys.robot_acks(ROBOT), ack.encode(), FrameAck.ENCODING)
+
+    def events_of(self, kind: str) -> list[ModelEvent]:
+        return [e for e in self.events if e.kind == kind]
+
+    def _on_announce_query(self, query: zenoh.Query) -> None:
+        with query:
+            self.announce_queries += 1
+            if self.state is not None:
+                query.reply(keys.model_announce(CHANNEL), self.state.encode())
+
+    def _on_weights_query(self, query: zenoh.Query) -> None:
+        with query:
+            version = keys.version_of(str(query.key_expr))
+            if version in self.bundles:
+                query.reply(str(query.key_expr), self.bundles[version])
+            else:
+                query.reply_err(f"no version {version}")
+
+    def _event(self, sample: zenoh.Sample) -> None:
+        self.events.append(ModelEvent.decode(sample.payload.to_bytes()))
+
+    def _detection(self, sample: zenoh.Sample) -> None:
+        self.detections.append(DetectionsMsg.decode(sample.payload.to_bytes()))
+
+    def _keyframe(self, sample: zenoh.Sample) -> None:
+        self.keyframes.append(Keyframe.decode(sample.payload.to_bytes()))
+
+
+@dataclass(frozen=True)
+class Keys:
+    trainer: Ed25519PrivateKey
+    rogue: Ed25519PrivateKey
+    trusted: Path
+
+
+@pytest.fixture(scope="module")
+def signing_keys(tmp_path_factory: pytest.TempPathFactory) -> Keys:
+    directory = tmp_path_factory.mktemp("keys")
+    trainer_key, trainer_pub = write_keypair(directory, "trainer")
+    rogue_key, _ = write_keypair(directory, "rogue")
+    return Keys(load_private_key(trainer_key), load_private_key(rogue_key), trainer_pub)
+
+
+def edge_config(tmp_path: Path, link: ZenohLink, keys_: Keys, **fields: object) -> EdgeConfig:
+    base = EdgeConfig(
+        robot=ROBOT,
+        channel=CHANNEL,
+        source=SourceConfig(preset="budget-robot", seed=1),
+        zenoh=link.connector,
+        cache_dir=tmp_path / "cache",
+        trusted_keys=(keys_.trusted,),
+        log=LogConfig(directory=tmp_path / "logs"),
+        fetch=FetchConfig(timeout_s=2.0, retries=1, backoff_s=0.05),
+    )
+    return base.model_copy(update=fields)
+
+
+@pytest.fixture
+def trainer(zenoh_link: ZenohLink) -> Iterator[StubTrainer]:
+    with zenoh.open(bus.zenoh_config(zenoh_link.listener)) as session:
+        test_trainer = StubTrainer(session)
+        yield test_trainer
+        test_trainer.close()
+
+
+def logged_topics(segments: list[Path]) -> Counter[str]:
+    counts: Counter[str] = Counter()
+    for path in segments:
+        with McapLog(path) as log:
+            counts.update(m.topic for m in log.messages())
+    return counts
+
+
+def has_event_about(trainer: StubTrainer, version: int) -> bool:
+    return any(e.version == version for e in trainer.events)
+
+
+def versions_seen(trainer: StubTrainer, version: int | None) -> int:
+    return sum(d.model_version == version for d in trainer.detections)
+
+
+def test_swaps_to_a_new_signed_version_without_missing_a_scan_then_restarts_from_it(
+    tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys
+) -> None:
+    v1 = tiny_model(1, signing_keys.trainer, geometry=geometry_of(budget_robot().rig.lidar))
+    initial = tiny_model(0, None).write(tmp_path / "initial")
+    config = edge_config(tmp_path, zenoh_link, signing_keys, initial_model=initial)
+    with (
+        zenoh.open(bus.zenoh_config(zenoh_link.listener)) as trainer_session,
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+    ):
+        trainer = StubTrainer(trainer_session)
+        trainer.serve(1, v1)
+        with EdgeAgent(config, session, source) as agent:
+            assert wait_until(lambda: versions_seen(trainer, None) >= 3, 20)
+            assert trainer.announce_queries >= 1
+            trainer.announce(1, v1.sha256)
+            assert wait_until(lambda: versions_seen(trainer, 1) >= 3, 20)
+        stats = agent.stats()
+        assert wait_until(lambda: len(trainer.detections) == stats.scans_detected, 2)
+        trainer.close()
+
+    assert [(e.kind, e.version) for e in trainer.events] == [("started", None), ("activated", 1)]
+    assert stats.scans_taken == stats.scans_detected > 0  # every scan the loop took
+    versions = [d.model_version for d in trainer.detections]
+    switch = versions.index(1)
+    assert set(versions[:switch]) == {None} and set(versions[switch:]) == {1}
+    stamps = [d.stamp_ns for d in trainer.detections]
+    assert stamps == sorted(stamps)
+    assert stats.swaps == 1 and stats.last_activation_ms is not None
+    assert stats.loop_overhead_ms_p50 is not None and stats.loop_overhead_ms_p50 < 5.0
+    committed = ModelCache(config.cache_dir).committed()
+    assert committed is not None and (committed.version, committed.sha256) == (1, v1.sha256)
+    logged = logged_topics(agent.log_segments)
+    assert logged["/scan/raw"] == stats.frames_read  # every scan, also those not detected
+    assert logged[TOPIC_DETECTIONS] == stats.scans_detected and logged[TOPIC_EVENTS] == 2
+    replayed = [f for path in agent.log_segments for f in read_frames(path)]
+    assert len(replayed) == stats.frames_read and any(f.boxes for f in replayed)
+
+    # The trainer is gone: a restarted edge without an initial model runs what it committed.
+    restart = config.model_copy(update={"initial_model": None})
+    with (
+        open_source(restart.source) as source,
+        bus.open_session(restart.zenoh) as session,
+        EdgeAgent(restart, session, source) as restarted,
+    ):
+        assert restarted.stats().model_version == 1
+        assert wait_until(lambda: restarted.stats().scans_detected >= 2, 10)
+
+
+def corrupted(model: TinyModel) -> TinyModel:
+    flipped = bytearray(model.weights)
+    flipped[-1] ^= 0xFF
+    return replace(model, weights=bytes(flipped))
+
+
+def reply_garbage(query: zenoh.Query) -> None:
+    with query:
+        query.reply(keys.model_announce(CHANNEL), b"{not json")
+
+
+def test_bad_weights_and_garbage_are_refused_while_detections_continue(
+    tmp_path: Path, zenoh_link: ZenohLink, trainer: StubTrainer, signing_keys: Keys
+) -> None:
+    key, rogue = signing_keys.trainer, signing_keys.rogue
+    other_lidar = geometry_of(drow_like().rig.lidar)  # 450 beams, not the robot's 400
+    offers = {
+        2: (corrupted(tiny_model(2, key)), "refused", "sha256"),
+        3: (tiny_model(3, None), "refused", "unsigned"),
+        4: (tiny_model(4, rogue), "refused", "unknown key"),
+        5: (tiny_model(5, key, geometry=other_lidar), "refused", "450 beams"),
+        6: (tiny_model(6, key, poisoned=True), "fallback", "non-finite detections"),
+    }
+    for version, (model, _, _) in offers.items():
+        trainer.serve(version, model)
+    trainer.bundles[7] = b"RTWB garbage"
+    another = trainer.session.declare_queryable(keys.model_announce(CHANNEL), reply_garbage)
+    initial = tiny_model(0, key).write(tmp_path / "initial")  # signed: checked at start
+    config = edge_config(tmp_path, zenoh_link, signing_keys, initial_model=initial)
+    trainer.announce(2, offers[2][0].sha256)  # before the edge starts: it must ask for it
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source) as agent,
+    ):
+        for version, (model, kind, reason) in offers.items():
+            if version != 2:
+                trainer.announce(version, model.sha256)
+            assert wait_until(partial(has_event_about, trainer, version), 10)
+            assert trainer.events[-1].kind == kind and reason in trainer.events[-1].reason
+        trainer.announce(7, "0" * 64)
+        assert wait_until(lambda: bool(trainer.events_of("fetch_failed")), 10)
+        for key_expr in (keys.model_announce(CHANNEL), keys.robot_acks(ROBOT)):
+            trainer.session.put(key_expr, b"\x00 not a message")
+        seen = len(trainer.detections)
+        assert wait_until(lambda: len(trainer.detections) >= seen + 3, 10)
+        garbage = {"garbage_announce", "garbage_announce_reply", "garbage_ack"}
+        assert wait_until(lambda: garbage <= agent.stats().drops.keys())
+    stats = agent.stats()
+    another.undeclare()  # type: ignore[no-untyped-call]
+
+    assert stats.model_version is None and stats.model_sha256 is not None
+    assert {d.model_version for d in trainer.detections} == {None}
+    assert stats.scans_taken == stats.scans_detected  # v6's scan was redone by the initial model
+    assert stats.detector_errors == 1 and stats.swaps == 1
+    assert stats.drops["garbage_weights_reply"] == 2  # first try and one retry
+    assert [e.kind for e in trainer.events].count("activated") == 0
+    assert ModelCache(config.cache_dir).versions() == []  # refused weights never stored
+
+
+def test_keyframes_are_uplinked_at_the_configured_rate_and_resent_until_acked(
+    tmp_path: Path, zenoh_link: ZenohLink, trainer: StubTrainer, signing_keys: Keys
+) -> None:
+    source_config = SourceConfig(preset="budget-robot", seed=2, seconds=3.0, speed=3.0)
+    config = edge_config(
+        tmp_path, zenoh_link, signing_keys, source=source_config, ack_timeout_s=0.3
+    )
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source) as agent,
+    ):
+        assert agent.wait(10)
+        assert wait_until(lambda: resent_all(trainer, 6), 10)
+        trainer.ack("another-boot", (0, 1, 2))
+        trainer.ack(agent.boot, tuple(range(6)))
+        assert wait_until(lambda: agent.stats().outbox_pending == 0, 5)
+        assert wait_until(lambda: "ack_of_other_boot" in agent.stats().drops, 5)
+    stats = agent.stats()
+
+    first = {k.seq: k for k in reversed(trainer.keyframes)}
+    stamps = [first[seq].frame.scan.stamp_ns for seq in range(6)]
+    assert [b - a for a, b in itertools.pairwise(stamps)] == [500_000_000] * 5  # 2 Hz, sensor time
+    assert {(k.robot, k.boot) for k in trainer.keyframes} == {(ROBOT, agent.boot)}
+    assert all(k.rig == budget_robot().rig for k in trainer.keyframes)
+    assert any(k.frame.boxes for k in first.values()) and all(k.frame.truth for k in first.values())
+    assert (stats.keyframes, stats.keyframes_acked) == (6, 6)
+    assert stats.keyframes_resent >= 6 and stats.keyframes_evicted == 0
+    assert stats.frames_read == 30 and stats.scans_without_model == stats.scans_taken
+
+
+def resent_all(trainer: StubTrainer, count: int) -> bool:
+    """Keyframes 0..count-1 each arrived at least twice."""
+    receipts = Counter(k.seq for k in trainer.keyframes)
+    return sorted(receipts) == list(range(count)) and min(receipts.values()) >= 2
+
+
+class GlitchingSource(Source):
+    """The simulator, but every other scan arrives one beam short (a driver glitch)."""
+
+    def __init__(self, inner: SimSource) -> None:
+        self._inner = inner
+        self._count = 0
+
+    @property
+    def rig(self) -> Rig:
+        return self._inner.rig
+
+    @property
+    def exhausted(self) -> bool:
+        return self._inner.exhausted
+
+    def read(self, timeout: float | None = None) -> SourceFrame | None:
+        item = self._inner.read(timeout)
+        if item is None:
+            return None
+        self._count += 1
+        if self._count % 2:
+            return item
+        scan = replace(item.frame.scan, ranges=item.frame.scan.ranges[:-1])
+        return SourceFrame(replace(item.frame, scan=scan), item.rig)
+
+    def close(self) -> None:
+        self._inner.close()
+
+
+def test_bad_scans_are_counted_and_skipped(
+    tmp_path: Path, zenoh_link: ZenohLink, trainer: StubTrainer, signing_keys: Keys
+) -> None:
+    initial = tiny_model(0, None).write(tmp_path / "initial")
+    config = edge_config(tmp_path, zenoh_link, signing_keys, initial_model=initial)
+    source = GlitchingSource(SimSource(budget_robot(), seed=3, seconds=2.0, speed=2.0))
+    with (
+        source as glitching,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, glitching) as agent,
+    ):
+        assert agent.wait(15)
+    stats = agent.stats()
+    assert stats.scan_errors >= 1 and stats.scans_detected >= 1
+    assert stats.scans_taken == stats.scans_detected + stats.scan_errors
+    assert stats.drops["bad_scan"] == stats.scan_errors
+
+
+def test_config_layers_over_the_deploy_example() -> None:
+    example = Path(__file__).resolve().parent.parent / "deploy" / "edge.yaml"
+    environ = {"RANGETEACH_EDGE_ROBOT": "r5", "RANGETEACH_EDGE_SOURCE__SEED": "5"}
+    argv = [
+        "--config",
+        str(example),
+        "--robot",
+        "r7",
+        "--speed",
+        "3",
+        "--connect",
+        "tcp/10.0.0.2:7447",
+    ]
+    config = resolve_config(argv, environ)
+    assert config.robot == "r7"  # the command line beats the environment
+    assert config.source.seed == 5  # the environment beats the file
+    assert (config.source.speed, config.zenoh.connect) == (3.0, ("tcp/10.0.0.2:7447",))
+    assert config.zenoh.config_file == Path("deploy/zenoh-peer-loopback.json5")  # the file
+    assert config.keyframe_hz == 2.0 and config.keep_versions == 3
+    with pytest.raises(ValidationError, match="replay needs files"):
+        resolve_config(["--source", "replay"], {})
+    with pytest.raises(ValidationError, match="robot"):
+        resolve_config(["--robot", "r1/*"], {})
+
+
+def test_sigterm_stops_the_agent_and_finishes_its_log(
+    tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys
+) -> None:
+    config = edge_config(tmp_path, zenoh_link, signing_keys)  # no model: nothing to compute
+    logs = tmp_path / "logs"
+
+    def terminate_once_logging() -> None:
+        # Handlers are installed before the agent starts, so a log file proves they are.
+        if wait_until(lambda: any(logs.glob("*.mcap.part")), 20):
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    killer = threading.Thread(target=terminate_once_logging)
+    killer.start()
+    assert run(config) == 0
+    killer.join()
+    files = sorted(logs.iterdir())
+    assert files and all(f.suffix == ".mcap" for f in files)  # finished, no .part left
+    assert sum(1 for path in files for _ in read_frames(path)) > 0
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def test_keyframes_keep_their_rate_whatever_the_lidar_rate() -> None:
+    decimator = KeyframeDecimator(2.0)
+    stamps = [round(i * 1e9 / 15) for i in range(15 * 30)]  # 30 s of a 15 Hz LiDAR
+    picked = [s for s in stamps if decimator.due(s)]
+    assert len(picked) == 60  # not 30 s / (8 / 15 s) = 56
+    gaps = [b - a for a, b in itertools.pairwise(picked)]
+    assert all(7e9 / 15 - 1 <= gap <= 8e9 / 15 + 1 for gap in gaps)  # 7 or 8 scans apart
+
+
+def test_a_full_outbox_makes_room_by_dropping_the_oldest() -> None:
+    now = [0.0]
+    outbox = Outbox(2, ack_timeout_s=1.0, clock=lambda: now[0])
+    assert outbox.add(0, b"a") is None and outbox.add(1, b"b") is None
+    assert outbox.add(2, b"c") == 0 and outbox.dropped == 1
+    assert [(o.seq, o.resend) for o in outbox.take_due()] == [(1, False), (2, False)]
+    assert outbox.take_due() == []
+    now[0] = 1.0
+    assert [(o.seq, o.resend) for o in outbox.take_due()] == [(1, True), (2, True)]
+    assert outbox.ack([2, 2, 7]) == 1 and len(outbox) == 1

@@ -1,0 +1,428 @@
+"""Wire messages: every message round-trips; bad bytes of any kind give MessageError only."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import random
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+
+import numpy as np
+import orjson
+import pytest
+import zenoh
+
+from common.dataset import encode_boxes, encode_scan_raw
+from common.frame import CameraBoxes, Frame, Scan
+from common.messages import (
+    Announce,
+    AuditEntry,
+    BoxesMsg,
+    DetectionsMsg,
+    FrameAck,
+    Keyframe,
+    MessageError,
+    ModelEvent,
+    PinnedVersion,
+    RegistryError,
+    RegistryReply,
+    RegistryRequest,
+    RigCache,
+    ScanMsg,
+    VersionSummary,
+    WeightsBundle,
+)
+from common.sensors import Rig
+from common.sim.scenarios import preset
+from common.sim.simulation import simulate_frames
+
+SHA_A = "a" * 64
+SHA_B = "0123456789abcdef" * 4
+
+
+@pytest.fixture(scope="module")
+def jrdb() -> tuple[Rig, list[Frame]]:
+    p = preset("jrdb-like")
+    return p.rig, simulate_frames(p, seed=3, seconds=1.0)
+
+
+@pytest.fixture(scope="module")
+def budget() -> tuple[Rig, list[Frame]]:
+    p = preset("budget-robot")
+    return p.rig, simulate_frames(p, seed=3, seconds=1.0)
+
+
+def busiest(frames: list[Frame]) -> Frame:
+    return max(frames, key=lambda f: sum(len(b.boxes) for b in f.boxes))
+
+
+def assert_scans_equal(a: Scan, b: Scan) -> None:
+    assert (a.stamp_ns, a.frame_id, a.angle_min, a.angle_increment) == (
+        b.stamp_ns,
+        b.frame_id,
+        b.angle_min,
+        b.angle_increment,
+    )
+    assert (a.range_min, a.range_max) == (b.range_min, b.range_max)
+    np.testing.assert_array_equal(a.ranges, b.ranges)  # NaN == NaN here
+    assert b.ranges.dtype == np.float32
+
+
+def assert_boxes_equal(a: CameraBoxes, b: CameraBoxes) -> None:
+    assert (a.stamp_ns, a.camera) == (b.stamp_ns, b.camera)
+    np.testing.assert_array_equal(a.boxes, b.boxes)
+    np.testing.assert_array_equal(a.scores, b.scores)
+    assert (a.truth is None) == (b.truth is None)
+    if a.truth is not None and b.truth is not None:
+        for name in ("box_person_ids", "person_ids", "person_boxes", "visible_fraction"):
+            np.testing.assert_array_equal(getattr(a.truth, name), getattr(b.truth, name))
+
+
+def assert_frames_equal(a: Frame, b: Frame) -> None:
+    assert_scans_equal(a.scan, b.scan)
+    assert len(a.boxes) == len(b.boxes)
+    for x, y in zip(a.boxes, b.boxes, strict=True):
+        assert_boxes_equal(x, y)
+    assert a.odometry == b.odometry
+    assert (a.truth is None) == (b.truth is None)
+    if a.truth is not None and b.truth is not None:
+        assert a.truth.stamp_ns == b.truth.stamp_ns
+        np.testing.assert_array_equal(a.truth.ids, b.truth.ids)
+        np.testing.assert_array_equal(a.truth.xy, b.truth.xy)
+        np.testing.assert_array_equal(a.truth.num_points, b.truth.num_points)
+
+
+def some_scan() -> Scan:
+    ranges = np.array([1.0, np.nan, np.inf, 0.0, 29.5], dtype=np.float32)
+    return Scan(5, "laser", -1.0, 0.5, 0.05, 30.0, ranges)
+
+
+# ---------------------------------------------------------------- round trips
+
+
+def test_scan_message_is_the_dataset_payload(jrdb: tuple[Rig, list[Frame]]) -> None:
+    for scan in (some_scan(), jrdb[1][0].scan):
+        data = ScanMsg(scan).encode()
+        assert data == encode_scan_raw(scan)
+        assert_scans_equal(scan, ScanMsg.decode(data, frame_id=scan.frame_id).scan)
+    assert ScanMsg.ENCODING == "application/octet-stream;rangeteach.ScanRaw/1"
+
+
+def test_boxes_message_is_the_dataset_payload(jrdb: tuple[Rig, list[Frame]]) -> None:
+    boxes = busiest(jrdb[1]).boxes[0]
+    data = BoxesMsg(boxes).encode()
+    assert data == encode_boxes(boxes)
+    assert_boxes_equal(dataclasses.replace(boxes, truth=None), BoxesMsg.decode(data).boxes)
+
+
+def test_detections_round_trip() -> None:
+    xy = np.array([[1.5, -2.25], [0.0, 3.0]], dtype=np.float32)
+    message = DetectionsMsg("r1", 123, 4, xy, np.array([0.9, 0.1]), 12.5)
+    back = DetectionsMsg.decode(message.encode())
+    assert (back.robot, back.stamp_ns, back.model_version, back.latency_ms) == ("r1", 123, 4, 12.5)
+    np.testing.assert_array_equal(back.xy, xy)
+    np.testing.assert_array_equal(back.scores, np.array([0.9, 0.1], dtype=np.float32))
+    nothing = DetectionsMsg("r1", 0, None, np.zeros((0, 2)), np.zeros(0), 0)
+    empty = DetectionsMsg.decode(nothing.encode())
+    assert empty.xy.shape == (0, 2) and empty.scores.shape == (0,) and empty.model_version is None
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"xy": np.array([[np.nan, 0.0]])},
+        {"scores": np.array([0.5, 0.5])},
+        {"latency_ms": float("nan")},
+        {"latency_ms": -1.0},
+        {"robot": "a/b"},
+        {"stamp_ns": -5},
+    ],
+)
+def test_detections_refuse_bad_values(changes: dict[str, object]) -> None:
+    fields: dict[str, object] = {
+        "robot": "r1",
+        "stamp_ns": 1,
+        "model_version": 1,
+        "xy": np.zeros((1, 2)),
+        "scores": np.ones(1),
+        "latency_ms": 1.0,
+    }
+    with pytest.raises(ValueError):
+        DetectionsMsg(**{**fields, **changes})  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("which", ["jrdb", "budget"])
+def test_keyframe_round_trip_with_truth(which: str, request: pytest.FixtureRequest) -> None:
+    rig, frames = request.getfixturevalue(which)
+    frame = busiest(frames)
+    assert frame.truth is not None and frame.odometry is not None
+    assert frame.boxes and frame.boxes[0].truth is not None
+    message = Keyframe("r1", "b00t", 41, rig, frame)
+    back = Keyframe.decode(message.encode())
+    assert (back.robot, back.boot, back.seq, back.rig) == ("r1", "b00t", 41, rig)
+    assert_frames_equal(frame, back.frame)
+
+
+def test_keyframe_of_a_real_robot_has_no_truth(jrdb: tuple[Rig, list[Frame]]) -> None:
+    rig, frames = jrdb
+    frame = busiest(frames)
+    bare = Frame(frame.scan, tuple(dataclasses.replace(b, truth=None) for b in frame.boxes))
+    back = Keyframe.decode(Keyframe("r1", "b", 0, rig, bare).encode())
+    assert back.frame.truth is None and back.frame.odometry is None
+    assert all(b.truth is None for b in back.frame.boxes)
+    assert_frames_equal(bare, back.frame)
+
+
+def test_rig_cache_validates_each_rig_once(budget: tuple[Rig, list[Frame]]) -> None:
+    rig, frames = budget
+    cache = RigCache()
+    first, second = (
+        Keyframe.decode(Keyframe("r1", "b", i, rig, f).encode(), rigs=cache)
+        for i, f in enumerate(frames[:2])
+    )
+    assert first.rig is second.rig and first.rig == rig
+
+
+def test_keyframe_checks_its_parts(jrdb: tuple[Rig, list[Frame]]) -> None:
+    rig, frames = jrdb
+    frame = busiest(frames)
+    with pytest.raises(MessageError, match="does not match the rig"):
+        Keyframe("r1", "b", 0, rig, Frame(dataclasses.replace(frame.scan, frame_id="other")))
+    short = dataclasses.replace(frame.scan, ranges=frame.scan.ranges[:-1])
+    with pytest.raises(MessageError, match="does not match the rig"):
+        Keyframe("r1", "b", 0, rig, Frame(short))
+    stray = dataclasses.replace(frame.boxes[0], camera="nope")
+    with pytest.raises(MessageError, match="not in the rig"):
+        Keyframe("r1", "b", 0, rig, Frame(frame.scan, (stray,)))
+    with pytest.raises(MessageError, match="seq"):
+        Keyframe("r1", "b", -1, rig, frame)
+    with pytest.raises(ValueError, match="invalid boot"):
+        Keyframe("r1", "b/1", 0, rig, frame)
+
+
+def test_keyframe_encodes_and_decodes_in_well_under_a_millisecond(
+    jrdb: tuple[Rig, list[Frame]],
+) -> None:
+    rig, frames = jrdb
+    frame = busiest(frames)
+    assert len(frame.scan.ranges) == 1091 and sum(len(b.boxes) for b in frame.boxes) >= 8
+    message = Keyframe("r1", "b", 0, rig, frame)
+    cache = RigCache()
+    times = []
+    for _ in range(200):
+        start = time.perf_counter()
+        Keyframe.decode(message.encode(), rigs=cache)
+        times.append(time.perf_counter() - start)
+    assert float(np.median(times)) < 1e-3
+
+
+def announce() -> Announce:
+    return Announce("site-a", 3, SHA_A, {"r2": PinnedVersion(1, SHA_B)}, 7, 99, "gpu0")
+
+
+def summary(version: int) -> VersionSummary:
+    return VersionSummary(
+        version=version,
+        sha256=SHA_A,
+        parent=None if version == 1 else version - 1,
+        created_at=datetime(2025, 1, 2, 3, 4, 5, tzinfo=UTC),
+        metrics={"AP0.5": 0.61, "val_loss": 0.2},
+        data_window={"robots": ["r1"], "frames": 120, "first_stamp_ns": 1, "last_stamp_ns": 9},
+        active=version == 2,
+    )
+
+
+def control_messages() -> list[object]:
+    audit = AuditEntry(8, 100, "alice", "rollback", 3, 2, None, "AP dropped on site A")
+    return [
+        FrameAck("r1", "b00t", (1, 2, 5)),
+        FrameAck("r1", "b00t", ()),
+        announce(),
+        Announce("c", 1, SHA_B, {}, 0, 0, "t"),
+        ModelEvent("r1", 5, "refused", 4, SHA_A, "signed by unknown key 0011"),
+        ModelEvent("r1", 5, "started", None, None, ""),
+        RegistryReply("site-a", 2, {"r2": 1}, [summary(1), summary(2)], [audit], None),
+        RegistryReply("site-a", 2, {}, [summary(2)], None, {"format_version": 1, "x": [1.5]}),
+        RegistryError("unknown version 9 on channel site-a"),
+    ]
+
+
+@pytest.mark.parametrize("message", control_messages(), ids=lambda m: type(m).__name__)
+def test_control_messages_round_trip(message: object) -> None:
+    cls = type(message)
+    data = message.encode()  # type: ignore[attr-defined]
+    assert orjson.loads(data)["v"] == 1
+    assert cls.decode(data) == message  # type: ignore[attr-defined]
+    expected = f"application/json;rangeteach.{cls.__name__}/1"
+    assert expected == cls.ENCODING  # type: ignore[attr-defined]
+
+
+def test_announce_says_what_each_robot_runs() -> None:
+    a = announce()
+    assert a.wanted("r2") == (1, SHA_B)
+    assert a.wanted("r1") == (3, SHA_A)
+
+
+def test_weights_bundle_round_trip() -> None:
+    bundle = WeightsBundle(b'{"format_version": 1}', bytes(range(256)) * 40)
+    data = bundle.encode()
+    assert data[:4] == b"RTWB"
+    assert WeightsBundle.decode(data) == bundle
+    with pytest.raises(MessageError):
+        WeightsBundle(b"", b"x").encode()
+
+
+# ---------------------------------------------------------------- registry requests
+
+
+@pytest.mark.parametrize(
+    "request_",
+    [
+        RegistryRequest(op="list"),
+        RegistryRequest(op="show", version=3),
+        RegistryRequest(op="rollback", version=2, by="alice@site;b", reason="AP fell = bad; 100%"),
+        RegistryRequest(op="pin", version=1, robot="r2", by="bob"),
+        RegistryRequest(op="unpin", robot="r2"),
+    ],
+)
+def test_registry_request_travels_as_zenoh_parameters(request_: RegistryRequest) -> None:
+    text = request_.to_parameters()
+    assert text.startswith(f"op={request_.op}")
+    assert RegistryRequest.from_parameters_text(str(zenoh.Parameters(text))) == request_
+    pairs = dict(part.split("=") for part in text.split(";"))
+    assert RegistryRequest.from_parameters(pairs) == request_
+
+
+def test_registry_request_text_is_readable() -> None:
+    request_ = RegistryRequest(op="rollback", version=2, by="alice")
+    assert request_.to_parameters() == "op=rollback;version=2;by=alice"
+
+
+@pytest.mark.parametrize(
+    ("params", "reason"),
+    [
+        ({"op": "delete"}, "op"),
+        ({}, "op"),
+        ({"op": "show", "version": "two"}, "not a non-negative integer"),
+        ({"op": "show", "version": "-1"}, "not a non-negative integer"),
+        ({"op": "show", "version": "1.0"}, "not a non-negative integer"),
+        ({"op": "rollback"}, "needs version"),
+        ({"op": "pin", "version": "1"}, "needs robot"),
+        ({"op": "unpin"}, "needs robot"),
+        ({"op": "pin", "version": "1", "robot": "a*"}, "invalid robot"),
+        ({"op": "list", "force": "1"}, "unknown parameters"),
+        ({"op": "list", "by": ""}, "by"),
+    ],
+)
+def test_bad_registry_requests_are_message_errors(params: dict[str, str], reason: str) -> None:
+    with pytest.raises(MessageError, match=reason):
+        RegistryRequest.from_parameters(params)
+
+
+# ---------------------------------------------------------------- bad bytes
+
+
+def decoders(rig: Rig, frame: Frame) -> dict[str, tuple[Callable[[bytes], object], bytes]]:
+    """Every decoder with one valid payload."""
+    cache = RigCache()
+    valid: dict[str, tuple[Callable[[bytes], object], bytes]] = {
+        "ScanMsg": (ScanMsg.decode, ScanMsg(frame.scan).encode()),
+        "BoxesMsg": (BoxesMsg.decode, BoxesMsg(frame.boxes[0]).encode()),
+        "DetectionsMsg": (
+            DetectionsMsg.decode,
+            DetectionsMsg("r1", 1, 2, np.ones((3, 2)), np.ones(3) / 2, 3.0).encode(),
+        ),
+        "Keyframe": (
+            lambda d: Keyframe.decode(d, rigs=cache),
+            Keyframe("r1", "b", 1, rig, frame).encode(),
+        ),
+        "WeightsBundle": (WeightsBundle.decode, WeightsBundle(b"{}", b"w" * 100).encode()),
+    }
+    for message in control_messages():
+        cls = type(message)
+        valid.setdefault(cls.__name__, (cls.decode, message.encode()))  # type: ignore[attr-defined]
+    return valid
+
+
+def only_message_errors(decode: Callable[[bytes], object], data: object) -> None:
+    with contextlib.suppress(MessageError):
+        decode(data)  # type: ignore[arg-type]
+
+
+def test_every_decoder_survives_garbage_truncation_and_bit_flips(
+    jrdb: tuple[Rig, list[Frame]],
+) -> None:
+    rig, frames = jrdb
+    rng = random.Random(5)
+    for name, (decode, valid) in decoders(rig, busiest(frames)).items():
+        decode(valid)
+        garbage = [rng.randbytes(rng.randrange(0, 300)) for _ in range(150)]
+        truncated = [valid[: rng.randrange(0, len(valid))] for _ in range(100)]
+        flipped = []
+        for _ in range(100):
+            flip = bytearray(valid)
+            flip[rng.randrange(len(flip))] ^= 1 << rng.randrange(8)
+            flipped.append(bytes(flip))
+        prefixed = [valid[:6] + g for g in garbage[:50]]  # right magic, garbage after it
+        for data in (*garbage, *truncated, *flipped, *prefixed, b"", b"null", b"[]", b'"v"'):
+            only_message_errors(decode, data)
+        for not_bytes in (None, "text", 12, [1, 2]):
+            with pytest.raises(MessageError, match=name):
+                decode(not_bytes)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("message", control_messages()[:6], ids=lambda m: type(m).__name__)
+def test_json_fields_of_the_wrong_kind_are_message_errors(message: object) -> None:
+    cls = type(message)
+    valid = orjson.loads(message.encode())  # type: ignore[attr-defined]
+    for field in valid:
+        wrongs: tuple[object, ...] = (None, "x", -1, 1.5, [], {}, True, 10**30)
+        for wrong in wrongs:
+            body = json.dumps({**valid, field: wrong}).encode()  # big ints too
+            only_message_errors(cls.decode, body)  # type: ignore[attr-defined]
+    with pytest.raises(MessageError, match=r"unknown|Unexpected|extra"):
+        cls.decode(orjson.dumps({**valid, "extra": 1}))  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("version", [0, 2, "1", None, True])
+def test_other_json_versions_are_refused(version: object) -> None:
+    for message in control_messages():
+        body = {**orjson.loads(message.encode()), "v": version}  # type: ignore[attr-defined]
+        with pytest.raises(MessageError, match="version"):
+            type(message).decode(orjson.dumps(body))  # type: ignore[attr-defined]
+    detections = DetectionsMsg("r", 1, 1, np.zeros((1, 2)), np.ones(1), 1)
+    body = {**orjson.loads(detections.encode()), "v": version}
+    with pytest.raises(MessageError, match="version"):
+        DetectionsMsg.decode(orjson.dumps(body))
+
+
+def test_binary_messages_refuse_other_magics_and_versions(jrdb: tuple[Rig, list[Frame]]) -> None:
+    rig, frames = jrdb
+    keyframe = Keyframe("r1", "b", 1, rig, busiest(frames)).encode()
+    bundle = WeightsBundle(b"{}", b"w").encode()
+    with pytest.raises(MessageError, match="magic"):
+        Keyframe.decode(bundle)
+    with pytest.raises(MessageError, match="magic"):
+        WeightsBundle.decode(keyframe)
+    with pytest.raises(MessageError, match="version 2"):
+        Keyframe.decode(keyframe[:4] + b"\x02\x00" + keyframe[6:])
+    with pytest.raises(MessageError, match="truncated"):
+        WeightsBundle.decode(bundle[:7] + b"\xff" + bundle[8:])
+    with pytest.raises(MessageError, match="ScanMsg"):
+        ScanMsg.decode(encode_scan_raw(frames[0].scan)[:-2])
+
+
+def test_nan_where_not_allowed_is_refused() -> None:
+    body = {"v": 1, "robot": "r", "stamp_ns": 1, "model_version": 1, "scores": [1.0]}
+    bad = orjson.dumps({**body, "xy": [[0.0, 0.0]], "latency_ms": 1.0}).replace(b"0.0]]", b"NaN]]")
+    with pytest.raises(MessageError):
+        DetectionsMsg.decode(bad)
+    with pytest.raises(MessageError):
+        ScanMsg(dataclasses.replace(some_scan(), angle_increment=float("nan"))).encode()
+    reply = orjson.loads(RegistryReply("c", 1, {}, [summary(1)]).encode())
+    reply["versions"][0]["metrics"] = {"AP": None}
+    with pytest.raises(MessageError, match="metrics"):
+        RegistryReply.decode(orjson.dumps(reply))

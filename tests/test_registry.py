@@ -1,0 +1,258 @@
+"""The model registry on disk: versions, activations, rollback, pins, audit, crash recovery."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import orjson
+import pytest
+import torch
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from pydantic import TypeAdapter
+
+from common.messages import AuditEntry, RegistryRequest
+from common.models import ArchConfig
+from common.signing import verify_manifest
+from common.weights import MANIFEST_FILE, WEIGHTS_FILE, ModelInfo, parse_manifest, save_weights
+from trainer.registry import (
+    AUDIT_FILE,
+    STATE_FILE,
+    ActiveChangedError,
+    ChannelRegistry,
+    DataWindow,
+    ModelRegistry,
+    RegistryOpError,
+    version_name,
+)
+
+CHANNEL = "site-a"
+
+
+def make_model(directory: Path, seed: int) -> Path:
+    """A freshly initialised DROW3 in the project's format."""
+    torch.manual_seed(seed)
+    arch = ArchConfig.of("drow3")
+    save_weights(directory, arch.build(), ModelInfo(arch=arch, beam_order="cw"))
+    return directory
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    root = tmp_path_factory.mktemp("models")
+    return [make_model(root / f"m{i}", seed=i) for i in range(3)]
+
+
+@pytest.fixture
+def key() -> Ed25519PrivateKey:
+    return Ed25519PrivateKey.generate()
+
+
+def open_registry(root: Path, key: Ed25519PrivateKey) -> ChannelRegistry:
+    return ChannelRegistry(root, CHANNEL, key)
+
+
+def add(registry: ChannelRegistry, model: Path, frames: int = 10) -> int:
+    manifest = parse_manifest((model / MANIFEST_FILE).read_bytes())
+    window = DataWindow(robots=("r1",), frames=frames, first_stamp_ns=1, last_stamp_ns=2)
+    return registry.add_version(model, manifest.model_copy(update={"parent": "1"}), window)
+
+
+@pytest.fixture
+def seeded(tmp_path: Path, key: Ed25519PrivateKey, models: list[Path]) -> ChannelRegistry:
+    registry = open_registry(tmp_path, key)
+    registry.seed(models[0], by="trainer")
+    return registry
+
+
+def test_seed_is_version_one_active_signed_and_audited(
+    seeded: ChannelRegistry, key: Ed25519PrivateKey
+) -> None:
+    assert seeded.versions() == [1]
+    assert seeded.active() == 1
+    manifest = seeded.verify(1)
+    verify_manifest(manifest, [key.public_key()])
+    assert manifest.training["registry"] == {"channel": CHANNEL, "version": 1}
+    [entry] = seeded.audit()
+    assert (entry.action, entry.from_version, entry.to_version, entry.activation) == (
+        "activate",
+        None,
+        1,
+        1,
+    )
+
+
+def test_versions_are_monotonic_across_restarts(
+    tmp_path: Path, seeded: ChannelRegistry, key: Ed25519PrivateKey, models: list[Path]
+) -> None:
+    assert add(seeded, models[1]) == 2
+    reopened = open_registry(tmp_path, key)
+    assert reopened.versions() == [1, 2]
+    assert add(reopened, models[2]) == 3
+    assert open_registry(tmp_path, key).state.next_version == 4
+
+
+def test_a_number_is_never_reused_after_a_crash(
+    tmp_path: Path, seeded: ChannelRegistry, key: Ed25519PrivateKey, models: list[Path]
+) -> None:
+    state_path = seeded.directory / STATE_FILE
+    before = state_path.read_bytes()
+    assert add(seeded, models[1]) == 2
+    # A state snapshot older than the versions on disk (written before the version) ...
+    state_path.write_bytes(before)
+    # ... and a version a crash left half-written.
+    partial = seeded.directory / "versions" / f".tmp-{version_name(3)}"
+    partial.mkdir()
+    (partial / WEIGHTS_FILE).write_bytes(b"half")
+    reopened = open_registry(tmp_path, key)
+    assert not partial.exists()
+    assert reopened.versions() == [1, 2]
+    assert add(reopened, models[2]) == 4
+
+
+def test_an_audited_change_lost_from_the_state_is_reapplied(
+    tmp_path: Path, seeded: ChannelRegistry, key: Ed25519PrivateKey, models: list[Path]
+) -> None:
+    add(seeded, models[1])
+    # The crash came after the audit append and before state.json was replaced.
+    entry = AuditEntry(
+        activation=2,
+        stamp_ns=5,
+        by="alice",
+        action="activate",
+        from_version=1,
+        to_version=2,
+        robot=None,
+        reason="r",
+    )
+    with open(seeded.directory / AUDIT_FILE, "ab") as f:
+        f.write(TypeAdapter(AuditEntry).dump_json(entry) + b"\n")
+        f.write(b'{"activation": 3, "stamp')  # and a torn line of a later append
+    reopened = open_registry(tmp_path, key)
+    assert reopened.active() == 2
+    assert reopened.state.activation == 2
+    assert [e.activation for e in reopened.audit()] == [1, 2]
+    assert (seeded.directory / AUDIT_FILE).read_bytes().endswith(b"\n")
+
+
+def test_rollback_is_a_new_audited_activation_and_idempotent(
+    seeded: ChannelRegistry, models: list[Path]
+) -> None:
+    add(seeded, models[1])
+    seeded.activate(2, by="trainer", reason="round")
+    entry = seeded.rollback(1, by="alice", reason="worse in the lobby")
+    assert entry is not None
+    assert (entry.action, entry.from_version, entry.to_version, entry.by) == (
+        "rollback",
+        2,
+        1,
+        "alice",
+    )
+    assert seeded.active() == 1
+    assert seeded.rollback(1, by="alice", reason="again") is None
+    history = seeded.audit()
+    assert [e.action for e in history] == ["activate", "activate", "rollback"]
+    assert [e.activation for e in history] == [1, 2, 3]
+    assert seeded.announce("trainer").activation == 3
+
+
+def test_a_candidate_never_undoes_an_activation_made_while_it_trained(
+    seeded: ChannelRegistry, models: list[Path]
+) -> None:
+    candidate = add(seeded, models[1])  # trained from version 1 ...
+    add(seeded, models[2])
+    seeded.rollback(3, by="alice", reason="")  # ... while an operator activated 3
+    with pytest.raises(ActiveChangedError, match="version 3 became active"):
+        seeded.activate(candidate, by="trainer", reason="round", replacing=1)
+    assert seeded.active() == 3
+
+
+def test_state_and_audit_files_are_whole_after_each_change(
+    seeded: ChannelRegistry, models: list[Path]
+) -> None:
+    add(seeded, models[1])
+    seeded.activate(2, by="t", reason="")
+    seeded.pin("r1", 1, by="t", reason="")
+    state = json.loads((seeded.directory / STATE_FILE).read_text())
+    assert state == {"active": 2, "pins": {"r1": 1}, "next_version": 3, "activation": 3}
+    lines = (seeded.directory / AUDIT_FILE).read_bytes().splitlines()
+    assert [orjson.loads(line)["action"] for line in lines] == ["activate", "activate", "pin"]
+    leftovers = [p.name for p in seeded.directory.rglob("*") if p.name.startswith(".")]
+    assert leftovers == []
+
+
+def test_tampered_or_foreign_versions_are_refused(
+    tmp_path: Path, seeded: ChannelRegistry, key: Ed25519PrivateKey, models: list[Path]
+) -> None:
+    add(seeded, models[1])
+    add(seeded, models[2])
+    seeded.activate(3, by="t", reason="")
+    weights = seeded.version_dir(1) / WEIGHTS_FILE
+    data = bytearray(weights.read_bytes())
+    data[-1] ^= 0xFF
+    weights.write_bytes(bytes(data))
+    with pytest.raises(RegistryOpError, match="sha256"):
+        seeded.rollback(1, by="alice", reason="")
+
+    manifest_path = seeded.version_dir(2) / MANIFEST_FILE
+    manifest = json.loads(manifest_path.read_text())
+    manifest["metrics"] = {"AP0.5": 0.99}
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(RegistryOpError, match="bad signature"):
+        seeded.rollback(2, by="alice", reason="")
+
+    other = ChannelRegistry(tmp_path / "other", CHANNEL, Ed25519PrivateKey.generate())
+    other.seed(models[0], by="x")
+    with pytest.raises(RegistryOpError, match="unknown key"):
+        ChannelRegistry(tmp_path / "other", CHANNEL, key).verify(1)
+    assert seeded.active() == 3
+    assert [e.action for e in seeded.audit()] == ["activate", "activate"]
+
+
+def test_pins_override_the_active_version_per_robot(
+    seeded: ChannelRegistry, models: list[Path]
+) -> None:
+    add(seeded, models[1])
+    seeded.activate(2, by="t", reason="")
+    assert seeded.pin("r1", 1, by="bob", reason="trial") is not None
+    assert seeded.pin("r1", 1, by="bob", reason="trial") is None
+    announce = seeded.announce("trainer")
+    assert announce.wanted("r1") == (1, seeded.manifest(1).sha256)
+    assert announce.wanted("r2") == (2, seeded.manifest(2).sha256)
+    entry = seeded.unpin("r1", by="bob", reason="done")
+    assert entry is not None
+    assert (entry.action, entry.from_version, entry.to_version, entry.robot) == (
+        "unpin",
+        1,
+        2,
+        "r1",
+    )
+    assert seeded.unpin("r1", by="bob", reason="") is None
+    assert seeded.announce("trainer").pins == {}
+    with pytest.raises(ValueError, match="robot"):
+        seeded.pin("r/*", 1, by="bob", reason="")
+    with pytest.raises(RegistryOpError, match="no version 9"):
+        seeded.pin("r1", 9, by="bob", reason="")
+
+
+def test_requests_reply_the_channel_state_or_a_clear_error(
+    seeded: ChannelRegistry, models: list[Path]
+) -> None:
+    add(seeded, models[1], frames=42)
+    registry = ModelRegistry({CHANNEL: seeded}, "trainer")
+    reply, change = registry.handle(CHANNEL, RegistryRequest(op="list"))
+    assert change is None
+    assert [(v.version, v.active, v.parent) for v in reply.versions] == [
+        (1, True, None),
+        (2, False, 1),
+    ]
+    assert reply.versions[1].data_window["frames"] == 42
+    reply, change = registry.handle(CHANNEL, RegistryRequest(op="rollback", version=2, by="al"))
+    assert change is not None and change.by == "al"
+    assert reply.active == 2
+    reply, _ = registry.handle(CHANNEL, RegistryRequest(op="show", version=1))
+    assert reply.manifest is not None and reply.manifest["sha256"] == seeded.manifest(1).sha256
+    with pytest.raises(RegistryOpError, match="unknown channel 'nope'"):
+        registry.handle("nope", RegistryRequest(op="list"))
+    with pytest.raises(RegistryOpError, match="no version 7"):
+        registry.handle(CHANNEL, RegistryRequest(op="rollback", version=7))

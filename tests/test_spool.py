@@ -1,0 +1,149 @@
+"""The keyframe spool: on disk before the ack, exact after a restart, deduplicated."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.dataset import DatasetWriter
+from common.frame import Frame
+from common.messages import Keyframe
+from common.sim.scenarios import drow_like
+from common.sim.simulation import simulate_frames
+from trainer.spool import (
+    Spool,
+    SpoolConfig,
+    SpooledFrame,
+    load_frames,
+    read_spool_file,
+    spool_files,
+)
+
+ROBOT = "r1"
+
+
+@pytest.fixture(scope="module")
+def keyframes() -> list[Keyframe]:
+    preset = drow_like()
+    frames = simulate_frames(preset, seed=4, seconds=2.0)[::3]
+    return [Keyframe(ROBOT, "boot-a", seq, preset.rig, f) for seq, f in enumerate(frames)]
+
+
+def assert_same_frame(got: Frame, want: Frame) -> None:
+    np.testing.assert_array_equal(got.scan.ranges, want.scan.ranges)  # NaN/inf included
+    assert got.scan.stamp_ns == want.scan.stamp_ns
+    assert [(b.camera, b.stamp_ns) for b in got.boxes] == [
+        (b.camera, b.stamp_ns) for b in want.boxes
+    ]
+    for g, w in zip(got.boxes, want.boxes, strict=True):
+        np.testing.assert_array_equal(g.boxes, w.boxes)
+        np.testing.assert_array_equal(g.scores, w.scores)
+        assert (g.truth is None) == (w.truth is None)
+    assert got.odometry == want.odometry
+    assert want.truth is not None and got.truth is not None
+    np.testing.assert_array_equal(got.truth.xy, want.truth.xy)
+
+
+def keys_of(frames: list[SpooledFrame]) -> list[tuple[str, str, int]]:
+    return sorted(f.key for f in frames)
+
+
+def test_a_synced_frame_reads_back_from_disk_while_the_file_is_open(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    spool = Spool(tmp_path)
+    for keyframe in keyframes[:5]:
+        assert spool.add(keyframe)
+    spool.sync()  # what the service does before it acknowledges
+    [part] = spool.files()
+    assert part.name.endswith(".mcap.part")
+    back = read_spool_file(part)  # an independent reader, as after a crash
+    assert [f.seq for f in back] == [0, 1, 2, 3, 4]
+    for got, want in zip(back, keyframes, strict=False):
+        assert got.rig == want.rig
+        assert_same_frame(got.frame, want.frame)
+    spool.close()
+
+
+CRASHING_WRITER = """
+import os, sys
+from pathlib import Path
+from common.messages import Keyframe
+from common.sim.scenarios import drow_like
+from common.sim.simulation import simulate_frames
+from trainer.spool import Spool
+
+preset = drow_like()
+frames = simulate_frames(preset, seed=4, seconds=2.0)[::3]
+spool = Spool(Path(sys.argv[1]))
+for seq, frame in enumerate(frames[:6]):
+    spool.add(Keyframe("r1", "boot-a", seq, preset.rig, frame))
+spool.sync()
+os._exit(0)  # killed right after what an ack waits for: nothing closed, nothing finished
+"""
+
+
+def test_a_crash_after_sync_loses_no_frame_and_dedup_survives(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    subprocess.run([sys.executable, "-c", CRASHING_WRITER, str(tmp_path)], check=True)
+    [part] = spool_files(tmp_path)
+    assert part.name.endswith(".mcap.part")
+    restarted = Spool(tmp_path)
+    assert len(restarted) == 6
+    assert keys_of(restarted.frames()) == [(ROBOT, "boot-a", s) for s in range(6)]
+    for got in restarted.frames():
+        assert_same_frame(got.frame, keyframes[got.seq].frame)
+    assert not restarted.add(keyframes[3])  # a resend of a frame held before the crash
+    assert restarted.add(keyframes[6])
+    restarted.close()
+    again = Spool(tmp_path)
+    assert len(again) == 7
+    again.close()
+
+
+def test_duplicates_are_dropped_and_counted(tmp_path: Path, keyframes: list[Keyframe]) -> None:
+    spool = Spool(tmp_path)
+    assert spool.add(keyframes[0])
+    assert not spool.add(keyframes[0])
+    other_boot = Keyframe(ROBOT, "boot-b", 0, keyframes[0].rig, keyframes[0].frame)
+    assert spool.add(other_boot)  # same seq, another boot: another frame
+    assert (len(spool), spool.duplicates) == (2, 1)
+    assert spool.holds((ROBOT, "boot-b", 0)) and not spool.holds((ROBOT, "boot-b", 1))
+    spool.close()
+    # A new boot of a robot finished the file of its previous boot.
+    assert sorted(p.suffix for p in spool.files()) == [".mcap", ".mcap"]
+
+
+def test_memory_keeps_the_newest_frames_and_disk_keeps_all(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    spool = Spool(tmp_path, SpoolConfig(memory_frames=3))
+    for keyframe in keyframes[:8]:
+        spool.add(keyframe)
+    assert [f.seq for f in spool.frames()] == [5, 6, 7]
+    spool.close()
+    assert sorted(f.seq for p in spool.files() for f in read_spool_file(p)) == list(range(8))
+
+
+def test_replay_reads_spool_files_and_plain_datasets(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    spool = Spool(tmp_path / "spool")
+    for keyframe in keyframes[:4]:
+        spool.add(keyframe)
+    spool.close()
+    [spooled] = spool.files()
+    assert keys_of(load_frames(spooled)) == [(ROBOT, "boot-a", s) for s in range(4)]
+
+    with DatasetWriter(tmp_path / "rec", keyframes[0].rig) as writer:
+        for keyframe in keyframes[:4]:
+            writer.write_scan(keyframe.frame.scan)
+            if keyframe.frame.truth is not None:
+                writer.write_truth(keyframe.frame.truth)
+    replayed = load_frames(tmp_path / "rec.mcap")
+    assert [(f.robot, f.boot, f.seq) for f in replayed] == [("replay", "rec", s) for s in range(4)]

@@ -1,0 +1,156 @@
+"""The whole system in one process: trainer-service and two edge agents, each with its own
+Zenoh session, meeting only through a router (the fleet topology, not peer-to-peer).
+
+The simulated robot streams keyframes, the trainer spools them, pseudo-labels and
+fine-tunes (a tiny round), publishes a signed version, and the edge swaps to it; an
+operator rolls back and forward by query and the edge follows; a robot that joins late
+gets the channel's active version.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack
+from functools import partial
+from pathlib import Path
+
+import pytest
+import zenoh
+from conftest import endpoint, free_port, hermetic, wait_until
+
+from common import bus, keys
+from common.bus import ZenohSettings
+from common.messages import ModelEvent, RegistryRequest
+from common.models.registry_cli import query_registry
+from common.signing import write_keypair
+from edge.agent import EdgeAgent
+from edge.config import EdgeConfig, LogConfig, SourceConfig
+from edge.main import open_source
+from trainer.rounds import RoundConfig
+from trainer.service import TrainerService
+from trainer.service_config import TrainerServiceConfig
+
+INIT_MODEL = Path(__file__).resolve().parents[1] / "models" / "drow3-drow-like" / "model"
+CHANNEL = "fleet"
+ROUNDS = RoundConfig(
+    min_new_frames=24,
+    min_frames=24,
+    validation_block=2,
+    validation_every=4,
+    min_val_frames=4,
+    max_steps=2,
+    batch_size=4,
+    regression_tolerance=1.0,  # publish what two steps made: this tests the plumbing
+)
+
+
+class Events:
+    """Every robot's ModelEvents, heard by the operator's session."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._events: list[ModelEvent] = []
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._events.append(ModelEvent.decode(sample.payload.to_bytes()))
+
+    def activated(self, robot: str, version: int) -> bool:
+        with self._lock:
+            return any(
+                e.robot == robot and e.kind == "activated" and e.version == version
+                for e in self._events
+            )
+
+    def refused(self) -> list[ModelEvent]:
+        with self._lock:
+            return [e for e in self._events if e.kind in ("refused", "fetch_failed", "fallback")]
+
+
+def trainer_config(data_dir: Path, link: ZenohSettings, key: Path) -> TrainerServiceConfig:
+    return TrainerServiceConfig(
+        name="gpu-box",
+        channels=(CHANNEL,),
+        data_dir=data_dir,
+        signing_key=key,
+        init_model=INIT_MODEL,
+        zenoh=link,
+        rounds=ROUNDS,
+        device="cpu",
+        announce_interval_s=0.5,
+        ack_interval_s=0.05,
+    )
+
+
+def edge_config(robot: str, work: Path, link: ZenohSettings, public_key: Path) -> EdgeConfig:
+    return EdgeConfig(
+        robot=robot,
+        channel=CHANNEL,
+        source=SourceConfig(preset="drow-like", seed=len(robot), speed=3.0),
+        keyframe_hz=15.0,
+        zenoh=link,
+        cache_dir=work / robot / "models",
+        trusted_keys=(public_key,),
+        initial_model=INIT_MODEL,
+        log=LogConfig(directory=work / robot / "logs"),
+    )
+
+
+@pytest.fixture
+def fleet(tmp_path: Path) -> Iterator[tuple[ExitStack, ZenohSettings, Path, Path]]:
+    """A router; client settings reaching it; the trainer's key pair."""
+    port = endpoint(free_port())
+    private, public = write_keypair(tmp_path / "keys", "trainer")
+    with ExitStack() as stack:
+        stack.enter_context(zenoh.open(bus.zenoh_config(hermetic("router", listen=(port,)))))
+        yield stack, hermetic("client", connect=(port,)), private, public
+
+
+def start_edge(stack: ExitStack, config: EdgeConfig) -> EdgeAgent:
+    source = stack.enter_context(open_source(config.source))
+    session = stack.enter_context(bus.open_session(config.zenoh))
+    return stack.enter_context(EdgeAgent(config, session, source))
+
+
+def rollback(session: zenoh.Session, version: int) -> float:
+    """Roll the channel to ``version`` by query; the time the request was sent."""
+    sent = time.monotonic()
+    request = RegistryRequest(op="rollback", version=version, by="test", reason="checking")
+    reply = query_registry(session, CHANNEL, request, timeout_s=10.0)
+    assert reply.active == version
+    return sent
+
+
+def test_keyframes_become_a_version_the_edges_follow_through_rollbacks(
+    tmp_path: Path, fleet: tuple[ExitStack, ZenohSettings, Path, Path]
+) -> None:
+    stack, client, private, public = fleet
+    events = Events()
+    operator = stack.enter_context(bus.open_session(client))
+    operator.declare_subscriber(keys.ALL_EVENTS, events.on_sample)
+    service = stack.enter_context(TrainerService(trainer_config(tmp_path / "t", client, private)))
+    first = start_edge(stack, edge_config("r1", tmp_path, client, public))
+
+    # Keyframes -> spool -> pseudo-labels -> a round -> version 2, signed and announced.
+    assert wait_until(lambda: events.activated("r1", 2), 120.0), (service.stats(), first.stats())
+    assert service.registry.channel(CHANNEL).active() == 2
+    assert len(service.spool) >= ROUNDS.min_new_frames
+    assert first.stats().model_version == 2
+
+    # The operator rolls back and forward; the edge follows each time.
+    for version in (1, 2):
+        sent = rollback(operator, version)
+        assert wait_until(partial(events.activated, "r1", version), 10.0)
+        assert time.monotonic() - sent < 10.0
+    same = query_registry(operator, CHANNEL, RegistryRequest(op="rollback", version=2), 10.0)
+    assert same.note == "version 2 is already active"
+    audit = [(e.action, e.to_version) for e in same.audit or ()]
+    assert audit[-2:] == [("rollback", 1), ("rollback", 2)]  # the repeat added nothing
+
+    # A robot that joins now gets the active version, not the one it shipped with.
+    late = start_edge(stack, edge_config("r2-late", tmp_path, client, public))
+    assert wait_until(lambda: events.activated("r2-late", 2), 30.0), late.stats()
+    assert events.refused() == []
+    assert first.stats().scans_detected > 0 and late.stats().scans_detected > 0

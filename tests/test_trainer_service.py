@@ -1,0 +1,302 @@
+"""The trainer service over real Zenoh on 127.0.0.1: keyframes from the simulator in, spooled
+and acknowledged, a round, a signed version announced and served, rollback by query, bad
+requests answered with errors, a restart mid-round, offline replay."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import orjson
+import pytest
+import zenoh
+from conftest import endpoint, free_port, hermetic, wait_until
+
+from common import bus, keys
+from common.mcaplog import iter_messages
+from common.messages import (
+    Announce,
+    FrameAck,
+    Keyframe,
+    RegistryError,
+    RegistryReply,
+    RegistryRequest,
+    WeightsBundle,
+)
+from common.runlog import TOPIC_EVENTS
+from common.signing import load_public_key, verify_manifest, write_keypair
+from common.sim.scenarios import drow_like
+from common.sim.simulation import simulate_frames
+from common.weights import load_weights_bytes
+from trainer import service_main
+from trainer.registry import DataWindow
+from trainer.rounds import RoundConfig
+from trainer.service import TrainerService, open_registry
+from trainer.service_config import TrainerServiceConfig
+from trainer.spool import read_spool_file
+
+INIT_MODEL = Path(__file__).resolve().parents[1] / "models" / "drow3-drow-like" / "model"
+CHANNEL = "ward"
+ROBOT = "r1"
+FRAMES = 24  # 18 to train on, 6 held out (blocks of 2, every 4th)
+ROUNDS = RoundConfig(
+    min_new_frames=FRAMES,
+    min_frames=FRAMES,
+    validation_block=2,
+    validation_every=4,
+    min_val_frames=4,
+    max_steps=2,
+    batch_size=4,
+    regression_tolerance=1.0,  # publish whatever two steps did: this tests the plumbing
+)
+
+
+@pytest.fixture(scope="module")
+def keyframes() -> list[Keyframe]:
+    preset = drow_like()
+    frames = simulate_frames(preset, seed=5, seconds=6.0)[::3][:FRAMES]
+    assert len(frames) == FRAMES
+    return [Keyframe(ROBOT, "boot1", seq, preset.rig, f) for seq, f in enumerate(frames)]
+
+
+def make_config(data_dir: Path, port: int, rounds: RoundConfig = ROUNDS) -> TrainerServiceConfig:
+    private, _ = write_keypair(data_dir / "keys", "trainer")
+    return TrainerServiceConfig(
+        name="t1",
+        channels=(CHANNEL,),
+        data_dir=data_dir,
+        signing_key=private,
+        init_model=INIT_MODEL,
+        zenoh=hermetic(listen=(endpoint(port),)),
+        rounds=rounds,
+        device="cpu",
+        announce_interval_s=0.5,
+        ack_interval_s=0.05,
+    )
+
+
+@dataclass
+class Client:
+    """The test's side of the link: an edge-like session that records what it hears."""
+
+    session: zenoh.Session
+    announces: list[Announce] = field(default_factory=list)
+    acked: set[int] = field(default_factory=set)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_announce(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.announces.append(Announce.decode(sample.payload.to_bytes()))
+
+    def on_ack(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.acked.update(FrameAck.decode(sample.payload.to_bytes()).seqs)
+
+    def latest(self) -> Announce | None:
+        with self.lock:
+            return self.announces[-1] if self.announces else None
+
+    def send(self, keyframe: Keyframe) -> None:
+        payload = keyframe.encode()
+        bus.put(
+            self.session, keys.robot_frames(keyframe.robot), payload, Keyframe.ENCODING, bulk=True
+        )
+
+    def get(self, selector: str) -> list[zenoh.Reply]:
+        return list(self.session.get(selector, timeout=5.0))
+
+
+def client_session(port: int) -> zenoh.Session:
+    return bus.open_session(hermetic(connect=(endpoint(port),)))
+
+
+def connect(session: zenoh.Session) -> Client:
+    client = Client(session)
+    session.declare_subscriber(keys.model_announce(CHANNEL), client.on_announce)
+    session.declare_subscriber(keys.robot_acks(ROBOT), client.on_ack)
+    # Declarations travel once the link is up: a served announce query says it is.
+    assert wait_until(lambda: bool(client.get(keys.model_announce(CHANNEL))), 5.0)
+    return client
+
+
+@dataclass
+class Running:
+    service: TrainerService
+    client: Client
+    config: TrainerServiceConfig
+
+
+@pytest.fixture(scope="module")
+def trained(
+    tmp_path_factory: pytest.TempPathFactory, keyframes: list[Keyframe]
+) -> Iterator[Running]:
+    """A service that received every keyframe (plus garbage and a resend) and ran a round."""
+    port = free_port()
+    config = make_config(tmp_path_factory.mktemp("trainer"), port)
+    with TrainerService(config) as service, client_session(port) as session:
+        client = connect(session)
+        frames_key = keys.robot_frames(ROBOT)
+        bus.put(client.session, frames_key, b"\x00garbage", Keyframe.ENCODING)
+        bus.put(client.session, "rt/robots/r1/frames", b"RTKF\x01\x00\xff\xff\xff\xff", "x")
+        for keyframe in keyframes:
+            client.send(keyframe)
+        client.send(keyframes[0])  # a resend: dropped, but acked again
+        assert wait_until(lambda: len(service.results) == 1, 60.0), service.stats()
+        yield Running(service, client, config)
+
+
+def test_every_keyframe_is_spooled_acked_and_deduplicated(
+    trained: Running, keyframes: list[Keyframe]
+) -> None:
+    assert wait_until(lambda: trained.client.acked == set(range(FRAMES)), 5.0)
+    stats = trained.service.stats()
+    assert stats["spooled"] == FRAMES
+    assert stats["duplicates"] == 1
+    assert stats["drops"]["garbage"] == 2
+    # Acked means on disk: an independent reader finds every acked frame.
+    on_disk = {f.seq for p in trained.service.spool.files() for f in read_spool_file(p)}
+    assert on_disk >= trained.client.acked
+
+
+def test_a_round_publishes_a_signed_version_that_clients_fetch_and_verify(
+    trained: Running,
+) -> None:
+    [result] = trained.service.results
+    assert (result.outcome, result.parent, result.version) == ("published", 1, 2)
+    assert result.window.frames == 18 and result.window.val_frames == 6
+    assert result.window.val_source == "ground_truth"
+    assert len(result.losses) == 2
+    assert wait_until(lambda: (a := trained.client.latest()) is not None and a.active == 2, 5.0)
+    announce = trained.client.latest()
+    assert announce is not None and announce.trainer == "t1"
+
+    [reply] = trained.client.get(keys.model_weights(CHANNEL, 2))
+    assert reply.ok is not None
+    bundle = WeightsBundle.decode(reply.ok.payload.to_bytes())
+    public = load_public_key(trained.config.key_path.with_suffix(".pub"))
+    _, manifest = load_weights_bytes(bundle.manifest, bundle.weights)
+    verify_manifest(manifest, [public])
+    assert manifest.sha256 == announce.sha256
+    assert manifest.parent == "1"
+    assert {"AP0.5", "parent_AP0.5", "train_frames"} <= set(manifest.metrics)
+    assert DataWindow.model_validate(manifest.training["data_window"]).robots == (ROBOT,)
+
+
+def registry_query(client: Client, channel: str, parameters: str) -> zenoh.Reply:
+    [reply] = client.get(f"{keys.model_registry(channel)}?{parameters}")
+    return reply
+
+
+def test_rollback_by_query_is_audited_idempotent_and_announced(trained: Running) -> None:
+    client = trained.client
+    assert wait_until(lambda: (a := client.latest()) is not None and a.active == 2, 5.0)
+    request = RegistryRequest(op="rollback", version=1, by="alice", reason="regressed at night")
+    for _ in range(2):  # the second is a no-op
+        reply = registry_query(client, CHANNEL, request.to_parameters())
+        assert reply.ok is not None
+        state = RegistryReply.decode(reply.ok.payload.to_bytes())
+        assert state.active == 1
+    assert state.audit is not None
+    rollbacks = [e for e in state.audit if e.action == "rollback"]
+    assert [(e.from_version, e.to_version, e.by) for e in rollbacks] == [(2, 1, "alice")]
+    assert wait_until(lambda: (a := client.latest()) is not None and a.active == 1, 3.0)
+    back = RegistryRequest(op="rollback", version=2, by="alice")
+    assert registry_query(client, CHANNEL, back.to_parameters()).ok is not None
+    assert wait_until(lambda: (a := client.latest()) is not None and a.active == 2, 3.0)
+
+
+@pytest.mark.parametrize(
+    ("key", "expected"),
+    [
+        (f"{keys.model_registry('nope')}?op=list", "unknown channel 'nope'"),
+        (f"{keys.model_registry(CHANNEL)}?op=rollback;version=9", "no version 9"),
+        (f"{keys.model_registry(CHANNEL)}?op=explode", "op"),
+        (f"{keys.model_registry(CHANNEL)}?op=show;version=two", "not a non-negative integer"),
+        (f"{keys.model_registry(CHANNEL)}?op=pin;version=1", "robot"),
+        (keys.model_weights(CHANNEL, 9), "no version 9"),
+        (keys.model_announce("nope"), "unknown channel"),
+    ],
+)
+def test_bad_requests_get_clear_error_replies(trained: Running, key: str, expected: str) -> None:
+    [reply] = trained.client.get(key)
+    assert reply.ok is None and reply.err is not None
+    assert expected in RegistryError.decode(reply.err.payload.to_bytes()).error
+
+
+def test_a_restart_mid_round_keeps_every_frame_and_version(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    port = free_port()
+    slow = ROUNDS.model_copy(update={"max_steps": 100_000})
+    config = make_config(tmp_path, port, slow)
+    service = TrainerService(config)
+    service.start()
+    try:
+        with client_session(port) as session:
+            restart_mid_round(service, connect(session), keyframes)
+    finally:
+        service.stop()  # a no-op once stopped
+
+
+def restart_mid_round(service: TrainerService, client: Client, keyframes: list[Keyframe]) -> None:
+    config = service.config
+    for keyframe in keyframes:
+        client.send(keyframe)
+    assert wait_until(lambda: service.round_channel == CHANNEL, 30.0)
+    stopping = time.monotonic()
+    service.stop()  # mid-round: ends at the next step, publishes nothing
+    assert time.monotonic() - stopping < 10.0
+    assert wait_until(lambda: client.acked == set(range(FRAMES)), 2.0)
+
+    client.announces.clear()
+    with TrainerService(config) as restarted:
+        assert len(restarted.spool) == FRAMES
+        assert restarted.registry.channel(CHANNEL).versions() == [1]
+        # The active version is announced again at once.
+        assert wait_until(lambda: (a := client.latest()) is not None and a.active == 1, 3.0)
+        client.send(keyframes[5])
+        assert wait_until(lambda: restarted.spool.duplicates == 1, 5.0)
+
+
+def test_replay_trains_offline_and_a_regressing_candidate_is_rejected(
+    tmp_path: Path, trained: Running
+) -> None:
+    files = [str(p) for p in trained.service.spool.files()]
+    config_path = tmp_path / "trainer.yaml"
+    config_path.write_text(
+        "rounds:\n  min_new_frames: 24\n  min_frames: 24\n  validation_block: 2\n"
+        "  validation_every: 4\n  min_val_frames: 4\n  max_steps: 1\n  batch_size: 4\n"
+        "  regression_tolerance: -1.0\n"  # must beat the parent by a whole AP point
+    )
+    write_keypair(tmp_path / "keys", "trainer")
+    argv = [
+        "--config",
+        str(config_path),
+        "--channel",
+        CHANNEL,
+        "--data-dir",
+        str(tmp_path),
+        "--signing-key",
+        str(tmp_path / "keys" / "trainer.key"),
+        "--init-model",
+        str(INIT_MODEL),
+        "--device",
+        "cpu",
+        "--replay",
+        *files,
+    ]
+    assert service_main.main(argv) == 0
+    config = TrainerServiceConfig(
+        data_dir=tmp_path, channels=(CHANNEL,), signing_key=tmp_path / "keys" / "trainer.key"
+    )
+    registry = open_registry(config)
+    assert registry.channel(CHANNEL).versions() == [1]
+    kinds = [
+        orjson.loads(m.data)["kind"]
+        for path in config.log_dir.glob("*.mcap")
+        for m in iter_messages(path, [TOPIC_EVENTS])
+    ]
+    assert kinds == ["round_started", "candidate_rejected"]

@@ -1,0 +1,826 @@
+"""The paper's experiments on the simulator: a plan per scale, its rows, and running them.
+
+Every row of the paper's tables is one run here: trained on simulated training sequences
+(jrdb-like, or budget-robot for the forward-camera rows) and evaluated on held-out
+sequences of other seeds with the project's evaluation (``common.eval_cli.evaluate_files``,
+as ``rangeteach eval`` runs it). A plan fixes the data and the training budget:
+
+- ``tiny``: a handful of frames and steps that exercises every table (the tests);
+- ``small``: what a 2-core CPU does in under an hour: DROW3 on a balanced sample of
+  cutouts per scan (``trainer.dataset``), two epochs over a few minutes of data;
+- ``full``: the paper's recipe for a GPU: every cutout, 40 epochs for DROW3, and
+  DR-SPAAM rows (20 epochs, from scratch only: nothing pre-trains a DR-SPAAM here).
+
+Runs are cached in ``OUT/runs/`` under a hash of everything that decides their result (the
+run, its data, the training budget, the seed, the pre-trained weights): re-running skips
+finished rows, rows that are the same run (Table III's first row is Table II's second)
+run once, and an interrupted training run resumes from its resume file.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.atomicfile import replace_file
+from common.detector import (
+    LoadedModel,
+    StreamKey,
+    fast_runner,
+    inference_dtype,
+    load_model,
+    loaded_model,
+)
+from common.eval_cli import evaluate_files, summary
+from common.models.checkpoints import ArchName
+from common.sim.cli import SimConfig, run_config, sequence_path
+from common.sim.scenarios import PresetName, preset
+from common.weights import Manifest, load_weights
+from trainer.cli import label_stats, plot_distances
+from trainer.corrections import LabelCorrections
+from trainer.dataset import LabelSource, Recording, load_recording
+from trainer.losses import ClsLossKind
+from trainer.pseudo_labels import PseudoLabelParams
+from trainer.schedule import TrainSchedule
+from trainer.train import MODEL_DIR, RESUME_FILE, SampleOrder, TrainConfig, release_arch, train
+
+log = logging.getLogger("rangeteach.paper")
+
+Scale = Literal["tiny", "small", "full"]
+SCALES: tuple[Scale, ...] = ("tiny", "small", "full")
+Split = Literal["jrdb", "budget"]
+Table = Literal["I", "II", "III", "IV", "V-D", "budget"]
+CACHE_FORMAT = 1  # bump when a run's meaning changes, so old results are not reused
+RESULT_FILE = "result.json"
+DATA_STATS_FILE = "stats.json"
+FIGURE_DISTANCES = "fig3_distances.png"
+
+
+# ---------------------------------------------------------------- the plan
+
+
+class DataSpec(BaseModel):
+    """``sequences`` simulated sequences of ``seconds`` each, of one preset and seed."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    preset: PresetName
+    seed: int = Field(ge=0)
+    sequences: int = Field(ge=1)
+    seconds: float = Field(gt=0.0)
+
+    @property
+    def name(self) -> str:
+        return f"{self.preset}-seed{self.seed}-{self.seconds:g}s"
+
+    def frames(self) -> int:
+        """Scans in the split (one frame each)."""
+        rate = preset(self.preset).rig.lidar.rate_hz
+        return round(rate * self.seconds) * self.sequences
+
+    def beams(self) -> int:
+        return preset(self.preset).rig.lidar.beams
+
+    def directory(self, root: Path) -> Path:
+        return root / self.name
+
+    def sim_config(self, root: Path) -> SimConfig:
+        return SimConfig(
+            preset=self.preset,
+            sequences=self.sequences,
+            seconds=self.seconds,
+            seed=self.seed,
+            out=self.directory(root),
+        )
+
+    def files(self, root: Path) -> list[Path]:
+        config = self.sim_config(root)
+        return [sequence_path(config.out, config, s) for s in range(self.sequences)]
+
+
+class SplitData(BaseModel):
+    """Training and held-out test sequences of one robot, from different seeds."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    train: DataSpec
+    test: DataSpec
+
+
+class ExperimentPlan(BaseModel):
+    """The data and training budget of one scale; the rows follow (``plan_rows``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    scale: Scale
+    pretrain_data: DataSpec = Field(description="drow-like, used only without --pretrained")
+    jrdb: SplitData
+    budget: SplitData
+    epochs: int = Field(gt=0, description="DROW3 rows; the schedule's decay shrinks to fit")
+    dr_spaam_epochs: int | None = Field(None, gt=0, description="None: no DR-SPAAM rows")
+    max_steps: int | None = Field(None, gt=0, description="cap per run (tiny only)")
+    cutouts_per_scan: int | None = Field(gt=0, description="None: all cutouts (the paper)")
+    pretrain_epochs: int = Field(gt=0)
+    pretrain_cutouts_per_scan: int | None = Field(gt=0)
+    online_updates: int = Field(gt=0, description="V-D: updates of the single pass shown")
+    online_eval_at: tuple[int, ...] = Field(min_length=1, description="V-D: AP after these")
+    online_test_sequences: int = Field(gt=0, description="V-D: first test sequences evaluated")
+    robust_init: Literal["scratch", "pretrained"] = Field(
+        description="Table IV's start (the paper: scratch)"
+    )
+
+
+def jrdb_split(train: tuple[int, float], test: tuple[int, float]) -> SplitData:
+    return SplitData(
+        train=DataSpec(preset="jrdb-like", seed=101, sequences=train[0], seconds=train[1]),
+        test=DataSpec(preset="jrdb-like", seed=201, sequences=test[0], seconds=test[1]),
+    )
+
+
+def budget_split(train: tuple[int, float], test: tuple[int, float]) -> SplitData:
+    return SplitData(
+        train=DataSpec(preset="budget-robot", seed=301, sequences=train[0], seconds=train[1]),
+        test=DataSpec(preset="budget-robot", seed=401, sequences=test[0], seconds=test[1]),
+    )
+
+
+def drow_pretrain_data(sequences: int, seconds: float) -> DataSpec:
+    """As the shipped models/drow3-drow-like was made (seed 21)."""
+    return DataSpec(preset="drow-like", seed=21, sequences=sequences, seconds=seconds)
+
+
+def plan_for(scale: Scale) -> ExperimentPlan:
+    """The plan of a scale (numbers chosen by the cost model in ``estimate_seconds``)."""
+    if scale == "tiny":
+        return ExperimentPlan(
+            scale=scale,
+            pretrain_data=drow_pretrain_data(1, 1.0),
+            jrdb=jrdb_split(train=(2, 0.6), test=(1, 0.4)),
+            budget=budget_split(train=(2, 0.6), test=(4, 0.6)),
+            epochs=1,
+            max_steps=2,
+            cutouts_per_scan=8,
+            pretrain_epochs=1,
+            pretrain_cutouts_per_scan=8,
+            online_updates=2,
+            online_eval_at=(1, 2),
+            online_test_sequences=1,
+            robust_init="pretrained",
+        )
+    if scale == "small":
+        return ExperimentPlan(
+            scale=scale,
+            pretrain_data=drow_pretrain_data(4, 30.0),
+            jrdb=jrdb_split(train=(8, 15.0), test=(6, 5.0)),
+            budget=budget_split(train=(6, 15.0), test=(6, 8.0)),
+            epochs=2,
+            cutouts_per_scan=16,
+            pretrain_epochs=3,
+            pretrain_cutouts_per_scan=32,
+            online_updates=160,
+            online_eval_at=(10, 20, 40, 80, 120, 160),
+            online_test_sequences=2,
+            robust_init="pretrained",
+        )
+    return ExperimentPlan(
+        scale=scale,
+        pretrain_data=drow_pretrain_data(16, 60.0),
+        jrdb=jrdb_split(train=(17, 60.0), test=(10, 60.0)),
+        budget=budget_split(train=(12, 60.0), test=(8, 60.0)),
+        epochs=40,
+        dr_spaam_epochs=20,
+        cutouts_per_scan=None,
+        pretrain_epochs=40,
+        pretrain_cutouts_per_scan=None,
+        online_updates=400,
+        online_eval_at=(10, 25, 50, 75, 100, 150, 200, 300, 400),
+        online_test_sequences=4,
+        robust_init="scratch",
+    )
+
+
+# ---------------------------------------------------------------- rows
+
+
+class LabelStatsRun(BaseModel):
+    """Table I: pseudo-labels of a training split rated against its ground truth."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    kind: Literal["label_stats"] = "label_stats"
+    split: Split
+    truth_boxes: bool = Field(False, description="the simulator's true boxes (paper: 2D annot.)")
+    unseen_negative: bool = Field(False, description="the release's negatives")
+    figure: str | None = Field(None, description="draw the distance histogram here (Fig. 3)")
+
+
+class PretrainedRun(BaseModel):
+    """The pre-trained model evaluated on a test split, no training."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    kind: Literal["pretrained"] = "pretrained"
+    split: Split
+
+
+class TrainRun(BaseModel):
+    """Train on a split's training sequences, evaluate on its test sequences."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    kind: Literal["train"] = "train"
+    split: Split
+    arch: ArchName = "drow3"
+    labels: LabelSource = "pseudo"
+    fine_tune: bool = Field(False, description="start from the pre-trained model")
+    loss: ClsLossKind = "bce"
+    mixup: bool = False
+    corrections: LabelCorrections = LabelCorrections()
+    unseen_negative: bool = Field(False, description="the release's negatives")
+
+
+class OnlineRun(BaseModel):
+    """V-D: one pass of online fine-tuning on jrdb-like, AP0.5 along the way."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    kind: Literal["online"] = "online"
+    order: SampleOrder
+
+
+RunSpec = Annotated[
+    LabelStatsRun | PretrainedRun | TrainRun | OnlineRun, Field(discriminator="kind")
+]
+
+
+class Row(BaseModel):
+    """One cell group of the paper's tables: a line, for one architecture, and its run."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    id: str
+    table: Table
+    line: str = Field(description="the table line; DROW3 and DR-SPAAM rows share it")
+    label: str
+    run: RunSpec
+
+    @property
+    def arch(self) -> ArchName:
+        return self.run.arch if isinstance(self.run, TrainRun) else "drow3"
+
+
+NO_FP = LabelCorrections(remove_false_positives=True)
+NO_FN = LabelCorrections(remove_false_negatives=True)
+NO_FP_FN = LabelCorrections(remove_false_positives=True, remove_false_negatives=True)
+ALL_CORRECTIONS = LabelCorrections(
+    remove_false_positives=True, remove_false_negatives=True, correct_regression=True
+)
+
+
+def _offline_rows(arch: ArchName, robust_fine_tune: bool) -> list[Row]:
+    """Tables II-IV for one architecture; only DROW3 has a pre-trained model to start from."""
+    robust_lines = [
+        ("bce", "Cross-entropy loss", "bce", False),
+        ("bce_mixup", "+ mixup regularization", "bce", True),
+        ("huber", "Partially Huberized cross-entropy loss", "huber", False),
+        ("huber_mixup", "+ mixup regularization", "huber", True),
+    ]
+    lines: list[tuple[Table, str, str, dict[str, Any]]] = [
+        ("II", "pseudo", "Pseudo-labels", {}),
+        ("II", "pseudo_ft", "+ fine-tuning from pre-trained", {"fine_tune": True}),
+        ("II", "gt", "Ground truth (paper: 3D annotation)", {"labels": "gt"}),
+        ("II", "gt_ft", "+ fine-tuning from pre-trained", {"labels": "gt", "fine_tune": True}),
+        ("III", "pseudo", "Pseudo-labels", {}),
+        ("III", "no_fp", "... (remove FP)", {"corrections": NO_FP}),
+        ("III", "no_fn", "... (remove FN)", {"corrections": NO_FN}),
+        ("III", "no_fp_fn", "... (remove FP & FN)", {"corrections": NO_FP_FN}),
+        ("III", "all", "... (remove FP & FN, correct reg.)", {"corrections": ALL_CORRECTIONS}),
+        (
+            "III",
+            "all_ft",
+            "+ fine-tuning from pre-trained",
+            {"corrections": ALL_CORRECTIONS, "fine_tune": True},
+        ),
+    ]
+    lines += [
+        ("IV", key, label, {"loss": loss, "mixup": mixup, "fine_tune": robust_fine_tune})
+        for key, label, loss, mixup in robust_lines
+    ]
+    return [
+        Row(
+            id=f"{table}.{key}.{arch}",
+            table=table,
+            line=f"{table}.{key}",
+            label=label,
+            run=TrainRun(split="jrdb", arch=arch, **run),
+        )
+        for table, key, label, run in lines
+        if arch == "drow3" or not run.get("fine_tune")
+    ]
+
+
+def _row(table: Table, line: str, label: str, run: RunSpec) -> Row:
+    """A row whose table line has one architecture (DROW3)."""
+    return Row(id=line, table=table, line=line, label=label, run=run)
+
+
+def plan_rows(plan: ExperimentPlan) -> list[Row]:
+    """Every row of the experiment, in the order they run."""
+    rows = [
+        _row(
+            "I",
+            "I.detector",
+            "Detector boxes (paper: Faster R-CNN)",
+            LabelStatsRun(split="jrdb", figure=FIGURE_DISTANCES),
+        ),
+        _row(
+            "I",
+            "I.true_boxes",
+            "True boxes (paper: 2D annotations)",
+            LabelStatsRun(split="jrdb", truth_boxes=True),
+        ),
+        _row(
+            "I",
+            "I.budget",
+            "budget-robot, detector boxes, unseen points ignored (ours)",
+            LabelStatsRun(split="budget"),
+        ),
+        _row(
+            "I",
+            "I.budget_release",
+            "budget-robot, detector boxes, unseen points negative (release)",
+            LabelStatsRun(split="budget", unseen_negative=True),
+        ),
+        Row(
+            id="II.pretrained.drow3",
+            table="II",
+            line="II.pretrained",
+            label="Pre-trained on drow-like",
+            run=PretrainedRun(split="jrdb"),
+        ),
+    ]
+    rows += _offline_rows("drow3", robust_fine_tune=plan.robust_init == "pretrained")
+    if plan.dr_spaam_epochs is not None:
+        rows += _offline_rows("dr_spaam", robust_fine_tune=False)
+    rows += [
+        _row("V-D", "V-D.shuffle", "shuffled over the whole split", OnlineRun(order="shuffle")),
+        _row("V-D", "V-D.sequence", "shuffled within each sequence", OnlineRun(order="sequence")),
+        _row(
+            "budget", "budget.pretrained", "Pre-trained on drow-like", PretrainedRun(split="budget")
+        ),
+        _row(
+            "budget",
+            "budget.pseudo_ft",
+            "Fine-tuned on pseudo-labels, unseen points ignored (ours)",
+            TrainRun(split="budget", fine_tune=True),
+        ),
+        _row(
+            "budget",
+            "budget.pseudo_ft_release",
+            "Fine-tuned on pseudo-labels, unseen points negative (release)",
+            TrainRun(split="budget", fine_tune=True, unseen_negative=True),
+        ),
+        _row(
+            "budget",
+            "budget.gt_ft",
+            "Fine-tuned on ground truth (upper bound)",
+            TrainRun(split="budget", fine_tune=True, labels="gt"),
+        ),
+    ]
+    return rows
+
+
+# ---------------------------------------------------------------- cost model
+
+
+class CostModel(BaseModel):
+    """Seconds per unit of work on the 2-core CPU the plans were sized for, one torch
+    thread (measured with 30-step runs and 150-frame evaluations; +-20 % between runs)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    sim_per_frame: float = 0.0045  # simulate and write one frame
+    labels_per_frame: float = 0.001  # pseudo-labels and targets of one frame
+    load_per_frame: float = 0.0004  # read one frame back from MCAP
+    step_fixed: float = 0.01  # one DROW3 batch of 8: cutouts of 8 scans, the update
+    step_per_cutout: float = 0.002  # ... plus this per cutout in the batch (fwd + bwd)
+    eval_per_beam: float = 0.00008  # fast inference + NMS, per beam of a test scan
+    run_fixed: float = 1.5  # per run: model load and save, fast-path preparation
+
+    def step_s(self, cutouts_per_scan: int | None, beams: int, batch_size: int) -> float:
+        cutouts = batch_size * (cutouts_per_scan or beams)
+        return self.step_fixed * batch_size / 8 + self.step_per_cutout * cutouts
+
+    def eval_s(self, spec: DataSpec) -> float:
+        return self.run_fixed + spec.frames() * (self.eval_per_beam * spec.beams())
+
+
+REFERENCE_CPU = CostModel()
+
+
+def steps_per_run(epochs: int, frames: int, batch_size: int, max_steps: int | None) -> int:
+    steps = epochs * math.ceil(frames / batch_size)
+    return min(steps, max_steps or steps)
+
+
+def estimate_seconds(
+    plan: ExperimentPlan, rows: Sequence[Row], *, pretrain: bool, cost: CostModel = REFERENCE_CPU
+) -> dict[str, float]:
+    """Expected wall time per stage (data, pretraining, each table) on the reference CPU."""
+    estimate: dict[str, float] = {}
+
+    def add(stage: str, seconds: float) -> None:
+        estimate[stage] = estimate.get(stage, 0.0) + seconds
+
+    specs = {plan.jrdb.train, plan.jrdb.test, plan.budget.train, plan.budget.test}
+    if pretrain:
+        specs.add(plan.pretrain_data)
+        add("pretraining", _train_s(plan, plan.pretrain_data, "drow3", cost, pretrain=True))
+    add("data", sum(s.frames() * cost.sim_per_frame for s in specs))
+    seen: set[str] = set()
+    for row in rows:
+        key = row.run.model_dump_json()
+        if key in seen:
+            continue
+        seen.add(key)
+        add(f"Table {row.table}", _row_s(plan, row, cost))
+    return estimate
+
+
+def _split(plan: ExperimentPlan, split: Split) -> SplitData:
+    return plan.jrdb if split == "jrdb" else plan.budget
+
+
+def _row_s(plan: ExperimentPlan, row: Row, cost: CostModel) -> float:
+    run = row.run
+    if isinstance(run, LabelStatsRun):
+        spec = _split(plan, run.split).train
+        return spec.frames() * (cost.labels_per_frame + cost.load_per_frame)
+    if isinstance(run, PretrainedRun):
+        return cost.eval_s(_split(plan, run.split).test)
+    if isinstance(run, TrainRun):
+        data = _split(plan, run.split)
+        factor = 2.0 if run.mixup else 1.0  # two updates per step
+        return factor * _train_s(plan, data.train, run.arch, cost) + cost.eval_s(data.test)
+    online = plan.jrdb.test.model_copy(update={"sequences": plan.online_test_sequences})
+    batch = TrainSchedule.online_finetune().batch_size
+    steps = steps_per_run(1, plan.jrdb.train.frames(), batch, plan.online_updates)
+    step = cost.step_s(plan.cutouts_per_scan, plan.jrdb.train.beams(), batch)
+    prepare = plan.jrdb.train.frames() * (cost.labels_per_frame + cost.load_per_frame)
+    return prepare + steps * step + (1 + len(plan.online_eval_at)) * cost.eval_s(online)
+
+
+def _train_s(
+    plan: ExperimentPlan, spec: DataSpec, arch: ArchName, cost: CostModel, pretrain: bool = False
+) -> float:
+    recipe = TrainSchedule.drow3() if arch == "drow3" else TrainSchedule.dr_spaam()
+    if pretrain:
+        epochs, cutouts = plan.pretrain_epochs, plan.pretrain_cutouts_per_scan
+    elif arch == "drow3":
+        epochs, cutouts = plan.epochs, plan.cutouts_per_scan
+    else:  # DR-SPAAM: every cutout of T scans of a crop
+        epochs, cutouts = plan.dr_spaam_epochs or recipe.epochs, None
+    steps = steps_per_run(epochs, spec.frames(), recipe.batch_size, plan.max_steps)
+    beams = min(spec.beams(), recipe.crop_points or spec.beams()) * recipe.num_scans
+    prepare = spec.frames() * (cost.labels_per_frame + cost.load_per_frame)
+    return cost.run_fixed + prepare + steps * cost.step_s(cutouts, beams, recipe.batch_size)
+
+
+# ---------------------------------------------------------------- running
+
+
+@dataclass(frozen=True)
+class RowResult:
+    """What one row's run gave: metrics (percent), timings and where the run lives."""
+
+    row: Row
+    key: str
+    metrics: dict[str, Any]
+    wall_s: dict[str, float]
+    directory: Path
+    cached: bool
+
+
+def snapshot_model(model: torch.nn.Module, manifest: Manifest) -> LoadedModel:
+    """A CPU copy of a network in training for the fast inference path (``manifest`` says
+    how it is fed)."""
+    network = copy.deepcopy(model).cpu().eval()
+    dtype = inference_dtype("auto", torch.device("cpu"))
+    runner = None if dtype is None else fast_runner(network, dtype)
+    return loaded_model(network, manifest, version="snapshot", runner=runner)
+
+
+def evaluate_model(model: LoadedModel, files: Sequence[Path]) -> dict[str, Any]:
+    """AP0.3, AP0.5, peak F1, EER (percent) and AP0.5 by distance, as ``rangeteach eval``
+    computes them: on the CPU, as the edge runs the model, whatever device trained it."""
+    curves, bands, frames = evaluate_files(model, files)
+    return {"frames": frames, **summary(curves, bands)}
+
+
+def _digest(value: Any) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()
+
+
+class Experiment:
+    """One experiment directory: its data, its runs and their cached results.
+
+    Data are simulated, and the pre-trained model trained, only when a row needs them.
+    """
+
+    def __init__(
+        self,
+        plan: ExperimentPlan,
+        out: Path,
+        *,
+        pretrained: Path | None = None,
+        device: str = "cpu",
+        seed: int = 1,
+        progress: bool = True,
+    ) -> None:
+        self.plan = plan
+        self.out = out
+        self.device = device
+        self.seed = seed
+        self.progress = progress
+        self._given = pretrained
+        self._given_sha256 = None if pretrained is None else load_weights(pretrained)[1].sha256
+        self._recordings: dict[DataSpec, list[Recording]] = {}
+        self.stages: dict[str, float] = {}  # wall time of shared stages in this invocation
+
+    # ------------------------------------------------------------ data and pre-training
+
+    def data_files(self, spec: DataSpec) -> list[Path]:
+        """The split's MCAP files, simulated first if any is missing."""
+        files = spec.files(self.out / "data")
+        if not all(f.exists() for f in files):
+            started = time.perf_counter()
+            stats = run_config(spec.sim_config(self.out / "data"))
+            stats_path = spec.directory(self.out / "data") / DATA_STATS_FILE
+            replace_file(stats_path, json.dumps(stats.summary()).encode())
+            self._add_stage("data", time.perf_counter() - started)
+        return files
+
+    def data_stats(self, spec: DataSpec) -> dict[str, Any] | None:
+        """The simulator's statistics of a split, once simulated."""
+        path = spec.directory(self.out / "data") / DATA_STATS_FILE
+        return json.loads(path.read_text()) if path.exists() else None
+
+    def recordings(self, spec: DataSpec) -> list[Recording]:
+        if spec not in self._recordings:
+            self._recordings[spec] = [load_recording(f) for f in self.data_files(spec)]
+        return self._recordings[spec]
+
+    @property
+    def pretrains(self) -> bool:
+        """Whether this experiment trains its own pre-trained model."""
+        return self._given is None
+
+    def pretraining_pending(self) -> bool:
+        return self.pretrains and not (self._pretrain_directory() / RESULT_FILE).exists()
+
+    def pretrained_identity(self) -> str:
+        """The pre-trained weights' sha256, or the key of the run that makes them."""
+        return self._given_sha256 or f"pretrain:{self._pretrain_key()}"
+
+    def pretrained_path(self) -> Path | None:
+        """Where the pre-trained weights are, None while they are still to be trained."""
+        if self._given is not None:
+            return self._given
+        return None if self.pretraining_pending() else self._pretrain_directory() / MODEL_DIR
+
+    def pretrained_model(self) -> Path:
+        """The pre-trained weights directory; trained on drow-like truth if none was given."""
+        return self._given or self._pretrain()
+
+    def _pretrain_key(self) -> str:
+        plan = self.plan
+        return _digest(
+            {
+                "format": CACHE_FORMAT,
+                "data": plan.pretrain_data.model_dump(mode="json"),
+                "epochs": plan.pretrain_epochs,
+                "cutouts_per_scan": plan.pretrain_cutouts_per_scan,
+                "max_steps": plan.max_steps,
+                "seed": self.seed,
+            }
+        )
+
+    def _pretrain_directory(self) -> Path:
+        return self.out / "runs" / f"pretrain-{self._pretrain_key()[:16]}"
+
+    def _pretrain(self) -> Path:
+        directory = self._pretrain_directory()
+        model_dir = directory / MODEL_DIR
+        if (directory / RESULT_FILE).exists():
+            return model_dir
+        log.info("pre-training DROW3 on drow-like ground truth (no --pretrained given)")
+        started = time.perf_counter()
+        config = TrainConfig(
+            labels="gt",
+            epochs=self.plan.pretrain_epochs,
+            max_steps=self.plan.max_steps,
+            cutouts_per_scan=self.plan.pretrain_cutouts_per_scan,
+            seed=self.seed,
+            device=self.device,
+            out=directory,
+        )
+        result = train(config, self.recordings(self.plan.pretrain_data), progress=self.progress)
+        seconds = time.perf_counter() - started
+        self._add_stage("pretraining", seconds)
+        _write_json(directory / RESULT_FILE, {"sha256": result.manifest.sha256, "wall_s": seconds})
+        return model_dir
+
+    def _add_stage(self, stage: str, seconds: float) -> None:
+        self.stages[stage] = self.stages.get(stage, 0.0) + seconds
+
+    # ------------------------------------------------------------ rows
+
+    def cache_key(self, run: RunSpec) -> str:
+        """sha256 of everything that decides the run's result."""
+        plan = self.plan
+        inputs: dict[str, Any] = {"format": CACHE_FORMAT, "run": run.model_dump(mode="json")}
+        if isinstance(run, OnlineRun):
+            inputs["data"] = plan.jrdb.model_dump(mode="json")
+            inputs["online"] = plan.model_dump(
+                mode="json",
+                include={
+                    "online_updates",
+                    "online_eval_at",
+                    "online_test_sequences",
+                    "cutouts_per_scan",
+                },
+            )
+        else:
+            inputs["data"] = _split(plan, run.split).model_dump(mode="json")
+        if isinstance(run, TrainRun):
+            inputs["budget"] = plan.model_dump(
+                mode="json", include={"epochs", "dr_spaam_epochs", "max_steps", "cutouts_per_scan"}
+            )
+        if isinstance(run, TrainRun | OnlineRun):
+            inputs["seed"] = self.seed
+        if isinstance(run, PretrainedRun | OnlineRun) or (
+            isinstance(run, TrainRun) and run.fine_tune
+        ):
+            inputs["pretrained"] = self.pretrained_identity()
+        return _digest(inputs)
+
+    def run_directory(self, run: RunSpec) -> Path:
+        return self.out / "runs" / f"{run.kind}-{self.cache_key(run)[:16]}"
+
+    def cached(self, row: Row) -> RowResult | None:
+        """The row's result from an earlier invocation, if its run finished."""
+        directory = self.run_directory(row.run)
+        path = directory / RESULT_FILE
+        if not path.exists():
+            return None
+        stored = json.loads(path.read_text())
+        if stored.get("key") != self.cache_key(row.run):
+            return None
+        return RowResult(row, stored["key"], stored["metrics"], stored["wall_s"], directory, True)
+
+    def run(self, row: Row) -> RowResult:
+        """The row's result: cached, or computed and cached."""
+        found = self.cached(row)
+        if found is not None:
+            log.info("%s: cached in %s", row.id, found.directory)
+            return found
+        directory = self.run_directory(row.run)
+        directory.mkdir(parents=True, exist_ok=True)
+        log.info("%s: %s -> %s", row.id, row.run.model_dump_json(), directory)
+        metrics, wall = self._compute(row.run, directory)
+        key = self.cache_key(row.run)
+        stored = {"key": key, "run": row.run.model_dump(mode="json"), "metrics": metrics}
+        _write_json(directory / RESULT_FILE, {**stored, "wall_s": wall})
+        return RowResult(row, key, metrics, wall, directory, False)
+
+    def _compute(self, run: RunSpec, directory: Path) -> tuple[dict[str, Any], dict[str, float]]:
+        started = time.perf_counter()
+        if isinstance(run, LabelStatsRun):
+            return self._label_stats(run), {"total": time.perf_counter() - started}
+        if isinstance(run, PretrainedRun):
+            model = load_model(self.pretrained_model())
+            files = self.data_files(_split(self.plan, run.split).test)
+            return evaluate_model(model, files), {"eval": time.perf_counter() - started}
+        if isinstance(run, TrainRun):
+            return self._train_and_evaluate(run, directory)
+        return self._online(run, directory)
+
+    def _label_stats(self, run: LabelStatsRun) -> dict[str, Any]:
+        recordings = self.recordings(_split(self.plan, run.split).train)
+        params = PseudoLabelParams(unseen_negative=run.unseen_negative)
+        stats = label_stats(recordings, truth_boxes=run.truth_boxes, label_params=params)
+        if run.figure is not None:
+            title = f"distance distribution, {run.split} training split ({stats.frames} frames)"
+            plot_distances(stats, self.out / run.figure, title=title)
+        return dict(stats.summary())
+
+    def train_config(self, run: TrainRun, directory: Path) -> TrainConfig:
+        """The training run of a row (the pre-trained model is made if it is needed)."""
+        plan = self.plan
+        drow3 = run.arch == "drow3"
+        lidar = preset(_split(plan, run.split).train.preset).rig.lidar
+        panoramic = StreamKey(lidar.beams, lidar.angle_min, lidar.angle_increment).is_full_circle
+        return TrainConfig(
+            arch=release_arch(run.arch, panoramic),
+            labels=run.labels,
+            loss=run.loss,
+            mixup=run.mixup,
+            init=self.pretrained_model() if run.fine_tune else None,
+            seed=self.seed,
+            device=self.device,
+            epochs=plan.epochs if drow3 else plan.dr_spaam_epochs,
+            max_steps=plan.max_steps,
+            cutouts_per_scan=plan.cutouts_per_scan if drow3 else None,
+            pseudo_labels=PseudoLabelParams(unseen_negative=run.unseen_negative),
+            corrections=run.corrections,
+            out=directory,
+        )
+
+    def _train_and_evaluate(
+        self, run: TrainRun, directory: Path
+    ) -> tuple[dict[str, Any], dict[str, float]]:
+        split = _split(self.plan, run.split)
+        config = self.train_config(run, directory)
+        started = time.perf_counter()
+        result = train(config, self.recordings(split.train), progress=self.progress)
+        trained = time.perf_counter()
+        model = load_model(result.model_dir)
+        metrics = evaluate_model(model, self.data_files(split.test))
+        metrics["steps"] = result.manifest.training["steps"]
+        wall = {"train": trained - started, "eval": time.perf_counter() - trained}
+        return metrics, wall
+
+    def _online(self, run: OnlineRun, directory: Path) -> tuple[dict[str, Any], dict[str, float]]:
+        """AP after each of ``online_eval_at`` updates of one online fine-tuning pass."""
+        plan = self.plan
+        init = self.pretrained_model()
+        manifest = load_weights(init)[1]
+        files = self.data_files(plan.jrdb.test)[: plan.online_test_sequences]
+        # The curve needs the whole pass in this process: never resume half of one.
+        (directory / RESUME_FILE).unlink(missing_ok=True)
+        started = time.perf_counter()
+        curve = [{"updates": 0, **evaluate_model(load_model(init), files)}]
+        eval_s = time.perf_counter() - started
+
+        def on_step(updates: int, model: torch.nn.Module) -> None:
+            nonlocal eval_s
+            if updates in plan.online_eval_at:
+                t = time.perf_counter()
+                metrics = evaluate_model(snapshot_model(model, manifest), files)
+                curve.append({"updates": updates, **metrics})
+                eval_s += time.perf_counter() - t
+
+        config = TrainConfig(
+            schedule=TrainSchedule.online_finetune(),
+            labels="pseudo",
+            init=init,
+            order=run.order,
+            seed=self.seed,
+            device=self.device,
+            max_steps=plan.online_updates,
+            cutouts_per_scan=plan.cutouts_per_scan,
+            checkpoint_every=plan.online_updates,
+            out=directory,
+        )
+        train(config, self.recordings(plan.jrdb.train), progress=self.progress, on_step=on_step)
+        total = time.perf_counter() - started
+        return {"curve": curve}, {"train": total - eval_s, "eval": eval_s}
+
+    def run_rows(
+        self,
+        rows: Sequence[Row],
+        *,
+        only: Sequence[str] | None = None,
+        on_result: Callable[[RowResult], None] | None = None,
+    ) -> list[RowResult | None]:
+        """Each row's result, in order; rows outside ``only`` just reuse the cache (or None)."""
+        check_row_ids(rows, only or ())
+        results: list[RowResult | None] = []
+        for row in rows:
+            result = self.run(row) if only is None or row.id in only else self.cached(row)
+            results.append(result)
+            if result is not None and on_result is not None:
+                on_result(result)
+        return results
+
+
+def check_row_ids(rows: Sequence[Row], ids: Sequence[str]) -> None:
+    """ValueError naming the ids that are no row's."""
+    unknown = set(ids) - {r.id for r in rows}
+    if unknown:
+        raise ValueError(f"no such rows: {sorted(unknown)}; rows: {[r.id for r in rows]}")
+
+
+def _write_json(path: Path, value: Any) -> None:
+    replace_file(path, json.dumps(value, indent=2).encode())

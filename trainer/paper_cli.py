@@ -1,0 +1,327 @@
+"""``rangeteach experiment paper``: the paper's tables on the simulator (``trainer.paper``).
+
+Writes OUT/report.md (the tables in the paper's layout beside the paper's numbers, the
+issue's figures, wall times), OUT/results.json and PNG plots; OUT/data holds the
+simulated MCAP files and OUT/runs every run (weights, resume file, result). Re-running
+the same command skips finished rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import platform
+import shlex
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.config import load_config
+from common.weights import load_weights
+from trainer.paper import (
+    SCALES,
+    DataSpec,
+    Experiment,
+    ExperimentPlan,
+    Row,
+    RowResult,
+    Scale,
+    check_row_ids,
+    estimate_seconds,
+    plan_for,
+    plan_rows,
+)
+from trainer.paper_report import ExperimentRecord, write_report
+
+log = logging.getLogger("rangeteach.paper")
+
+DEFAULT_PRETRAINED = Path("models/drow3-drow-like/model")
+
+
+class PaperConfig(BaseModel):
+    """What ``rangeteach experiment paper`` runs; ``out`` defaults to out/paper-SCALE."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    scale: Scale = "small"
+    out: Path | None = None
+    pretrained: Path | None = Field(
+        None, description="weights directory; default: the shipped model, else pre-train"
+    )
+    device: str = "cpu"
+    threads: int | None = Field(
+        None,
+        ge=0,
+        description="torch threads, 0: torch's default; None: 1 at tiny and small scale (on "
+        "a shared 2-core machine two threads per process stall each other: evaluation was "
+        "measured 15x slower), torch's default at full scale (a GPU box's CPU evaluates)",
+    )
+    seed: int = Field(1, ge=0, description="training seed (the data's seeds are the plan's)")
+    only: tuple[str, ...] | None = Field(None, description="run these rows, reuse the rest")
+    dry_run: bool = False
+
+    @property
+    def out_dir(self) -> Path:
+        return self.out or Path(f"out/paper-{self.scale}")
+
+    @property
+    def torch_threads(self) -> int:
+        """Threads to set, 0 for torch's default."""
+        if self.threads is not None:
+            return self.threads
+        return 0 if self.scale == "full" else 1
+
+    def command(self) -> str:
+        """The command line that makes this experiment."""
+        words = ["rangeteach", "experiment", "paper", "--scale", self.scale]
+        words += ["--out", str(self.out_dir)]
+        if self.pretrained is not None:
+            words += ["--pretrained", str(self.pretrained)]
+        if self.device != "cpu":
+            words += ["--device", self.device]
+        if self.threads is not None:
+            words += ["--threads", str(self.threads)]
+        if self.seed != 1:
+            words += ["--seed", str(self.seed)]
+        if self.only:
+            words += ["--only", *self.only]
+        return shlex.join(words)
+
+
+def register(subparsers: Any) -> None:
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "experiment", help="the paper's experiments on the simulator"
+    )
+    commands = parser.add_subparsers(dest="experiment_command", required=True)
+    paper = commands.add_parser(
+        "paper", help="Tables I-IV and V-D of Jia et al. 2021", description=__doc__
+    )
+    paper.add_argument("--config", type=Path, help="YAML overrides of PaperConfig")
+    paper.add_argument("--scale", choices=SCALES, help="tiny (tests), small (CPU), full (GPU)")
+    paper.add_argument("--out", type=Path, help="default out/paper-SCALE")
+    paper.add_argument(
+        "--pretrained",
+        type=Path,
+        help=f"DROW3 weights directory (default: {DEFAULT_PRETRAINED} if it exists, "
+        "else pre-train on drow-like as part of the run)",
+    )
+    paper.add_argument("--device", help="cpu, cuda, cuda:1, ...")
+    paper.add_argument(
+        "--threads", type=int, help="torch threads (default 1, full scale: 0 = torch's choice)"
+    )
+    paper.add_argument("--seed", type=int, help="training seed")
+    paper.add_argument("--only", nargs="+", metavar="ROW", help="row ids to run")
+    paper.add_argument(
+        "--dry-run",
+        action="store_true",
+        default=None,
+        help="print the rows and the time estimate, run nothing",
+    )
+    paper.set_defaults(run=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    cli = {
+        "scale": args.scale,
+        "out": args.out,
+        "pretrained": args.pretrained,
+        "device": args.device,
+        "threads": args.threads,
+        "seed": args.seed,
+        "only": args.only,
+        "dry_run": args.dry_run,
+    }
+    config = load_config(PaperConfig, path=args.config, env_prefix="RANGETEACH_PAPER_", cli=cli)
+    log.info("resolved config: %s", config.model_dump_json())
+    run_paper(config)
+    return 0
+
+
+def run_paper(config: PaperConfig) -> ExperimentRecord:
+    """Run (or resume) the experiment and write its report; the record it reports."""
+    default_threads = torch.get_num_threads()
+    if config.torch_threads > 0:
+        torch.set_num_threads(config.torch_threads)
+    try:
+        return _run_paper(config)
+    finally:
+        torch.set_num_threads(default_threads)
+
+
+def _run_paper(config: PaperConfig) -> ExperimentRecord:
+    started = time.perf_counter()
+    plan = plan_for(config.scale)
+    pretrained = config.pretrained
+    if pretrained is None and DEFAULT_PRETRAINED.exists():
+        pretrained = DEFAULT_PRETRAINED
+    experiment = Experiment(
+        plan, config.out_dir, pretrained=pretrained, device=config.device, seed=config.seed
+    )
+    rows = plan_rows(plan)
+    check_row_ids(rows, config.only or ())
+    _announce(experiment, rows, config)
+    results: dict[str, RowResult] = {}
+
+    def record() -> ExperimentRecord:
+        return _record(experiment, rows, results, config, time.perf_counter() - started)
+
+    if config.dry_run:
+        return record()
+
+    def on_result(result: RowResult) -> None:
+        results[result.row.id] = result
+        if not result.cached:  # a long run's report grows row by row
+            write_report(config.out_dir, record())
+
+    experiment.run_rows(rows, only=config.only, on_result=on_result)
+    final = record()
+    write_report(config.out_dir, final)
+    print(f"wrote {config.out_dir / 'report.md'} in {final.wall_s / 60:.1f} min")
+    return final
+
+
+def _announce(experiment: Experiment, rows: Sequence[Row], config: PaperConfig) -> None:
+    """Print the rows to run and the plan's time estimate before starting."""
+    plan = experiment.plan
+    pending = [r for r in rows if experiment.cached(r) is None]
+    if config.only is not None:
+        pending = [r for r in pending if r.id in config.only]
+    whole = estimate_seconds(plan, rows, pretrain=experiment.pretrains)
+    left = estimate_seconds(plan, pending, pretrain=experiment.pretraining_pending())
+    print(f"experiment paper, scale {plan.scale}: {len(rows)} rows, {len(pending)} to run")
+    for row in rows:
+        state = "to run" if row in pending else "cached or skipped"
+        print(f"  {row.id:<28} {state:<18} {row.label}")
+    print("estimated wall time on the reference 2-core CPU (s):")
+    for stage, seconds in whole.items():
+        print(f"  {stage:<14} {seconds:7.0f}  (left: {left.get(stage, 0.0):.0f})")
+    total, remaining = sum(whole.values()), sum(left.values())
+    print(f"  {'total':<14} {total:7.0f}  = {total / 60:.0f} min (left: {remaining / 60:.0f} min)")
+
+
+def _record(
+    experiment: Experiment,
+    rows: Sequence[Row],
+    results: dict[str, RowResult],
+    config: PaperConfig,
+    wall_s: float,
+) -> ExperimentRecord:
+    plan = experiment.plan
+    return ExperimentRecord(
+        plan=plan,
+        command=config.command(),
+        seed=config.seed,
+        machine=machine_description(config.device),
+        pretrained=_pretrained_description(experiment),
+        data=[_data_description(experiment, role, spec) for role, spec in _splits(plan)],
+        rows=[(row, results.get(row.id)) for row in rows],
+        stages_s=dict(experiment.stages),
+        estimate_s=estimate_seconds(plan, rows, pretrain=experiment.pretrains),
+        wall_s=wall_s,
+        deviations=deviations(plan),
+    )
+
+
+def _splits(plan: ExperimentPlan) -> list[tuple[str, DataSpec]]:
+    return [
+        ("jrdb-like train", plan.jrdb.train),
+        ("jrdb-like test", plan.jrdb.test),
+        ("budget-robot train", plan.budget.train),
+        ("budget-robot test", plan.budget.test),
+        ("drow-like pre-training", plan.pretrain_data),
+    ]
+
+
+def _data_description(experiment: Experiment, role: str, spec: DataSpec) -> dict[str, Any]:
+    return {
+        "role": role,
+        "name": spec.name,
+        "preset": spec.preset,
+        "seed": spec.seed,
+        "sequences": spec.sequences,
+        "seconds": spec.seconds,
+        "frames": spec.frames(),
+        "stats": experiment.data_stats(spec),
+    }
+
+
+def _pretrained_description(experiment: Experiment) -> dict[str, Any]:
+    path = experiment.pretrained_path()
+    if path is None or not path.exists():
+        return {"path": "(pre-trained by this run)", "how": "not made yet"}
+    manifest = load_weights(path)[1]
+    training = manifest.training
+    how = "trained by this run" if experiment.pretrains else "given"
+    return {
+        "path": str(path),
+        "sha256": manifest.sha256,
+        "how": f"{how}: {training.get('steps', '?')} steps on {training.get('labels', '?')}",
+    }
+
+
+def machine_description(device: str) -> dict[str, str]:
+    """What ran the experiment (timings mean little without it)."""
+    described = {
+        "cpu": _cpu_model(),
+        "cores": str(os.cpu_count()),
+        "torch": torch.__version__,
+        "torch threads": str(torch.get_num_threads()),
+        "device": device,
+    }
+    if device.startswith("cuda") and torch.cuda.is_available():
+        described["gpu"] = torch.cuda.get_device_name(torch.device(device))
+    return described
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def deviations(plan: ExperimentPlan) -> list[str]:
+    """How this scale differs from the paper's setup, for the report."""
+    found = [
+        "Data: the simulator's jrdb-like robot (two merged SICK-like scanners, a 360-degree "
+        "panorama with a simulated Faster R-CNN), not JRDB; ground truth is the simulator's "
+        "person centres (the paper: 3D box centres).",
+        "Pre-trained model: DROW3 trained on simulated drow-like ground truth (the paper: "
+        "the release's model trained on DROW).",
+        "Table III follows the release's pl_correction_level: wrong points become ignored, "
+        "nothing is added; 'correct reg.' takes the true offsets of the remaining points.",
+    ]
+    if plan.cutouts_per_scan is not None:
+        found.append(
+            f"DROW3 trains on a balanced sample of {plan.cutouts_per_scan} cutouts per scan "
+            "(up to half positives; the paper: every point of the scan)."
+        )
+    if plan.epochs != 40:
+        found.append(
+            f"{plan.epochs} epoch(s) per DROW3 run (the paper: 40), the learning-rate decay "
+            "stretched to fit (constant for the first quarter, then exponential to 1e-6)."
+        )
+    if plan.robust_init == "pretrained":
+        found.append(
+            "Table IV fine-tunes from the pre-trained model (the paper trains from scratch), "
+            "so its cross-entropy row is Table II's fine-tuned row."
+        )
+    if plan.dr_spaam_epochs is None:
+        found.append("No DR-SPAAM rows at this scale (CPU: DR-SPAAM needs every cutout).")
+    else:
+        found.append(
+            "DR-SPAAM rows train from scratch only: no DR-SPAAM is pre-trained on drow-like."
+        )
+    found.append(
+        f"V-D: at most {plan.online_updates} updates, AP0.5 on the first "
+        f"{plan.online_test_sequences} test sequence(s) only (each point is an evaluation)."
+    )
+    return found

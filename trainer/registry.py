@@ -1,0 +1,525 @@
+"""The model registry on disk: numbered versions per channel, the active one, pins, audit.
+
+Layout, per channel, under ``ROOT/CHANNEL/``::
+
+    versions/000001/{model.safetensors, manifest.json}   signed; written as .tmp-000001, renamed
+    state.json     {active, pins, next_version, activation}, replaced atomically
+    audit.jsonl    one AuditEntry per line: every activation, rollback, pin and unpin
+
+Crash safety. A version number is reserved in ``state.json`` before its directory is
+written, so a number is never handed out twice, whatever is interrupted. The audit log is
+the write-ahead log of what runs: an entry is appended and fsynced before ``state.json``
+changes, and on open every entry newer than the state's activation counter is applied
+again. History is never rewritten: a rollback is a new activation.
+
+Each manifest names its channel and version (``training.registry``) and carries the data
+window, the validation metrics, the parent version and the trainer's Ed25519 signature, so
+a bundle cannot be replayed under another version or channel.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import re
+import shutil
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+from common.atomicfile import replace_file
+from common.keys import check_name
+from common.messages import (
+    Announce,
+    AuditAction,
+    AuditEntry,
+    PinnedVersion,
+    RegistryReply,
+    RegistryRequest,
+    VersionSummary,
+)
+from common.signing import sign_manifest, verify_manifest
+from common.weights import (
+    MANIFEST_FILE,
+    WEIGHTS_FILE,
+    Manifest,
+    WeightsError,
+    load_weights,
+    parse_manifest,
+)
+
+_log = logging.getLogger(__name__)
+
+VERSIONS_DIR = "versions"
+STATE_FILE = "state.json"
+AUDIT_FILE = "audit.jsonl"
+_VERSION_DIR = re.compile(r"[0-9]{6,}")
+_TMP_DIR = re.compile(r"\.tmp-([0-9]{6,})")
+_AUDIT = TypeAdapter(AuditEntry)
+AUDIT_REPLY_ENTRIES = 50  # newest audit entries in a list reply
+
+
+class RegistryOpError(ValueError):
+    """A registry operation refused: unknown channel or version, bad files, bad arguments."""
+
+
+class ActiveChangedError(RegistryOpError):
+    """The active version is no longer the one an activation was meant to replace."""
+
+
+class DataWindow(BaseModel):
+    """What a version was trained and validated on."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    robots: tuple[str, ...] = ()
+    frames: int = Field(0, ge=0)
+    first_stamp_ns: int | None = None
+    last_stamp_ns: int | None = None
+    val_frames: int = Field(0, ge=0)
+    val_source: Literal["ground_truth", "pseudo_labels"] | None = None
+
+
+class RegistryState(BaseModel):
+    """``state.json``: a snapshot that the audit log can always bring up to date."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    active: int | None = None
+    pins: dict[str, int] = Field(default_factory=dict)
+    next_version: int = Field(1, ge=1)
+    activation: int = Field(0, ge=0)
+
+
+def apply_entry(state: RegistryState, entry: AuditEntry) -> RegistryState:
+    """The state after an audited change."""
+    pins = dict(state.pins)
+    active = state.active
+    if entry.action in ("activate", "rollback"):
+        active = entry.to_version
+    elif entry.action == "pin" and entry.robot is not None:
+        pins[entry.robot] = entry.to_version
+    elif entry.action == "unpin" and entry.robot is not None:
+        pins.pop(entry.robot, None)
+    return state.model_copy(update={"active": active, "pins": pins, "activation": entry.activation})
+
+
+def version_name(version: int) -> str:
+    return f"{version:06d}"
+
+
+def _fsync_directory(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class ChannelRegistry:
+    """One channel's versions, state and audit log; thread-safe."""
+
+    def __init__(
+        self,
+        root: Path,
+        channel: str,
+        key: Ed25519PrivateKey,
+        *,
+        trusted: Sequence[Ed25519PublicKey] = (),
+        clock_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
+        self.channel = check_name(channel, "channel")
+        self.directory = Path(root) / channel
+        self._versions_dir = self.directory / VERSIONS_DIR
+        self._key = key
+        self._trusted = (key.public_key(), *trusted)
+        self._clock_ns = clock_ns
+        self._lock = threading.RLock()
+        self._manifests: dict[int, Manifest] = {}
+        self._versions_dir.mkdir(parents=True, exist_ok=True)
+        self._state = self._recover()
+
+    # ------------------------------------------------------------ reading
+
+    @property
+    def state(self) -> RegistryState:
+        with self._lock:
+            return self._state
+
+    def versions(self) -> list[int]:
+        """Every stored version, ascending."""
+        return sorted(
+            int(p.name)
+            for p in self._versions_dir.iterdir()
+            if p.is_dir() and _VERSION_DIR.fullmatch(p.name)
+        )
+
+    def version_dir(self, version: int) -> Path:
+        directory = self._versions_dir / version_name(version)
+        if isinstance(version, bool) or version < 1 or not directory.is_dir():
+            raise RegistryOpError(f"channel {self.channel} has no version {version}")
+        return directory
+
+    def manifest(self, version: int) -> Manifest:
+        """The manifest as stored (unverified; see ``verify``)."""
+        with self._lock:
+            if version not in self._manifests:
+                path = self.version_dir(version) / MANIFEST_FILE
+                try:
+                    self._manifests[version] = parse_manifest(path.read_bytes())
+                except (OSError, WeightsError) as err:
+                    raise RegistryOpError(
+                        f"channel {self.channel} version {version}: unreadable manifest: {err}"
+                    ) from err
+            return self._manifests[version]
+
+    def verify(self, version: int) -> Manifest:
+        """The manifest, once the weights match its sha256 and a trusted key signed it."""
+        return self.files(version)[0]
+
+    def files(self, version: int) -> tuple[Manifest, bytes, bytes]:
+        """A verified version: its manifest, and the manifest.json and weights bytes."""
+        directory = self.version_dir(version)
+        what = f"channel {self.channel} version {version}"
+        try:
+            manifest_bytes = (directory / MANIFEST_FILE).read_bytes()
+            weights = (directory / WEIGHTS_FILE).read_bytes()
+            manifest = parse_manifest(manifest_bytes)
+            verify_manifest(manifest, self._trusted)
+        except (OSError, WeightsError) as err:
+            raise RegistryOpError(f"{what} failed verification: {err}") from err
+        actual = hashlib.sha256(weights).hexdigest()
+        if actual != manifest.sha256:
+            raise RegistryOpError(
+                f"{what} failed verification: weights sha256 {actual} differs from the "
+                f"manifest's {manifest.sha256}"
+            )
+        if _registry_stamp(manifest) != (self.channel, version):
+            raise RegistryOpError(f"{what}: signed for {_registry_stamp(manifest)}")
+        return manifest, manifest_bytes, weights
+
+    def active(self) -> int:
+        with self._lock:
+            if self._state.active is None:
+                raise RegistryOpError(f"channel {self.channel} has no active version")
+            return self._state.active
+
+    def announce(self, trainer: str) -> Announce:
+        """The channel's whole state as the edges need it."""
+        with self._lock:
+            state = self.state
+            active = self.active()
+            pins = {
+                robot: PinnedVersion(version=v, sha256=self.manifest(v).sha256)
+                for robot, v in sorted(state.pins.items())
+            }
+            return Announce(
+                channel=self.channel,
+                active=active,
+                sha256=self.manifest(active).sha256,
+                pins=pins,
+                activation=state.activation,
+                stamp_ns=self._clock_ns(),
+                trainer=trainer,
+            )
+
+    def summary(self, version: int) -> VersionSummary:
+        manifest = self.manifest(version)
+        parent = manifest.parent
+        window = manifest.training.get("data_window")
+        return VersionSummary(
+            version=version,
+            sha256=manifest.sha256,
+            parent=int(parent) if parent is not None and parent.isdigit() else None,
+            created_at=manifest.created_at,
+            metrics=dict(manifest.metrics),
+            data_window=dict(window) if isinstance(window, dict) else {},
+            active=version == self.state.active,
+        )
+
+    def audit(self) -> list[AuditEntry]:
+        return _read_audit(self.directory / AUDIT_FILE)
+
+    # ------------------------------------------------------------ writing
+
+    def seed(self, init_model: Path, *, by: str) -> int:
+        """Version 1 (or the next number) from a weights directory, activated."""
+        try:
+            _, manifest = load_weights(init_model)
+        except (OSError, WeightsError) as err:
+            raise RegistryOpError(f"cannot seed {self.channel} from {init_model}: {err}") from err
+        training = {
+            **manifest.training,
+            "registry_seed": {"from": str(init_model), "parent": manifest.parent},
+        }
+        base = manifest.model_copy(update={"training": training, "parent": None})
+        version = self.add_version(init_model, base, DataWindow())
+        self.activate(version, by=by, reason=f"seeded from {init_model}")
+        return version
+
+    def add_version(self, model_dir: Path, manifest: Manifest, window: DataWindow) -> int:
+        """Store the weights of ``model_dir`` under ``manifest`` (signed here) as a new
+        version; not activated."""
+        weights = (Path(model_dir) / WEIGHTS_FILE).read_bytes()
+        if hashlib.sha256(weights).hexdigest() != manifest.sha256:
+            raise RegistryOpError(f"{model_dir}: weights do not match the manifest's sha256")
+        with self._lock:
+            version = self._state.next_version
+            # Reserve the number first: after a crash below it is skipped, never reused.
+            self._write_state(self._state.model_copy(update={"next_version": version + 1}))
+            training = {
+                **manifest.training,
+                "registry": {"channel": self.channel, "version": version},
+                "data_window": window.model_dump(mode="json"),
+            }
+            signed = sign_manifest(manifest.model_copy(update={"training": training}), self._key)
+            self._write_version_dir(version, signed.model_dump_json(indent=2).encode(), weights)
+            self._manifests[version] = signed
+            _log.info(
+                "%s: stored version %d (sha256 %s)", self.channel, version, signed.sha256[:12]
+            )
+            return version
+
+    def activate(
+        self,
+        version: int,
+        *,
+        by: str,
+        reason: str,
+        action: AuditAction = "activate",
+        replacing: int | None = None,
+    ) -> AuditEntry | None:
+        """Make ``version`` active through a new audited activation; None if it already is.
+
+        With ``replacing``, only if that version is still the active one (ActiveChangedError
+        otherwise): a round's candidate must not undo an operator's rollback meanwhile.
+        """
+        with self._lock:
+            self.verify(version)
+            current = self._state.active
+            if replacing is not None and current != replacing:
+                raise ActiveChangedError(
+                    f"channel {self.channel}: version {current} became active while "
+                    f"{version} was made from {replacing}"
+                )
+            if current == version:
+                return None
+            return self._record(action, current, version, None, by, reason)
+
+    def rollback(self, version: int, *, by: str, reason: str) -> AuditEntry | None:
+        return self.activate(version, by=by, reason=reason, action="rollback")
+
+    def pin(self, robot: str, version: int, *, by: str, reason: str) -> AuditEntry | None:
+        """``robot`` runs ``version`` whatever is active; None if it already was pinned so."""
+        check_name(robot, "robot")
+        with self._lock:
+            self.verify(version)
+            current = self._state.pins.get(robot)
+            if current == version:
+                return None
+            return self._record("pin", current, version, robot, by, reason)
+
+    def unpin(self, robot: str, *, by: str, reason: str) -> AuditEntry | None:
+        """``robot`` follows the active version again; None if it was not pinned."""
+        check_name(robot, "robot")
+        with self._lock:
+            current = self._state.pins.get(robot)
+            if current is None:
+                return None
+            return self._record("unpin", current, self.active(), robot, by, reason)
+
+    def _record(
+        self,
+        action: AuditAction,
+        from_version: int | None,
+        to_version: int,
+        robot: str | None,
+        by: str,
+        reason: str,
+    ) -> AuditEntry:
+        entry = AuditEntry(
+            activation=self._state.activation + 1,
+            stamp_ns=self._clock_ns(),
+            by=by,
+            action=action,
+            from_version=from_version,
+            to_version=to_version,
+            robot=robot,
+            reason=reason,
+        )
+        _append_synced(self.directory / AUDIT_FILE, _AUDIT.dump_json(entry) + b"\n")
+        self._write_state(apply_entry(self._state, entry))
+        _log.info(
+            "%s: %s %s -> %s%s by %s (%s)",
+            self.channel,
+            action,
+            from_version,
+            to_version,
+            f" for {robot}" if robot else "",
+            by,
+            reason,
+        )
+        return entry
+
+    # ------------------------------------------------------------ files
+
+    def _recover(self) -> RegistryState:
+        """state.json brought up to date with the audit log and the version directories."""
+        path = self.directory / STATE_FILE
+        state = RegistryState()
+        if path.exists():
+            try:
+                state = RegistryState.model_validate_json(path.read_bytes())
+            except ValidationError as err:
+                raise RegistryOpError(f"{path} is not a registry state: {err}") from err
+        recovered = state
+        for entry in self.audit():
+            if entry.activation > recovered.activation:
+                _log.warning("%s: re-applying audited %s after a crash", self.channel, entry)
+                recovered = apply_entry(recovered, entry)
+        highest = max(self.versions() + self._discard_partial_versions(), default=0)
+        if highest >= recovered.next_version:
+            recovered = recovered.model_copy(update={"next_version": highest + 1})
+        if recovered != state or not path.exists():
+            self._write_state(recovered)
+        return recovered
+
+    def _discard_partial_versions(self) -> list[int]:
+        """Remove versions a crash left half-written; their numbers."""
+        numbers = []
+        for p in self._versions_dir.iterdir():
+            match = _TMP_DIR.fullmatch(p.name)
+            if match:
+                _log.warning("%s: removing %s, left by a crash while writing it", self.channel, p)
+                shutil.rmtree(p)
+                numbers.append(int(match.group(1)))
+        return numbers
+
+    def _write_state(self, state: RegistryState) -> None:
+        replace_file(self.directory / STATE_FILE, state.model_dump_json(indent=2).encode())
+        self._state = state
+
+    def _write_version_dir(self, version: int, manifest: bytes, weights: bytes) -> None:
+        """Both files in a temporary directory, then one rename: a version is whole or absent."""
+        tmp = self._versions_dir / f".tmp-{version_name(version)}"
+        final = self._versions_dir / version_name(version)
+        if final.exists():
+            raise RegistryOpError(f"{final} exists although version {version} was never issued")
+        shutil.rmtree(tmp, ignore_errors=True)
+        replace_file(tmp / WEIGHTS_FILE, weights)
+        replace_file(tmp / MANIFEST_FILE, manifest)
+        _fsync_directory(tmp)
+        os.rename(tmp, final)
+        _fsync_directory(self._versions_dir)
+
+
+def _registry_stamp(manifest: Manifest) -> tuple[object, object]:
+    stamp = manifest.training.get("registry")
+    if not isinstance(stamp, dict):
+        return (None, None)
+    return (stamp.get("channel"), stamp.get("version"))
+
+
+def _append_synced(path: Path, line: bytes) -> None:
+    with open(path, "ab") as f:
+        f.write(line)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _read_audit(path: Path) -> list[AuditEntry]:
+    """Every entry; a torn last line (a crash mid-append, never applied) is cut off."""
+    if not path.exists():
+        return []
+    data = path.read_bytes()
+    complete = data[: data.rfind(b"\n") + 1]
+    if len(complete) != len(data):
+        _log.warning("%s: cutting a torn last line left by a crash", path)
+        with open(path, "r+b") as f:
+            f.truncate(len(complete))
+            os.fsync(f.fileno())
+    entries = []
+    for number, line in enumerate(complete.splitlines(), 1):
+        try:
+            entries.append(_AUDIT.validate_json(line))
+        except ValidationError as err:
+            raise RegistryOpError(f"{path}:{number} is not an audit entry: {err}") from err
+    return entries
+
+
+class ModelRegistry:
+    """Every channel a trainer serves, and the operators' registry requests on them."""
+
+    def __init__(self, channels: Mapping[str, ChannelRegistry], trainer: str) -> None:
+        self._channels = dict(channels)
+        self.trainer = check_name(trainer, "trainer")
+
+    @property
+    def channels(self) -> list[str]:
+        return sorted(self._channels)
+
+    def channel(self, name: str) -> ChannelRegistry:
+        if name not in self._channels:
+            raise RegistryOpError(
+                f"unknown channel {name!r}: this trainer serves {', '.join(self.channels)}"
+            )
+        return self._channels[name]
+
+    def announce(self, channel: str) -> Announce:
+        return self.channel(channel).announce(self.trainer)
+
+    def handle(
+        self, channel: str, request: RegistryRequest
+    ) -> tuple[RegistryReply, AuditEntry | None]:
+        """Run an operator's request: the channel's state after it, and the audited change
+        (None for queries and for requests that change nothing, like a repeated rollback)."""
+        registry = self.channel(channel)
+        by, reason = request.by, request.reason
+        changed: AuditEntry | None = None
+        if request.op == "rollback" and request.version is not None:
+            changed = registry.rollback(request.version, by=by, reason=reason)
+        elif request.op == "pin" and request.version is not None and request.robot is not None:
+            changed = registry.pin(request.robot, request.version, by=by, reason=reason)
+        elif request.op == "unpin" and request.robot is not None:
+            changed = registry.unpin(request.robot, by=by, reason=reason)
+        manifest = None
+        if request.op == "show" and request.version is not None:
+            manifest = _json_manifest(registry.manifest(request.version))
+        note = "" if changed is not None else _unchanged_note(request)
+        return self.reply(channel, manifest=manifest, note=note), changed
+
+    def reply(
+        self, channel: str, *, manifest: dict[str, Any] | None = None, note: str = ""
+    ) -> RegistryReply:
+        registry = self.channel(channel)
+        state = registry.state
+        return RegistryReply(
+            channel=channel,
+            active=registry.active(),
+            pins=dict(state.pins),
+            versions=[registry.summary(v) for v in registry.versions()],
+            audit=registry.audit()[-AUDIT_REPLY_ENTRIES:],
+            manifest=manifest,
+            note=note,
+        )
+
+
+def _unchanged_note(request: RegistryRequest) -> str:
+    """What an operator should read when a request was already in effect."""
+    if request.op == "rollback":
+        return f"version {request.version} is already active"
+    if request.op == "pin":
+        return f"{request.robot} is already pinned to version {request.version}"
+    if request.op == "unpin":
+        return f"{request.robot} has no pin"
+    return ""
+
+
+def _json_manifest(manifest: Manifest) -> dict[str, Any]:
+    return manifest.model_dump(mode="json")

@@ -1,0 +1,449 @@
+"""Fine-tuning rounds of one model channel: when, on what, and whether to publish.
+
+A round is due after ``min_new_frames`` new keyframes, or after ``max_interval_s`` when at
+least ``min_frames`` new ones came (``round_due``). It fine-tunes the channel's active
+version on pseudo-labels (the partially Huberised loss and mixup, paper V-D's online
+schedule) over the newest ``window_frames`` spooled frames, minus a validation slice
+that is never trained on: every ``validation_every``-th block of ``validation_block``
+consecutive keyframes of each robot boot (``is_validation``, by sequence number, so a frame
+stays on its side of the split across rounds and restarts). Candidate and active version
+are validated on that slice as the edge runs them (the detector facade): AP0.5 on ground
+truth when every validation frame has it (the simulator), else agreement with the
+pseudo-labels (metrics prefixed ``pseudo_``). The candidate is published (new version,
+activation) only if it does not regress: candidate >= active - ``regression_tolerance``.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+
+from common.detector import Detector, Precision, load_model
+from common.evaluation import ap_report
+from common.frame import VISIBLE_MIN_POINTS, GroundTruth
+from common.messages import AuditEntry
+from common.models.checkpoints import DRSPAAMParams
+from common.weights import Manifest
+from trainer.dataset import Recording
+from trainer.pseudo_labels import pseudo_labels_for_frame
+from trainer.registry import ActiveChangedError, ChannelRegistry, DataWindow
+from trainer.schedule import TrainSchedule
+from trainer.spool import SpooledFrame
+from trainer.train import StepLog, TrainConfig, train
+
+_log = logging.getLogger(__name__)
+
+GATE_METRIC = "AP0.5"
+PSEUDO_PREFIX = "pseudo_"
+CPU_CUTOUTS_PER_SCAN = 16
+
+_AUDIT = TypeAdapter(AuditEntry)
+
+ValSource = Literal["ground_truth", "pseudo_labels"]
+# superseded: passed the gate, but the active version changed (an operator) while training
+Outcome = Literal["published", "rejected", "superseded", "failed"]
+EventSink = Callable[[str, Mapping[str, Any]], None]
+
+
+class RoundConfig(BaseModel):
+    """When rounds run and how they train, validate and gate."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    min_new_frames: int = Field(600, ge=1, description="new keyframes that trigger a round")
+    max_interval_s: float = Field(600.0, gt=0.0, description="a round at least this often...")
+    min_frames: int = Field(100, ge=1, description="...if at least this many new keyframes")
+    window_frames: int | None = Field(
+        5000, ge=1, description="train on the newest this many; None: all in memory"
+    )
+    max_steps: int | None = Field(
+        None, ge=1, description="updates per round; None: one pass over the window"
+    )
+    lr: float | None = Field(None, gt=0.0, description="None: the online schedule's 5e-5")
+    batch_size: int | None = Field(None, ge=1, description="None: the schedule's 8")
+    cutouts_per_scan: int | Literal["auto"] | None = Field(
+        "auto", description="DROW3 cutouts per scan; auto: 16 on CPU, all on CUDA"
+    )
+    validation_block: int = Field(20, ge=1, description="consecutive keyframes per block")
+    validation_every: int = Field(10, ge=2, description="every n-th block is held out")
+    min_val_frames: int = Field(20, ge=1, description="a round waits for this many")
+    max_val_frames: int | None = Field(400, ge=1, description="newest held-out frames used")
+    regression_tolerance: float = Field(
+        0.0, ge=-1.0, le=1.0, description="publish if candidate >= active - this"
+    )
+    precision: Precision = Field("auto", description="validation runs as the edge does")
+    seed: int = Field(0, ge=0)
+
+
+class InsufficientDataError(Exception):
+    """Too little data for a round yet (not an error: the round waits)."""
+
+
+def round_due(config: RoundConfig, new_frames: int, seconds_since_last: float) -> bool:
+    """Whether the new frames, or the time since the last round with enough of them, call
+    for a round."""
+    if new_frames >= config.min_new_frames:
+        return True
+    return seconds_since_last >= config.max_interval_s and new_frames >= config.min_frames
+
+
+def is_validation(seq: int, config: RoundConfig) -> bool:
+    """Whether keyframe ``seq`` of a robot boot is held out (never trained on)."""
+    return (seq // config.validation_block) % config.validation_every == (
+        config.validation_every - 1
+    )
+
+
+def resolve_device(device: str) -> str:
+    """``auto``: CUDA when present, else the CPU."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
+@dataclass(frozen=True)
+class RoundPlan:
+    """The data of one round."""
+
+    train: list[Recording]
+    val: list[SpooledFrame]
+    window: DataWindow
+
+
+def plan_round(frames: Sequence[SpooledFrame], config: RoundConfig) -> RoundPlan:
+    """Split the newest window into training recordings and the validation slice."""
+    window = list(frames)[-config.window_frames :] if config.window_frames else list(frames)
+    train_frames = [f for f in window if not is_validation(f.seq, config)]
+    val = [f for f in window if is_validation(f.seq, config)]
+    source = validation_source(val)
+    if source == "pseudo_labels":
+        # Without paired boxes nothing is known about who was there.
+        val = [f for f in val if f.frame.boxes]
+    if config.max_val_frames is not None:
+        val = val[-config.max_val_frames :]
+    if not train_frames:
+        raise InsufficientDataError("no training frames yet")
+    if len(val) < config.min_val_frames:
+        raise InsufficientDataError(
+            f"{len(val)} validation frames, waiting for {config.min_val_frames}"
+        )
+    stamps = [f.frame.scan.stamp_ns for f in train_frames]
+    data_window = DataWindow(
+        robots=tuple(sorted({f.robot for f in train_frames})),
+        frames=len(train_frames),
+        first_stamp_ns=min(stamps),
+        last_stamp_ns=max(stamps),
+        val_frames=len(val),
+        val_source=source,
+    )
+    return RoundPlan(recordings(train_frames), val, data_window)
+
+
+def recordings(frames: Sequence[SpooledFrame]) -> list[Recording]:
+    """One recording per robot boot and rig, in time order."""
+    groups: dict[tuple[str, str, str], list[SpooledFrame]] = {}
+    for f in frames:
+        groups.setdefault((f.robot, f.boot, f.rig.model_dump_json()), []).append(f)
+    out = []
+    for (robot, boot, _), group in groups.items():
+        group.sort(key=lambda f: f.frame.scan.stamp_ns)
+        out.append(
+            Recording(
+                name=f"{robot}/{boot}",
+                frames=[f.frame for f in group],
+                rig=group[0].rig,
+                source={"robot": robot, "boot": boot},
+            )
+        )
+    return out
+
+
+def validation_source(val: Sequence[SpooledFrame]) -> ValSource:
+    return "ground_truth" if all(f.frame.truth is not None for f in val) else "pseudo_labels"
+
+
+def validation_truth(val: Sequence[SpooledFrame], source: ValSource) -> list[GroundTruth]:
+    """What detections are scored against: the truth, or the frames' pseudo-labels as
+    people (each counted visible)."""
+    if source == "ground_truth":
+        return [f.frame.truth for f in val if f.frame.truth is not None]
+    truths = []
+    for f in val:
+        located = pseudo_labels_for_frame(f.frame, f.rig).locations  # (P, 2)
+        truths.append(
+            GroundTruth(
+                stamp_ns=f.frame.scan.stamp_ns,
+                ids=np.arange(len(located), dtype=np.int64),
+                xy=located.astype(np.float32),
+                num_points=np.full(len(located), VISIBLE_MIN_POINTS, dtype=np.int32),
+            )
+        )
+    return truths
+
+
+def validate(
+    model_dir: Path,
+    val: Sequence[SpooledFrame],
+    truths: Sequence[GroundTruth],
+    source: ValSource,
+    *,
+    device: str,
+    precision: Precision,
+) -> dict[str, float]:
+    """AP, peak F1 and EER of a weights directory on the validation slice; one detector per
+    robot boot, scans in time order (DR-SPAAM keeps memory across them)."""
+    model = load_model(model_dir, precision=precision, device=device)
+    order = sorted(
+        range(len(val)), key=lambda i: (val[i].robot, val[i].boot, val[i].frame.scan.stamp_ns)
+    )
+    detectors: dict[tuple[str, str], Detector] = {}
+    found: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for i in order:
+        stream = (val[i].robot, val[i].boot)
+        detector = detectors.setdefault(stream, Detector(model, device=device))
+        detections = detector(val[i].frame.scan)
+        found[i] = (detections.xy, detections.scores)
+    report = ap_report([found[i] for i in range(len(val))], truths)
+    prefix = "" if source == "ground_truth" else PSEUDO_PREFIX
+    return {f"{prefix}{k}": float(v) for k, v in report.items() if np.isfinite(v)}
+
+
+def gate_metric(source: ValSource) -> str:
+    return GATE_METRIC if source == "ground_truth" else f"{PSEUDO_PREFIX}{GATE_METRIC}"
+
+
+@dataclass(frozen=True)
+class RoundResult:
+    """What a round did."""
+
+    channel: str
+    outcome: Outcome
+    parent: int
+    version: int | None  # the stored candidate (active when published)
+    window: DataWindow
+    candidate: dict[str, float] = field(default_factory=dict)
+    active: dict[str, float] = field(default_factory=dict)
+    losses: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+    reason: str = ""
+
+    def event(self) -> dict[str, Any]:
+        """The round as an /events payload."""
+        return {
+            "channel": self.channel,
+            "outcome": self.outcome,
+            "parent": self.parent,
+            "version": self.version,
+            "candidate": self.candidate,
+            "active": self.active,
+            "data_window": self.window.model_dump(mode="json"),
+            "losses": self.losses,
+            "seconds": round(self.seconds, 3),
+            "reason": self.reason,
+        }
+
+
+class RoundAbandonedError(Exception):
+    """The service is stopping: the round ends at a step boundary, nothing is published."""
+
+
+class ChannelTrainer:
+    """Runs one channel's rounds: train from the active version, validate, gate, publish."""
+
+    def __init__(
+        self,
+        registry: ChannelRegistry,
+        config: RoundConfig,
+        *,
+        workdir: Path,
+        trainer: str,
+        device: str = "auto",
+        events: EventSink | None = None,
+    ) -> None:
+        self.registry = registry
+        self.config = config
+        self.workdir = Path(workdir)
+        self.trainer = trainer
+        self.device = resolve_device(device)
+        self._events = events or (lambda kind, payload: None)
+
+    def run(
+        self, frames: Sequence[SpooledFrame], should_stop: Callable[[], bool] = lambda: False
+    ) -> RoundResult:
+        """One round on ``frames``: InsufficientDataError if they do not suffice,
+        RoundAbandonedError once ``should_stop`` turns true."""
+        plan = plan_round(frames, self.config)
+        channel = self.registry.channel
+        parent = self.registry.active()
+        started = time.monotonic()
+        self._events(
+            "round_started",
+            {
+                "channel": channel,
+                "parent": parent,
+                "data_window": plan.window.model_dump(mode="json"),
+            },
+        )
+        out = self.workdir / channel
+        shutil.rmtree(out, ignore_errors=True)  # a crashed round's files: never resumed
+        try:
+            history, candidate_dir, candidate_manifest = self._train(plan, parent, out, should_stop)
+        except ValueError as err:  # data it cannot train on (no pseudo-labels, mixed beams)
+            result = RoundResult(channel, "failed", parent, None, plan.window, reason=str(err))
+            self._events("round_failed", result.event())
+            return result
+        losses = [s.loss for s in history]
+        source = plan.window.val_source or "pseudo_labels"
+        truths = validation_truth(plan.val, source)
+        device, precision = self.device, self.config.precision
+        candidate = validate(
+            candidate_dir, plan.val, truths, source, device=device, precision=precision
+        )
+        active_dir = self.registry.version_dir(parent)
+        active = validate(active_dir, plan.val, truths, source, device=device, precision=precision)
+        if should_stop():
+            raise RoundAbandonedError(f"stopping after validating the candidate of {channel}")
+        key = gate_metric(source)
+        threshold = active.get(key, 0.0) - self.config.regression_tolerance
+        passed = candidate.get(key, 0.0) >= threshold
+        verdict = (
+            f"{key} {candidate.get(key, 0.0):.4f} {'>=' if passed else '<'} active "
+            f"{active.get(key, 0.0):.4f} - tolerance {self.config.regression_tolerance}"
+        )
+        version: int | None = None
+        outcome: Outcome = "published" if passed else "rejected"
+        if passed:
+            version = self._store(
+                candidate_dir, candidate_manifest, plan, parent, candidate, active, losses
+            )
+            try:
+                self._activate(version, parent, verdict)
+            except ActiveChangedError as err:
+                outcome, verdict = "superseded", f"{verdict}; stored, not activated: {err}"
+        result = RoundResult(
+            channel,
+            outcome,
+            parent,
+            version,
+            plan.window,
+            candidate,
+            active,
+            losses,
+            time.monotonic() - started,
+            verdict,
+        )
+        self._events(f"candidate_{result.outcome}", result.event())
+        _log.info("%s round: %s (%s)", channel, result.outcome, verdict)
+        shutil.rmtree(out, ignore_errors=True)
+        return result
+
+    def _train(
+        self, plan: RoundPlan, parent: int, out: Path, should_stop: Callable[[], bool]
+    ) -> tuple[list[StepLog], Path, Manifest]:
+        def check_stop(step: int, model: torch.nn.Module) -> None:
+            if should_stop():
+                raise RoundAbandonedError(
+                    f"stopping at step {step} of a {self.registry.channel} round"
+                )
+
+        active_dir = self.registry.version_dir(parent)
+        config = self._train_config(self.registry.manifest(parent), active_dir, out)
+        result = train(
+            config,
+            plan.train,
+            command=f"trainer-service {self.trainer}: round on {self.registry.channel} "
+            f"from version {parent}",
+            progress=False,
+            on_step=check_stop,
+        )
+        return result.history, result.model_dir, result.manifest
+
+    def _train_config(self, active: Manifest, active_dir: Path, out: Path) -> TrainConfig:
+        c = self.config
+        base = TrainSchedule.online_finetune()
+        updates: dict[str, Any] = {"num_scans": active.num_scans}
+        if c.lr is not None:
+            updates |= {"lr0": c.lr, "lr1": c.lr}
+        if c.batch_size is not None:
+            updates["batch_size"] = c.batch_size
+        schedule = TrainSchedule.model_validate({**base.model_dump(), **updates})
+        drow3 = not isinstance(active.arch.root, DRSPAAMParams)
+        cutouts = c.cutouts_per_scan
+        if cutouts == "auto":
+            cutouts = CPU_CUTOUTS_PER_SCAN if self.device == "cpu" else None
+        return TrainConfig(
+            arch=active.arch,
+            labels="pseudo",
+            loss="huber",
+            mixup=True,
+            schedule=schedule,
+            init=active_dir,
+            seed=c.seed + self.registry.state.next_version,
+            device=self.device,
+            max_steps=c.max_steps,
+            cutouts_per_scan=cutouts if drow3 else None,
+            beam_order=active.beam_order,
+            checkpoint_every=10**9,  # a round is never resumed
+            out=out,
+        )
+
+    def _store(
+        self,
+        model_dir: Path,
+        manifest: Manifest,
+        plan: RoundPlan,
+        parent: int,
+        candidate: Mapping[str, float],
+        active: Mapping[str, float],
+        losses: Sequence[float],
+    ) -> int:
+        """The candidate as a new (not yet active) version, with its lineage and metrics."""
+        metrics = {
+            **candidate,
+            **{f"parent_{k}": v for k, v in active.items() if k.endswith(GATE_METRIC)},
+            "train_frames": float(plan.window.frames),
+            "val_frames": float(plan.window.val_frames),
+            "steps": float(len(losses)),
+        }
+        if losses:
+            metrics["final_loss"] = float(np.mean(losses[-10:]))
+        registry_manifest = manifest.model_copy(update={"parent": str(parent), "metrics": metrics})
+        return self.registry.add_version(model_dir, registry_manifest, plan.window)
+
+    def _activate(self, version: int, parent: int, verdict: str) -> None:
+        """Activate a stored candidate unless someone changed the active version meanwhile."""
+        entry = self.registry.activate(
+            version, by=self.trainer, reason=f"round from {parent}: {verdict}", replacing=parent
+        )
+        if entry is not None:
+            self._events("activation", {"channel": self.registry.channel, **_audit_json(entry)})
+
+
+def _audit_json(entry: AuditEntry) -> dict[str, Any]:
+    return dict(_AUDIT.dump_python(entry, mode="json"))
+
+
+def replay_rounds(
+    trainer: ChannelTrainer, frames: Sequence[SpooledFrame], config: RoundConfig
+) -> list[RoundResult]:
+    """Rounds over recorded frames as if they arrived live: one per ``min_new_frames``, and
+    one for the rest if at least ``min_frames`` are left."""
+    ends = list(range(config.min_new_frames, len(frames) + 1, config.min_new_frames))
+    if len(frames) - (ends[-1] if ends else 0) >= config.min_frames:
+        ends.append(len(frames))
+    results = []
+    for end in ends:
+        try:
+            results.append(trainer.run(frames[:end]))
+        except InsufficientDataError as err:
+            _log.info("%s: no round after %d frames: %s", trainer.registry.channel, end, err)
+    return results

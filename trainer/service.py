@@ -1,0 +1,508 @@
+"""The trainer service: keyframes in, spooled, acknowledged; rounds; versions served.
+
+Threads, so that no Zenoh callback ever blocks and ingest and queries never wait on
+training:
+
+- Zenoh callbacks only enqueue (``common.inbox``): keyframe payloads and queries.
+- ingest: decodes keyframes (garbage is counted and dropped), spools them, syncs the spool
+  and then acknowledges, batching acks over ``ack_interval_s``.
+- rounds: one round at a time over all channels (``trainer.rounds``), when one is due.
+- announcer: puts every channel's Announce at once on any change and every
+  ``announce_interval_s`` (heartbeat; a restarted trainer republishes at start).
+- queries: answers announce, weights and registry queries from the inbox.
+
+Stopping (``stop``, SIGINT/SIGTERM in the entry point) ends a running round at its next
+step boundary without publishing, spools and acknowledges what was already received,
+finishes the MCAP files and closes the session.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Literal, Self
+
+import orjson
+import zenoh
+from pydantic import TypeAdapter
+
+from common import keys
+from common.bus import encoding, open_session, put, session_identity
+from common.inbox import BoundedQueue, DropCounter
+from common.messages import (
+    Announce,
+    AuditEntry,
+    FrameAck,
+    Keyframe,
+    MessageError,
+    RegistryError,
+    RegistryReply,
+    RegistryRequest,
+    RigCache,
+    WeightsBundle,
+)
+from common.runlog import RunLog
+from common.signing import load_private_key, load_public_key
+from trainer.registry import ChannelRegistry, ModelRegistry, RegistryOpError
+from trainer.rounds import (
+    ChannelTrainer,
+    InsufficientDataError,
+    RoundAbandonedError,
+    RoundResult,
+    round_due,
+)
+from trainer.service_config import TrainerServiceConfig
+from trainer.spool import Spool
+
+_log = logging.getLogger(__name__)
+
+QueryKind = Literal["announce", "weights", "registry"]
+_AUDIT = TypeAdapter(AuditEntry)
+_JOIN_TIMEOUT_S = 30.0
+
+
+def open_registry(config: TrainerServiceConfig) -> ModelRegistry:
+    """Every served channel's registry, each seeded from ``init_model`` if it has no
+    version; ValueError (RegistryOpError, SigningKeyError) with the fix if it cannot be."""
+    key_path = config.key_path
+    if not key_path.exists():
+        raise RegistryOpError(
+            f"no signing key at {key_path}: create one with `trainer-service --generate-key "
+            f"{key_path.parent}` and give the edges {key_path.with_suffix('.pub')}"
+        )
+    key = load_private_key(key_path)
+    trusted = [load_public_key(p) for p in config.trusted_keys]
+    channels: dict[str, ChannelRegistry] = {}
+    for channel in config.channels:
+        registry = ChannelRegistry(config.registry_dir, channel, key, trusted=trusted)
+        if registry.state.active is None:
+            if config.init_model is None:
+                raise RegistryOpError(
+                    f"channel {channel} has no version yet: give --init-model WEIGHTS_DIR"
+                )
+            registry.seed(config.init_model, by=config.name)
+        channels[channel] = registry
+    return ModelRegistry(channels, config.name)
+
+
+@dataclass
+class _ChannelRounds:
+    """Round bookkeeping of one channel."""
+
+    trainer: ChannelTrainer
+    new_frames: int
+    last_round: float  # time.monotonic()
+    postponed: str | None = None  # why the last due round could not run
+
+
+class TrainerService:
+    """The trainer service in-process: ``start()`` / ``stop()``, or a context manager."""
+
+    def __init__(self, config: TrainerServiceConfig) -> None:
+        self.config = config
+        self.drops = DropCounter(f"trainer {config.name}", logger=_log)
+        self._stop = threading.Event()
+        self._wake_rounds = threading.Event()
+        self._announce_now = threading.Event()
+        self._frames_in: BoundedQueue[tuple[str, bytes]] = BoundedQueue(config.inbox_frames)
+        self._queries: BoundedQueue[tuple[QueryKind, zenoh.Query]] = BoundedQueue(
+            config.inbox_queries
+        )
+        self._lock = threading.Lock()
+        self._results: list[RoundResult] = []
+        self._received: Counter[str] = Counter()
+        self._round_channel: str | None = None
+        self._threads: list[threading.Thread] = []
+        self._declared: list[Any] = []
+        self._session: zenoh.Session | None = None
+        self._registry: ModelRegistry | None = None
+        self._spool: Spool | None = None
+        self._events: RunLog | None = None
+        self._rounds: dict[str, _ChannelRounds] = {}
+
+    # ------------------------------------------------------------ lifecycle
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        """Open the registry, spool, event log and session; declare; start the workers."""
+        config = self.config
+        self._stop.clear()
+        _log.info("trainer-service %s config: %s", config.name, config.model_dump_json())
+        self._registry = open_registry(config)
+        self._spool = Spool(config.spool_dir, config.spool)
+        self._events = RunLog(
+            config.log_dir,
+            config.name,
+            None,
+            max_bytes=config.log.max_bytes,
+            max_seconds=config.log.max_seconds,
+            flush_interval_s=config.log.flush_interval_s,
+        )
+        self._rounds = {
+            channel: _ChannelRounds(
+                ChannelTrainer(
+                    self._registry.channel(channel),
+                    config.rounds,
+                    workdir=config.rounds_dir,
+                    trainer=config.name,
+                    device=config.device,
+                    events=self._event,
+                ),
+                new_frames=self._unused_frames(channel),
+                last_round=time.monotonic(),
+            )
+            for channel in config.channels
+        }
+        try:
+            self._session = open_session(config.zenoh)
+            self._declare(self._session)
+        except BaseException:
+            if self._session is not None:
+                self._session.close()  # type: ignore[no-untyped-call]  # unannotated in zenoh
+                self._session = None
+            self._close_files()
+            raise
+        identity = session_identity(self._session)
+        _log.info("trainer-service %s zenoh identity: %s", config.name, identity)
+        self._event("started", {"config": config.model_dump(mode="json"), "zenoh": identity})
+        for channel in config.channels:
+            self._event("registry", orjson.loads(self.registry.announce(channel).encode()))
+        workers: list[tuple[str, Callable[[], None]]] = [
+            ("ingest", self._ingest_loop),
+            ("rounds", self._round_loop),
+            ("announce", self._announce_loop),
+            ("queries", self._query_loop),
+        ]
+        for name, target in workers:
+            thread = threading.Thread(target=target, name=f"trainer-{name}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def stop(self) -> None:
+        """Abandon a running round at a step boundary, spool and ack what arrived, close."""
+        if self._session is None:
+            return
+        self._stop.set()
+        self._wake_rounds.set()
+        self._announce_now.set()
+        for declared in reversed(self._declared):
+            declared.undeclare()
+        self._declared.clear()
+        for thread in self._threads:
+            thread.join(_JOIN_TIMEOUT_S)
+            if thread.is_alive():
+                _log.error("%s did not stop within %.0f s", thread.name, _JOIN_TIMEOUT_S)
+        self._threads.clear()
+        for _, query in self._queries.drain():
+            # The caller gets no reply now rather than after its timeout.
+            query.drop()  # type: ignore[no-untyped-call]  # unannotated in zenoh 1.10
+        self._event("stopped", self.stats())
+        self._session.close()  # type: ignore[no-untyped-call]  # unannotated in zenoh 1.10
+        self._session = None
+        self._close_files()
+
+    def _close_files(self) -> None:
+        if self._spool is not None:
+            self._spool.close()
+        if self._events is not None:
+            self._events.close()
+
+    def _declare(self, session: zenoh.Session) -> None:
+        def enqueue_query(kind: QueryKind) -> Callable[[zenoh.Query], None]:
+            return lambda query: self._enqueue_query(kind, query)
+
+        self._declared = [
+            session.declare_subscriber(keys.ALL_FRAMES, self._on_frame),
+            session.declare_queryable(keys.ALL_ANNOUNCES, enqueue_query("announce")),
+            session.declare_queryable(keys.ALL_WEIGHTS, enqueue_query("weights")),
+            session.declare_queryable(keys.ALL_REGISTRIES, enqueue_query("registry")),
+            session.liveliness().declare_token(keys.alive_trainer(self.config.name)),
+        ]
+
+    # ------------------------------------------------------------ what tests and the CLI see
+
+    @property
+    def registry(self) -> ModelRegistry:
+        if self._registry is None:
+            raise RuntimeError("the trainer service is not started")
+        return self._registry
+
+    @property
+    def spool(self) -> Spool:
+        if self._spool is None:
+            raise RuntimeError("the trainer service is not started")
+        return self._spool
+
+    @property
+    def results(self) -> list[RoundResult]:
+        """Every round this run finished, oldest first."""
+        with self._lock:
+            return list(self._results)
+
+    @property
+    def round_channel(self) -> str | None:
+        """The channel a round is training right now, if any."""
+        with self._lock:
+            return self._round_channel
+
+    def stats(self) -> dict[str, Any]:
+        spool = self.spool
+        with self._lock:
+            received = dict(self._received)
+        return {
+            "received": received,
+            "spooled": len(spool),
+            "duplicates": spool.duplicates,
+            "drops": self.drops.counts(),
+            "rounds": len(self.results),
+        }
+
+    # ------------------------------------------------------------ callbacks (never block)
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        if not self._frames_in.put((str(sample.key_expr), sample.payload.to_bytes())):
+            self.drops.drop("inbox_full", "ingest is behind; the edge resends unacked frames")
+
+    def _enqueue_query(self, kind: QueryKind, query: zenoh.Query) -> None:
+        if not self._queries.put((kind, query)):
+            self.drops.drop("queries_full")
+
+    # ------------------------------------------------------------ ingest
+
+    def _ingest_loop(self) -> None:
+        rigs = RigCache()
+        pending: dict[tuple[str, str], list[int]] = {}
+        last_flush = time.monotonic()
+        last_stats = time.monotonic()
+        while True:
+            stopping = self._stop.is_set()
+            wait = max(0.0, self.config.ack_interval_s - (time.monotonic() - last_flush))
+            item = self._frames_in.get(timeout=0.0 if stopping else wait)
+            if item is not None:
+                self._ingest(*item, rigs, pending)
+            now = time.monotonic()
+            if pending and (item is None or now - last_flush >= self.config.ack_interval_s):
+                self._acknowledge(pending)
+                pending.clear()
+                self._wake_rounds.set()
+            if item is None or now - last_flush >= self.config.ack_interval_s:
+                last_flush = now
+            if now - last_stats >= self.config.stats_interval_s:
+                last_stats = now
+                self._event("stats", self.stats())
+                _log.info("trainer-service %s: %s", self.config.name, self.stats())
+            if stopping and item is None:
+                return
+
+    def _ingest(
+        self, key: str, payload: bytes, rigs: RigCache, pending: dict[tuple[str, str], list[int]]
+    ) -> None:
+        try:
+            robot = keys.robot_of(key)
+            keyframe = Keyframe.decode(payload, rigs=rigs)
+        except (ValueError, MessageError) as err:
+            self.drops.drop("garbage", f"{key}: {err}")
+            return
+        if keyframe.robot != robot:
+            self.drops.drop("wrong_robot", f"{key} carries a keyframe of {keyframe.robot}")
+            return
+        try:
+            added = self.spool.add(keyframe)
+        except (OSError, ValueError) as err:
+            # Not acked: the edge sends it again.
+            self.drops.drop("spool_failed", f"{key}: {err}")
+            return
+        pending.setdefault((keyframe.robot, keyframe.boot), []).append(keyframe.seq)
+        if added:
+            with self._lock:
+                self._received[robot] += 1
+                for channel, rounds in self._rounds.items():
+                    if self.config.trains_on(channel, robot):
+                        rounds.new_frames += 1
+
+    def _acknowledge(self, pending: Mapping[tuple[str, str], list[int]]) -> None:
+        """Sync the spool, then ack: an ack always means the frames are on disk."""
+        try:
+            self.spool.sync()
+        except OSError as err:
+            _log.error("spool sync failed, not acknowledging %d streams: %s", len(pending), err)
+            return
+        session = self._session
+        if session is None:
+            return
+        for (robot, boot), seqs in pending.items():
+            ack = FrameAck(robot=robot, boot=boot, seqs=tuple(seqs))
+            put(session, keys.robot_acks(robot), ack.encode(), FrameAck.ENCODING)
+
+    # ------------------------------------------------------------ rounds
+
+    def _unused_frames(self, channel: str) -> int:
+        """Spooled frames newer than what the active version was trained on."""
+        registry = self.registry.channel(channel)
+        window = registry.manifest(registry.active()).training.get("data_window")
+        last = window.get("last_stamp_ns") if isinstance(window, dict) else None
+        return sum(
+            1
+            for f in self.spool.frames()
+            if self.config.trains_on(channel, f.robot)
+            and (not isinstance(last, int) or f.frame.scan.stamp_ns > last)
+        )
+
+    def _round_loop(self) -> None:
+        while not self._stop.is_set():
+            self._wake_rounds.wait(timeout=1.0)
+            self._wake_rounds.clear()
+            for channel in self.config.channels:
+                if self._stop.is_set():
+                    return
+                if self._due(channel):
+                    try:
+                        self._run_round(channel)
+                    except RoundAbandonedError as err:
+                        _log.info("round abandoned: %s", err)
+                        self._event("round_abandoned", {"channel": channel, "reason": str(err)})
+                        return
+
+    def _due(self, channel: str) -> bool:
+        with self._lock:
+            rounds = self._rounds[channel]
+            return round_due(
+                self.config.rounds, rounds.new_frames, time.monotonic() - rounds.last_round
+            )
+
+    def _run_round(self, channel: str) -> None:
+        frames = [f for f in self.spool.frames() if self.config.trains_on(channel, f.robot)]
+        with self._lock:
+            rounds = self._rounds[channel]
+            counted, rounds.new_frames = rounds.new_frames, 0
+            rounds.last_round = time.monotonic()
+            self._round_channel = channel
+        try:
+            result = rounds.trainer.run(frames, self._stop.is_set)
+        except InsufficientDataError as err:
+            with self._lock:
+                rounds.new_frames += counted  # still new; wait for more
+                repeated, rounds.postponed = rounds.postponed == str(err), str(err)
+            _log.log(
+                logging.DEBUG if repeated else logging.INFO, "%s: round postponed: %s", channel, err
+            )
+            return
+        except RoundAbandonedError:
+            raise
+        except Exception as err:  # a round must never take the service down
+            _log.exception("%s: round failed", channel)
+            self._event("round_failed", {"channel": channel, "reason": repr(err)})
+            return
+        finally:
+            with self._lock:
+                self._round_channel = None
+        with self._lock:
+            self._results.append(result)
+            rounds.postponed = None
+        if result.outcome == "published":
+            self._announce_now.set()
+
+    # ------------------------------------------------------------ announcements
+
+    def _announce_loop(self) -> None:
+        while not self._stop.is_set():
+            self._announce_all()
+            self._announce_now.wait(timeout=self.config.announce_interval_s)
+            self._announce_now.clear()
+
+    def _announce_all(self) -> None:
+        session = self._session
+        if session is None:
+            return
+        for channel in self.config.channels:
+            try:
+                announce = self.registry.announce(channel)
+            except RegistryOpError as err:
+                _log.error("cannot announce %s: %s", channel, err)
+                continue
+            put(session, keys.model_announce(channel), announce.encode(), Announce.ENCODING)
+
+    # ------------------------------------------------------------ queries
+
+    def _query_loop(self) -> None:
+        while not self._stop.is_set():
+            item = self._queries.get(timeout=0.2)
+            if item is None:
+                continue
+            kind, query = item
+            with query:
+                try:
+                    self._answer(kind, query)
+                except (RegistryOpError, MessageError, ValueError) as err:
+                    self.drops.drop(f"bad_{kind}_query", str(err))
+                    query.reply_err(
+                        RegistryError(error=str(err)[:2000]).encode(),
+                        encoding=encoding(RegistryError.ENCODING),
+                    )
+                except zenoh.ZError as err:
+                    _log.warning("could not reply to %s: %s", query.selector, err)
+                except Exception:  # a bug answering one query must not end the answering
+                    _log.exception("answering %s failed", query.selector)
+                    query.reply_err(
+                        RegistryError(error="internal error").encode(),
+                        encoding=encoding(RegistryError.ENCODING),
+                    )
+
+    def _answer(self, kind: QueryKind, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        channel = keys.channel_of(key)
+        if kind == "announce":
+            announce = self.registry.announce(channel)
+            query.reply(
+                keys.model_announce(channel),
+                announce.encode(),
+                encoding=encoding(Announce.ENCODING),
+            )
+        elif kind == "weights":
+            version = keys.version_of(key)
+            _, manifest, weights = self.registry.channel(channel).files(version)
+            query.reply(
+                keys.model_weights(channel, version),
+                WeightsBundle(manifest, weights).encode(),
+                encoding=encoding(WeightsBundle.ENCODING),
+            )  # replies block when congested; their priority is the querier's (its get)
+        else:
+            request = RegistryRequest.from_parameters_text(str(query.parameters))
+            reply, entry = self.registry.handle(channel, request)
+            if entry is not None:
+                self._event(
+                    "activation", {"channel": channel, **_AUDIT.dump_python(entry, mode="json")}
+                )
+                self._announce_now.set()
+            query.reply(
+                keys.model_registry(channel),
+                reply.encode(),
+                encoding=encoding(RegistryReply.ENCODING),
+            )
+
+    # ------------------------------------------------------------ event log
+
+    def _event(self, kind: str, payload: Mapping[str, Any]) -> None:
+        events = self._events
+        if events is None:
+            return
+        try:
+            events.write_event(time.time_ns(), kind, payload)
+        except (OSError, ValueError, TypeError) as err:
+            _log.error("event log: cannot write %s: %s", kind, err)

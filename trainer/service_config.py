@@ -1,0 +1,99 @@
+"""``TrainerServiceConfig``: every setting of the trainer service and its default, in one place.
+
+Loaded with ``common.config.load_config``: these defaults < ``deploy/trainer.yaml`` <
+``RANGETEACH_TRAINER_*`` environment variables < the command line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Self
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from common.bus import ZenohSettings
+from common.messages import ChannelName, RobotName, TrainerName
+from trainer.rounds import RoundConfig
+from trainer.spool import SpoolConfig
+
+_FROZEN = ConfigDict(frozen=True, extra="forbid")
+MiB = 1 << 20
+
+
+class EventLogConfig(BaseModel):
+    """The service's own MCAP event log (frames received, rounds, activations), rotated."""
+
+    model_config = _FROZEN
+
+    max_bytes: int = Field(default=64 * MiB, ge=MiB)
+    max_seconds: float = Field(default=3600.0, gt=0.0)
+    flush_interval_s: float = Field(default=2.0, gt=0.0)
+
+
+class TrainerServiceConfig(BaseModel):
+    """The trainer service: one trainer serving one or more model channels."""
+
+    model_config = _FROZEN
+
+    name: TrainerName = "trainer"
+    channels: tuple[ChannelName, ...] = Field(default=("default",), min_length=1)
+    channel_robots: dict[ChannelName, tuple[RobotName, ...]] = Field(
+        default_factory=dict,
+        description="robots whose keyframes train a channel; a channel not listed takes all",
+    )
+    data_dir: Path = Path("var/trainer")
+    signing_key: Path | None = Field(
+        default=None, description="Ed25519 private key (PEM); None: DATA_DIR/keys/trainer.key"
+    )
+    trusted_keys: tuple[Path, ...] = Field(
+        default=(), description="older trainer public keys whose versions may be rolled back to"
+    )
+    init_model: Path | None = Field(
+        default=None, description="weights directory that seeds a channel without versions"
+    )
+    zenoh: ZenohSettings = ZenohSettings()
+    rounds: RoundConfig = RoundConfig()
+    device: str = Field(default="auto", description="auto: CUDA when present")
+    spool: SpoolConfig = SpoolConfig()
+    log: EventLogConfig = EventLogConfig()
+    announce_interval_s: float = Field(default=2.0, gt=0.0, description="heartbeat")
+    ack_interval_s: float = Field(default=0.2, gt=0.0, description="acks batched this long")
+    inbox_frames: int = Field(
+        default=2048, ge=1, description="keyframes queued for the spool; more drop (resent)"
+    )
+    inbox_queries: int = Field(default=256, ge=1, description="queries queued for answers")
+    stats_interval_s: float = Field(default=30.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _robots_of_served_channels(self) -> Self:
+        unknown = set(self.channel_robots) - set(self.channels)
+        if unknown:
+            raise ValueError(f"channel_robots names channels not served: {sorted(unknown)}")
+        if len(set(self.channels)) != len(self.channels):
+            raise ValueError(f"channels repeat: {list(self.channels)}")
+        return self
+
+    @property
+    def key_path(self) -> Path:
+        return self.signing_key or self.data_dir / "keys" / "trainer.key"
+
+    @property
+    def registry_dir(self) -> Path:
+        return self.data_dir / "registry"
+
+    @property
+    def spool_dir(self) -> Path:
+        return self.data_dir / "spool"
+
+    @property
+    def log_dir(self) -> Path:
+        return self.data_dir / "logs"
+
+    @property
+    def rounds_dir(self) -> Path:
+        return self.data_dir / "rounds"
+
+    def trains_on(self, channel: str, robot: str) -> bool:
+        """Whether ``robot``'s keyframes train ``channel``."""
+        robots = self.channel_robots.get(channel)
+        return robots is None or robot in robots

@@ -1,0 +1,155 @@
+"""``trainer-service``: spool robots' keyframes, fine-tune in rounds, serve signed versions.
+
+``main()`` parses the command line and calls ``run(config)``; tests call ``run`` directly.
+Settings: ``TrainerServiceConfig`` defaults < ``--config`` YAML (see ``deploy/trainer.yaml``)
+< ``RANGETEACH_TRAINER_*`` environment variables (``RANGETEACH_TRAINER_ROUNDS__MAX_STEPS=50``)
+< flags. SIGINT and SIGTERM end a running round at its next step, finish the MCAP files and
+close the session.
+
+Offline: ``--replay FILES...`` trains rounds from recorded edge logs, spool files or any
+dataset file into the registry, without a network. ``--generate-key DIR`` writes the
+trainer's Ed25519 key pair (``DIR/trainer.key``, 0600, and ``DIR/trainer.pub`` for the
+edges' ``trusted_keys``) and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from pydantic import ValidationError
+
+from common.config import ConfigError, load_config
+from common.runlog import RunLog
+from common.shutdown import stop_on_signals
+from common.signing import SigningKeyError, write_keypair
+from trainer.rounds import ChannelTrainer, RoundResult, replay_rounds
+from trainer.service import TrainerService, open_registry
+from trainer.service_config import TrainerServiceConfig
+from trainer.spool import load_frames
+
+_log = logging.getLogger("rangeteach.trainer")
+
+ENV_PREFIX = "RANGETEACH_TRAINER_"
+KEY_NAME = "trainer"
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+def run(config: TrainerServiceConfig, *, stop: threading.Event | None = None) -> int:
+    """Serve until ``stop`` is set or a signal arrives."""
+    stop = stop or threading.Event()
+    with stop_on_signals(stop), TrainerService(config):
+        stop.wait()
+    return 0
+
+
+def replay(config: TrainerServiceConfig, files: Sequence[Path]) -> list[RoundResult]:
+    """Rounds over recorded frames, as if they had arrived live, into the registry."""
+    registry = open_registry(config)
+    frames = [f for path in files for f in load_frames(path)]
+    _log.info("replaying %d frames of %d files", len(frames), len(files))
+    results: list[RoundResult] = []
+    with RunLog(config.log_dir, config.name, None) as events:
+
+        def event(kind: str, payload: Mapping[str, Any]) -> None:
+            events.write_event(time.time_ns(), kind, payload)
+
+        for channel in config.channels:
+            trainer = ChannelTrainer(
+                registry.channel(channel),
+                config.rounds,
+                workdir=config.rounds_dir,
+                trainer=config.name,
+                device=config.device,
+                events=event,
+            )
+            ours = [f for f in frames if config.trains_on(channel, f.robot)]
+            results += replay_rounds(trainer, ours, config.rounds)
+    return results
+
+
+def results_table(results: Sequence[RoundResult]) -> str:
+    """One line per round: outcome, versions, the gate metric of candidate and parent."""
+    lines = [f"{'channel':<16} {'outcome':<10} {'parent':>6} {'version':>7}  verdict"]
+    for r in results:
+        version = "-" if r.version is None else str(r.version)
+        lines.append(f"{r.channel:<16} {r.outcome:<10} {r.parent:>6} {version:>7}  {r.reason}")
+    return "\n".join(lines)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="trainer-service",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--config", type=Path, help="YAML overrides (see deploy/trainer.yaml)")
+    p.add_argument("--channel", action="append", help="a model channel to serve (repeatable)")
+    p.add_argument("--data-dir", type=Path, help="registry, spool and logs go here")
+    p.add_argument("--signing-key", type=Path, help="Ed25519 private key (PEM)")
+    p.add_argument("--init-model", type=Path, help="weights directory seeding a new channel")
+    p.add_argument("--connect", nargs="+", metavar="ENDPOINT", help="e.g. tcp/10.0.0.1:7447")
+    p.add_argument("--listen", nargs="+", metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447")
+    p.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 (deploy/zenoh-*.json5)")
+    p.add_argument("--device", help="auto, cpu, cuda, cuda:1, ...")
+    p.add_argument("--replay", type=Path, nargs="+", metavar="FILE", help="train offline")
+    p.add_argument("--generate-key", type=Path, metavar="DIR", help="write a key pair, exit")
+    return p
+
+
+def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The flags that were given, nested as TrainerServiceConfig fields."""
+    zenoh_given = {
+        "connect": args.connect,
+        "listen": args.listen,
+        "config_file": args.zenoh_config,
+    }
+    given = {
+        "channels": args.channel,
+        "data_dir": args.data_dir,
+        "signing_key": args.signing_key,
+        "init_model": args.init_model,
+        "device": args.device,
+        "zenoh": {k: v for k, v in zenoh_given.items() if v is not None} or None,
+    }
+    return {k: v for k, v in given.items() if v is not None}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
+    zenoh.init_log_from_env_or("error")
+    args = parser().parse_args(argv)
+    if args.generate_key is not None:
+        try:
+            private, public = write_keypair(args.generate_key, KEY_NAME)
+        except (FileExistsError, OSError, ValueError) as err:
+            print(f"trainer-service: {err}", file=sys.stderr)
+            return 2
+        print(f"wrote {private} (keep it secret) and {public} (give it to the edges)")
+        return 0
+    try:
+        config = load_config(
+            TrainerServiceConfig, path=args.config, env_prefix=ENV_PREFIX, cli=cli_overrides(args)
+        )
+    except (ConfigError, ValidationError) as err:
+        print(f"trainer-service: invalid configuration: {err}", file=sys.stderr)
+        return 2
+    try:
+        if args.replay:
+            print(results_table(replay(config, args.replay)))
+            return 0
+        return run(config)
+    except (SigningKeyError, ValueError, OSError) as err:
+        print(f"trainer-service: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -20,10 +20,13 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, TypeVar
 
+import torch
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -40,7 +43,7 @@ from common.messages import (
 )
 from common.models.registry_cli import RegistryQueryError, query_registry
 from common.signing import load_public_key, write_keypair
-from demo.report import VersionScore, plot_versions, score_version, version_table
+from demo.report import VersionScore, heldout_frames, plot_versions, score_version, version_table
 from demo.session import free_port, query_one
 
 log = logging.getLogger("rangeteach.demo")
@@ -63,11 +66,12 @@ class DemoConfig(BaseModel):
     robot: str = "sim-jrdb"
     rounds: int = Field(2, ge=1, description="fine-tuning rounds to wait for")
     heldout_seed: int = Field(1000, description="never the edge's seed: unseen places and crowds")
-    heldout_sequences: int = Field(2, ge=1)
-    heldout_seconds: float = Field(15.0, gt=0.0)
+    heldout_sequences: int = Field(6, ge=1, description="six places: one crowd is no test")
+    heldout_seconds: float = Field(5.0, gt=0.0)
     threads_per_service: int = Field(1, ge=1, description="torch threads of each service")
     timeout_s: float = Field(540.0, gt=0.0, description="give up waiting for the rounds")
     query_timeout_s: float = Field(10.0, gt=0.0)
+    scoring_workers: int = Field(2, ge=1, description="versions scored at once, 1 thread each")
 
 
 @dataclass
@@ -314,7 +318,14 @@ def run(config: DemoConfig) -> int:
         services.stop()
     trusted = [load_public_key(public_key)]
     held_out = (config.heldout_seed, config.heldout_sequences, config.heldout_seconds)
-    scores = [score_version(listing, bundle, trusted, *held_out) for bundle in bundles]
+    heldout_frames(*held_out)  # simulate once, before the workers share it
+    # One torch thread per version, versions side by side: two threads per process stall
+    # each other whenever anything else runs on a 2-core machine (measured 3.5x slower).
+    torch.set_num_threads(1)
+    with ThreadPoolExecutor(max_workers=config.scoring_workers) as pool:
+        scores = list(
+            pool.map(partial(score_version, listing, trusted=trusted, held_out=held_out), bundles)
+        )
     timings["total"] = time.monotonic() - start
     return report(config, listing, scores, timings)
 

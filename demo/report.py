@@ -46,18 +46,18 @@ def heldout_frames(seed: int, sequences: int, seconds: float) -> tuple[tuple[Fra
 def score_version(
     listing: RegistryReply,
     bundle: WeightsBundle,
+    *,
     trusted: Sequence[Ed25519PublicKey],
-    seed: int,
-    sequences: int,
-    seconds: float,
+    held_out: tuple[int, int, float],
 ) -> VersionScore:
-    """Verify a fetched version as an edge would, then evaluate it (SPEC 7)."""
+    """Verify a fetched version as an edge would, then evaluate it (SPEC 7) on the
+    ``held_out`` (seed, sequences, seconds) simulation."""
     network, manifest = load_weights_bytes(bundle.manifest, bundle.weights)
     verify_manifest(manifest, trusted)
     summary = _summary_of(listing, manifest.sha256)
     model = prepare_model(network, manifest, version=str(summary.version))
     detections, truths = [], []
-    for stream in heldout_frames(seed, sequences, seconds):
+    for stream in heldout_frames(*held_out):
         d, t = detect_frames(model, stream)
         detections += d
         truths += t

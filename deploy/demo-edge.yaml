@@ -1,12 +1,13 @@
-# edge-agent for `make demo`: the simulated jrdb-like robot at twice real time, so that the
-# trainer gets a round's keyframes in about a minute. Defaults: edge/config.py (EdgeConfig).
+# edge-agent for `make demo`: the simulated jrdb-like robot at three times real time, a new
+# place and crowd every 10 s, so that a round's keyframes come from many places within a
+# minute. Defaults: edge/config.py (EdgeConfig).
 source:
   kind: sim
   preset: jrdb-like
   seed: 7
-  speed: 2.0
-  sequence_seconds: 40.0
-keyframe_hz: 5.0
+  speed: 3.0
+  sequence_seconds: 10.0
+keyframe_hz: 3.3
 stats_interval_s: 20.0
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5

@@ -1,12 +1,15 @@
-# trainer-service for `make demo`: short rounds so that two fit in a few minutes on a
-# 2-core CPU next to the edge. Defaults: trainer/service_config.py, trainer/rounds.py.
+# trainer-service for `make demo`: two short rounds that fit in a few minutes on a 2-core
+# CPU next to the edge. Defaults: trainer/service_config.py, trainer/rounds.py.
 rounds:
-  min_new_frames: 400
-  max_steps: 200
-  lr: 5.0e-4
+  min_new_frames: 800
+  window_frames: 1600       # round 2 fine-tunes round 1's version on everything so far
+  passes: 2
+  max_steps: 250
+  lr: 1.0e-3                # decaying to lr_final over the passes: short rounds need the
+  lr_final: 1.0e-5          # release's fine-tuning step, not the endless stream's 5e-5
   cutouts_per_scan: 16
   min_val_frames: 40
-  max_val_frames: 120    # validating candidate and active takes ~10 s at this size
+  max_val_frames: 120       # validating candidate and active takes ~10 s at this size
 stats_interval_s: 20.0
 announce_interval_s: 1.0
 zenoh:

@@ -69,6 +69,10 @@ class RoundConfig(BaseModel):
         None, ge=1, description="updates per round; None: one pass over the window"
     )
     lr: float | None = Field(None, gt=0.0, description="None: the online schedule's 5e-5")
+    lr_final: float | None = Field(
+        None, gt=0.0, description="decay lr exponentially to this over the round; None: constant"
+    )
+    passes: int = Field(1, ge=1, description="passes over the window (max_steps caps them)")
     batch_size: int | None = Field(None, ge=1, description="None: the schedule's 8")
     cutouts_per_scan: int | Literal["auto"] | None = Field(
         "auto", description="DROW3 cutouts per scan; auto: 16 on CPU, all on CUDA"
@@ -373,6 +377,9 @@ class ChannelTrainer:
         updates: dict[str, Any] = {"num_scans": active.num_scans}
         if c.lr is not None:
             updates |= {"lr0": c.lr, "lr1": c.lr}
+        if c.lr_final is not None:
+            updates["lr1"] = c.lr_final
+        updates["epochs"] = c.passes
         if c.batch_size is not None:
             updates["batch_size"] = c.batch_size
         schedule = TrainSchedule.model_validate({**base.model_dump(), **updates})

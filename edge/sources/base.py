@@ -7,13 +7,16 @@ with the calibration (``Rig``) they were taken with. Use it as a context manager
 
 from __future__ import annotations
 
+import threading
 from abc import ABC, abstractmethod
+from collections.abc import Generator
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
 
 from common.frame import Frame
 from common.sensors import Rig
+from edge.sources.timeline import Pacer
 
 
 @dataclass(frozen=True)
@@ -55,3 +58,49 @@ class Source(ABC):
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+class PacedSource(Source):
+    """A source that releases frames of a generator when their stamps fall due.
+
+    Subclasses give ``_frames()`` (frames on one increasing clock, with their rig) and the
+    rig known before the first frame; pacing, the end and closing are the same for all.
+    """
+
+    def __init__(self, speed: float, rig: Rig) -> None:
+        self._stop = threading.Event()
+        self._pacer = Pacer(speed, self._stop)
+        self._rig = rig
+        self._pending: SourceFrame | None = None
+        self._exhausted = False
+        self._generator = self._frames()
+
+    @abstractmethod
+    def _frames(self) -> Generator[SourceFrame, None, None]:
+        """Every frame of the source in stamp order."""
+
+    @property
+    def rig(self) -> Rig:
+        return self._rig
+
+    @property
+    def exhausted(self) -> bool:
+        return self._exhausted
+
+    def read(self, timeout: float | None = None) -> SourceFrame | None:
+        if self._stop.is_set():
+            return None
+        if self._pending is None:
+            self._pending = next(self._generator, None)
+            if self._pending is None:
+                self._exhausted = True
+                return None
+        if not self._pacer.wait(self._pending.frame.scan.stamp_ns, timeout):
+            return None
+        item, self._pending = self._pending, None
+        self._rig = item.rig
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._generator.close()

@@ -8,18 +8,16 @@ file pairs them, paced by their stamps times ``speed``. Files play in the given 
 from __future__ import annotations
 
 import itertools
-import threading
 from collections.abc import Generator, Sequence
 from pathlib import Path
 
 from common.dataset import open_dataset, read_frames
-from common.sensors import Rig
 from common.sim.simulation import NS
-from edge.sources.base import Source, SourceFrame
-from edge.sources.timeline import Pacer, Timeline
+from edge.sources.base import PacedSource, SourceFrame
+from edge.sources.timeline import Timeline
 
 
-class ReplaySource(Source):
+class ReplaySource(PacedSource):
     """Replays ``files`` (checked at construction: DatasetError names a bad one)."""
 
     def __init__(
@@ -36,40 +34,9 @@ class ReplaySource(Source):
         self._rigs = tuple(open_dataset(f).rig for f in self._files)
         self._loop = loop
         self._tolerance_s = tolerance_s
-        self._stop = threading.Event()
-        self._pacer = Pacer(speed, self._stop)
-        self._rig = self._rigs[0]
-        self._frames = self._chained_frames()
-        self._pending: SourceFrame | None = None
-        self._exhausted = False
+        super().__init__(speed, self._rigs[0])
 
-    @property
-    def rig(self) -> Rig:
-        return self._rig
-
-    @property
-    def exhausted(self) -> bool:
-        return self._exhausted
-
-    def read(self, timeout: float | None = None) -> SourceFrame | None:
-        if self._stop.is_set():
-            return None
-        if self._pending is None:
-            self._pending = next(self._frames, None)
-            if self._pending is None:
-                self._exhausted = True
-                return None
-        if not self._pacer.wait(self._pending.frame.scan.stamp_ns, timeout):
-            return None
-        item, self._pending = self._pending, None
-        self._rig = item.rig
-        return item
-
-    def close(self) -> None:
-        self._stop.set()
-        self._frames.close()
-
-    def _chained_frames(self) -> Generator[SourceFrame, None, None]:
+    def _frames(self) -> Generator[SourceFrame, None, None]:
         timeline = Timeline()
         passes = itertools.count() if self._loop else range(1)
         for _ in passes:

@@ -10,11 +10,9 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import threading
 from collections.abc import Generator, Iterable, Iterator
 
 from common.frame import Frame
-from common.sensors import Rig
 from common.sim.scenarios import Preset
 from common.sim.simulation import (
     NS,
@@ -23,8 +21,8 @@ from common.sim.simulation import (
     assemble_frames,
     record_stamp,
 )
-from edge.sources.base import Source, SourceFrame
-from edge.sources.timeline import Pacer, Timeline
+from edge.sources.base import PacedSource, SourceFrame
+from edge.sources.timeline import Timeline
 
 ROUNDING_NS = 2  # camera stamps round (t + offset) and scans round t: they may differ by this
 
@@ -48,7 +46,7 @@ def in_stamp_order(records: Iterable[Record], spread_ns: int) -> Iterator[Record
         yield heapq.heappop(held)[2]
 
 
-class SimSource(Source):
+class SimSource(PacedSource):
     """A simulated robot of ``preset``, frames released ``speed`` times faster than real time."""
 
     def __init__(
@@ -72,38 +70,9 @@ class SimSource(Source):
         self._sequence_seconds = sequence_seconds
         self._first_sequence = first_sequence
         self._tolerance_s = tolerance_s
-        self._stop = threading.Event()
-        self._pacer = Pacer(speed, self._stop)
-        self._frames = self._chained_frames()
-        self._pending: Frame | None = None
-        self._exhausted = False
+        super().__init__(speed, preset.rig)
 
-    @property
-    def rig(self) -> Rig:
-        return self._preset.rig
-
-    @property
-    def exhausted(self) -> bool:
-        return self._exhausted
-
-    def read(self, timeout: float | None = None) -> SourceFrame | None:
-        if self._stop.is_set():
-            return None
-        if self._pending is None:
-            self._pending = next(self._frames, None)
-            if self._pending is None:
-                self._exhausted = True
-                return None
-        if not self._pacer.wait(self._pending.scan.stamp_ns, timeout):
-            return None
-        frame, self._pending = self._pending, None
-        return SourceFrame(frame, self.rig)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._frames.close()
-
-    def _chained_frames(self) -> Generator[Frame, None, None]:
+    def _frames(self) -> Generator[SourceFrame, None, None]:
         timeline = Timeline()
         gap_ns = round(self._preset.rig.lidar.period_s * NS)
         sequences = itertools.count(self._first_sequence)
@@ -111,7 +80,7 @@ class SimSource(Source):
             for i, frame in enumerate(self._sequence_frames(sequence, duration)):
                 if i == 0:
                     timeline.start_segment(frame.scan.stamp_ns, gap_ns)
-                yield timeline.place(frame)
+                yield SourceFrame(timeline.place(frame), self._preset.rig)
 
     def _durations(self) -> Iterator[float]:
         """How long each sequence runs: ``sequence_seconds`` until ``seconds`` are used up."""

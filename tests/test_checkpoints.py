@@ -9,31 +9,16 @@ import pytest
 import torch
 from pydantic import ValidationError
 from torch import nn
+from trained_nets import JRDB_SPAAM, trained_like
 
 from common.models import DROW3, DRSPAAM
 from common.models.checkpoints import (
     ArchConfig,
     CheckpointError,
-    Network,
     build_model,
     from_reference_checkpoint,
     read_reference_checkpoint,
 )
-
-JRDB_SPAAM = {"window_size": 17, "panoramic_scan": True}
-
-
-def trained_like(arch: str, seed: int, **kwargs: Any) -> Network:
-    """A network whose BatchNorm statistics are not the defaults, so buffers must load too."""
-    torch.manual_seed(seed)
-    net = build_model(arch, **kwargs)
-    for module in net.modules():
-        if isinstance(module, nn.BatchNorm1d):
-            assert module.running_mean is not None and module.running_var is not None
-            module.running_mean.normal_(0.0, 0.5)
-            module.running_var.uniform_(0.5, 2.0)
-            module.weight.data.uniform_(0.5, 1.5)
-    return net.eval()
 
 
 def save_release(path: Path, net: nn.Module, optimizer_state: Any = None) -> Path:

@@ -15,10 +15,11 @@ import torch
 from pydantic import ValidationError
 from safetensors.torch import save as safetensors_save
 from torch import nn
+from trained_nets import JRDB_SPAAM, trained_like
 
 from common.cutout import CutoutParams
 from common.models import DRSPAAM
-from common.models.checkpoints import ArchConfig, Network, build_model
+from common.models.checkpoints import ArchConfig
 from common.models.cli import register
 from common.weights import (
     MANIFEST_FILE,
@@ -32,20 +33,6 @@ from common.weights import (
     save_weights,
     weights_to_bytes,
 )
-
-JRDB_SPAAM = {"window_size": 17, "panoramic_scan": True}
-
-
-def random_net(arch: str, seed: int, **kwargs: Any) -> Network:
-    """Non-default BatchNorm statistics too, so that buffers must round-trip."""
-    torch.manual_seed(seed)
-    net = build_model(arch, **kwargs)
-    for module in net.modules():
-        if isinstance(module, nn.BatchNorm1d):
-            assert module.running_mean is not None and module.running_var is not None
-            module.running_mean.normal_(0.0, 0.5)
-            module.running_var.uniform_(0.5, 2.0)
-    return net.eval()
 
 
 def info_for(arch: str, **kwargs: Any) -> ModelInfo:
@@ -62,12 +49,12 @@ def same_outputs(a: nn.Module, b: nn.Module, t: int) -> bool:
 @pytest.fixture(scope="module")
 def drow_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     directory = tmp_path_factory.mktemp("drow3")
-    save_weights(directory, random_net("drow3", 0), info_for("drow3"))
+    save_weights(directory, trained_like("drow3", 0), info_for("drow3"))
     return directory
 
 
 def test_round_trip_gives_identical_outputs_and_a_verified_manifest(tmp_path: Path) -> None:
-    net = random_net("drow3", 0)
+    net = trained_like("drow3", 0)
     info = ModelInfo(
         arch=ArchConfig.of("drow3"),
         beam_order="cw",
@@ -96,7 +83,7 @@ def test_round_trip_gives_identical_outputs_and_a_verified_manifest(tmp_path: Pa
 
 
 def test_dr_spaam_jrdb_config_survives_the_round_trip(tmp_path: Path) -> None:
-    net = random_net("dr_spaam", 0, **JRDB_SPAAM)
+    net = trained_like("dr_spaam", 0, **JRDB_SPAAM)
     save_weights(tmp_path, net, info_for("dr_spaam", **JRDB_SPAAM))
     loaded, manifest = load_weights(tmp_path)
     assert isinstance(loaded, DRSPAAM)
@@ -107,7 +94,7 @@ def test_dr_spaam_jrdb_config_survives_the_round_trip(tmp_path: Path) -> None:
 
 
 def test_bytes_round_trip_and_storage_dtypes() -> None:
-    net = random_net("drow3", 1)
+    net = trained_like("drow3", 1)
     payload = weights_to_bytes(net, info_for("drow3"))
     loaded, _ = load_weights_bytes(payload.manifest, payload.weights)
     assert same_outputs(loaded, net, t=1)
@@ -117,7 +104,7 @@ def test_bytes_round_trip_and_storage_dtypes() -> None:
 
 
 def test_a_half_precision_model_is_stored_as_float32() -> None:
-    net = random_net("drow3", 1)
+    net = trained_like("drow3", 1)
     expected = net.state_dict()["conv_cls.weight"].half().float()
     payload = weights_to_bytes(net.half(), info_for("drow3"))
     loaded, _ = load_weights_bytes(payload.manifest, payload.weights)
@@ -166,7 +153,7 @@ def test_weights_of_another_arch_are_rejected(drow_dir: Path) -> None:
 def test_tensors_of_the_wrong_dtype_are_rejected(drow_dir: Path) -> None:
     state = {
         k: v.double() if v.is_floating_point() else v
-        for k, v in random_net("drow3", 0).state_dict().items()
+        for k, v in trained_like("drow3", 0).state_dict().items()
     }
     weights = safetensors_save(state)
     manifest = manifest_with(drow_dir, sha256=hashlib.sha256(weights).hexdigest())
@@ -210,16 +197,20 @@ def test_model_info_checks_its_parts() -> None:
 
 def test_saving_checks_the_model_and_keeps_existing_models(tmp_path: Path) -> None:
     with pytest.raises(WeightsError, match="the model does not fit dr_spaam"):
-        save_weights(tmp_path / "a", random_net("drow3", 0), info_for("dr_spaam"))
+        save_weights(tmp_path / "a", trained_like("drow3", 0), info_for("dr_spaam"))
     assert not (tmp_path / "a").exists()
-    save_weights(tmp_path / "b", random_net("drow3", 0), info_for("drow3"))
+    save_weights(tmp_path / "b", trained_like("drow3", 0), info_for("drow3"))
     first = read_manifest(tmp_path / "b")
     with pytest.raises(FileExistsError, match="already holds a model"):
-        save_weights(tmp_path / "b", random_net("drow3", 1), info_for("drow3"))
+        save_weights(tmp_path / "b", trained_like("drow3", 1), info_for("drow3"))
     assert read_manifest(tmp_path / "b") == first
     later = datetime.fromisoformat("2030-01-01T00:00:00+00:00")
     second = save_weights(
-        tmp_path / "b", random_net("drow3", 1), info_for("drow3"), created_at=later, overwrite=True
+        tmp_path / "b",
+        trained_like("drow3", 1),
+        info_for("drow3"),
+        created_at=later,
+        overwrite=True,
     )
     assert second.sha256 != first.sha256 and second.created_at == later
     assert load_weights(tmp_path / "b")[1] == second
@@ -237,7 +228,7 @@ def run_cli(argv: list[str]) -> int:
 def test_import_reference_command_writes_a_loadable_directory(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    net = random_net("dr_spaam", 2, **JRDB_SPAAM)
+    net = trained_like("dr_spaam", 2, **JRDB_SPAAM)
     ckpt = tmp_path / "ckpt_jrdb_ann_dr_spaam_e20.pth"
     torch.save(
         {"epoch": 3, "step": 100, "model_state": net.state_dict(), "optimizer_state": None}, ckpt

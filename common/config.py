@@ -34,6 +34,18 @@ def deep_merge(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[st
     return merged
 
 
+def nest(dotted: Mapping[str, Any]) -> dict[str, Any]:
+    """{"a.b": 1, "c": 2} -> {"a": {"b": 1}, "c": 2}."""
+    out: dict[str, Any] = {}
+    for path, value in dotted.items():
+        *parents, leaf = path.split(".")
+        node = out
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out
+
+
 def read_yaml(path: Path) -> dict[str, Any]:
     try:
         data = yaml.safe_load(path.read_text())
@@ -68,7 +80,8 @@ def load_config(
     cli: Mapping[str, Any] | None = None,
     environ: Mapping[str, str] | None = None,
 ) -> ModelT:
-    """Resolve a config from its layers; CLI values of None mean "not given"."""
+    """Resolve a config from its layers; CLI values of None mean "not given", and a dotted
+    CLI key sets a nested field (``{"zenoh.connect": [...]}``)."""
     layers: dict[str, Any] = {}
     if path is not None:
         layers = deep_merge(layers, read_yaml(path))
@@ -77,5 +90,5 @@ def load_config(
             layers, env_overrides(env_prefix, os.environ if environ is None else environ)
         )
     if cli:
-        layers = deep_merge(layers, {k: v for k, v in cli.items() if v is not None})
+        layers = deep_merge(layers, nest({k: v for k, v in cli.items() if v is not None}))
     return model.model_validate(layers)

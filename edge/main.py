@@ -102,7 +102,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The flags that were given, nested as EdgeConfig fields."""
+    """The flags, as EdgeConfig fields (dotted: nested; None: not given)."""
     given = {
         "robot": args.robot,
         "channel": args.channel,
@@ -123,19 +123,7 @@ def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "trusted_keys": args.trusted_key,
         "precision": args.precision,
     }
-    return nest({k: v for k, v in given.items() if v is not None})
-
-
-def nest(dotted: Mapping[str, Any]) -> dict[str, Any]:
-    """{"a.b": 1, "c": 2} -> {"a": {"b": 1}, "c": 2}."""
-    out: dict[str, Any] = {}
-    for path, value in dotted.items():
-        *parents, leaf = path.split(".")
-        node = out
-        for part in parents:
-            node = node.setdefault(part, {})
-        node[leaf] = value
-    return out
+    return given
 
 
 def resolve_config(

@@ -54,3 +54,11 @@ def test_deep_merge_keeps_untouched_keys() -> None:
         "a": {"b": 5, "c": 2},
         "d": 3,
     }
+
+
+def test_dotted_cli_keys_set_nested_fields_and_none_is_not_given(tmp_path: Path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("inner:\n  rate: 2.5\n  name: yaml\n")
+    cli = {"inner.name": "cli", "inner.rate": None, "seed": None}
+    cfg = load_config(Outer, path=path, cli=cli, environ={})
+    assert cfg == Outer(seed=0, inner=Inner(rate=2.5, name="cli"))

@@ -105,21 +105,17 @@ def parser() -> argparse.ArgumentParser:
 
 
 def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The flags that were given, nested as TrainerServiceConfig fields."""
-    zenoh_given = {
-        "connect": args.connect,
-        "listen": args.listen,
-        "config_file": args.zenoh_config,
-    }
-    given = {
+    """The flags, as TrainerServiceConfig fields (dotted: nested; None: not given)."""
+    return {
         "channels": args.channel,
         "data_dir": args.data_dir,
         "signing_key": args.signing_key,
         "init_model": args.init_model,
         "device": args.device,
-        "zenoh": {k: v for k, v in zenoh_given.items() if v is not None} or None,
+        "zenoh.connect": args.connect,
+        "zenoh.listen": args.listen,
+        "zenoh.config_file": args.zenoh_config,
     }
-    return {k: v for k, v in given.items() if v is not None}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

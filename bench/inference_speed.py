@@ -39,13 +39,19 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.cutout import PADDING, scans_to_cutout, scans_to_cutout_torch
-from common.detection import postprocess
-from common.detector import Runner, eager_runner, network_view, to_scan_frame
-from common.evaluation import ap_report, evaluate, filter_visible, stack_detections, stack_truth
-from common.frame import Frame, GroundTruth
-from common.models import DRSPAAM, Network, build_model, from_reference_checkpoint
-from common.models.fast import compile_for_inference
+from common.data.frame import Frame, GroundTruth
+from common.perception.cutout import PADDING, scans_to_cutout, scans_to_cutout_torch
+from common.perception.detection import postprocess
+from common.perception.detector import Runner, eager_runner, network_view, to_scan_frame
+from common.perception.evaluation import (
+    ap_report,
+    evaluate,
+    filter_visible,
+    stack_detections,
+    stack_truth,
+)
+from common.perception.models import DRSPAAM, Network, build_model, from_reference_checkpoint
+from common.perception.models.fast import compile_for_inference
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 

@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 from importlib.metadata import entry_points
 
-from common.mcaplog import DatasetError
+from common.data.mcaplog import DatasetError
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -30,10 +30,10 @@ import torch
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
-from common import keys
-from common.bus import ZenohSettings, open_session
 from common.config import load_config
-from common.messages import (
+from common.wire import keys
+from common.wire.bus import ZenohSettings, open_session
+from common.wire.messages import (
     MessageError,
     ModelEvent,
     RegistryError,
@@ -41,8 +41,8 @@ from common.messages import (
     RegistryRequest,
     WeightsBundle,
 )
-from common.models.registry_cli import RegistryQueryError, query_registry
-from common.signing import load_public_key, write_keypair
+from common.wire.registry_client import RegistryQueryError, query_registry
+from common.wire.signing import load_public_key, write_keypair
 from demo.report import VersionScore, heldout_frames, plot_versions, score_version, version_table
 from demo.session import free_port, query_one
 

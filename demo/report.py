@@ -10,16 +10,16 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from common.detector import prepare_model
-from common.eval_cli import detect_frames
-from common.evaluation import ap_report
+from common.data.frame import Frame
 from common.figures import save_figure
-from common.frame import Frame
-from common.messages import RegistryReply, VersionSummary, WeightsBundle
-from common.signing import verify_manifest
+from common.perception.detector import prepare_model
+from common.perception.eval_cli import detect_frames
+from common.perception.evaluation import ap_report
+from common.perception.weights import load_weights_bytes
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
-from common.weights import load_weights_bytes
+from common.wire.messages import RegistryReply, VersionSummary, WeightsBundle
+from common.wire.signing import verify_manifest
 
 
 @dataclass(frozen=True)

@@ -35,11 +35,14 @@ import numpy as np
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from common import bus, keys
-from common.detector import Detector, ScanDetections, ScanError, check_scan
-from common.frame import Frame
-from common.inbox import BoundedQueue, DropCounter, LatestSlot
-from common.messages import (
+from common.data.frame import Frame
+from common.data.runlog import RunLog
+from common.data.sensors import LidarSpec, Rig
+from common.perception.detector import Detector, ScanDetections, ScanError, check_scan
+from common.perception.weights import ScanGeometry
+from common.wire import bus, keys
+from common.wire.inbox import BoundedQueue, DropCounter, LatestSlot
+from common.wire.messages import (
     BoxesMsg,
     DetectionsMsg,
     FrameAck,
@@ -48,10 +51,7 @@ from common.messages import (
     ModelEvent,
     ScanMsg,
 )
-from common.runlog import RunLog
-from common.sensors import LidarSpec, Rig
-from common.signing import load_public_key
-from common.weights import ScanGeometry
+from common.wire.signing import load_public_key
 from edge.cache import ModelCache
 from edge.config import EdgeConfig
 from edge.follower import ModelFollower, RunningModel

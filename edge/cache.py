@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.atomicfile import replace_file
-from common.weights import MANIFEST_FILE, WEIGHTS_FILE, WeightsError, read_manifest
+from common.perception.weights import MANIFEST_FILE, WEIGHTS_FILE, WeightsError, read_manifest
 
 _log = logging.getLogger("rangeteach.edge.cache")
 

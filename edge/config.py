@@ -11,11 +11,11 @@ from typing import Any, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from common.bus import ZenohSettings
 from common.config import deep_merge
-from common.detector import Precision
-from common.messages import ChannelName, RobotName
+from common.perception.detector import Precision
 from common.sim.scenarios import Preset, PresetName, preset
+from common.wire.bus import ZenohSettings
+from common.wire.messages import ChannelName, RobotName
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 MIB = 1 << 20

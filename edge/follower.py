@@ -25,14 +25,15 @@ from typing import Literal
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from common import keys
-from common.detector import ANGLE_TOLERANCE, FULL_CIRCLE_TOLERANCE, LoadedModel, load_model
-from common.inbox import BoundedQueue, DropCounter
-from common.messages import Announce, EventKind, MessageError, ModelEvent, WeightsBundle
-from common.models.checkpoints import DRSPAAMParams
-from common.sensors import LidarSpec
-from common.signing import verify_manifest
-from common.weights import (
+from common.data.sensors import LidarSpec
+from common.perception.detector import (
+    ANGLE_TOLERANCE,
+    FULL_CIRCLE_TOLERANCE,
+    LoadedModel,
+    load_model,
+)
+from common.perception.models.checkpoints import DRSPAAMParams
+from common.perception.weights import (
     MANIFEST_FILE,
     WEIGHTS_FILE,
     Manifest,
@@ -40,6 +41,10 @@ from common.weights import (
     load_weights_bytes,
     read_manifest,
 )
+from common.wire import keys
+from common.wire.inbox import BoundedQueue, DropCounter
+from common.wire.messages import Announce, EventKind, MessageError, ModelEvent, WeightsBundle
+from common.wire.signing import verify_manifest
 from edge.cache import CachedVersion, ModelCache
 from edge.config import EdgeConfig
 

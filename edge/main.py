@@ -20,13 +20,13 @@ from typing import Any, get_args
 import zenoh
 from pydantic import ValidationError
 
-from common import bus
 from common.config import ConfigError, load_config
-from common.dataset import DatasetError
-from common.detector import Precision
+from common.data.dataset import DatasetError
+from common.perception.detector import Precision
 from common.shutdown import stop_on_signals
-from common.signing import SigningKeyError
 from common.sim.scenarios import PRESET_NAMES
+from common.wire import bus
+from common.wire.signing import SigningKeyError
 from edge.agent import EdgeAgent
 from edge.config import EdgeConfig, SourceConfig
 from edge.sources import ReplaySource, SimSource, Source

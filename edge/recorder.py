@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from common.inbox import BoundedQueue, DropCounter
-from common.runlog import RunLog
-from common.sensors import Rig
+from common.data.runlog import RunLog
+from common.data.sensors import Rig
+from common.wire.inbox import BoundedQueue, DropCounter
 from edge.sources.base import SourceFrame
 
 _log = logging.getLogger("rangeteach.edge.recorder")

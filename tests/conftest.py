@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from common.bus import Mode, ZenohSettings
+from common.wire.bus import Mode, ZenohSettings
 
 LOOPBACK = "127.0.0.1"
 

@@ -9,11 +9,10 @@ from pathlib import Path
 import torch
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from common.models import DROW3
-from common.models.checkpoints import ArchConfig
-from common.sensors import LidarSpec
-from common.signing import sign_manifest
-from common.weights import (
+from common.data.sensors import LidarSpec
+from common.perception.models import DROW3
+from common.perception.models.checkpoints import ArchConfig
+from common.perception.weights import (
     MANIFEST_FILE,
     WEIGHTS_FILE,
     ModelInfo,
@@ -21,6 +20,7 @@ from common.weights import (
     parse_manifest,
     weights_to_bytes,
 )
+from common.wire.signing import sign_manifest
 
 
 @dataclass(frozen=True)

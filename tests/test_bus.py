@@ -13,9 +13,18 @@ import pytest
 import zenoh
 from conftest import ZenohLink, ZenohRouter, endpoint, free_port, hermetic, wait_until
 
-from common import keys
-from common.bus import ZenohSettings, encoding, open_session, put, session_identity, zenoh_config
-from common.messages import (
+from common.sim.scenarios import preset
+from common.sim.simulation import simulate_frames
+from common.wire import keys
+from common.wire.bus import (
+    ZenohSettings,
+    encoding,
+    open_session,
+    put,
+    session_identity,
+    zenoh_config,
+)
+from common.wire.messages import (
     Announce,
     BoxesMsg,
     DetectionsMsg,
@@ -27,8 +36,6 @@ from common.messages import (
     ScanMsg,
     WeightsBundle,
 )
-from common.sim.scenarios import preset
-from common.sim.simulation import simulate_frames
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 SHA = "c" * 64

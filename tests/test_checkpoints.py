@@ -11,8 +11,8 @@ from pydantic import ValidationError
 from torch import nn
 from trained_nets import JRDB_SPAAM, trained_like
 
-from common.models import DROW3, DRSPAAM
-from common.models.checkpoints import (
+from common.perception.models import DROW3, DRSPAAM
+from common.perception.models.checkpoints import (
     ArchConfig,
     CheckpointError,
     build_model,

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.cutout import (
+from common.perception.cutout import (
     PADDING,
     CutoutParams,
     sanitize_ranges,

@@ -10,7 +10,7 @@ import numpy as np
 import orjson
 import pytest
 
-from common.dataset import (
+from common.data.dataset import (
     BOXES_SCHEMA,
     CALIBRATION_METADATA,
     DATASET_METADATA,
@@ -32,8 +32,8 @@ from common.dataset import (
     open_dataset,
     read_frames,
 )
-from common.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
-from common.mcaplog import (
+from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
+from common.data.mcaplog import (
     McapLog,
     McapWriter,
     SchemaSpec,
@@ -41,7 +41,7 @@ from common.mcaplog import (
     read_attachments,
     read_metadata,
 )
-from common.sensors import CylindricalCamera, LidarSpec, PinholeCamera, Rig, mount_camera
+from common.data.sensors import CylindricalCamera, LidarSpec, PinholeCamera, Rig, mount_camera
 
 MS = 1_000_000
 BEAMS = 64

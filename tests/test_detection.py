@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from common.cutout import sanitize_ranges
-from common.detection import Detections, postprocess, vote_positions
-from common.geometry import canonical_to_global, global_to_canonical, wrap_angle
+from common.data.geometry import canonical_to_global, global_to_canonical, wrap_angle
+from common.perception.cutout import sanitize_ranges
+from common.perception.detection import Detections, postprocess, vote_positions
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from common.cutout import CutoutParams
-from common.detector import (
+from common.data.frame import Scan
+from common.perception.cutout import CutoutParams
+from common.perception.detector import (
     Detector,
     LoadedModel,
     ScanError,
@@ -20,9 +21,8 @@ from common.detector import (
     load_model,
     loaded_model,
 )
-from common.frame import Scan
-from common.models import DROW3, DRSPAAM, ArchConfig
-from common.weights import ModelInfo, ScanGeometry, save_weights
+from common.perception.models import DROW3, DRSPAAM, ArchConfig
+from common.perception.weights import ModelInfo, ScanGeometry, save_weights
 
 BEAMS = 360
 INC = 2 * math.pi / BEAMS

@@ -24,10 +24,13 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from edge_models import TinyModel, geometry_of, tiny_model
 from pydantic import ValidationError
 
-from common import bus, keys
-from common.dataset import read_frames
-from common.mcaplog import McapLog
-from common.messages import (
+from common.data.dataset import read_frames
+from common.data.mcaplog import McapLog
+from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS
+from common.data.sensors import Rig
+from common.sim.scenarios import budget_robot, drow_like
+from common.wire import bus, keys
+from common.wire.messages import (
     Announce,
     DetectionsMsg,
     FrameAck,
@@ -35,10 +38,7 @@ from common.messages import (
     ModelEvent,
     WeightsBundle,
 )
-from common.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS
-from common.sensors import Rig
-from common.signing import load_private_key, write_keypair
-from common.sim.scenarios import budget_robot, drow_like
+from common.wire.signing import load_private_key, write_keypair
 from edge.agent import EdgeAgent
 from edge.cache import ModelCache
 from edge.config import EdgeConfig, FetchConfig, LogConfig, SourceConfig

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 from edge_models import TinyModel, tiny_model
 
-from common.detector import load_model
-from common.weights import read_manifest
+from common.perception.detector import load_model
+from common.perception.weights import read_manifest
 from edge.cache import COMMITTED_FILE, VERSIONS_DIR, ModelCache
 
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.dataset import DatasetError, read_frames
-from common.frame import Frame
+from common.data.dataset import DatasetError, read_frames
+from common.data.frame import Frame
 from common.sim.cli import write_sequence
 from common.sim.scenarios import Faults, Preset, budget_robot, drow_like
 from common.sim.simulation import SequenceSimulator, simulate_frames

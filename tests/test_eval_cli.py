@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from common.cli import main
-from common.models import DROW3, ArchConfig
+from common.perception.models import DROW3, ArchConfig
+from common.perception.weights import ModelInfo, save_weights
 from common.sim.cli import SimConfig, run_config
-from common.weights import ModelInfo, save_weights
 
 
 def test_eval_prints_ap_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
-from common.evaluation import (
+from common.data.frame import Frame, GroundTruth
+from common.perception.evaluation import (
     EvalResult,
     ap_report,
     count_scan_points,
@@ -19,8 +20,7 @@ from common.evaluation import (
     format_report,
     stack_truth,
 )
-from common.evaluation_plot import plot_pr
-from common.frame import Frame, GroundTruth
+from common.perception.evaluation_plot import plot_pr
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 

@@ -8,8 +8,8 @@ import pytest
 import torch
 from torch import nn
 
-from common.models import DROW3, DRSPAAM
-from common.models.fast import (
+from common.perception.models import DROW3, DRSPAAM
+from common.perception.models.fast import (
     ConvUnit,
     Kernel,
     banded_attend,

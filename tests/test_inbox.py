@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from common.inbox import BoundedQueue, DropCounter, LatestSlot
+from common.wire.inbox import BoundedQueue, DropCounter, LatestSlot
 
 
 def test_latest_slot_keeps_the_newest_and_counts_overwrites() -> None:
@@ -71,7 +71,7 @@ def test_drop_counter_counts_by_reason_and_rate_limits_its_log(
 ) -> None:
     clock = Clock()
     drops = DropCounter("edge.scan", clock=clock)
-    with caplog.at_level(logging.WARNING, logger="common.inbox"):
+    with caplog.at_level(logging.WARNING, logger="common.wire.inbox"):
         for _ in range(50):
             drops.drop("garbage", "MessageError: bad magic")
         drops.drop("stale")

@@ -15,9 +15,12 @@ import orjson
 import pytest
 import zenoh
 
-from common.dataset import encode_boxes, encode_scan_raw
-from common.frame import CameraBoxes, Frame, Scan
-from common.messages import (
+from common.data.dataset import encode_boxes, encode_scan_raw
+from common.data.frame import CameraBoxes, Frame, Scan
+from common.data.sensors import Rig
+from common.sim.scenarios import preset
+from common.sim.simulation import simulate_frames
+from common.wire.messages import (
     Announce,
     AuditEntry,
     BoxesMsg,
@@ -35,9 +38,6 @@ from common.messages import (
     VersionSummary,
     WeightsBundle,
 )
-from common.sensors import Rig
-from common.sim.scenarios import preset
-from common.sim.simulation import simulate_frames
 
 SHA_A = "a" * 64
 SHA_B = "0123456789abcdef" * 4

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from common.models import DROW3, DRSPAAM
+from common.perception.models import DROW3, DRSPAAM
 
 B, N, T, L = 2, 40, 3, 56
 

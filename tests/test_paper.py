@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from common.cli import main
-from common.detection import vote_positions
-from common.models import ArchConfig
+from common.perception.detection import vote_positions
+from common.perception.models import ArchConfig
+from common.perception.weights import ModelInfo, save_weights
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
-from common.weights import ModelInfo, save_weights
 from trainer.corrections import LabelCorrections, correct_targets
 from trainer.dataset import Recording, SampleConfig, TrainingSet, prepare_stream
 from trainer.paper import (

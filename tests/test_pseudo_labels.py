@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from common.cutout import PADDING, sanitize_ranges
-from common.frame import Frame
-from common.sensors import project_scan
+from common.data.frame import Frame
+from common.data.sensors import project_scan
+from common.perception.cutout import PADDING, sanitize_ranges
 from common.sim.scenarios import budget_robot, jrdb_like
 from common.sim.simulation import simulate_frames
 from trainer.pseudo_labels import (

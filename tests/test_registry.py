@@ -11,10 +11,16 @@ import torch
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from pydantic import TypeAdapter
 
-from common.messages import AuditEntry, RegistryRequest
-from common.models import ArchConfig
-from common.signing import verify_manifest
-from common.weights import MANIFEST_FILE, WEIGHTS_FILE, ModelInfo, parse_manifest, save_weights
+from common.perception.models import ArchConfig
+from common.perception.weights import (
+    MANIFEST_FILE,
+    WEIGHTS_FILE,
+    ModelInfo,
+    parse_manifest,
+    save_weights,
+)
+from common.wire.messages import AuditEntry, RegistryRequest
+from common.wire.signing import verify_manifest
 from trainer.registry import (
     AUDIT_FILE,
     STATE_FILE,

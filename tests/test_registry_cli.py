@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 from conftest import endpoint, free_port, hermetic, wait_until
 
-from common import bus, keys
 from common.cli import main
-from common.messages import Announce
-from common.signing import write_keypair
-from common.weights import read_manifest
+from common.perception.weights import read_manifest
+from common.wire import bus, keys
+from common.wire.messages import Announce
+from common.wire.signing import write_keypair
 from trainer.registry import DataWindow
 from trainer.rounds import RoundConfig
 from trainer.service import TrainerService

@@ -14,11 +14,11 @@ import numpy as np
 import orjson
 import pytest
 
-from common.dataset import open_dataset, read_frames
-from common.frame import Frame
-from common.mcaplog import McapLog
-from common.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS, RunLog
-from common.sensors import Rig
+from common.data.dataset import open_dataset, read_frames
+from common.data.frame import Frame
+from common.data.mcaplog import McapLog
+from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS, RunLog
+from common.data.sensors import Rig
 from common.sim.scenarios import preset
 from common.sim.simulation import simulate_frames
 
@@ -200,7 +200,7 @@ def test_a_crash_mid_segment_is_salvaged(tmp_path: Path) -> None:
         f"""
         import os
         from pathlib import Path
-        from common.runlog import RunLog
+        from common.data.runlog import RunLog
         from common.sim.scenarios import preset
         from common.sim.simulation import simulate_frames
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from common.geometry import Transform
-from common.sensors import (
+from common.data.geometry import Transform
+from common.data.sensors import (
     CylindricalCamera,
     LidarSpec,
     PinholeCamera,

@@ -9,9 +9,17 @@ from pathlib import Path
 import pytest
 import torch
 
-from common.messages import WeightsBundle
-from common.models.checkpoints import ArchConfig
-from common.signing import (
+from common.perception.models.checkpoints import ArchConfig
+from common.perception.weights import (
+    Manifest,
+    ModelInfo,
+    WeightsError,
+    load_weights_bytes,
+    parse_manifest,
+    weights_to_bytes,
+)
+from common.wire.messages import WeightsBundle
+from common.wire.signing import (
     SigningKeyError,
     generate_keypair,
     key_id,
@@ -21,14 +29,6 @@ from common.signing import (
     signing_payload,
     verify_manifest,
     write_keypair,
-)
-from common.weights import (
-    Manifest,
-    ModelInfo,
-    WeightsError,
-    load_weights_bytes,
-    parse_manifest,
-    weights_to_bytes,
 )
 
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from common.frame import CameraBoxes
-from common.geometry import Pose2D, Transform
-from common.sensors import CylindricalCamera, PinholeCamera, mount_camera
+from common.data.frame import CameraBoxes
+from common.data.geometry import Pose2D, Transform
+from common.data.sensors import CylindricalCamera, PinholeCamera, mount_camera
 from common.sim.camera import DetectorModel, detect_people, lidar_from_world
 from common.sim.people import Bodies
 from common.sim.world import World

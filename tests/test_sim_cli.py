@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.cli import main
-from common.dataset import open_dataset, read_frames
+from common.data.dataset import open_dataset, read_frames
 from common.sim.cli import SimConfig, resolve_preset, run_config
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from common.geometry import Pose2D
-from common.sensors import LidarSpec
+from common.data.geometry import Pose2D
+from common.data.sensors import LidarSpec
 from common.sim.lidar import HitKind, ScannerMount, ScannerNoise, cast_rays, simulate_scan
 from common.sim.world import (
     ObstacleKind,

@@ -7,8 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from common.frame import CameraBoxes
-from common.sensors import scan_points_3d
+from common.data.frame import CameraBoxes
+from common.data.sensors import scan_points_3d
 from common.sim.scenarios import PRESET_NAMES, Faults, PresetName, jrdb_like, preset
 from common.sim.simulation import ScanRecord, SequenceSimulator, simulate_frames, true_camera
 

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.dataset import DatasetWriter
-from common.frame import Frame
-from common.messages import Keyframe
+from common.data.dataset import DatasetWriter
+from common.data.frame import Frame
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
+from common.wire.messages import Keyframe
 from trainer.spool import (
     Spool,
     SpoolConfig,
@@ -72,7 +72,7 @@ def test_a_synced_frame_reads_back_from_disk_while_the_file_is_open(
 CRASHING_WRITER = """
 import os, sys
 from pathlib import Path
-from common.messages import Keyframe
+from common.wire.messages import Keyframe
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
 from trainer.spool import Spool

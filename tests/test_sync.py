@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.frame import BoxTruth, CameraBoxes, GroundTruth, Odometry, Scan
-from common.sync import FrameAssembler, pair_by_time
+from common.data.frame import BoxTruth, CameraBoxes, GroundTruth, Odometry, Scan
+from common.data.sync import FrameAssembler, pair_by_time
 
 MS = 1_000_000
 

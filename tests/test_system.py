@@ -20,11 +20,11 @@ import pytest
 import zenoh
 from conftest import endpoint, free_port, hermetic, wait_until
 
-from common import bus, keys
-from common.bus import ZenohSettings
-from common.messages import ModelEvent, RegistryRequest
-from common.models.registry_cli import query_registry
-from common.signing import write_keypair
+from common.wire import bus, keys
+from common.wire.bus import ZenohSettings
+from common.wire.messages import ModelEvent, RegistryRequest
+from common.wire.registry_client import query_registry
+from common.wire.signing import write_keypair
 from edge.agent import EdgeAgent
 from edge.config import EdgeConfig, LogConfig, SourceConfig
 from edge.main import open_source

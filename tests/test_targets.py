@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from common.cutout import PADDING, sanitize_ranges
-from common.geometry import canonical_to_global
+from common.data.geometry import canonical_to_global
+from common.perception.cutout import PADDING, sanitize_ranges
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 from trainer.pseudo_labels import PseudoLabels, pseudo_labels_for_frame

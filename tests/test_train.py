@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 import torch
 
-from common.detection import vote_positions
-from common.detector import to_scan_frame
-from common.frame import Frame
-from common.geometry import polar_to_xy
-from common.models import ArchConfig
+from common.data.frame import Frame
+from common.data.geometry import polar_to_xy
+from common.perception.detection import vote_positions
+from common.perception.detector import to_scan_frame
+from common.perception.models import ArchConfig
+from common.perception.weights import BeamOrder, ModelInfo, load_weights
 from common.sim.cli import write_sequence
 from common.sim.scenarios import Preset, budget_robot, jrdb_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
-from common.weights import BeamOrder, ModelInfo, load_weights
 from trainer import cli
 from trainer.dataset import (
     Recording,

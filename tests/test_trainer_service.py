@@ -15,9 +15,13 @@ import pytest
 import zenoh
 from conftest import endpoint, free_port, hermetic, wait_until
 
-from common import bus, keys
-from common.mcaplog import iter_messages
-from common.messages import (
+from common.data.mcaplog import iter_messages
+from common.data.runlog import TOPIC_EVENTS
+from common.perception.weights import load_weights_bytes
+from common.sim.scenarios import drow_like
+from common.sim.simulation import simulate_frames
+from common.wire import bus, keys
+from common.wire.messages import (
     Announce,
     FrameAck,
     Keyframe,
@@ -26,11 +30,7 @@ from common.messages import (
     RegistryRequest,
     WeightsBundle,
 )
-from common.runlog import TOPIC_EVENTS
-from common.signing import load_public_key, verify_manifest, write_keypair
-from common.sim.scenarios import drow_like
-from common.sim.simulation import simulate_frames
-from common.weights import load_weights_bytes
+from common.wire.signing import load_public_key, verify_manifest, write_keypair
 from trainer import service_main
 from trainer.registry import DataWindow
 from trainer.rounds import RoundConfig

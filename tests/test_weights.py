@@ -17,11 +17,11 @@ from safetensors.torch import save as safetensors_save
 from torch import nn
 from trained_nets import JRDB_SPAAM, trained_like
 
-from common.cutout import CutoutParams
-from common.models import DRSPAAM
-from common.models.checkpoints import ArchConfig
-from common.models.cli import register
-from common.weights import (
+from common.perception.cutout import CutoutParams
+from common.perception.models import DRSPAAM
+from common.perception.models.checkpoints import ArchConfig
+from common.perception.models.cli import register
+from common.perception.weights import (
     MANIFEST_FILE,
     WEIGHTS_FILE,
     ModelInfo,

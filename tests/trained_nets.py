@@ -7,7 +7,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from common.models.checkpoints import Network, build_model
+from common.perception.models.checkpoints import Network, build_model
 
 JRDB_SPAAM = {"window_size": 17, "panoramic_scan": True}  # the release's DR-SPAAM on JRDB
 

@@ -23,12 +23,12 @@ from typing import Any, get_args
 import numpy as np
 
 from common.config import load_config
-from common.cutout import PADDING
-from common.dataset import open_dataset
-from common.detector import StreamKey
-from common.frame import Frame
-from common.models.checkpoints import ARCH_NAMES
-from common.sensors import LidarSpec
+from common.data.dataset import open_dataset
+from common.data.frame import Frame
+from common.data.sensors import LidarSpec
+from common.perception.cutout import PADDING
+from common.perception.detector import StreamKey
+from common.perception.models.checkpoints import ARCH_NAMES
 from trainer.dataset import (
     LabelSource,
     Recording,

@@ -30,12 +30,12 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from common.cutout import CutoutParams, scans_to_cutout
-from common.dataset import open_dataset, read_frames
-from common.detector import StreamKey, network_view
-from common.frame import Frame
-from common.sensors import Rig
-from common.weights import BeamOrder
+from common.data.dataset import open_dataset, read_frames
+from common.data.frame import Frame
+from common.data.sensors import Rig
+from common.perception.cutout import CutoutParams, scans_to_cutout
+from common.perception.detector import StreamKey, network_view
+from common.perception.weights import BeamOrder
 from trainer.corrections import LabelCorrections, correct_targets
 from trainer.mixup import TrainBatch
 from trainer.pseudo_labels import PseudoLabelParams, PseudoLabels, pseudo_labels_for_frame

@@ -34,7 +34,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.atomicfile import replace_file
-from common.detector import (
+from common.perception.detector import (
     LoadedModel,
     StreamKey,
     fast_runner,
@@ -42,11 +42,11 @@ from common.detector import (
     load_model,
     loaded_model,
 )
-from common.eval_cli import evaluate_files, summary
-from common.models.checkpoints import ArchName
+from common.perception.eval_cli import evaluate_files, summary
+from common.perception.models.checkpoints import ArchName
+from common.perception.weights import Manifest, load_weights
 from common.sim.cli import SimConfig, run_config, sequence_path
 from common.sim.scenarios import PresetName, preset
-from common.weights import Manifest, load_weights
 from trainer.cli import label_stats, plot_distances
 from trainer.corrections import LabelCorrections
 from trainer.dataset import LabelSource, Recording, load_recording

@@ -22,7 +22,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import load_config
-from common.weights import load_weights
+from common.perception.weights import load_weights
 from trainer.paper import (
     SCALES,
     DataSpec,

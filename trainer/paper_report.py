@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from common.atomicfile import replace_file
-from common.models.checkpoints import ArchName
+from common.perception.models.checkpoints import ArchName
 from trainer.paper import FIGURE_DISTANCES, ExperimentPlan, Row, RowResult, Table
 
 REPORT_FILE = "report.md"

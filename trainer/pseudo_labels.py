@@ -21,10 +21,10 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.cutout import sanitize_ranges
-from common.frame import Frame
-from common.geometry import polar_to_xy
-from common.sensors import Rig, project_scan
+from common.data.frame import Frame
+from common.data.geometry import polar_to_xy
+from common.data.sensors import Rig, project_scan
+from common.perception.cutout import sanitize_ranges
 
 
 class PseudoLabelParams(BaseModel):

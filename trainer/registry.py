@@ -34,8 +34,16 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from common.atomicfile import replace_file
-from common.keys import check_name
-from common.messages import (
+from common.perception.weights import (
+    MANIFEST_FILE,
+    WEIGHTS_FILE,
+    Manifest,
+    WeightsError,
+    load_weights,
+    parse_manifest,
+)
+from common.wire.keys import check_name
+from common.wire.messages import (
     Announce,
     AuditAction,
     AuditEntry,
@@ -44,15 +52,7 @@ from common.messages import (
     RegistryRequest,
     VersionSummary,
 )
-from common.signing import sign_manifest, verify_manifest
-from common.weights import (
-    MANIFEST_FILE,
-    WEIGHTS_FILE,
-    Manifest,
-    WeightsError,
-    load_weights,
-    parse_manifest,
-)
+from common.wire.signing import sign_manifest, verify_manifest
 
 _log = logging.getLogger(__name__)
 

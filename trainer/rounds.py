@@ -27,12 +27,12 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
-from common.detector import Detector, Precision, load_model
-from common.evaluation import ap_report
-from common.frame import VISIBLE_MIN_POINTS, GroundTruth
-from common.messages import AuditEntry
-from common.models.checkpoints import DRSPAAMParams
-from common.weights import Manifest
+from common.data.frame import VISIBLE_MIN_POINTS, GroundTruth
+from common.perception.detector import Detector, Precision, load_model
+from common.perception.evaluation import ap_report
+from common.perception.models.checkpoints import DRSPAAMParams
+from common.perception.weights import Manifest
+from common.wire.messages import AuditEntry
 from trainer.dataset import Recording
 from trainer.pseudo_labels import pseudo_labels_for_frame
 from trainer.registry import ActiveChangedError, ChannelRegistry, DataWindow

@@ -31,10 +31,11 @@ import orjson
 import zenoh
 from pydantic import TypeAdapter
 
-from common import keys
-from common.bus import encoding, open_session, put, session_identity
-from common.inbox import BoundedQueue, DropCounter
-from common.messages import (
+from common.data.runlog import RunLog
+from common.wire import keys
+from common.wire.bus import encoding, open_session, put, session_identity
+from common.wire.inbox import BoundedQueue, DropCounter
+from common.wire.messages import (
     Announce,
     AuditEntry,
     FrameAck,
@@ -46,8 +47,7 @@ from common.messages import (
     RigCache,
     WeightsBundle,
 )
-from common.runlog import RunLog
-from common.signing import load_private_key, load_public_key
+from common.wire.signing import load_private_key, load_public_key
 from trainer.registry import ChannelRegistry, ModelRegistry, RegistryOpError
 from trainer.rounds import (
     ChannelTrainer,

@@ -11,8 +11,8 @@ from typing import Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from common.bus import ZenohSettings
-from common.messages import ChannelName, RobotName, TrainerName
+from common.wire.bus import ZenohSettings
+from common.wire.messages import ChannelName, RobotName, TrainerName
 from trainer.rounds import RoundConfig
 from trainer.spool import SpoolConfig
 

@@ -27,9 +27,9 @@ import zenoh
 from pydantic import ValidationError
 
 from common.config import ConfigError, load_config
-from common.runlog import RunLog
+from common.data.runlog import RunLog
 from common.shutdown import stop_on_signals
-from common.signing import SigningKeyError, write_keypair
+from common.wire.signing import SigningKeyError, write_keypair
 from trainer.rounds import ChannelTrainer, RoundResult, replay_rounds
 from trainer.service import TrainerService, open_registry
 from trainer.service_config import TrainerServiceConfig

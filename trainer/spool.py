@@ -24,7 +24,7 @@ from pathlib import Path
 import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from common.dataset import (
+from common.data.dataset import (
     TOPIC_ODOM,
     TOPIC_SCAN_RAW,
     TOPIC_TRUTH_PEOPLE,
@@ -40,11 +40,11 @@ from common.dataset import (
     open_dataset,
     read_frames,
 )
-from common.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
-from common.mcaplog import iter_messages
-from common.messages import BootId, Keyframe, RobotName
-from common.runlog import EVENT_VERSION, TOPIC_EVENTS, RunLog
-from common.sensors import Rig
+from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
+from common.data.mcaplog import iter_messages
+from common.data.runlog import EVENT_VERSION, TOPIC_EVENTS, RunLog
+from common.data.sensors import Rig
+from common.wire.messages import BootId, Keyframe, RobotName
 
 _log = logging.getLogger(__name__)
 

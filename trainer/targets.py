@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from common.geometry import global_to_canonical, polar_to_xy
+from common.data.geometry import global_to_canonical, polar_to_xy
 from trainer.pseudo_labels import PseudoLabels
 
 POSITIVE = 1

@@ -40,13 +40,13 @@ from safetensors.torch import save as safetensors_save
 from tqdm import tqdm
 
 from common.atomicfile import replace_file
-from common.cutout import CutoutParams
-from common.detector import Detector, prepare_model
-from common.evaluation import ap_report
-from common.frame import GroundTruth
-from common.models import ArchConfig
-from common.models.checkpoints import ArchName, DRSPAAMParams
-from common.weights import (
+from common.data.frame import GroundTruth
+from common.perception.cutout import CutoutParams
+from common.perception.detector import Detector, prepare_model
+from common.perception.evaluation import ap_report
+from common.perception.models import ArchConfig
+from common.perception.models.checkpoints import ArchName, DRSPAAMParams
+from common.perception.weights import (
     BeamOrder,
     Manifest,
     ModelInfo,

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from common.frame import BoxTruth, CameraBoxes
-from common.geometry import Transform
-from common.sensors import CameraModel, CylindricalCamera
+from common.data.frame import BoxTruth, CameraBoxes
+from common.data.geometry import Transform
+from common.data.sensors import CameraModel, CylindricalCamera
 from common.sim.people import Bodies
 from common.sim.world import World
 

@@ -12,9 +12,9 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import deep_merge, load_config
-from common.dataset import DatasetWriter
-from common.frame import Frame
-from common.plotting import plot_frame
+from common.data.dataset import DatasetWriter
+from common.data.frame import Frame
+from common.data.frame_plot import plot_frame
 from common.sim.scenarios import PRESET_NAMES, Preset, PresetName, preset
 from common.sim.simulation import (
     Record,

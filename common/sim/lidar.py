@@ -14,8 +14,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from common.geometry import Pose2D, wrap_angle
-from common.sensors import LidarSpec
+from common.data.geometry import Pose2D, wrap_angle
+from common.data.sensors import LidarSpec
 from common.sim.world import World
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.geometry import Pose2D, wrap_angle
+from common.data.geometry import Pose2D, wrap_angle
 from common.sim.world import World, free_point, segment_is_clear
 
 

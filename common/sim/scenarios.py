@@ -13,7 +13,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from common.sensors import CylindricalCamera, LidarSpec, PinholeCamera, Rig, mount_camera
+from common.data.sensors import CylindricalCamera, LidarSpec, PinholeCamera, Rig, mount_camera
 from common.sim.camera import DetectorModel
 from common.sim.lidar import ScannerMount, ScannerNoise
 from common.sim.people import CrowdConfig

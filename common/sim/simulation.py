@@ -13,15 +13,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.frame import CameraBoxes, Frame, GroundTruth, Odometry, Scan, count_points_near
-from common.geometry import Transform
-from common.sensors import CameraModel, matrix_rows, scan_points_3d
+from common.data.frame import CameraBoxes, Frame, GroundTruth, Odometry, Scan, count_points_near
+from common.data.geometry import Transform
+from common.data.sensors import CameraModel, matrix_rows, scan_points_3d
+from common.data.sync import FrameAssembler
 from common.sim.camera import detect_people
 from common.sim.lidar import simulate_scan
 from common.sim.people import Crowd
 from common.sim.robot import Robot
 from common.sim.scenarios import Faults, Preset, build_world
-from common.sync import FrameAssembler
 
 NS = 1_000_000_000
 # Sequences start at a fixed epoch (2024-01-01) so stamps look like a robot's and

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.frame import CameraBoxes
+from common.data.frame import CameraBoxes
 from common.sim.simulation import Record, ScanRecord
 
 PSEUDO_LABEL_SCORE = 0.75  # SPEC 5's T_c: boxes above it make pseudo-labels

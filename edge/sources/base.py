@@ -14,8 +14,8 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
 
-from common.frame import Frame
-from common.sensors import Rig
+from common.data.frame import Frame
+from common.data.sensors import Rig
 from edge.sources.timeline import Pacer
 
 

@@ -11,7 +11,7 @@ import itertools
 from collections.abc import Generator, Sequence
 from pathlib import Path
 
-from common.dataset import open_dataset, read_frames
+from common.data.dataset import open_dataset, read_frames
 from common.sim.simulation import NS
 from edge.sources.base import PacedSource, SourceFrame
 from edge.sources.timeline import Timeline

@@ -12,7 +12,7 @@ import heapq
 import itertools
 from collections.abc import Generator, Iterable, Iterator
 
-from common.frame import Frame
+from common.data.frame import Frame
 from common.sim.scenarios import Preset
 from common.sim.simulation import (
     NS,

@@ -13,7 +13,7 @@ import threading
 import time
 from dataclasses import replace
 
-from common.frame import Frame
+from common.data.frame import Frame
 
 _log = logging.getLogger("rangeteach.edge.source")
 

@@ -20,9 +20,9 @@ from typing import Any
 import orjson
 import zenoh
 
-from common.bus import ZenohSettings, open_session
-from common.keys import model_registry
-from common.messages import (
+from common.wire.bus import ZenohSettings, open_session
+from common.wire.keys import model_registry
+from common.wire.messages import (
     AuditEntry,
     MessageError,
     RegistryError,

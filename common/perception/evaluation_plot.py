@@ -12,8 +12,8 @@ matplotlib.use("Agg")  # headless: robots and CI have no display
 import matplotlib.pyplot as plt
 import numpy as np
 
-from common.evaluation import EvalResult
 from common.figures import save_figure
+from common.perception.evaluation import EvalResult
 
 
 def plot_pr(results: Mapping[str, EvalResult], path: Path, *, title: str = "") -> None:

@@ -15,7 +15,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from common.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
+from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
 
 
 def pair_by_time(

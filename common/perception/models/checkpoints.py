@@ -19,8 +19,8 @@ from typing import Annotated, Any, Literal, get_args
 import torch
 from pydantic import BaseModel, ConfigDict, Field, RootModel, field_validator
 
-from common.models.dr_spaam import DRSPAAM
-from common.models.drow3 import DROW3
+from common.perception.models.dr_spaam import DRSPAAM
+from common.perception.models.drow3 import DROW3
 
 ArchName = Literal["drow3", "dr_spaam"]
 ARCH_NAMES: tuple[ArchName, ...] = get_args(ArchName)

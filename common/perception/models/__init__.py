@@ -4,16 +4,16 @@ Networks only: no loss, optimiser or device logic. Parameter names are the relea
 so its state_dicts load unchanged.
 """
 
-from common.models.blocks import DetectorOutput
-from common.models.checkpoints import (
+from common.perception.models.blocks import DetectorOutput
+from common.perception.models.checkpoints import (
     ArchConfig,
     CheckpointError,
     Network,
     build_model,
     from_reference_checkpoint,
 )
-from common.models.dr_spaam import DRSPAAM, SpatialAttentionMemory, StreamOutput
-from common.models.drow3 import DROW3
+from common.perception.models.dr_spaam import DRSPAAM, SpatialAttentionMemory, StreamOutput
+from common.perception.models.drow3 import DROW3
 
 __all__ = [
     "DROW3",

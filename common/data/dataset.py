@@ -45,11 +45,11 @@ from typing import Any, Self
 import numpy as np
 import orjson
 
-from common.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
-from common.mcaplog import ChannelInfo, McapLog, McapWriter, SchemaSpec
-from common.mcaplog import DatasetError as DatasetError  # re-exported: readers catch it here
-from common.sensors import Rig
-from common.sync import FrameAssembler
+from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
+from common.data.mcaplog import ChannelInfo, McapLog, McapWriter, SchemaSpec
+from common.data.mcaplog import DatasetError as DatasetError  # re-exported: readers catch it here
+from common.data.sensors import Rig
+from common.data.sync import FrameAssembler
 
 _log = logging.getLogger(__name__)
 

@@ -8,7 +8,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import KDTree
 
-from common.geometry import canonical_to_global, polar_to_xy
+from common.data.geometry import canonical_to_global, polar_to_xy
 
 
 class Detections(NamedTuple):

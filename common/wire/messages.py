@@ -43,7 +43,7 @@ from pydantic import (
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 from pydantic_core import SchemaSerializer, SchemaValidator
 
-from common.dataset import (
+from common.data.dataset import (
     decode_box_truth,
     decode_boxes,
     decode_odometry,
@@ -55,9 +55,9 @@ from common.dataset import (
     encode_people_truth,
     encode_scan_raw,
 )
-from common.frame import CameraBoxes, Frame, Scan
-from common.keys import check_name
-from common.sensors import Rig
+from common.data.frame import CameraBoxes, Frame, Scan
+from common.data.sensors import Rig
+from common.wire.keys import check_name
 
 WIRE_VERSION = 1
 

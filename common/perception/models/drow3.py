@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from common.models.blocks import CutoutNet, DetectorOutput, init_weights
+from common.perception.models.blocks import CutoutNet, DetectorOutput, init_weights
 
 
 class DROW3(CutoutNet):

@@ -22,8 +22,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.frame import VISIBLE_MIN_POINTS, VISIBLE_RADIUS, GroundTruth, Scan, count_points_near
-from common.geometry import polar_to_xy
+from common.data.frame import (
+    VISIBLE_MIN_POINTS,
+    VISIBLE_RADIUS,
+    GroundTruth,
+    Scan,
+    count_points_near,
+)
+from common.data.geometry import polar_to_xy
 
 DISTANCE_BANDS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, math.inf))  # m from the sensor
 REPORT_RADII = (0.3, 0.5)  # m, the paper's AP0.3 and AP0.5

@@ -17,9 +17,10 @@ from typing import Any, get_args
 
 import numpy as np
 
-from common.dataset import read_frames
-from common.detector import Detector, LoadedModel, Precision, load_model
-from common.evaluation import (
+from common.data.dataset import read_frames
+from common.data.frame import Frame, GroundTruth
+from common.perception.detector import Detector, LoadedModel, Precision, load_model
+from common.perception.evaluation import (
     REPORT_RADII,
     EvalResult,
     evaluate,
@@ -28,8 +29,7 @@ from common.evaluation import (
     stack_detections,
     stack_truth,
 )
-from common.evaluation_plot import plot_pr
-from common.frame import Frame, GroundTruth
+from common.perception.evaluation_plot import plot_pr
 
 log = logging.getLogger("rangeteach.eval")
 

@@ -35,11 +35,11 @@ from typing import Any, Self
 import numpy as np
 import orjson
 
-from common.dataset import JSON_ENCODING, DatasetWriter
-from common.frame import Frame
-from common.keys import check_name
-from common.mcaplog import McapWriter, SchemaSpec
-from common.sensors import Rig
+from common.data.dataset import JSON_ENCODING, DatasetWriter
+from common.data.frame import Frame
+from common.data.mcaplog import McapWriter, SchemaSpec
+from common.data.sensors import Rig
+from common.wire.keys import check_name
 
 _log = logging.getLogger(__name__)
 

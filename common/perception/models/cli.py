@@ -16,16 +16,16 @@ import math
 from pathlib import Path
 from typing import Any, Literal, get_args
 
-from common.cutout import CutoutParams
-from common.models.checkpoints import (
+from common.perception.cutout import CutoutParams
+from common.perception.models.checkpoints import (
     ARCH_NAMES,
     ArchConfig,
     DRSPAAMParams,
     load_state,
     read_reference_checkpoint,
 )
-from common.models.registry_cli import register_actions as register_registry_actions
-from common.weights import BeamOrder, Manifest, ModelInfo, ScanGeometry, save_weights
+from common.perception.weights import BeamOrder, Manifest, ModelInfo, ScanGeometry, save_weights
+from common.wire.registry_client import register_actions as register_registry_actions
 
 ReleaseDataset = Literal["drow", "jrdb"]
 

@@ -13,9 +13,9 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.patches import Rectangle
 
+from common.data.frame import CameraBoxes, Frame
+from common.data.sensors import CameraModel, CylindricalCamera, Rig, scan_points_3d
 from common.figures import save_figure
-from common.frame import CameraBoxes, Frame
-from common.sensors import CameraModel, CylindricalCamera, Rig, scan_points_3d
 
 TOP_VIEW_HALF_SIZE = 12.0  # m shown around the robot
 

@@ -17,13 +17,13 @@ from typing import Literal, NamedTuple, Protocol
 import numpy as np
 import torch
 
-from common.cutout import CutoutParams, sanitize_ranges, scans_to_cutout_torch
-from common.detection import postprocess
-from common.frame import Scan
-from common.models import DROW3, DRSPAAM
-from common.models.checkpoints import DRSPAAMParams
-from common.models.fast import compile_for_inference
-from common.weights import BeamOrder, Manifest, ScanGeometry, load_weights
+from common.data.frame import Scan
+from common.perception.cutout import CutoutParams, sanitize_ranges, scans_to_cutout_torch
+from common.perception.detection import postprocess
+from common.perception.models import DROW3, DRSPAAM
+from common.perception.models.checkpoints import DRSPAAMParams
+from common.perception.models.fast import compile_for_inference
+from common.perception.weights import BeamOrder, Manifest, ScanGeometry, load_weights
 
 FULL_CIRCLE_TOLERANCE = 1.5  # beams: a scan this close to 360 degrees counts as panoramic
 ANGLE_TOLERANCE = 1e-6  # rad, when comparing a scan's geometry with the configured one

@@ -27,9 +27,9 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from torch import nn
 
-from common.models.blocks import LEAKY_SLOPE, CutoutNet
-from common.models.dr_spaam import DRSPAAM, SpatialAttentionMemory
-from common.models.drow3 import DROW3
+from common.perception.models.blocks import LEAKY_SLOPE, CutoutNet
+from common.perception.models.dr_spaam import DRSPAAM, SpatialAttentionMemory
+from common.perception.models.drow3 import DROW3
 
 Kernel = Literal["conv", "gemm", "generic"]
 # Shortest cutout length at which oneDNN's direct convolution beats im2col + GEMM.

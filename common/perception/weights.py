@@ -35,8 +35,13 @@ from safetensors.torch import save as safetensors_save
 from torch import nn
 
 from common.atomicfile import replace_file
-from common.cutout import CutoutParams
-from common.models.checkpoints import ArchConfig, DRSPAAMParams, Network, state_dict_mismatch
+from common.perception.cutout import CutoutParams
+from common.perception.models.checkpoints import (
+    ArchConfig,
+    DRSPAAMParams,
+    Network,
+    state_dict_mismatch,
+)
 
 FORMAT_VERSION: Literal[1] = 1
 WEIGHTS_FILE = "model.safetensors"

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from common.geometry import Transform, rotation_rpy
+from common.data.geometry import Transform, rotation_rpy
 
 # Rotation from a REP-103 body frame (x fwd, y left, z up) to the optical frame
 # (x right, y down, z fwd): optical = R @ body.

@@ -8,7 +8,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from common.models.blocks import LEAKY_SLOPE, CutoutNet, DetectorOutput, init_weights
+from common.perception.models.blocks import LEAKY_SLOPE, CutoutNet, DetectorOutput, init_weights
 
 
 class StreamOutput(NamedTuple):

@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-CODE := common edge trainer demo bench tests
+CODE := common edge trainer experiments demo bench tests
 
 .PHONY: demo test lint typecheck pytest bench-sim bench-inference experiment-small clean
 

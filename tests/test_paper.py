@@ -17,15 +17,15 @@ from common.perception.models import ArchConfig
 from common.perception.weights import ModelInfo, save_weights
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
-from trainer.corrections import LabelCorrections, correct_targets
-from trainer.dataset import Recording, SampleConfig, TrainingSet, prepare_stream
-from trainer.paper import (
+from experiments.paper import (
     Experiment,
     TrainRun,
     estimate_seconds,
     plan_for,
     plan_rows,
 )
+from trainer.corrections import LabelCorrections, correct_targets
+from trainer.dataset import Recording, SampleConfig, TrainingSet, prepare_stream
 from trainer.pseudo_labels import PseudoLabelParams, PseudoLabels, generate_pseudo_labels
 from trainer.targets import IGNORED, NEGATIVE, POSITIVE, make_pseudo_targets, make_targets
 from trainer.train import epoch_batches, epoch_order

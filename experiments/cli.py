@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import load_config
 from common.perception.weights import load_weights
-from trainer.paper import (
+from experiments.paper import (
     SCALES,
     DataSpec,
     Experiment,
@@ -36,7 +36,7 @@ from trainer.paper import (
     plan_for,
     plan_rows,
 )
-from trainer.paper_report import ExperimentRecord, write_report
+from experiments.paper_report import ExperimentRecord, write_report
 
 log = logging.getLogger("rangeteach.paper")
 

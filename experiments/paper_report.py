@@ -16,7 +16,7 @@ from typing import Any, NamedTuple
 
 from common.atomicfile import replace_file
 from common.perception.models.checkpoints import ArchName
-from trainer.paper import FIGURE_DISTANCES, ExperimentPlan, Row, RowResult, Table
+from experiments.paper import FIGURE_DISTANCES, ExperimentPlan, Row, RowResult, Table
 
 REPORT_FILE = "report.md"
 RESULTS_FILE = "results.json"

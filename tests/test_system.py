@@ -18,7 +18,6 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import endpoint, free_port, hermetic, wait_until
 
 from common.wire import bus, keys
 from common.wire.bus import ZenohSettings
@@ -28,6 +27,7 @@ from common.wire.signing import write_keypair
 from edge.agent import EdgeAgent
 from edge.config import EdgeConfig, LogConfig, SourceConfig
 from edge.main import open_source
+from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer.rounds import RoundConfig
 from trainer.service import TrainerService
 from trainer.service_config import TrainerServiceConfig

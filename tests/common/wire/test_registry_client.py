@@ -8,19 +8,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from conftest import endpoint, free_port, hermetic, wait_until
 
 from common.cli import main
 from common.perception.weights import read_manifest
 from common.wire import bus, keys
 from common.wire.messages import Announce
 from common.wire.signing import write_keypair
+from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer.registry import DataWindow
 from trainer.rounds import RoundConfig
 from trainer.service import TrainerService
 from trainer.service_config import TrainerServiceConfig
 
-INIT_MODEL = Path(__file__).resolve().parents[1] / "models" / "drow3-drow-like" / "model"
+INIT_MODEL = Path(__file__).resolve().parents[3] / "models" / "drow3-drow-like" / "model"
 CHANNEL = "lobby"
 
 

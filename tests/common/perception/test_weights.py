@@ -15,7 +15,6 @@ import torch
 from pydantic import ValidationError
 from safetensors.torch import save as safetensors_save
 from torch import nn
-from trained_nets import JRDB_SPAAM, trained_like
 
 from common.perception.cutout import CutoutParams
 from common.perception.models import DRSPAAM
@@ -33,6 +32,7 @@ from common.perception.weights import (
     save_weights,
     weights_to_bytes,
 )
+from tests.common.perception.trained_nets import JRDB_SPAAM, trained_like
 
 
 def info_for(arch: str, **kwargs: Any) -> ModelInfo:

@@ -9,7 +9,6 @@ import pytest
 import torch
 from pydantic import ValidationError
 from torch import nn
-from trained_nets import JRDB_SPAAM, trained_like
 
 from common.perception.models import DROW3, DRSPAAM
 from common.perception.models.checkpoints import (
@@ -19,6 +18,7 @@ from common.perception.models.checkpoints import (
     from_reference_checkpoint,
     read_reference_checkpoint,
 )
+from tests.common.perception.trained_nets import JRDB_SPAAM, trained_like
 
 
 def save_release(path: Path, net: nn.Module, optimizer_state: Any = None) -> Path:

@@ -13,7 +13,6 @@ from pathlib import Path
 import orjson
 import pytest
 import zenoh
-from conftest import endpoint, free_port, hermetic, wait_until
 
 from common.data.mcaplog import iter_messages
 from common.data.runlog import TOPIC_EVENTS
@@ -31,6 +30,7 @@ from common.wire.messages import (
     WeightsBundle,
 )
 from common.wire.signing import load_public_key, verify_manifest, write_keypair
+from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer import service_main
 from trainer.registry import DataWindow
 from trainer.rounds import RoundConfig
@@ -38,7 +38,7 @@ from trainer.service import TrainerService, open_registry
 from trainer.service_config import TrainerServiceConfig
 from trainer.spool import read_spool_file
 
-INIT_MODEL = Path(__file__).resolve().parents[1] / "models" / "drow3-drow-like" / "model"
+INIT_MODEL = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"
 CHANNEL = "ward"
 ROBOT = "r1"
 FRAMES = 24  # 18 to train on, 6 held out (blocks of 2, every 4th)

@@ -19,9 +19,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import ZenohLink, wait_until
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-from edge_models import TinyModel, geometry_of, tiny_model
 from pydantic import ValidationError
 
 from common.data.dataset import read_frames
@@ -45,6 +43,8 @@ from edge.config import EdgeConfig, FetchConfig, LogConfig, SourceConfig
 from edge.main import open_source, resolve_config, run
 from edge.sources import SimSource, Source, SourceFrame
 from edge.uplink import KeyframeDecimator, Outbox
+from tests.edge.tiny_models import TinyModel, geometry_of, tiny_model
+from tests.hermetic import ZenohLink, wait_until
 
 ROBOT = "r1"
 CHANNEL = "test"
@@ -372,7 +372,7 @@ def test_bad_scans_are_counted_and_skipped(
 
 
 def test_config_layers_over_the_deploy_example() -> None:
-    example = Path(__file__).resolve().parent.parent / "deploy" / "edge.yaml"
+    example = Path(__file__).resolve().parents[2] / "deploy" / "edge.yaml"
     environ = {"RANGETEACH_EDGE_ROBOT": "r5", "RANGETEACH_EDGE_SOURCE__SEED": "5"}
     argv = [
         "--config",

@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from conftest import ZenohLink, ZenohRouter, endpoint, free_port, hermetic, wait_until
 
 from common.sim.scenarios import preset
 from common.sim.simulation import simulate_frames
@@ -36,8 +35,9 @@ from common.wire.messages import (
     ScanMsg,
     WeightsBundle,
 )
+from tests.hermetic import ZenohLink, ZenohRouter, endpoint, free_port, hermetic, wait_until
 
-DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
+DEPLOY = Path(__file__).resolve().parents[3] / "deploy"
 SHA = "c" * 64
 
 

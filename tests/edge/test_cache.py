@@ -6,11 +6,11 @@ import logging
 from pathlib import Path
 
 import pytest
-from edge_models import TinyModel, tiny_model
 
 from common.perception.detector import load_model
 from common.perception.weights import read_manifest
 from edge.cache import COMMITTED_FILE, VERSIONS_DIR, ModelCache
+from tests.edge.tiny_models import TinyModel, tiny_model
 
 
 @pytest.fixture(scope="module")

@@ -34,6 +34,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from common.atomicfile import replace_file
+from common.names import check_name
 from common.perception.weights import (
     MANIFEST_FILE,
     WEIGHTS_FILE,
@@ -42,7 +43,6 @@ from common.perception.weights import (
     load_weights,
     parse_manifest,
 )
-from common.wire.keys import check_name
 from common.wire.messages import (
     Announce,
     AuditAction,

@@ -39,7 +39,7 @@ from common.data.dataset import JSON_ENCODING, DatasetWriter
 from common.data.frame import Frame
 from common.data.mcaplog import McapWriter, SchemaSpec
 from common.data.sensors import Rig
-from common.wire.keys import check_name
+from common.names import check_name
 
 _log = logging.getLogger(__name__)
 

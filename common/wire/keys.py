@@ -17,11 +17,10 @@ Tree (``{robot}``, ``{camera}``, ``{channel}``, ``{name}`` are checked names)::
 
 from __future__ import annotations
 
-import re
+from common.names import check_name
 
 ROOT = "rt"
 
-_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 _ROBOTS = f"{ROOT}/robots"
 _MODELS = f"{ROOT}/models"
 _ALIVE = f"{ROOT}/alive"
@@ -34,17 +33,6 @@ ALL_REGISTRIES = f"{_MODELS}/*/registry"
 ALL_ALIVE = f"{_ALIVE}/**"
 ALL_ALIVE_ROBOTS = f"{_ALIVE}/robots/*"
 ALL_ALIVE_TRAINERS = f"{_ALIVE}/trainers/*"
-
-
-def check_name(name: str, what: str) -> str:
-    """``name`` if it is a valid key chunk ([A-Za-z0-9_.-], 1-64 chars), else ValueError.
-
-    Wildcards (``*``, ``$``), separators (``/``) and spaces are refused, so a name can never
-    widen a subscription or address another robot's keys.
-    """
-    if not isinstance(name, str) or not _NAME.fullmatch(name) or name in (".", ".."):
-        raise ValueError(f"invalid {what} name {name!r}: use 1-64 of [A-Za-z0-9_.-]")
-    return name
 
 
 def robot_scan(robot: str) -> str:

@@ -57,7 +57,7 @@ from common.data.dataset import (
 )
 from common.data.frame import CameraBoxes, Frame, Scan
 from common.data.sensors import Rig
-from common.wire.keys import check_name
+from common.names import check_name
 
 WIRE_VERSION = 1
 

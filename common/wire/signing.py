@@ -23,8 +23,8 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
+from common.names import check_name
 from common.perception.weights import Manifest, WeightsError
-from common.wire.keys import check_name
 
 SCHEME = "ed25519"
 PRIVATE_SUFFIX = ".key"

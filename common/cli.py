@@ -1,9 +1,18 @@
-"""The ``rangeteach`` command: subcommands come from the packages that own them.
+"""The ``rangeteach`` command: the one place its tree of sub-commands is built.
 
-Each package declares its subcommands as ``rangeteach.commands`` entry points (see
-pyproject.toml); an entry point is a ``register(subparsers)`` function that adds a
-parser whose ``run`` default does the work. This keeps ``common`` free of imports of
-``edge`` and ``trainer``.
+    rangeteach sim                                  common/sim/cli.py
+    rangeteach eval                                 common/perception/cli.py
+    rangeteach models import-reference              common/perception/cli.py
+    rangeteach models list|show|rollback|pin|unpin  common/wire/cli.py
+    rangeteach train, rangeteach pseudo-labels      trainer/cli.py
+    rangeteach experiment paper                     experiments/cli.py
+    rangeteach demo                                 demo/cli.py
+
+Every sub-command lives in the ``cli.py`` of the room it drives, as a ``register(...)``
+function that adds its parser with a ``run`` default doing the work. The commands of
+``common``'s rooms are wired here directly; the packages ``common`` must not import
+(``trainer``, ``experiments``, ``demo``) declare theirs as ``rangeteach.commands`` entry
+points in pyproject.toml, found by name at run time.
 """
 
 from __future__ import annotations
@@ -11,10 +20,51 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from importlib.metadata import entry_points
+from typing import Any
 
 from common.data.mcaplog import DatasetError
+from common.perception import cli as perception_cli
+from common.sim import cli as sim_cli
+from common.wire import cli as wire_cli
+
+Register = Callable[[Any], None]  # adds a command to argparse sub-parsers
+
+MODELS_DESCRIPTION = """\
+``rangeteach models``: detector weights in the project's format.
+
+The registry actions (``list``, ``show``, ``rollback``, ``pin``, ``unpin``) query a
+trainer's model registry over Zenoh (``common.wire.cli``).
+
+``import-reference`` converts a checkpoint released with the paper's code (a torch pickle,
+read with ``weights_only``: it cannot run code) into a weights directory
+(``model.safetensors`` + ``manifest.json``), the only format the edge accepts.
+"""
+
+
+def register_models(subparsers: Any) -> None:
+    """``rangeteach models``: offline actions from perception, registry actions from the wire."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "models", help="manage detector weights", description=MODELS_DESCRIPTION
+    )
+    actions = parser.add_subparsers(dest="models_command", required=True, metavar="ACTION")
+    perception_cli.register_import_reference(actions)
+    wire_cli.register_registry_actions(actions)
+
+
+def commands() -> dict[str, Register]:
+    """Every sub-command by name: common's own, then the entry points of the other packages."""
+    found: dict[str, Register] = {
+        "eval": perception_cli.register_eval,
+        "models": register_models,
+        "sim": sim_cli.register,
+    }
+    for ep in entry_points(group="rangeteach.commands"):
+        if ep.name in found:
+            raise RuntimeError(f"two packages register `rangeteach {ep.name}`")
+        found[ep.name] = ep.load()
+    return found
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,8 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for ep in sorted(entry_points(group="rangeteach.commands"), key=lambda e: e.name):
-        ep.load()(subparsers)
+    for _name, register in sorted(commands().items()):
+        register(subparsers)
     return parser
 
 

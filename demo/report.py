@@ -12,8 +12,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from common.data.frame import Frame
 from common.figures import save_figure
+from common.perception.cli import detect_frames
 from common.perception.detector import prepare_model
-from common.perception.eval_cli import detect_frames
 from common.perception.evaluation import ap_report
 from common.perception.weights import load_weights_bytes
 from common.sim.scenarios import jrdb_like

@@ -34,6 +34,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.atomicfile import replace_file
+from common.perception.cli import evaluate_files, summary
 from common.perception.detector import (
     LoadedModel,
     StreamKey,
@@ -42,7 +43,6 @@ from common.perception.detector import (
     load_model,
     loaded_model,
 )
-from common.perception.eval_cli import evaluate_files, summary
 from common.perception.models.checkpoints import ArchName
 from common.perception.weights import Manifest, load_weights
 from common.sim.cli import SimConfig, run_config, sequence_path

@@ -1,39 +1,18 @@
-"""``rangeteach models list|show|rollback|pin|unpin``: the operator's registry client.
+"""The operator's registry client: one Zenoh query to the trainer that serves a channel.
 
-Each action is one Zenoh query on ``rt/models/{channel}/registry`` (``common.keys``),
-answered by the trainer that serves the channel with the channel's whole state
-(``RegistryReply``) or a clear error (``RegistryError``). A rollback or pin is a new
-audited activation on the trainer; the edges follow its announcement.
-
-    rangeteach models list --channel site-a --connect tcp/10.0.0.1:7447
-    rangeteach models rollback --channel site-a --version 3 --by alice --reason "misses kids"
+A request goes to ``rt/models/{channel}/registry`` (``common.wire.keys``) and is answered
+with the channel's whole state (``RegistryReply``) or a clear error (``RegistryError``). A
+rollback or pin is a new audited activation on the trainer; the edges follow its
+announcement. ``rangeteach models list|show|rollback|pin|unpin`` (``common.wire.cli``) and
+the demo's operator ask through it.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-from datetime import UTC, datetime
-from pathlib import Path
-from typing import Any
-
-import orjson
 import zenoh
 
-from common.wire.bus import ZenohSettings, open_session
 from common.wire.keys import model_registry
-from common.wire.messages import (
-    AuditEntry,
-    MessageError,
-    RegistryError,
-    RegistryReply,
-    RegistryRequest,
-    VersionSummary,
-)
-
-ACTIONS = ("list", "show", "rollback", "pin", "unpin")
-SHOWN_METRICS = ("AP0.5", "pseudo_AP0.5")
-AUDIT_SHOWN = 10
+from common.wire.messages import MessageError, RegistryError, RegistryReply, RegistryRequest
 
 
 class RegistryQueryError(ValueError):
@@ -63,108 +42,3 @@ def _error_text(payload: bytes) -> str:
         return RegistryError.decode(payload).error
     except MessageError:
         return payload.decode("utf-8", errors="replace")
-
-
-def zenoh_settings(connect: str | None, config_file: Path | None) -> ZenohSettings:
-    """A client session to ``connect`` (no scouting), or the given Zenoh file."""
-    if connect is not None:
-        return ZenohSettings(
-            mode="client", connect=(connect,), multicast_scouting=False, gossip_scouting=False
-        )
-    return ZenohSettings(config_file=config_file)
-
-
-# ---------------------------------------------------------------- output
-
-
-def format_reply(reply: RegistryReply, action: str) -> str:
-    """The channel as a table of versions, its pins and its latest audit entries."""
-    lines = [
-        f"channel {reply.channel}: active version {reply.active}",
-        "",
-        f"  {'version':>7} {'':1} {'parent':>6}  {'created (UTC)':<19} {'metric':<13} "
-        f"{'value':>6} {'frames':>7}  {'robots':<20} sha256",
-    ]
-    lines += [_version_row(v) for v in reply.versions]
-    if reply.pins:
-        pins = ", ".join(f"{robot} -> {version}" for robot, version in sorted(reply.pins.items()))
-        lines += ["", f"pins: {pins}"]
-    if reply.audit and action != "show":
-        lines += ["", "audit (newest last):"]
-        lines += [_audit_row(e) for e in reply.audit[-AUDIT_SHOWN:]]
-    if reply.manifest is not None:
-        lines += ["", "manifest:", json.dumps(reply.manifest, indent=2)]
-    if reply.note:
-        lines += ["", f"note: {reply.note}"]
-    return "\n".join(lines)
-
-
-def _version_row(v: VersionSummary) -> str:
-    metric = next((m for m in SHOWN_METRICS if m in v.metrics), "")
-    value = f"{v.metrics[metric]:.3f}" if metric else "-"
-    window = v.data_window
-    robots = window.get("robots")
-    robots = ",".join(str(r) for r in robots) if isinstance(robots, list) and robots else "-"
-    created = v.created_at.astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S")
-    parent = "-" if v.parent is None else str(v.parent)
-    return (
-        f"  {v.version:>7} {'*' if v.active else '':1} {parent:>6}  {created:<19} "
-        f"{metric or '-':<13} {value:>6} {window.get('frames', 0)!s:>7}  {robots[:20]:<20} "
-        f"{v.sha256[:12]}"
-    )
-
-
-def _audit_row(e: AuditEntry) -> str:
-    when = datetime.fromtimestamp(e.stamp_ns / 1e9, UTC).strftime("%Y-%m-%d %H:%M:%S")
-    target = f" for {e.robot}" if e.robot else ""
-    why = f": {e.reason}" if e.reason else ""
-    return (
-        f"  #{e.activation} {when} {e.action}{target} {e.from_version} -> {e.to_version} "
-        f"by {e.by}{why}"
-    )
-
-
-# ---------------------------------------------------------------- command line
-
-
-def register_actions(actions: Any) -> None:
-    """Add the registry actions to ``rangeteach models``' sub-parsers."""
-    for action in ACTIONS:
-        parser: argparse.ArgumentParser = actions.add_parser(
-            action, help=f"{action} on a channel's registry (a Zenoh query to its trainer)"
-        )
-        parser.add_argument("--channel", required=True, help="the model channel")
-        parser.add_argument("--version", type=int, required=action in ("show", "rollback", "pin"))
-        parser.add_argument("--robot", required=action in ("pin", "unpin"))
-        parser.add_argument("--by", default="anonymous", help="who asks (goes to the audit log)")
-        parser.add_argument("--reason", default="", help="why (goes to the audit log)")
-        where = parser.add_mutually_exclusive_group()
-        where.add_argument("--connect", metavar="ENDPOINT", help="e.g. tcp/10.0.0.1:7447")
-        where.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 file")
-        parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait")
-        parser.add_argument("--json", action="store_true", help="print the reply as JSON")
-        parser.set_defaults(run=_run, registry_op=action)
-
-
-def _run(args: argparse.Namespace) -> int:
-    try:
-        request = RegistryRequest(
-            op=args.registry_op,
-            version=args.version,
-            robot=args.robot,
-            by=args.by,
-            reason=args.reason,
-        )
-    except ValueError as err:
-        raise RegistryQueryError(f"bad request: {err}") from err
-    try:
-        session = open_session(zenoh_settings(args.connect, args.zenoh_config))
-    except zenoh.ZError as err:
-        raise ConnectionError(f"cannot join zenoh: {err}") from err
-    with session:
-        reply = query_registry(session, args.channel, request, args.timeout)
-    if args.json:
-        print(orjson.dumps(orjson.loads(reply.encode()), option=orjson.OPT_INDENT_2).decode())
-    else:
-        print(format_reply(reply, args.registry_op))
-    return 0

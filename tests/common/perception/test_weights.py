@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import math
@@ -16,10 +15,10 @@ from pydantic import ValidationError
 from safetensors.torch import save as safetensors_save
 from torch import nn
 
+from common.cli import build_parser
 from common.perception.cutout import CutoutParams
 from common.perception.models import DRSPAAM
 from common.perception.models.checkpoints import ArchConfig
-from common.perception.models.cli import register
 from common.perception.weights import (
     MANIFEST_FILE,
     WEIGHTS_FILE,
@@ -218,9 +217,7 @@ def test_saving_checks_the_model_and_keeps_existing_models(tmp_path: Path) -> No
 
 
 def run_cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
+    args = build_parser().parse_args(argv)
     code: int = args.run(args)
     return code
 

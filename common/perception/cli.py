@@ -1,22 +1,38 @@
-"""``rangeteach models``: detector weights in the project's format.
+"""The perception room's commands: ``rangeteach eval`` and ``rangeteach models import-reference``.
 
-The registry actions (``list``, ``show``, ``rollback``, ``pin``, ``unpin``) query a
-trainer's model registry over Zenoh (``common.models.registry_cli``).
-
-``import-reference`` converts a checkpoint released with the paper's code (a torch pickle,
-read with ``weights_only``: it cannot run code) into a weights directory
-(``model.safetensors`` + ``manifest.json``), the only format the edge accepts.
+``eval`` scores a model on recorded datasets (``evaluate_files`` and ``summary`` serve the
+demo and the experiments too). ``import-reference`` converts a checkpoint released with the
+paper's code (a torch pickle, read with ``weights_only``: it cannot run code) into a weights
+directory (``model.safetensors`` + ``manifest.json``), the only format the edge accepts.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
+import time
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal, get_args
 
+import numpy as np
+
+from common.data.dataset import read_frames
+from common.data.frame import Frame, GroundTruth
 from common.perception.cutout import CutoutParams
+from common.perception.detector import Detector, LoadedModel, Precision, load_model
+from common.perception.evaluation import (
+    REPORT_RADII,
+    EvalResult,
+    evaluate,
+    evaluate_by_distance,
+    filter_visible,
+    stack_detections,
+    stack_truth,
+)
+from common.perception.evaluation_plot import plot_pr
 from common.perception.models.checkpoints import (
     ARCH_NAMES,
     ArchConfig,
@@ -25,7 +41,95 @@ from common.perception.models.checkpoints import (
     read_reference_checkpoint,
 )
 from common.perception.weights import BeamOrder, Manifest, ModelInfo, ScanGeometry, save_weights
-from common.wire.registry_client import register_actions as register_registry_actions
+
+EVAL_DESCRIPTION = """\
+``rangeteach eval``: a model's AP0.3, AP0.5, peak F1 and EER on recorded datasets.
+
+Every file is one sensor stream: it gets a fresh detector (DR-SPAAM's memory never
+crosses files). People count as ground truth when the LiDAR sees them (SPEC 7).
+"""
+
+log = logging.getLogger("rangeteach.eval")
+
+
+def detect_frames(
+    model: LoadedModel, frames: Iterable[Frame]
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[GroundTruth]]:
+    """Run one stream through a fresh detector; keep frames that carry ground truth."""
+    detector = Detector(model)
+    detections, truths = [], []
+    for frame in frames:
+        out = detector(frame.scan)
+        if frame.truth is not None:
+            detections.append((out.xy, out.scores))
+            truths.append(frame.truth)
+    return detections, truths
+
+
+def evaluate_files(
+    model: LoadedModel, files: Sequence[Path]
+) -> tuple[dict[str, EvalResult], dict[str, EvalResult], int]:
+    """Curves per radius ("AP0.3", "AP0.5"), per distance band at 0.5 m, and frame count."""
+    detections: list[tuple[np.ndarray, np.ndarray]] = []
+    truths: list[GroundTruth] = []
+    for path in files:
+        d, t = detect_frames(model, read_frames(path))
+        detections += d
+        truths += t
+    if not truths:
+        raise ValueError("no frame in these files has ground truth to evaluate against")
+    dets = stack_detections(detections)
+    gts = filter_visible(*stack_truth(truths))
+    curves = {f"AP{r:g}": evaluate(*dets, *gts, radius=r) for r in REPORT_RADII}
+    bands = evaluate_by_distance(*dets, *gts, radius=0.5)
+    return curves, bands, len(truths)
+
+
+def percent(value: float) -> float | None:
+    """In percent; None (JSON null) where undefined, e.g. a distance band with nobody in it."""
+    return round(100.0 * value, 2) if math.isfinite(value) else None
+
+
+def summary(curves: dict[str, EvalResult], bands: dict[str, EvalResult]) -> dict[str, Any]:
+    at_05 = curves["AP0.5"]
+    return {
+        **{name: percent(c.ap) for name, c in curves.items()},
+        "peak_F1": percent(at_05.peak_f1),
+        "EER": percent(at_05.eer),
+        "AP0.5_by_distance": {name: percent(c.ap) for name, c in bands.items()},
+    }
+
+
+def register_eval(subparsers: Any) -> None:
+    """Add ``rangeteach eval``."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "eval", help="evaluate a model on datasets with ground truth", description=EVAL_DESCRIPTION
+    )
+    parser.add_argument("--model", type=Path, required=True, help="weights directory")
+    parser.add_argument("--data", type=Path, nargs="+", required=True, help="MCAP datasets")
+    parser.add_argument("--plot", type=Path, help="write the precision-recall curves here")
+    parser.add_argument(
+        "--precision",
+        choices=get_args(Precision),
+        default="auto",
+        help="inference path: auto (bf16 where the CPU has it), fp32, bf16, eager (reference)",
+    )
+    parser.set_defaults(run=_run_eval)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    model = load_model(args.model, precision=args.precision)
+    started = time.perf_counter()
+    curves, bands, frames = evaluate_files(model, args.data)
+    log.info("evaluated %d frames in %.1f s", frames, time.perf_counter() - started)
+    print(json.dumps({"model": model.version, "frames": frames, **summary(curves, bands)}))
+    if args.plot is not None:
+        plot_pr(curves, args.plot, title=f"{args.model.name} on {len(args.data)} file(s)")
+    return 0
+
+
+# ---------------------------------------------------------------- models import-reference
+
 
 ReleaseDataset = Literal["drow", "jrdb"]
 
@@ -89,11 +193,8 @@ def import_reference(
     return save_weights(out, network, info, overwrite=overwrite)
 
 
-def register(subparsers: Any) -> None:
-    parser: argparse.ArgumentParser = subparsers.add_parser(
-        "models", help="manage detector weights", description=__doc__
-    )
-    actions = parser.add_subparsers(dest="models_command", required=True, metavar="ACTION")
+def register_import_reference(actions: Any) -> None:
+    """Add ``import-reference`` to ``rangeteach models``' actions."""
     imp: argparse.ArgumentParser = actions.add_parser(
         "import-reference",
         help="convert a checkpoint released with the paper's code",
@@ -123,7 +224,6 @@ def register(subparsers: Any) -> None:
     )
     imp.add_argument("--overwrite", action="store_true", help="replace a model in --out")
     imp.set_defaults(run=_run_import)
-    register_registry_actions(actions)
 
 
 def _arch_from_args(args: argparse.Namespace) -> ArchConfig:
@@ -142,6 +242,6 @@ def _run_import(args: argparse.Namespace) -> int:
         trained_on=args.trained_on,
         overwrite=args.overwrite,
     )
-    summary = {"out": str(args.out), "arch": manifest.arch.model_dump(), "sha256": manifest.sha256}
-    print(json.dumps(summary, indent=2))
+    written = {"out": str(args.out), "arch": manifest.arch.model_dump(), "sha256": manifest.sha256}
+    print(json.dumps(written, indent=2))
     return 0

@@ -294,3 +294,20 @@ def test_frame_labels_of_a_pinhole_camera_stay_in_its_view() -> None:
         assert not labels.negative[~in_view[0]].any()
         assert labels.negative.any()
         assert (labels.camera == 0).all()
+
+
+def test_unseen_points_are_negatives_only_under_the_release_rule() -> None:
+    phi = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    r = np.full(360, 5.0)
+    uv = np.stack([1000.0 - 300.0 * phi, np.full(360, 300.0)], axis=1)
+    seen = np.abs(phi) < 0.8  # a forward camera
+    box = np.array([[900.0, 100.0, 1100.0, 400.0]])  # around bearing 0
+    ours = generate_pseudo_labels(r, phi, uv, box, np.array([0.9]), seen)
+    release = generate_pseudo_labels(
+        r, phi, uv, box, np.array([0.9]), seen, params=PseudoLabelParams(unseen_negative=True)
+    )
+    in_box = np.abs(uv[:, 0] - 1000.0) < 120.0
+    assert not ours.negative[~seen].any()
+    assert release.negative[~seen].all()
+    np.testing.assert_array_equal(ours.negative[seen], release.negative[seen])
+    assert not release.negative[in_box].any()

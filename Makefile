@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint typecheck pytest bench-sim bench-inference experiment-small clean
+.PHONY: demo test lint imports typecheck pytest bench-sim bench-inference experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,11 +18,15 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/rangeteach demo --out out/demo
 
-test: lint typecheck pytest
+test: lint imports typecheck pytest
 
 lint: $(STAMP)
 	$(BIN)/ruff check $(CODE)
 	$(BIN)/ruff format --check $(CODE)
+
+# The rooms' layers: the import contracts in pyproject.toml.
+imports: $(STAMP)
+	$(BIN)/lint-imports
 
 typecheck: $(STAMP)
 	$(BIN)/mypy $(CODE)
@@ -40,4 +44,4 @@ experiment-small: $(STAMP)
 	$(BIN)/rangeteach experiment paper --scale small
 
 clean:
-	rm -rf $(VENV) out .mypy_cache .ruff_cache .pytest_cache
+	rm -rf $(VENV) out .mypy_cache .ruff_cache .pytest_cache .import_linter_cache

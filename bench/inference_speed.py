@@ -8,7 +8,7 @@ them alike. DR-SPAAM (window 17, panoramic) carries its memory from scan to scan
 - baseline: the release's approach: numpy cutouts, the plain network eager in float32,
   numpy NMS;
 - eager bf16: the same under torch.autocast (the obvious first try);
-- fast fp32 / fast bf16: torch cutouts, ``common.models.fast``, the same NMS;
+- fast fp32 / fast bf16: torch cutouts, ``common.perception.models.fast``, the same NMS;
 - compile bf16 (--compile): torch.compile (inductor, frozen weights) of the plain network
   under autocast.
 
@@ -90,7 +90,7 @@ def numpy_cutouts(scan: ScanInput, device: torch.device) -> torch.Tensor:
 
 def torch_cutouts(scan: ScanInput, device: torch.device) -> torch.Tensor:
     ranges = torch.from_numpy(scan.ranges).to(device)
-    phi = torch.from_numpy(scan.phi).to(device)  # float64: see common.cutout
+    phi = torch.from_numpy(scan.phi).to(device)  # float64: see common.perception.cutout
     return scans_to_cutout_torch(ranges[None], phi)[:, 0]
 
 

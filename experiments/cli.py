@@ -1,4 +1,4 @@
-"""``rangeteach experiment paper``: the paper's tables on the simulator (``trainer.paper``).
+"""``rangeteach experiment paper``: the paper's tables on the simulator (``experiments.paper``).
 
 Writes OUT/report.md (the tables in the paper's layout beside the paper's numbers, the
 issue's figures, wall times), OUT/results.json and PNG plots; OUT/data holds the

@@ -2,7 +2,7 @@
 
 Every row of the paper's tables is one run here: trained on simulated training sequences
 (jrdb-like, or budget-robot for the forward-camera rows) and evaluated on held-out
-sequences of other seeds with the project's evaluation (``common.eval_cli.evaluate_files``,
+sequences of other seeds with the project's evaluation (``common.perception.cli.evaluate_files``,
 as ``rangeteach eval`` runs it). A plan fixes the data and the training budget:
 
 - ``tiny``: a handful of frames and steps that exercises every table (the tests);

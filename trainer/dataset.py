@@ -3,7 +3,7 @@
 A recording (one sensor stream) is turned once into its network view: ranges padded as
 SPEC 1 says, in the beam order the model is trained with, and cls/reg targets (SPEC 5)
 from ground truth or from pseudo-labels. The view is exactly the detector facade's
-(``common.detector.network_view``), so a model trained here and run by ``Detector``
+(``common.perception.detector.network_view``), so a model trained here and run by ``Detector``
 reports people where they are: for clockwise models (the release's DROW frame) the beams
 are reversed and targets are built for mirrored positions, which is what
 ``to_scan_frame`` undoes at inference.
@@ -102,7 +102,7 @@ def load_recording(path: str | os.PathLike[str]) -> Recording:
 
 
 class NetworkView(NamedTuple):
-    """A scan as the network sees it (``common.detector.network_view``)."""
+    """A scan as the network sees it (``common.perception.detector.network_view``)."""
 
     ranges: np.ndarray  # (N,) float32, padded, in the model's beam order
     phi: np.ndarray  # (N,) float64, ascending, centred on 0
@@ -116,8 +116,8 @@ def view_of(frame: Frame, beam_order: BeamOrder, padding: float) -> NetworkView:
 def to_network_frame(xy: np.ndarray, beam_order: BeamOrder, offset: float) -> np.ndarray:
     """REP-103 positions in the scan's frame (P, 2) -> network frame (P, 2) float64.
 
-    The inverse of ``common.detector.to_scan_frame``: rotate by -offset, then mirror y for
-    clockwise models.
+    The inverse of ``common.perception.detector.to_scan_frame``: rotate by -offset, then mirror
+    y for clockwise models.
     """
     c, s = math.cos(offset), math.sin(offset)
     rotated = np.asarray(xy, dtype=np.float64).reshape(-1, 2) @ np.array([[c, -s], [s, c]])

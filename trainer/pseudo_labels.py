@@ -7,7 +7,7 @@ outside all of its (widened) boxes are negatives. The numbers are those of the r
 ``generate_pseudo_labels``; the docstrings say where this module differs from it.
 
 Ranges are expected as the networks see them, no-returns padded to 29.99 m
-(``common.cutout.sanitize_ranges``): padded points lie beyond ``max_range`` and so never
+(``common.perception.cutout.sanitize_ranges``): padded points lie beyond ``max_range`` and so never
 join a label, but, as in the release, they may be negatives. Non-finite or non-positive
 ranges are never label points either.
 """

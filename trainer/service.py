@@ -3,7 +3,7 @@
 Threads, so that no Zenoh callback ever blocks and ingest and queries never wait on
 training:
 
-- Zenoh callbacks only enqueue (``common.inbox``): keyframe payloads and queries.
+- Zenoh callbacks only enqueue (``common.wire.inbox``): keyframe payloads and queries.
 - ingest: decodes keyframes (garbage is counted and dropped), spools them, syncs the spool
   and then acknowledges, batching acks over ``ack_interval_s``.
 - rounds: one round at a time over all channels (``trainer.rounds``), when one is due.

@@ -1,7 +1,7 @@
 """The trainer's spool: every received keyframe on disk before it is acknowledged.
 
 Each robot and boot gets its own rotating run log, ``DIR/ROBOT/BOOT-YYYYmmddTHHMMSS-NNN.mcap``
-(``common.runlog``): dataset files, since a robot's rig may differ between boots, that
+(``common.data.runlog``): dataset files, since a robot's rig may differ between boots, that
 replay like any recording (``read_frames``, ``trainer-service --replay``). After each frame
 an ``/events`` record of kind ``keyframe`` names it: ``{robot, boot, seq, boxes: [[camera,
 stamp_ns]], odometry: stamp_ns | null}``. A restarted trainer reads those records back to

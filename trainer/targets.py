@@ -7,7 +7,7 @@ is valid and within the small radius, so a point nearer to an unsupported person
 valid one is regression-only even inside the valid one's radius.
 
 Ranges must be finite, no-returns padded as the networks see them
-(``common.cutout.sanitize_ranges``); padded points lie far from everyone and so are
+(``common.perception.cutout.sanitize_ranges``); padded points lie far from everyone and so are
 background. Offsets are in the frame of the bearings given: targets built in REP-103 must
 be mirrored (dx -> -dx) with the scan for a network trained in the DROW frame.
 """

@@ -14,7 +14,7 @@ optimizer hyper-parameters, a fingerprint of the run) as JSON in the file's meta
 nothing is pickled, so a resume file from anywhere cannot run code. It is replaced
 atomically every ``checkpoint_every`` steps and at the end.
 
-Final weights go to ``out/model`` in the project format (``common.weights``), with the
+Final weights go to ``out/model`` in the project format (``common.perception.weights``), with the
 training data, labels, seeds and command line in the manifest and, given validation data,
 AP0.3/AP0.5 measured through the detector facade as the edge will run the model.
 """

@@ -704,7 +704,7 @@ def _describe(log: McapLog) -> DatasetInfo:
 class FrameReader(Iterator[Frame]):
     """Time-ordered Frames of one dataset file, streamed with bounded buffers.
 
-    Each scan gets, per camera, the boxes paired by ``common.sync`` (with their truth
+    Each scan gets, per camera, the boxes paired by ``common.data.sync`` (with their truth
     re-attached when recorded), the latest odometry at or before it, and its truth. Payloads
     that do not decode are skipped, logged and counted in ``skipped`` (per topic).
     """

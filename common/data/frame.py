@@ -1,7 +1,7 @@
 """What a robot records per scan: the scan, camera boxes, odometry, and (simulator only) truth.
 
 Arrays are numpy; shapes are in the field comments. These are in-process types: their
-on-disk and on-wire encodings live in ``common.dataset`` and ``common.messages``.
+on-disk and on-wire encodings live in ``common.data.dataset`` and ``common.wire.messages``.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 A run log is a sequence of segments ``PREFIX-YYYYmmddTHHMMSS-NNN.mcap`` (UTC time of the
 segment's first message, NNN counting up). With a rig, each segment is a dataset file
-(``common.dataset``): frames written here read back with ``read_frames`` and feed the
+(``common.data.dataset``): frames written here read back with ``read_frames`` and feed the
 trainer's ``--replay``. Beside the dataset channels each segment may carry
 
 ===========  =====================  ========  ==============================================

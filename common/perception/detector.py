@@ -257,7 +257,7 @@ def inference_dtype(precision: Precision, device: torch.device) -> torch.dtype |
 
 
 def fast_runner(network: torch.nn.Module, dtype: torch.dtype) -> Runner:
-    """The fast path (common/models/fast.py) as a Runner."""
+    """The fast path (common/perception/models/fast.py) as a Runner."""
     if not isinstance(network, DROW3 | DRSPAAM):
         raise TypeError(f"no fast path for {type(network).__name__}")
     fast = compile_for_inference(network.eval(), dtype)
@@ -279,7 +279,7 @@ def load_model(
     precision: Precision = "auto",
     device: str | torch.device = "cpu",
 ) -> LoadedModel:
-    """Load a weights directory (verified, see ``common.weights``) ready to run.
+    """Load a weights directory (verified, see ``common.perception.weights``) ready to run.
 
     ``auto`` takes the fast bf16 path where the CPU has bf16 units (or on CUDA), the fast
     fp32 path otherwise; ``eager`` is the plain network, the reference for correctness.
@@ -296,7 +296,8 @@ def prepare_model(
     precision: Precision = "auto",
     device: str | torch.device = "cpu",
 ) -> LoadedModel:
-    """A verified network (``common.weights``) on ``device``, on the path ``precision`` picks."""
+    """A verified network (``common.perception.weights``) on ``device``, on the path
+    ``precision`` picks."""
     dev = torch.device(device)
     network = network.to(dev).eval()
     dtype = inference_dtype(precision, dev)

@@ -212,7 +212,7 @@ def frames_from_records(
 def simulate_frames(
     preset: Preset, seed: int, seconds: float, *, sequence: int = 0, tolerance_s: float = 0.05
 ) -> list[Frame]:
-    """A whole sequence in memory, paired like ``common.dataset.read_frames`` pairs a file."""
+    """A whole sequence in memory, paired like ``common.data.dataset.read_frames`` pairs a file."""
     records = list(SequenceSimulator(preset, seed, sequence).run(seconds))
     names = tuple(c.name for c in preset.rig.cameras)
     return frames_from_records(records, names, tolerance_s=tolerance_s)

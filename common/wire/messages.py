@@ -10,7 +10,7 @@ and a u32 length of the part after it (little-endian). ``ScanMsg`` is the datase
 ``/scan/raw`` payload byte for byte (it carries its own u16 version), so a received scan
 can be logged without re-encoding. JSON messages are objects with ``"v": 1``; decoders
 reject other versions and unknown fields. Nested dataset payloads (boxes, odometry, truth)
-are embedded verbatim as the dataset writes them (``common.dataset``).
+are embedded verbatim as the dataset writes them (``common.data.dataset``).
 """
 
 from __future__ import annotations
@@ -527,7 +527,8 @@ class ModelEvent(_JsonMessage):
 class WeightsBundle:
     """A model as it travels: manifest.json bytes (signed) and model.safetensors bytes.
 
-    Decoding checks only the framing; ``common.signing`` and ``common.weights`` verify.
+    Decoding checks only the framing; ``common.wire.signing`` and ``common.perception.weights``
+    verify.
     """
 
     ENCODING: ClassVar[str] = _encoding(_BINARY, "WeightsBundle")

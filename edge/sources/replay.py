@@ -1,6 +1,6 @@
 """MCAP replay: a recorded robot (dataset files, e.g. the simulator's or an edge's own logs).
 
-Frames come from ``common.dataset.read_frames``, so they pair exactly as any reader of the
+Frames come from ``common.data.dataset.read_frames``, so they pair exactly as any reader of the
 file pairs them, paced by their stamps times ``speed``. Files play in the given order; with
 ``loop`` they start over, each pass shifted after the previous one on one increasing clock.
 """

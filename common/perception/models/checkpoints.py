@@ -3,7 +3,7 @@
 A release checkpoint is a torch pickle of ``{epoch, step, model_state, optimizer_state}``.
 It is read with ``torch.load(weights_only=True)``: tensors and plain containers only, so
 a checkpoint from anywhere cannot run code. The project's own format is in
-``common.weights``; this module only reads the release's.
+``common.perception.weights``; this module only reads the release's.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The fast inference path computes what the plain networks compute (common.models.fast)."""
+"""The fast path (common.perception.models.fast) computes what the plain networks compute."""
 
 from __future__ import annotations
 

@@ -42,7 +42,14 @@ from torch import nn
 from common.data.frame import Frame, GroundTruth
 from common.perception.cutout import PADDING, scans_to_cutout, scans_to_cutout_torch
 from common.perception.detection import postprocess
-from common.perception.detector import Runner, eager_runner, network_view, to_scan_frame
+from common.machine import GEMM_SIZE, cpu_features, gemm_peaks
+from common.perception.detector import (
+    Runner,
+    eager_runner,
+    inference_dtype,
+    network_view,
+    to_scan_frame,
+)
 from common.perception.evaluation import (
     ap_report,
     evaluate,
@@ -59,7 +66,6 @@ WARMUP_SCANS = 3
 CALIBRATION_SCANS = 4
 MATCH_RADIUS = 0.1  # m: a detection "agrees" when the other path has one this close
 CONFIDENT = 0.5  # score above which a detection is compared
-GEMM_SIZE = 4096
 JRDB_DR_SPAAM = {"window_size": 17, "panoramic_scan": True}  # the release's 360-degree config
 
 
@@ -155,21 +161,6 @@ def fast_runner(model: Network, dtype: torch.dtype) -> Runner:
         return fast.step(cutouts, state)
 
     return run
-
-
-def gemm_gflops(dtype: torch.dtype, device: torch.device, reps: int = 5) -> float:
-    """Best throughput of a large square matmul after a warm-up (GFLOP/s)."""
-    a = torch.randn(GEMM_SIZE, GEMM_SIZE, device=device).to(dtype)
-    b = torch.randn(GEMM_SIZE, GEMM_SIZE, device=device).to(dtype)
-    best = float("inf")
-    for i in range(reps + 2):
-        sync(device)
-        started = time.perf_counter()
-        torch.matmul(a, b)
-        sync(device)
-        if i >= 2:
-            best = min(best, time.perf_counter() - started)
-    return 2.0 * GEMM_SIZE**3 / best / 1e9
 
 
 def count_macs(model: Network, cutouts: torch.Tensor) -> int:
@@ -361,13 +352,9 @@ def print_table(
         print(f"({v.name}: cutouts {1e3 * cut:.1f} ms, NMS {1e3 * post:.1f} ms per scan, median)")
 
 
-def gemm_throughputs(device: torch.device) -> dict[str, float]:
-    return {"fp32": gemm_gflops(torch.float32, device), "bf16": gemm_gflops(torch.bfloat16, device)}
-
-
 def bench_device(args: argparse.Namespace, device: torch.device, scans: list[ScanInput]) -> None:
     """GEMM throughput before and after the models (the better one is the reference)."""
-    load_before, before = os.getloadavg()[0], gemm_throughputs(device)
+    load_before, before = os.getloadavg()[0], gemm_peaks(device)
     calibration = [numpy_cutouts(s, torch.device("cpu")) for s in scans[:CALIBRATION_SCANS]]
     timed = scans[WARMUP_SCANS:]
     runs = []
@@ -378,10 +365,13 @@ def bench_device(args: argparse.Namespace, device: torch.device, scans: list[Sca
         variants = variants_for(model, device, args.compile)
         run_interleaved(variants, scans[:WARMUP_SCANS], timed)
         runs.append((f"{name} on {device}", variants, macs))
-    after = gemm_throughputs(device)
+    after = gemm_peaks(device)
     gemm = {k: max(before[k], after[k]) for k in before}
+    machine = cpu_features().describe() if device.type == "cpu" else torch.cuda.get_device_name()
+    auto = inference_dtype("auto", device)
+    machine += f"; precision auto runs {'bf16' if auto == torch.bfloat16 else 'fp32'}"
     print(
-        f"\n== {device}, {torch.get_num_threads()} threads; GEMM {GEMM_SIZE}^2 before / after: "
+        f"\n== {device}: {machine}; GEMM {GEMM_SIZE}^2 before / after: "
         f"fp32 {before['fp32']:.0f} / {after['fp32']:.0f} GFLOP/s, "
         f"bf16 {before['bf16']:.0f} / {after['bf16']:.0f} GFLOP/s; "
         f"load average before / after {load_before:.2f} / {os.getloadavg()[0]:.2f}"

@@ -13,7 +13,9 @@ import os
 import time
 
 import numpy as np
+import torch
 
+from common.machine import GEMM_SIZE, cpu_features, gemm_peaks
 from common.sim.scenarios import PRESET_NAMES, PresetName, preset
 from common.sim.simulation import ScanRecord, SequenceSimulator
 
@@ -43,6 +45,12 @@ def main() -> None:
     parser.add_argument("--sequences", type=int, default=3, help="sequences (places) per preset")
     args = parser.parse_args()
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    torch.set_num_threads(1)
+    peaks = gemm_peaks(torch.device("cpu"))
+    print(
+        f"machine: {cpu_features().describe()}; GEMM {GEMM_SIZE}^2 fp32 {peaks['fp32']:.0f}, "
+        f"bf16 {peaks['bf16']:.0f} GFLOP/s"
+    )
     ref = reference_seconds()
     print(f"reference workload: {ref:.3f} s (one core)")
     print(f"{'preset':14s} {'seq':>3s} {'scans':>6s} {'frames/s':>9s} {'x target':>9s}")

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from common.data.frame import Scan
+from common.machine import CpuFeatures, cpu_features
 from common.perception.cutout import CutoutParams, sanitize_ranges, scans_to_cutout_torch
 from common.perception.detection import postprocess
 from common.perception.models import DROW3, DRSPAAM
@@ -244,16 +245,24 @@ def loaded_model(
 Precision = Literal["auto", "fp32", "bf16", "eager"]
 
 
-def inference_dtype(precision: Precision, device: torch.device) -> torch.dtype | None:
-    """The fast path's dtype; None means the plain eager fp32 network."""
+def inference_dtype(
+    precision: Precision, device: torch.device, cpu: CpuFeatures | None = None
+) -> torch.dtype | None:
+    """The fast path's dtype; None means the plain eager fp32 network.
+
+    ``auto`` is bf16 on CUDA and on a CPU with native bf16 (``cpu``, detected when not
+    given), fp32 elsewhere: emulated bf16 is several times slower than fp32.
+    """
     if precision == "eager":
         return None
     if precision == "fp32":
         return torch.float32
     if precision == "bf16":
         return torch.bfloat16
-    bf16_fast = device.type == "cuda" or torch.ops.mkldnn._is_mkldnn_bf16_supported()
-    return torch.bfloat16 if bf16_fast else torch.float32
+    if device.type == "cuda":
+        return torch.bfloat16
+    native = (cpu if cpu is not None else cpu_features()).native_bf16
+    return torch.bfloat16 if native else torch.float32
 
 
 def fast_runner(network: torch.nn.Module, dtype: torch.dtype) -> Runner:
@@ -281,8 +290,9 @@ def load_model(
 ) -> LoadedModel:
     """Load a weights directory (verified, see ``common.perception.weights``) ready to run.
 
-    ``auto`` takes the fast bf16 path where the CPU has bf16 units (or on CUDA), the fast
-    fp32 path otherwise; ``eager`` is the plain network, the reference for correctness.
+    ``auto`` takes the fast bf16 path where the CPU has native bf16 (``common.machine``) or
+    on CUDA, the fast fp32 path otherwise; ``eager`` is the plain network, the reference
+    for correctness.
     """
     network, manifest = load_weights(directory, expected_sha256=expected_sha256)
     return prepare_model(network, manifest, version=version, precision=precision, device=device)

@@ -1,0 +1,114 @@
+"""What this machine computes with: the CPU, the ISA torch runs, whether bf16 is native.
+
+A speed figure means nothing without its machine, and bf16 is fast only where the CPU has
+bf16 units (AVX512-BF16 or AMX-BF16): elsewhere oneDNN emulates it, several times slower
+than fp32. Three environment variables can hold a process below what the hardware has
+(``ATEN_CPU_CAPABILITY`` for torch's own kernels, ``ONEDNN_MAX_CPU_ISA`` (or its old name
+``DNNL_MAX_CPU_ISA``) for oneDNN's, ``MKL_ENABLE_INSTRUCTIONS`` for MKL's), which is how a
+run on an AMX server shows what a robot's AVX2 CPU does. ``CpuFeatures`` reads the first
+two: a process limited by either runs bf16 emulated.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+CPUINFO = Path("/proc/cpuinfo")
+BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
+# oneDNN ISA limits below AVX512_CORE_BF16: with one of these, bf16 runs emulated.
+NO_BF16_ONEDNN_ISAS = frozenset(
+    {"SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE", "AVX512_CORE_VNNI"}
+)
+# torch.backends.cpu.get_cpu_capability() values that cannot reach bf16 instructions.
+NO_BF16_CAPABILITIES = frozenset({"DEFAULT", "AVX2"})
+GEMM_SIZE = 4096
+
+
+@dataclass(frozen=True)
+class CpuFeatures:
+    """The CPU as this process may use it."""
+
+    model: str  # "AMD EPYC 7B13", "Intel(R) Xeon(R) Platinum 8481C", ... or the architecture
+    capability: str  # torch.backends.cpu.get_cpu_capability(): DEFAULT, AVX2, AVX512, ...
+    bf16_units: bool  # the hardware has AVX512-BF16 or AMX-BF16
+    onednn_max_isa: str | None  # the ONEDNN_MAX_CPU_ISA limit, when one is set
+
+    @property
+    def native_bf16(self) -> bool:
+        """Whether bf16 runs on bf16 units here (else it is emulated: use fp32)."""
+        if not self.bf16_units or self.capability.upper() in NO_BF16_CAPABILITIES:
+            return False
+        return (self.onednn_max_isa or "ALL").upper() not in NO_BF16_ONEDNN_ISAS
+
+    def describe(self, threads: int | None = None) -> str:
+        """One line for a report: model, ISA level, bf16, threads."""
+        units = "native bf16" if self.native_bf16 else "no native bf16 (fp32 fast path)"
+        limit = f", oneDNN limited to {self.onednn_max_isa}" if self.onednn_max_isa else ""
+        threads = torch.get_num_threads() if threads is None else threads
+        counted = f"{threads} thread" + ("" if threads == 1 else "s")
+        return f"{self.model}; torch ISA {self.capability}{limit}; {units}; {counted}"
+
+
+def cpu_features(
+    cpuinfo: str | None = None,
+    environ: Mapping[str, str] | None = None,
+    capability: str | None = None,
+) -> CpuFeatures:
+    """This process's CPU. ``cpuinfo`` (the text of /proc/cpuinfo), ``environ`` and torch's
+    ``capability`` can be given to ask what another machine would choose."""
+    if cpuinfo is None:
+        cpuinfo = CPUINFO.read_text() if CPUINFO.exists() else ""
+    environ = os.environ if environ is None else environ
+    fields = _first_processor(cpuinfo)
+    return CpuFeatures(
+        model=fields.get("model name") or platform.processor() or platform.machine(),
+        capability=capability or torch.backends.cpu.get_cpu_capability(),
+        bf16_units=bool(BF16_FLAGS & set(fields.get("flags", "").split())),
+        onednn_max_isa=environ.get("ONEDNN_MAX_CPU_ISA") or environ.get("DNNL_MAX_CPU_ISA"),
+    )
+
+
+def _first_processor(cpuinfo: str) -> dict[str, str]:
+    """``key: value`` lines of the first processor block of /proc/cpuinfo."""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            if fields:
+                break
+            continue
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    return fields
+
+
+def gemm_gflops(dtype: torch.dtype, device: torch.device, reps: int = 5) -> float:
+    """Best throughput of a 4096² matmul after two warm-ups (GFLOP/s): the peak a network's
+    utilisation is measured against."""
+    a = torch.randn(GEMM_SIZE, GEMM_SIZE, device=device).to(dtype)
+    b = torch.randn(GEMM_SIZE, GEMM_SIZE, device=device).to(dtype)
+    best = float("inf")
+    for i in range(reps + 2):
+        _sync(device)
+        started = time.perf_counter()
+        torch.matmul(a, b)
+        _sync(device)
+        if i >= 2:
+            best = min(best, time.perf_counter() - started)
+    return 2.0 * GEMM_SIZE**3 / best / 1e9
+
+
+def gemm_peaks(device: torch.device) -> dict[str, float]:
+    """fp32 and bf16 GEMM GFLOP/s on ``device``, measured now."""
+    return {"fp32": gemm_gflops(torch.float32, device), "bf16": gemm_gflops(torch.bfloat16, device)}
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)

@@ -32,7 +32,7 @@ from common.perception.detector import Detector, Precision, load_model
 from common.perception.evaluation import ap_report
 from common.perception.models.checkpoints import DRSPAAMParams
 from common.perception.weights import Manifest
-from common.wire.messages import AuditEntry
+from common.wire.messages import AuditEntry, RoundPhase, RoundProgress
 from trainer.dataset import Recording
 from trainer.pseudo_labels import pseudo_labels_for_frame
 from trainer.registry import ActiveChangedError, ChannelRegistry, DataWindow
@@ -52,6 +52,8 @@ ValSource = Literal["ground_truth", "pseudo_labels"]
 # superseded: passed the gate, but the active version changed (an operator) while training
 Outcome = Literal["published", "rejected", "superseded", "failed"]
 EventSink = Callable[[str, Mapping[str, Any]], None]
+ProgressSink = Callable[[RoundProgress], None]
+VALIDATED_VERSIONS = 2  # the candidate, then the active version
 
 
 class RoundConfig(BaseModel):
@@ -256,6 +258,50 @@ class RoundResult:
         }
 
 
+@dataclass
+class RoundReporter:
+    """One round's ``RoundProgress`` messages: every phase change, and training steps at
+    most every ``interval_s`` (the first and the last always)."""
+
+    sink: ProgressSink
+    channel: str
+    trainer: str
+    round: int
+    parent: int
+    interval_s: float
+    _last_step_report: float = -float("inf")
+
+    def training(self, step: int, steps: int) -> None:
+        now = time.monotonic()
+        if 1 < step < steps and now - self._last_step_report < self.interval_s:
+            return
+        self._last_step_report = now
+        self._send("training", step, steps)
+
+    def validating(self, done: int) -> None:
+        self._send("validating", done, VALIDATED_VERSIONS)
+
+    def finished(self, outcome: Outcome, version: int | None) -> None:
+        self._send(outcome, VALIDATED_VERSIONS, VALIDATED_VERSIONS, version)
+
+    def _send(self, phase: RoundPhase, step: int, steps: int, version: int | None = None) -> None:
+        message = RoundProgress(
+            self.channel,
+            self.trainer,
+            self.round,
+            self.parent,
+            phase,
+            step,
+            steps,
+            version,
+            time.time_ns(),
+        )
+        try:
+            self.sink(message)
+        except Exception:  # a progress report must never end a round
+            _log.exception("could not report %s progress", self.channel)
+
+
 class RoundAbandonedError(Exception):
     """The service is stopping: the round ends at a step boundary, nothing is published."""
 
@@ -272,6 +318,8 @@ class ChannelTrainer:
         trainer: str,
         device: str = "auto",
         events: EventSink | None = None,
+        progress: ProgressSink | None = None,
+        progress_interval_s: float = 2.0,
     ) -> None:
         self.registry = registry
         self.config = config
@@ -279,6 +327,9 @@ class ChannelTrainer:
         self.trainer = trainer
         self.device = resolve_device(device)
         self._events = events or (lambda kind, payload: None)
+        self._progress = progress or (lambda message: None)
+        self._progress_interval_s = progress_interval_s
+        self.rounds_started = 0
 
     def run(
         self, frames: Sequence[SpooledFrame], should_stop: Callable[[], bool] = lambda: False
@@ -289,6 +340,15 @@ class ChannelTrainer:
         channel = self.registry.channel
         parent = self.registry.active()
         started = time.monotonic()
+        self.rounds_started += 1
+        report = RoundReporter(
+            self._progress,
+            channel,
+            self.trainer,
+            self.rounds_started,
+            parent,
+            self._progress_interval_s,
+        )
         self._events(
             "round_started",
             {
@@ -300,18 +360,23 @@ class ChannelTrainer:
         out = self.workdir / channel
         shutil.rmtree(out, ignore_errors=True)  # a crashed round's files: never resumed
         try:
-            history, candidate_dir, candidate_manifest = self._train(plan, parent, out, should_stop)
+            history, candidate_dir, candidate_manifest = self._train(
+                plan, parent, out, should_stop, report
+            )
         except ValueError as err:  # data it cannot train on (no pseudo-labels, mixed beams)
             result = RoundResult(channel, "failed", parent, None, plan.window, reason=str(err))
             self._events("round_failed", result.event())
+            report.finished("failed", None)
             return result
         losses = [s.loss for s in history]
         source = plan.window.val_source or "pseudo_labels"
         truths = validation_truth(plan.val, source)
         device, precision = self.device, self.config.precision
+        report.validating(0)
         candidate = validate(
             candidate_dir, plan.val, truths, source, device=device, precision=precision
         )
+        report.validating(1)
         active_dir = self.registry.version_dir(parent)
         active = validate(active_dir, plan.val, truths, source, device=device, precision=precision)
         if should_stop():
@@ -346,12 +411,18 @@ class ChannelTrainer:
             verdict,
         )
         self._events(f"candidate_{result.outcome}", result.event())
+        report.finished(result.outcome, version)
         _log.info("%s round: %s (%s)", channel, result.outcome, verdict)
         shutil.rmtree(out, ignore_errors=True)
         return result
 
     def _train(
-        self, plan: RoundPlan, parent: int, out: Path, should_stop: Callable[[], bool]
+        self,
+        plan: RoundPlan,
+        parent: int,
+        out: Path,
+        should_stop: Callable[[], bool],
+        report: RoundReporter,
     ) -> tuple[list[StepLog], Path, Manifest]:
         def check_stop(step: int, model: torch.nn.Module) -> None:
             if should_stop():
@@ -368,6 +439,7 @@ class ChannelTrainer:
             f"from version {parent}",
             progress=False,
             on_step=check_stop,
+            on_progress=report.training,
         )
         return result.history, result.model_dir, result.manifest
 

@@ -6,7 +6,8 @@ training:
 - Zenoh callbacks only enqueue (``common.wire.inbox``): keyframe payloads and queries.
 - ingest: decodes keyframes (garbage is counted and dropped), spools them, syncs the spool
   and then acknowledges, batching acks over ``ack_interval_s``.
-- rounds: one round at a time over all channels (``trainer.rounds``), when one is due.
+- rounds: one round at a time over all channels (``trainer.rounds``), when one is due;
+  its RoundProgress is put on ``rt/models/{channel}/progress``.
 - announcer: puts every channel's Announce at once on any change and every
   ``announce_interval_s`` (heartbeat; a restarted trainer republishes at start).
 - queries: answers announce, weights and registry queries from the inbox.
@@ -45,6 +46,7 @@ from common.wire.messages import (
     RegistryReply,
     RegistryRequest,
     RigCache,
+    RoundProgress,
     WeightsBundle,
 )
 from common.wire.signing import load_private_key, load_public_key
@@ -163,6 +165,8 @@ class TrainerService:
                     trainer=config.name,
                     device=config.device,
                     events=self._event,
+                    progress=self._publish_progress,
+                    progress_interval_s=config.progress_interval_s,
                 ),
                 new_frames=self._unused_frames(channel),
                 last_round=time.monotonic(),
@@ -437,6 +441,16 @@ class TrainerService:
                 _log.error("cannot announce %s: %s", channel, err)
                 continue
             put(session, keys.model_announce(channel), announce.encode(), Announce.ENCODING)
+
+    def _publish_progress(self, progress: RoundProgress) -> None:
+        session = self._session
+        if session is not None:
+            put(
+                session,
+                keys.model_progress(progress.channel),
+                progress.encode(),
+                RoundProgress.ENCODING,
+            )
 
     # ------------------------------------------------------------ queries
 

@@ -57,6 +57,9 @@ class TrainerServiceConfig(BaseModel):
     spool: SpoolConfig = SpoolConfig()
     log: EventLogConfig = EventLogConfig()
     announce_interval_s: float = Field(default=2.0, gt=0.0, description="heartbeat")
+    progress_interval_s: float = Field(
+        default=2.0, gt=0.0, description="a training round's RoundProgress at most this often"
+    )
     ack_interval_s: float = Field(default=0.2, gt=0.0, description="acks batched this long")
     inbox_frames: int = Field(
         default=2048, ge=1, description="keyframes queued for the spool; more drop (resent)"

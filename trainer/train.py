@@ -76,6 +76,8 @@ RESUMABLE_CHANGES = {"out", "max_steps", "checkpoint_every", "device", "data", "
 SampleOrder = Literal["shuffle", "sequence"]
 # Called after every update with the number of updates done and the model (training mode).
 StepCallback = Callable[[int, torch.nn.Module], None]
+# Called after every update with the number of updates done and the number planned.
+ProgressCallback = Callable[[int, int], None]
 
 
 class TrainConfig(BaseModel):
@@ -261,11 +263,12 @@ def train(
     command: str = "",
     progress: bool = True,
     on_step: StepCallback | None = None,
+    on_progress: ProgressCallback | None = None,
 ) -> TrainResult:
     """Train on ``data``, resuming from ``config.out`` when it holds this run's resume file.
 
     ``on_step`` sees the model after every update (to evaluate it as it learns; copy the
-    model before changing it).
+    model before changing it); ``on_progress`` gets (updates done, updates planned).
     """
     schedule = resolve_schedule(config)
     samples = sample_config(config, schedule)
@@ -312,6 +315,8 @@ def train(
             )
         if on_step is not None:
             on_step(step + 1, model)
+        if on_progress is not None:
+            on_progress(step + 1, last_step)
     bar.close()
 
     info = model_info(config, schedule, dataset, parent, last_step, command, val)

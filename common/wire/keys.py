@@ -11,6 +11,7 @@ Tree (``{robot}``, ``{camera}``, ``{channel}``, ``{name}`` are checked names)::
     rt/models/{channel}/announce         Announce (put, and a queryable)
     rt/models/{channel}/weights/{ver}    queryable, WeightsBundle
     rt/models/{channel}/registry         queryable, RegistryRequest -> RegistryReply
+    rt/models/{channel}/progress         RoundProgress, where a fine-tuning round is
     rt/alive/robots/{robot}              liveliness token of an edge
     rt/alive/trainers/{name}             liveliness token of a trainer
 """
@@ -30,6 +31,7 @@ ALL_EVENTS = f"{_ROBOTS}/*/events"
 ALL_ANNOUNCES = f"{_MODELS}/*/announce"
 ALL_WEIGHTS = f"{_MODELS}/*/weights/*"
 ALL_REGISTRIES = f"{_MODELS}/*/registry"
+ALL_PROGRESS = f"{_MODELS}/*/progress"
 ALL_ALIVE = f"{_ALIVE}/**"
 ALL_ALIVE_ROBOTS = f"{_ALIVE}/robots/*"
 ALL_ALIVE_TRAINERS = f"{_ALIVE}/trainers/*"
@@ -80,6 +82,10 @@ def model_weights_all(channel: str) -> str:
 
 def model_registry(channel: str) -> str:
     return f"{_channel(channel)}/registry"
+
+
+def model_progress(channel: str) -> str:
+    return f"{_channel(channel)}/progress"
 
 
 def channel_of(key: str) -> str:

@@ -520,6 +520,37 @@ class ModelEvent(_JsonMessage):
     reason: Text
 
 
+RoundPhase = Literal["training", "validating", "published", "rejected", "superseded", "failed"]
+ROUND_OUTCOMES: frozenset[str] = frozenset({"published", "rejected", "superseded", "failed"})
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class RoundProgress(_JsonMessage):
+    """Trainer -> anyone: where a channel's fine-tuning round is.
+
+    Put when a round starts, every ``progress_interval_s`` while it trains (``step`` of
+    ``steps`` updates), when it validates (``step`` of ``steps`` versions: candidate, then
+    active) and when it ends (``phase`` is the outcome, ``version`` the stored candidate).
+    ``round`` counts this trainer's rounds of the channel since it started.
+    """
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "RoundProgress")
+
+    channel: ChannelName
+    trainer: TrainerName
+    round: Annotated[int, Field(ge=1)]
+    parent: Version
+    phase: RoundPhase
+    step: Annotated[int, Field(ge=0)]
+    steps: Annotated[int, Field(ge=0)]
+    version: Version | None
+    stamp_ns: Stamp
+
+    @property
+    def finished(self) -> bool:
+        return self.phase in ROUND_OUTCOMES
+
+
 # ---------------------------------------------------------------- weights
 
 

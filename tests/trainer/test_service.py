@@ -27,6 +27,7 @@ from common.wire.messages import (
     RegistryError,
     RegistryReply,
     RegistryRequest,
+    RoundProgress,
     WeightsBundle,
 )
 from common.wire.signing import load_public_key, verify_manifest, write_keypair
@@ -85,11 +86,16 @@ class Client:
     session: zenoh.Session
     announces: list[Announce] = field(default_factory=list)
     acked: set[int] = field(default_factory=set)
+    progress: list[RoundProgress] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_announce(self, sample: zenoh.Sample) -> None:
         with self.lock:
             self.announces.append(Announce.decode(sample.payload.to_bytes()))
+
+    def on_progress(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.progress.append(RoundProgress.decode(sample.payload.to_bytes()))
 
     def on_ack(self, sample: zenoh.Sample) -> None:
         with self.lock:
@@ -117,6 +123,7 @@ def connect(session: zenoh.Session) -> Client:
     client = Client(session)
     session.declare_subscriber(keys.model_announce(CHANNEL), client.on_announce)
     session.declare_subscriber(keys.robot_acks(ROBOT), client.on_ack)
+    session.declare_subscriber(keys.model_progress(CHANNEL), client.on_progress)
     # Declarations travel once the link is up: a served announce query says it is.
     assert wait_until(lambda: bool(client.get(keys.model_announce(CHANNEL))), 5.0)
     return client
@@ -183,6 +190,19 @@ def test_a_round_publishes_a_signed_version_that_clients_fetch_and_verify(
     assert manifest.parent == "1"
     assert {"AP0.5", "parent_AP0.5", "train_frames"} <= set(manifest.metrics)
     assert DataWindow.model_validate(manifest.training["data_window"]).robots == (ROBOT,)
+
+
+def test_a_round_reports_its_progress_on_the_bus(trained: Running) -> None:
+    with trained.client.lock:
+        seen = [(p.round, p.parent, p.phase, p.step, p.steps, p.version)
+                for p in trained.client.progress]  # fmt: skip
+    assert seen == [
+        (1, 1, "training", 1, 2, None),
+        (1, 1, "training", 2, 2, None),
+        (1, 1, "validating", 0, 2, None),
+        (1, 1, "validating", 1, 2, None),
+        (1, 1, "published", 2, 2, 2),
+    ]
 
 
 def registry_query(client: Client, channel: str, parameters: str) -> zenoh.Reply:

@@ -24,6 +24,8 @@ def test_model_and_alive_keys() -> None:
     assert keys.model_weights_all("site-a") == "rt/models/site-a/weights/*"
     assert keys.model_registry("site-a") == "rt/models/site-a/registry"
     assert keys.ALL_REGISTRIES == "rt/models/*/registry"
+    assert keys.model_progress("site-a") == "rt/models/site-a/progress"
+    assert keys.ALL_PROGRESS == "rt/models/*/progress"
     assert keys.alive_robot("r1") == "rt/alive/robots/r1"
     assert keys.alive_trainer("gpu0") == "rt/alive/trainers/gpu0"
     assert keys.ALL_ALIVE == "rt/alive/**"

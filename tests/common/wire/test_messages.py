@@ -34,6 +34,7 @@ from common.wire.messages import (
     RegistryReply,
     RegistryRequest,
     RigCache,
+    RoundProgress,
     ScanMsg,
     VersionSummary,
     WeightsBundle,
@@ -244,6 +245,8 @@ def control_messages() -> list[object]:
         Announce("c", 1, SHA_B, {}, 0, 0, "t"),
         ModelEvent("r1", 5, "refused", 4, SHA_A, "signed by unknown key 0011"),
         ModelEvent("r1", 5, "started", None, None, ""),
+        RoundProgress("demo", "gpu0", 1, 1, "training", 40, 120, None, 7),
+        RoundProgress("demo", "gpu0", 2, 2, "published", 2, 2, 3, 8),
         RegistryReply("site-a", 2, {"r2": 1}, [summary(1), summary(2)], [audit], None),
         RegistryReply("site-a", 2, {}, [summary(2)], None, {"format_version": 1, "x": [1.5]}),
         RegistryError("unknown version 9 on channel site-a"),
@@ -258,6 +261,16 @@ def test_control_messages_round_trip(message: object) -> None:
     assert cls.decode(data) == message  # type: ignore[attr-defined]
     expected = f"application/json;rangeteach.{cls.__name__}/1"
     assert expected == cls.ENCODING  # type: ignore[attr-defined]
+
+
+def test_round_progress_knows_when_a_round_ended() -> None:
+    assert not RoundProgress("c", "t", 1, 1, "validating", 1, 2, None, 0).finished
+    assert RoundProgress("c", "t", 1, 1, "rejected", 2, 2, 2, 0).finished
+    bad = RoundProgress("c", "t", 1, 1, "training", 0, 5, None, 0).encode()
+    with pytest.raises(MessageError, match="RoundProgress"):
+        RoundProgress.decode(bad.replace(b'"training"', b'"sleeping"'))
+    with pytest.raises(MessageError, match="RoundProgress"):
+        RoundProgress.decode(bad.replace(b'"round":1', b'"round":0'))
 
 
 def test_announce_says_what_each_robot_runs() -> None:

@@ -40,9 +40,9 @@ import torch
 from torch import nn
 
 from common.data.frame import Frame, GroundTruth
+from common.machine import GEMM_SIZE, cpu_features, gemm_peaks
 from common.perception.cutout import PADDING, scans_to_cutout, scans_to_cutout_torch
 from common.perception.detection import postprocess
-from common.machine import GEMM_SIZE, cpu_features, gemm_peaks
 from common.perception.detector import (
     Runner,
     eager_runner,

@@ -22,7 +22,6 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -39,11 +38,20 @@ from common.wire.messages import (
     RegistryError,
     RegistryReply,
     RegistryRequest,
+    RoundProgress,
     WeightsBundle,
 )
 from common.wire.registry_client import RegistryQueryError, query_registry
 from common.wire.signing import load_public_key, write_keypair
-from demo.report import VersionScore, heldout_frames, plot_versions, score_version, version_table
+from demo.budget import DemoPlan, Speeds, measure_speeds, plan_demo
+from demo.report import (
+    HeldOut,
+    VersionScore,
+    heldout_frames,
+    plot_versions,
+    score_versions,
+    version_table,
+)
 from demo.session import free_port, query_one
 
 log = logging.getLogger("rangeteach.demo")
@@ -65,13 +73,25 @@ class DemoConfig(BaseModel):
     channel: str = "demo"
     robot: str = "sim-jrdb"
     rounds: int = Field(2, ge=1, description="fine-tuning rounds to wait for")
+    budget_s: float = Field(
+        450.0, gt=0.0, description="the demo's time on this machine; the rounds are sized to it"
+    )
     heldout_seed: int = Field(1000, description="never the edge's seed: unseen places and crowds")
-    heldout_sequences: int = Field(6, ge=1, description="six places: one crowd is no test")
-    heldout_seconds: float = Field(5.0, gt=0.0)
+    heldout_sequences: int = Field(12, ge=1, description="places: one crowd is no test")
+    heldout_seconds: float = Field(10.0, gt=0.0)
+    heldout_every: int = Field(15, ge=1, description="scans kept: one a second of each place")
     threads_per_service: int = Field(1, ge=1, description="torch threads of each service")
-    timeout_s: float = Field(540.0, gt=0.0, description="give up waiting for the rounds")
+    timeout_s: float | None = Field(
+        None, gt=0.0, description="give up waiting for the rounds; None: twice the plan's time"
+    )
     query_timeout_s: float = Field(10.0, gt=0.0)
-    scoring_workers: int = Field(2, ge=1, description="versions scored at once, 1 thread each")
+    scoring_workers: int = Field(2, ge=1, description="threads scoring (version, place) pairs")
+
+    @property
+    def held_out(self) -> HeldOut:
+        return HeldOut(
+            self.heldout_seed, self.heldout_sequences, self.heldout_seconds, self.heldout_every
+        )
 
 
 @dataclass
@@ -115,6 +135,57 @@ class EdgeEvents:
         return None
 
 
+class RoundWatch:
+    """The trainer's RoundProgress as it arrives, and what of it is news for the console."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._latest: RoundProgress | None = None
+        self._shown: tuple[int, str, int] | None = None
+        self._shown_at = 0.0
+        self.garbage = 0
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            progress = RoundProgress.decode(sample.payload.to_bytes())
+        except MessageError:
+            self.garbage += 1
+            return
+        with self._lock:
+            self._latest = progress
+
+    def describe(self) -> str:
+        with self._lock:
+            latest = self._latest
+        return "no round started yet" if latest is None else describe_progress(latest)
+
+    def news(self, every_s: float = 10.0) -> str | None:
+        """The latest progress if its phase changed, or every ``every_s`` while training."""
+        with self._lock:
+            latest = self._latest
+        if latest is None:
+            return None
+        key = (latest.round, latest.phase, latest.step)
+        now = time.monotonic()
+        changed = self._shown is None or key[:2] != self._shown[:2]
+        if key == self._shown or not (changed or now - self._shown_at >= every_s):
+            return None
+        self._shown, self._shown_at = key, now
+        return describe_progress(latest)
+
+
+def describe_progress(p: RoundProgress) -> str:
+    head = f"round {p.round} (from version {p.parent})"
+    if p.phase == "training":
+        return f"{head}: training, update {p.step}/{p.steps}"
+    if p.phase == "validating":
+        which = ("candidate", "active version")[min(p.step, 1)]
+        return f"{head}: validating the {which} ({p.step + 1}/{p.steps})"
+    if p.phase == "published":
+        return f"{head}: published version {p.version}"
+    return f"{head}: {p.phase}"
+
+
 def registry(session: zenoh.Session, config: DemoConfig, request: RegistryRequest) -> RegistryReply:
     return query_registry(session, config.channel, request, config.query_timeout_s)
 
@@ -133,8 +204,15 @@ class Services:
         self.out = out
         self._procs: dict[str, subprocess.Popen[bytes]] = {}
 
-    def start(self, name: str, args: Sequence[str], threads: int) -> None:
-        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONUNBUFFERED": "1"}
+    def start(
+        self, name: str, args: Sequence[str], threads: int, env: dict[str, str] | None = None
+    ) -> None:
+        env = {
+            **os.environ,
+            **(env or {}),
+            "OMP_NUM_THREADS": str(threads),
+            "PYTHONUNBUFFERED": "1",
+        }
         logfile = open(self.out / f"{name}.log", "wb")  # noqa: SIM115 - lives with the process
         self._procs[name] = subprocess.Popen(
             [sys.executable, *args], stdout=logfile, stderr=subprocess.STDOUT, env=env
@@ -214,6 +292,17 @@ def edge_args(config: DemoConfig, link: Link, public_key: Path) -> list[str]:
     ]  # fmt: skip
 
 
+@dataclass(frozen=True)
+class Sizing:
+    """What the demo measured and what it chose to ask of the services."""
+
+    speeds: Speeds
+    plan: DemoPlan
+
+    def summary(self) -> str:
+        return f"measured {self.speeds.summary()}; planned {self.plan.summary()}"
+
+
 class Operator:
     """What a person at the console does, through the same queries they would send."""
 
@@ -223,26 +312,41 @@ class Operator:
         config: DemoConfig,
         services: Services,
         events: EdgeEvents,
+        watch: RoundWatch,
+        sizing: Sizing,
     ) -> None:
         self.session = session
         self.config = config
         self.services = services
         self.events = events
-        self.deadline = time.monotonic() + config.timeout_s
+        self.watch = watch
+        self.sizing = sizing
+        self.started = time.monotonic()
+        timeout_s = config.timeout_s or 2.0 * sizing.plan.rounds_s
+        self.deadline = self.started + timeout_s
         self._last_state: tuple[list[int], int, int | None] | None = None
 
     def wait_for(
         self, what: str, predicate: Callable[[], T | None], timeout_s: float | None = None
     ) -> T:
-        """Poll ``predicate`` every second until it gives a value (services must stay up)."""
+        """Poll ``predicate`` every second until it gives a value (services must stay up),
+        showing the rounds' progress meanwhile."""
         deadline = self.deadline if timeout_s is None else time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             self.services.check_alive()
             value = predicate()
             if value is not None:
                 return value
+            news = self.watch.news()
+            if news is not None:
+                log.info("%s", news)
             time.sleep(1.0)
-        raise TimeoutError(f"gave up waiting for {what}: see the logs in {self.config.out}")
+        elapsed = time.monotonic() - self.started
+        raise TimeoutError(
+            f"gave up waiting for {what} after {elapsed:.0f} s; last round progress: "
+            f"{self.watch.describe()}; {self.sizing.summary()}; see the logs in "
+            f"{self.config.out}"
+        )
 
     def listing(self) -> RegistryReply | None:
         try:
@@ -300,34 +404,57 @@ def drive(
     return listing, operator.fetch_all(listing), timings
 
 
+def size_demo(config: DemoConfig) -> Sizing:
+    """Measure this machine (a few seconds) and fit the rounds into the budget."""
+    speeds = measure_speeds(config.init_model)
+    log.info("measured %s", speeds.summary())
+    plan = plan_demo(speeds, config.budget_s, config.held_out.frames, versions=1 + config.rounds)
+    log.info("planned %s", plan.summary())
+    return Sizing(speeds, plan)
+
+
 def run(config: DemoConfig) -> int:
     start = time.monotonic()
     prepare_out(config.out)
+    sizing = size_demo(config)
+    measured = time.monotonic() - start
     private_key, public_key = write_keypair(config.out / "keys", "trainer")
     link = Link.on_free_ports()
     services = Services(config.out)
-    events = EdgeEvents()
+    events, watch = EdgeEvents(), RoundWatch()
+    # The held-out places are simulated while the services start and collect keyframes.
+    background = ThreadPoolExecutor(max_workers=1)
+    simulated = background.submit(heldout_frames, config.held_out)
     try:
         trainer = trainer_args(config, link.trainer, private_key)
-        services.start("trainer-service", trainer, config.threads_per_service)
+        services.start(
+            "trainer-service", trainer, config.threads_per_service, sizing.plan.trainer_env()
+        )
         with open_session(link.operator_settings()) as session:
             session.declare_subscriber(keys.robot_events(config.robot), events.on_sample)
-            operator = Operator(session, config, services, events)
-            listing, bundles, timings = drive(operator, edge_args(config, link, public_key))
+            session.declare_subscriber(keys.model_progress(config.channel), watch.on_sample)
+            operator = Operator(session, config, services, events, watch, sizing)
+            edge = edge_args(config, link, public_key) + sizing.plan.edge_args()
+            listing, bundles, timings = drive(operator, edge)
     finally:
         services.stop()
-    trusted = [load_public_key(public_key)]
-    held_out = (config.heldout_seed, config.heldout_sequences, config.heldout_seconds)
-    heldout_frames(*held_out)  # simulate once, before the workers share it
-    # One torch thread per version, versions side by side: two threads per process stall
+        background.shutdown()
+    simulated.result()
+    # One torch thread per task, two tasks side by side: two threads per process stall
     # each other whenever anything else runs on a 2-core machine (measured 3.5x slower).
     torch.set_num_threads(1)
-    with ThreadPoolExecutor(max_workers=config.scoring_workers) as pool:
-        scores = list(
-            pool.map(partial(score_version, listing, trusted=trusted, held_out=held_out), bundles)
-        )
+    scoring_started = time.monotonic()
+    scores = score_versions(
+        listing,
+        bundles,
+        trusted=[load_public_key(public_key)],
+        held_out=config.held_out,
+        workers=config.scoring_workers,
+    )
+    timings["scoring"] = time.monotonic() - scoring_started
+    timings["measuring"] = measured
     timings["total"] = time.monotonic() - start
-    return report(config, listing, scores, timings)
+    return report(config, listing, scores, timings, sizing)
 
 
 def report(
@@ -335,6 +462,7 @@ def report(
     listing: RegistryReply,
     scores: list[VersionScore],
     timings: dict[str, float],
+    sizing: Sizing,
 ) -> int:
     table = version_table(listing, scores)
     print(table)
@@ -345,11 +473,15 @@ def report(
         "versions": [s.as_json() for s in scores],
         "improvement_ap05": round(final - shipped, 2),
         "timings_s": {k: round(v, 1) for k, v in timings.items()},
+        "machine": sizing.speeds.model_dump(),
+        "plan": sizing.plan.model_dump(),
+        "held_out_frames": config.held_out.frames,
     }
     (config.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"\nAP0.5 on held-out ground truth: shipped {shipped:.1f} -> latest {final:.1f} "
           f"({final - shipped:+.1f} points)")  # fmt: skip
     print("timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
+    print(sizing.summary())
     print(f"MCAP logs: {config.out}/edge/logs, {config.out}/trainer/logs; plot "
           f"{config.out}/ap_per_version.png")  # fmt: skip
     return 0
@@ -362,12 +494,18 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--config", type=Path, help="YAML overrides of DemoConfig")
     parser.add_argument("--out", type=Path, help="demo directory (wiped on a rerun)")
     parser.add_argument("--rounds", type=int)
+    parser.add_argument("--budget", type=float, dest="budget_s", help="seconds (default 450)")
     parser.add_argument("--timeout", type=float, dest="timeout_s")
     parser.set_defaults(run=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    cli = {"out": args.out, "rounds": args.rounds, "timeout_s": args.timeout_s}
+    cli = {
+        "out": args.out,
+        "rounds": args.rounds,
+        "budget_s": args.budget_s,
+        "timeout_s": args.timeout_s,
+    }
     config = load_config(DemoConfig, path=args.config, env_prefix="RANGETEACH_DEMO_", cli=cli)
     log.info("resolved config: %s", config.model_dump_json())
     return run(config)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -13,7 +15,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from common.data.frame import Frame
 from common.figures import save_figure
 from common.perception.cli import detect_frames
-from common.perception.detector import prepare_model
+from common.perception.detector import LoadedModel, prepare_model
 from common.perception.evaluation import ap_report
 from common.perception.weights import load_weights_bytes
 from common.sim.scenarios import jrdb_like
@@ -35,42 +37,79 @@ class VersionScore:
         return dict(self.__dict__)
 
 
+@dataclass(frozen=True)
+class HeldOut:
+    """The held-out simulation: ``sequences`` places of ``seconds`` each, every ``every``-th
+    scan (nearby scans of one place add cost, not information)."""
+
+    seed: int
+    sequences: int
+    seconds: float
+    every: int
+
+    @property
+    def frames(self) -> int:
+        """How many frames ``heldout_frames`` gives, without simulating them."""
+        per_sequence = math.ceil(self.seconds * jrdb_like().rig.lidar.rate_hz / self.every)
+        return self.sequences * per_sequence
+
+
 @cache
-def heldout_frames(seed: int, sequences: int, seconds: float) -> tuple[tuple[Frame, ...], ...]:
+def heldout_frames(held_out: HeldOut) -> tuple[tuple[Frame, ...], ...]:
     """Simulated jrdb-like sequences no service has seen (other places, crowds and routes)."""
     return tuple(
-        tuple(simulate_frames(jrdb_like(), seed, seconds, sequence=i)) for i in range(sequences)
+        tuple(simulate_frames(jrdb_like(), held_out.seed, held_out.seconds, sequence=i))[
+            :: held_out.every
+        ]
+        for i in range(held_out.sequences)
     )
 
 
-def score_version(
-    listing: RegistryReply,
-    bundle: WeightsBundle,
-    *,
-    trusted: Sequence[Ed25519PublicKey],
-    held_out: tuple[int, int, float],
-) -> VersionScore:
-    """Verify a fetched version as an edge would, then evaluate it (SPEC 7) on the
-    ``held_out`` (seed, sequences, seconds) simulation."""
+def verified_model(
+    listing: RegistryReply, bundle: WeightsBundle, trusted: Sequence[Ed25519PublicKey]
+) -> tuple[VersionSummary, LoadedModel]:
+    """A fetched version, verified as an edge would verify it, ready to run."""
     network, manifest = load_weights_bytes(bundle.manifest, bundle.weights)
     verify_manifest(manifest, trusted)
     summary = _summary_of(listing, manifest.sha256)
-    model = prepare_model(network, manifest, version=str(summary.version))
-    detections, truths = [], []
-    for stream in heldout_frames(*held_out):
-        d, t = detect_frames(model, stream)
-        detections += d
-        truths += t
-    report = ap_report(detections, truths)
-    frames = summary.data_window.get("frames")
-    return VersionScore(
-        version=summary.version,
-        parent=summary.parent,
-        frames_trained=frames if isinstance(frames, int) else None,
-        val_ap05=summary.metrics.get("AP0.5"),
-        ap03=100.0 * report["AP0.3"],
-        ap05=100.0 * report["AP0.5"],
-    )
+    return summary, prepare_model(network, manifest, version=str(summary.version))
+
+
+def score_versions(
+    listing: RegistryReply,
+    bundles: Sequence[WeightsBundle],
+    *,
+    trusted: Sequence[Ed25519PublicKey],
+    held_out: HeldOut,
+    workers: int,
+) -> list[VersionScore]:
+    """Every version's AP (SPEC 7) on the held-out simulation, one (version, place) pair
+    per task so that ``workers`` threads stay busy to the end."""
+    models = [verified_model(listing, b, trusted) for b in bundles]
+    streams = heldout_frames(held_out)
+    tasks = [(m, s) for m in range(len(models)) for s in range(len(streams))]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        found = list(pool.map(lambda t: detect_frames(models[t[0]][1], streams[t[1]]), tasks))
+    scores = []
+    for index, (summary, _) in enumerate(models):
+        detections, truths = [], []
+        for (m, _), (d, t) in zip(tasks, found, strict=True):
+            if m == index:
+                detections += d
+                truths += t
+        report = ap_report(detections, truths)
+        frames = summary.data_window.get("frames")
+        scores.append(
+            VersionScore(
+                version=summary.version,
+                parent=summary.parent,
+                frames_trained=frames if isinstance(frames, int) else None,
+                val_ap05=summary.metrics.get("AP0.5"),
+                ap03=100.0 * report["AP0.3"],
+                ap05=100.0 * report["AP0.5"],
+            )
+        )
+    return scores
 
 
 def _summary_of(listing: RegistryReply, sha256: str) -> VersionSummary:

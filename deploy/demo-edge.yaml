@@ -1,13 +1,13 @@
-# edge-agent for `make demo`: the simulated jrdb-like robot at three times real time, a new
-# place and crowd every 10 s, so that a round's keyframes come from many places within a
-# minute. Defaults: edge/config.py (EdgeConfig).
+# edge-agent for `make demo`: the simulated jrdb-like robot, a new place and crowd every
+# 10 s, so that a round's keyframes come from many places. The demo passes --speed and
+# --keyframe-hz as its time budget allows (demo/budget.py). Defaults: edge/config.py.
 source:
   kind: sim
   preset: jrdb-like
   seed: 7
   speed: 3.0
   sequence_seconds: 10.0
-keyframe_hz: 3.3
+keyframe_hz: 5.0
 stats_interval_s: 20.0
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5

@@ -2,8 +2,8 @@
 
 A round is due after ``min_new_frames`` new keyframes, or after ``max_interval_s`` when at
 least ``min_frames`` new ones came (``round_due``). It fine-tunes the channel's active
-version on pseudo-labels (the partially Huberised loss and mixup, paper V-D's online
-schedule) over the newest ``window_frames`` spooled frames, minus a validation slice
+version on pseudo-labels (by default the partially Huberised loss and mixup, paper V-D's
+online schedule) over the newest ``window_frames`` spooled frames, minus a validation slice
 that is never trained on: every ``validation_every``-th block of ``validation_block``
 consecutive keyframes of each robot boot (``is_validation``, by sequence number, so a frame
 stays on its side of the split across rounds and restarts). Candidate and active version
@@ -34,6 +34,7 @@ from common.perception.models.checkpoints import DRSPAAMParams
 from common.perception.weights import Manifest
 from common.wire.messages import AuditEntry, RoundPhase, RoundProgress
 from trainer.dataset import Recording
+from trainer.losses import ClsLossKind
 from trainer.pseudo_labels import pseudo_labels_for_frame
 from trainer.registry import ActiveChangedError, ChannelRegistry, DataWindow
 from trainer.schedule import TrainSchedule
@@ -79,6 +80,10 @@ class RoundConfig(BaseModel):
     cutouts_per_scan: int | Literal["auto"] | None = Field(
         "auto", description="DROW3 cutouts per scan; auto: 16 on CPU, all on CUDA"
     )
+    loss: ClsLossKind = Field(
+        "huber", description="cls loss: the paper's partially Huberised one, or bce"
+    )
+    mixup: bool = True
     validation_block: int = Field(20, ge=1, description="consecutive keyframes per block")
     validation_every: int = Field(10, ge=2, description="every n-th block is held out")
     min_val_frames: int = Field(20, ge=1, description="a round waits for this many")
@@ -462,8 +467,8 @@ class ChannelTrainer:
         return TrainConfig(
             arch=active.arch,
             labels="pseudo",
-            loss="huber",
-            mixup=True,
+            loss=c.loss,
+            mixup=c.mixup,
             schedule=schedule,
             init=active_dir,
             seed=c.seed + self.registry.state.next_version,

@@ -8,8 +8,8 @@ import sys
 
 import torch
 
-from common.perception.detector import inference_dtype
 from common.machine import cpu_features
+from common.perception.detector import inference_dtype
 
 AVX2_FLAGS = "fpu sse sse2 ssse3 sse4_1 sse4_2 avx f16c fma avx2 bmi2"
 AVX512_FLAGS = f"{AVX2_FLAGS} avx512f avx512dq avx512bw avx512vl avx512_vnni"

@@ -51,6 +51,8 @@ ROUNDS = RoundConfig(
     min_val_frames=4,
     max_steps=2,
     batch_size=4,
+    loss="bce",  # not the defaults: the manifest shows the round trained as configured
+    mixup=False,
     regression_tolerance=1.0,  # publish whatever two steps did: this tests the plumbing
 )
 
@@ -189,6 +191,8 @@ def test_a_round_publishes_a_signed_version_that_clients_fetch_and_verify(
     assert manifest.sha256 == announce.sha256
     assert manifest.parent == "1"
     assert {"AP0.5", "parent_AP0.5", "train_frames"} <= set(manifest.metrics)
+    schedule = manifest.training["schedule"]
+    assert (schedule["cls_loss"], schedule["mixup"]) == ("bce", None)
     assert DataWindow.model_validate(manifest.training["data_window"]).robots == (ROBOT,)
 
 

@@ -1,0 +1,196 @@
+"""Sizing the demo by time: measure this machine for a few seconds, then choose how much
+work fits in the budget.
+
+The demo's time goes to four things, each a count times a measured speed: keyframes
+arriving until the first round can start, two rounds of training updates, validating
+candidate and active version on held-out keyframes in each round, and scoring every
+version on the held-out simulation at the end. The held-out simulation is the same on
+every machine (so versions compare across machines); the rounds' updates, keyframes and
+validation frames shrink or grow with the machine.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.machine import cpu_features
+from common.perception.detector import Detector, load_model
+from common.perception.weights import load_weights
+from common.sim.scenarios import jrdb_like
+from common.sim.simulation import simulate_frames
+
+# What one service thread gets while the other service computes on the other core (the
+# edge's detector never idles): measured 0.7-0.8 on 2-core AVX2 and AMX machines.
+CONTENTION = 0.75
+PLANNED_FRACTION = 0.85  # of the budget; the rest absorbs a noisy machine
+STARTUP_S = 25.0  # two services up, version 1 seeded, the edge's first model running
+ROLLBACKS_S = 10.0  # two rollbacks, the listing and fetching every version
+STOP_S = 5.0
+BATCH = 8  # the rounds' batch (the online schedule's)
+CUTOUTS_PER_SCAN = 16  # the rounds' DROW3 sample per scan on a CPU
+VALIDATION_SHARE = 0.1  # every 10th block of keyframes is held out (RoundConfig defaults)
+MIN_STEPS = 20
+MAX_STEPS = 150
+PASSES = 2
+KEYFRAME_HZ = 5.0  # of sensor time; 15 Hz scans, so every third
+FIRST_KEYFRAMES_S = 20.0  # the first round's keyframes should take about this long
+SIM_SPEEDS = (2.0, 4.0)  # faster costs the edge CPU: 60 scans/s simulated, logged, sent
+VAL_FRAMES = (30, 20)  # tried in turn: fewer only when the machine is too slow for more
+
+
+class Speeds(BaseModel):
+    """This machine, one torch thread, nothing else running."""
+
+    model_config = ConfigDict(frozen=True)
+
+    updates_per_s: float = Field(gt=0.0, description="a round's update of batch 8")
+    scans_per_s: float = Field(gt=0.0, description="the detector on a 1091-beam scan")
+    cpu: str
+
+    def summary(self) -> str:
+        return (
+            f"{self.updates_per_s:.2f} training updates/s, {self.scans_per_s:.2f} scans/s "
+            f"(one thread; {self.cpu})"
+        )
+
+
+class DemoPlan(BaseModel):
+    """What the demo asks of the services, and how long each part should take."""
+
+    model_config = ConfigDict(frozen=True)
+
+    round_steps: int
+    round_keyframes: int = Field(description="new keyframes that start a round; its window")
+    passes: int
+    val_frames: int
+    keyframe_hz: float
+    sim_speed: float
+    estimate_s: dict[str, float]
+
+    @property
+    def rounds_s(self) -> float:
+        """Expected seconds from the start until the last round is published."""
+        e = self.estimate_s
+        return e["startup"] + e["first keyframes"] + e["rounds"]
+
+    def trainer_env(self) -> dict[str, str]:
+        """The rounds' settings as trainer-service environment overrides."""
+        prefix = "RANGETEACH_TRAINER_ROUNDS__"
+        values = {
+            "MIN_NEW_FRAMES": self.round_keyframes,
+            "WINDOW_FRAMES": self.round_keyframes,
+            "PASSES": self.passes,
+            "MAX_STEPS": self.round_steps,
+            "MIN_VAL_FRAMES": self.val_frames // 2,
+            "MAX_VAL_FRAMES": self.val_frames,
+        }
+        return {prefix + k: str(v) for k, v in values.items()}
+
+    def edge_args(self) -> list[str]:
+        return ["--speed", f"{self.sim_speed:g}", "--keyframe-hz", f"{self.keyframe_hz:g}"]
+
+    def summary(self) -> str:
+        parts = ", ".join(f"{k} {v:.0f} s" for k, v in self.estimate_s.items())
+        return (
+            f"rounds of {self.round_steps} updates on {self.round_keyframes} keyframes "
+            f"({self.passes} passes), {self.val_frames} validation frames, keyframes at "
+            f"{self.keyframe_hz:g} Hz, simulation at {self.sim_speed:g}x; expected: {parts}"
+        )
+
+
+def measure_speeds(init_model: Path, repeats: int = 3) -> Speeds:
+    """Time the detector and a training update of ``init_model`` on this machine, one
+    torch thread (the services' setting), after one warm-up each: about 5 s."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        scan = simulate_frames(jrdb_like(), 0, 0.1)[0].scan
+        detector = Detector(load_model(init_model))
+        scans_per_s = 1.0 / _seconds_per_call(lambda: detector(scan), repeats)
+        network, _ = load_weights(init_model)
+        updates_per_s = 1.0 / _seconds_per_call(_training_update(network), repeats)
+    finally:
+        torch.set_num_threads(threads)
+    return Speeds(
+        updates_per_s=updates_per_s,
+        scans_per_s=scans_per_s,
+        cpu=cpu_features().describe(threads=1),
+    )
+
+
+def _training_update(network: torch.nn.Module) -> Callable[[], object]:
+    """A round's update: forward, backward and Adam twice (mixup's two steps) on a batch of
+    8 scans x 16 cutouts; random inputs cost what real ones do."""
+    network.train()
+    optimizer = torch.optim.Adam(network.parameters(), lr=1e-5, amsgrad=True)
+    num_pts = int(getattr(network, "num_pts", 56))
+    cutouts = torch.randn(BATCH, CUTOUTS_PER_SCAN, 1, num_pts)  # (B, N, T, L)
+
+    def update() -> None:
+        for _ in range(2):
+            out = network(cutouts)
+            loss = out.cls_logits.mean() + out.reg.mean()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+
+    return update
+
+
+def _seconds_per_call(work: Callable[[], object], repeats: int) -> float:
+    """Mean seconds of ``repeats`` calls of ``work``, after one untimed warm-up call."""
+    work()
+    started = time.perf_counter()
+    for _ in range(repeats):
+        work()
+    return (time.perf_counter() - started) / repeats
+
+
+def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: int = 3) -> DemoPlan:
+    """The most training that fits ``budget_s``; ValueError when not even ``MIN_STEPS``
+    updates per round fit, naming what was measured."""
+    trainer_updates = speeds.updates_per_s * CONTENTION
+    trainer_scans = speeds.scans_per_s * CONTENTION
+    # After the services stop, both cores score the versions' held-out frames.
+    scoring = versions * heldout_frames / (2.0 * speeds.scans_per_s)
+    fixed = STARTUP_S + ROLLBACKS_S + STOP_S + scoring
+    for val_frames in VAL_FRAMES:
+        validation = 2 * val_frames / trainer_scans
+        # Enough keyframes that the held-out share of a round's window has val_frames.
+        keyframes = math.ceil(val_frames / VALIDATION_SHARE)
+        sim_speed = min(
+            max(keyframes / (KEYFRAME_HZ * FIRST_KEYFRAMES_S), SIM_SPEEDS[0]), SIM_SPEEDS[1]
+        )
+        first_keyframes = keyframes / (KEYFRAME_HZ * sim_speed)
+        training = PLANNED_FRACTION * budget_s - fixed - first_keyframes - 2 * validation
+        steps = min(MAX_STEPS, math.floor(trainer_updates * training / 2))
+        if steps >= MIN_STEPS:
+            break
+    else:
+        raise ValueError(
+            f"{budget_s:.0f} s do not fit two rounds of {MIN_STEPS} updates on this machine "
+            f"({speeds.summary()}): scoring alone takes {scoring:.0f} s; give --budget more"
+        )
+    train_frames = keyframes * (1 - VALIDATION_SHARE)
+    passes = max(1, min(PASSES, round(steps * BATCH / train_frames)))
+    return DemoPlan(
+        round_steps=steps,
+        round_keyframes=keyframes,
+        passes=passes,
+        val_frames=val_frames,
+        keyframe_hz=KEYFRAME_HZ,
+        sim_speed=sim_speed,
+        estimate_s={
+            "startup": STARTUP_S,
+            "first keyframes": first_keyframes,
+            "rounds": 2 * (steps / trainer_updates + validation),
+            "rollbacks": ROLLBACKS_S,
+            "scoring": scoring,
+        },
+    )

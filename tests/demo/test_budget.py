@@ -1,0 +1,80 @@
+"""The demo sizes its rounds by the machine's measured speed and its time budget."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from common.config import load_config
+from common.wire.messages import RoundProgress
+from demo.budget import MAX_STEPS, MIN_STEPS, PLANNED_FRACTION, DemoPlan, Speeds, plan_demo
+from demo.cli import describe_progress
+from edge.config import EdgeConfig
+from edge.main import cli_overrides, parser
+from trainer.service_config import TrainerServiceConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+AVX2 = Speeds(updates_per_s=1.1, scans_per_s=1.6, cpu="AMD EPYC; torch ISA AVX2")
+AMX = Speeds(updates_per_s=2.0, scans_per_s=6.0, cpu="Xeon; torch ISA AVX512; native bf16")
+HELD_OUT = 120
+
+
+def test_the_plan_fits_the_budget_and_grows_with_the_machine() -> None:
+    slow, fast = plan_demo(AVX2, 450.0, HELD_OUT), plan_demo(AMX, 450.0, HELD_OUT)
+    for plan in (slow, fast):
+        assert sum(plan.estimate_s.values()) <= PLANNED_FRACTION * 450.0
+        assert MIN_STEPS <= plan.round_steps <= MAX_STEPS
+        # Enough keyframes in a round that its held-out tenth holds the validation frames.
+        assert plan.round_keyframes * 0.1 >= plan.val_frames
+    assert fast.round_steps > slow.round_steps
+    assert fast.estimate_s["scoring"] < slow.estimate_s["scoring"]
+    assert plan_demo(AVX2, 600.0, HELD_OUT).round_steps > slow.round_steps
+
+
+def test_a_machine_too_slow_for_the_budget_is_told_what_was_measured() -> None:
+    crawling = Speeds(updates_per_s=0.2, scans_per_s=0.3, cpu="an old ARM board")
+    with pytest.raises(ValueError, match=r"0\.20 training updates/s, 0\.30 scans/s.*ARM board"):
+        plan_demo(crawling, 450.0, HELD_OUT)
+
+
+def test_the_services_read_the_plan_as_their_own_settings() -> None:
+    plan: DemoPlan = plan_demo(AVX2, 450.0, HELD_OUT)
+    trainer = load_config(
+        TrainerServiceConfig,
+        path=ROOT / "deploy" / "demo-trainer.yaml",
+        env_prefix="RANGETEACH_TRAINER_",
+        environ=plan.trainer_env(),
+    )
+    rounds = trainer.rounds
+    assert (rounds.max_steps, rounds.min_new_frames, rounds.window_frames) == (
+        plan.round_steps,
+        plan.round_keyframes,
+        plan.round_keyframes,
+    )
+    assert (rounds.passes, rounds.max_val_frames) == (plan.passes, plan.val_frames)
+    args = parser().parse_args(
+        ["--config", str(ROOT / "deploy" / "demo-edge.yaml"), *plan.edge_args()]
+    )
+    edge = load_config(
+        EdgeConfig,
+        path=args.config,
+        env_prefix="RANGETEACH_EDGE_",
+        cli=cli_overrides(args),
+        environ={},
+    )
+    assert (edge.source.speed, edge.keyframe_hz) == (plan.sim_speed, plan.keyframe_hz)
+
+
+def test_progress_lines_name_the_round_its_phase_and_step() -> None:
+    def line(phase: str, step: int, steps: int, version: int | None = None) -> str:
+        return describe_progress(
+            RoundProgress("demo", "t", 2, 2, phase, step, steps, version, 0)  # type: ignore[arg-type]
+        )
+
+    assert line("training", 40, 60) == "round 2 (from version 2): training, update 40/60"
+    assert (
+        line("validating", 1, 2) == "round 2 (from version 2): validating the active version (2/2)"
+    )
+    assert line("published", 2, 2, 3) == "round 2 (from version 2): published version 3"
+    assert line("rejected", 2, 2, None) == "round 2 (from version 2): rejected"

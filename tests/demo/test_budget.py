@@ -14,7 +14,7 @@ from edge.config import EdgeConfig
 from edge.main import cli_overrides, parser
 from trainer.service_config import TrainerServiceConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 AVX2 = Speeds(updates_per_s=1.1, scans_per_s=1.6, cpu="AMD EPYC; torch ISA AVX2")
 AMX = Speeds(updates_per_s=2.0, scans_per_s=6.0, cpu="Xeon; torch ISA AVX512; native bf16")
 HELD_OUT = 120

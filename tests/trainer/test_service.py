@@ -192,6 +192,7 @@ def test_a_round_publishes_a_signed_version_that_clients_fetch_and_verify(
     assert manifest.parent == "1"
     assert {"AP0.5", "parent_AP0.5", "train_frames"} <= set(manifest.metrics)
     schedule = manifest.training["schedule"]
+    assert isinstance(schedule, dict)
     assert (schedule["cls_loss"], schedule["mixup"]) == ("bce", None)
     assert DataWindow.model_validate(manifest.training["data_window"]).robots == (ROBOT,)
 

@@ -25,10 +25,11 @@ from common.perception.weights import load_weights
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 
-# What one service thread gets while the other service computes on the other core (the
-# edge's detector never idles): measured 0.7-0.8 on 2-core AVX2 and AMX machines.
-CONTENTION = 0.75
-PLANNED_FRACTION = 0.85  # of the budget; the rest absorbs a noisy machine
+# What one service thread gets of its measured speed while the other service computes on
+# the other core (the edge's detector never idles): 0.75-0.9 in `make demo` on a 2-core
+# AMD EPYC (AVX2).
+CONTENTION = 0.85
+PLANNED_FRACTION = 0.9  # of the budget; the rest absorbs a noisy machine
 STARTUP_S = 25.0  # two services up, version 1 seeded, the edge's first model running
 ROLLBACKS_S = 10.0  # two rollbacks, the listing and fetching every version
 STOP_S = 5.0
@@ -38,9 +39,9 @@ VALIDATION_SHARE = 0.1  # every 10th block of keyframes is held out (RoundConfig
 MIN_STEPS = 20
 MAX_STEPS = 150
 PASSES = 2
-KEYFRAME_HZ = 5.0  # of sensor time; 15 Hz scans, so every third
-FIRST_KEYFRAMES_S = 20.0  # the first round's keyframes should take about this long
-SIM_SPEEDS = (2.0, 4.0)  # faster costs the edge CPU: 60 scans/s simulated, logged, sent
+KEYFRAME_HZ = 4.0  # of sensor time: 20 keyframes of each 5-s place (deploy/demo-edge.yaml)
+FIRST_KEYFRAMES_S = 30.0  # the first round's keyframes should take about this long
+SIM_SPEEDS = (2.0, 3.0)  # faster costs the edge CPU: 45 scans/s simulated, logged, sent
 VAL_FRAMES = (30, 20)  # tried in turn: fewer only when the machine is too slow for more
 
 
@@ -99,7 +100,8 @@ class DemoPlan(BaseModel):
         parts = ", ".join(f"{k} {v:.0f} s" for k, v in self.estimate_s.items())
         return (
             f"rounds of {self.round_steps} updates on {self.round_keyframes} keyframes "
-            f"({self.passes} passes), {self.val_frames} validation frames, keyframes at "
+            f"({self.passes} pass{'es' if self.passes > 1 else ''}), {self.val_frames} "
+            f"validation frames, keyframes at "
             f"{self.keyframe_hz:g} Hz, simulation at {self.sim_speed:g}x; expected: {parts}"
         )
 
@@ -162,14 +164,13 @@ def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: in
     fixed = STARTUP_S + ROLLBACKS_S + STOP_S + scoring
     for val_frames in VAL_FRAMES:
         validation = 2 * val_frames / trainer_scans
-        # Enough keyframes that the held-out share of a round's window has val_frames.
-        keyframes = math.ceil(val_frames / VALIDATION_SHARE)
-        sim_speed = min(
-            max(keyframes / (KEYFRAME_HZ * FIRST_KEYFRAMES_S), SIM_SPEEDS[0]), SIM_SPEEDS[1]
-        )
-        first_keyframes = keyframes / (KEYFRAME_HZ * sim_speed)
-        training = PLANNED_FRACTION * budget_s - fixed - first_keyframes - 2 * validation
-        steps = min(MAX_STEPS, math.floor(trainer_updates * training / 2))
+        # The first keyframes' wait depends on the window the updates need: two guesses.
+        keyframes = min_keyframes(val_frames)
+        for _ in range(2):
+            first_keyframes = keyframes / (KEYFRAME_HZ * sim_speed_for(keyframes))
+            training = PLANNED_FRACTION * budget_s - fixed - first_keyframes - 2 * validation
+            steps = min(MAX_STEPS, math.floor(trainer_updates * training / 2))
+            passes, keyframes = window_for(steps, val_frames)
         if steps >= MIN_STEPS:
             break
     else:
@@ -177,8 +178,7 @@ def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: in
             f"{budget_s:.0f} s do not fit two rounds of {MIN_STEPS} updates on this machine "
             f"({speeds.summary()}): scoring alone takes {scoring:.0f} s; give --budget more"
         )
-    train_frames = keyframes * (1 - VALIDATION_SHARE)
-    passes = max(1, min(PASSES, round(steps * BATCH / train_frames)))
+    sim_speed = sim_speed_for(keyframes)
     return DemoPlan(
         round_steps=steps,
         round_keyframes=keyframes,
@@ -188,9 +188,30 @@ def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: in
         sim_speed=sim_speed,
         estimate_s={
             "startup": STARTUP_S,
-            "first keyframes": first_keyframes,
+            "first keyframes": keyframes / (KEYFRAME_HZ * sim_speed),
             "rounds": 2 * (steps / trainer_updates + validation),
             "rollbacks": ROLLBACKS_S,
             "scoring": scoring,
         },
     )
+
+
+def min_keyframes(val_frames: int) -> int:
+    """A window whose held-out share holds ``val_frames``."""
+    return math.ceil(val_frames / VALIDATION_SHARE)
+
+
+def window_for(steps: int, val_frames: int) -> tuple[int, int]:
+    """(passes, keyframes) of a round window that ``steps`` updates of batch 8 cover
+    exactly, so that the learning rate decays to its end; at most ``PASSES`` passes."""
+    train_share = 1.0 - VALIDATION_SHARE
+    smallest = min_keyframes(val_frames)
+    passes = min(PASSES, max(1, round(steps * BATCH / (train_share * smallest))))
+    return passes, max(smallest, math.ceil(steps * BATCH / (passes * train_share)))
+
+
+def sim_speed_for(keyframes: int) -> float:
+    """Fast enough that a window's keyframes come within ``FIRST_KEYFRAMES_S``, within
+    ``SIM_SPEEDS``."""
+    wanted = keyframes / (KEYFRAME_HZ * FIRST_KEYFRAMES_S)
+    return round(min(max(wanted, SIM_SPEEDS[0]), SIM_SPEEDS[1]), 1)

@@ -17,7 +17,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -33,12 +32,9 @@ from common.config import load_config
 from common.wire import keys
 from common.wire.bus import ZenohSettings, open_session
 from common.wire.messages import (
-    MessageError,
-    ModelEvent,
     RegistryError,
     RegistryReply,
     RegistryRequest,
-    RoundProgress,
     WeightsBundle,
 )
 from common.wire.registry_client import RegistryQueryError, query_registry
@@ -49,10 +45,12 @@ from demo.report import (
     VersionScore,
     heldout_frames,
     plot_versions,
+    round_table,
     score_versions,
     version_table,
 )
 from demo.session import free_port, query_one
+from demo.watch import EdgeEvents, RoundRecord, RoundWatch
 
 log = logging.getLogger("rangeteach.demo")
 
@@ -74,7 +72,7 @@ class DemoConfig(BaseModel):
     robot: str = "sim-jrdb"
     rounds: int = Field(2, ge=1, description="fine-tuning rounds to wait for")
     budget_s: float = Field(
-        450.0, gt=0.0, description="the demo's time on this machine; the rounds are sized to it"
+        480.0, gt=0.0, description="the demo's time on this machine; the rounds are sized to it"
     )
     heldout_seed: int = Field(1000, description="never the edge's seed: unseen places and crowds")
     heldout_sequences: int = Field(12, ge=1, description="places: one crowd is no test")
@@ -92,98 +90,6 @@ class DemoConfig(BaseModel):
         return HeldOut(
             self.heldout_seed, self.heldout_sequences, self.heldout_seconds, self.heldout_every
         )
-
-
-@dataclass
-class Activation:
-    version: int
-    seen_at: float  # time.monotonic() when the edge reported it
-
-
-class EdgeEvents:
-    """The edge's ModelEvents as they arrive (a callback that only records)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._activations: list[Activation] = []
-        self.garbage = 0
-
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            event = ModelEvent.decode(sample.payload.to_bytes())
-        except MessageError:
-            self.garbage += 1
-            return
-        if event.kind in ("activated", "started") and event.version is not None:
-            with self._lock:
-                self._activations.append(Activation(event.version, time.monotonic()))
-        if event.kind in ("refused", "fetch_failed"):
-            log.warning(
-                "edge %s %s version %s: %s", event.robot, event.kind, event.version, event.reason
-            )
-
-    def running(self) -> int | None:
-        with self._lock:
-            return self._activations[-1].version if self._activations else None
-
-    def activated_since(self, version: int, since: float) -> float | None:
-        """Seconds from ``since`` to the edge activating ``version`` (None: not yet)."""
-        with self._lock:
-            for a in self._activations:
-                if a.version == version and a.seen_at >= since:
-                    return a.seen_at - since
-        return None
-
-
-class RoundWatch:
-    """The trainer's RoundProgress as it arrives, and what of it is news for the console."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._latest: RoundProgress | None = None
-        self._shown: tuple[int, str, int] | None = None
-        self._shown_at = 0.0
-        self.garbage = 0
-
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            progress = RoundProgress.decode(sample.payload.to_bytes())
-        except MessageError:
-            self.garbage += 1
-            return
-        with self._lock:
-            self._latest = progress
-
-    def describe(self) -> str:
-        with self._lock:
-            latest = self._latest
-        return "no round started yet" if latest is None else describe_progress(latest)
-
-    def news(self, every_s: float = 10.0) -> str | None:
-        """The latest progress if its phase changed, or every ``every_s`` while training."""
-        with self._lock:
-            latest = self._latest
-        if latest is None:
-            return None
-        key = (latest.round, latest.phase, latest.step)
-        now = time.monotonic()
-        changed = self._shown is None or key[:2] != self._shown[:2]
-        if key == self._shown or not (changed or now - self._shown_at >= every_s):
-            return None
-        self._shown, self._shown_at = key, now
-        return describe_progress(latest)
-
-
-def describe_progress(p: RoundProgress) -> str:
-    head = f"round {p.round} (from version {p.parent})"
-    if p.phase == "training":
-        return f"{head}: training, update {p.step}/{p.steps}"
-    if p.phase == "validating":
-        which = ("candidate", "active version")[min(p.step, 1)]
-        return f"{head}: validating the {which} ({p.step + 1}/{p.steps})"
-    if p.phase == "published":
-        return f"{head}: published version {p.version}"
-    return f"{head}: {p.phase}"
 
 
 def registry(session: zenoh.Session, config: DemoConfig, request: RegistryRequest) -> RegistryReply:
@@ -354,8 +260,9 @@ class Operator:
         except RegistryQueryError:
             return None
 
-    def rounds_done(self) -> bool | None:
-        """True once the channel's newest version is active and the edge runs it."""
+    def rounds_done(self) -> list[RoundRecord] | None:
+        """The rounds, once ``config.rounds`` of them ended (published or rejected by the
+        gate) and the edge runs the channel's active version."""
         listing = self.listing()
         if listing is None:
             return None
@@ -364,8 +271,9 @@ class Operator:
         if state != self._last_state:
             log.info("versions %s, active %d, edge runs %s", *state)
             self._last_state = state
-        done = listing.active >= 1 + self.config.rounds and running == listing.active
-        return True if done else None
+        finished = self.watch.finished()
+        done = len(finished) >= self.config.rounds and running == listing.active
+        return finished[: self.config.rounds] if done else None
 
     def rollback(self, version: int) -> float:
         """Roll the channel to ``version``; seconds until the edge reported running it."""
@@ -385,9 +293,17 @@ class Operator:
         return [fetch_bundle(self.session, self.config, v.version) for v in listing.versions]
 
 
-def drive(
-    operator: Operator, edge: list[str]
-) -> tuple[RegistryReply, list[WeightsBundle], dict[str, float]]:
+@dataclass(frozen=True)
+class DemoRun:
+    """What the services did: the registry at the end, every version, the rounds."""
+
+    listing: RegistryReply
+    bundles: list[WeightsBundle]
+    rounds: list[RoundRecord]
+    timings: dict[str, float]
+
+
+def drive(operator: Operator, edge: list[str]) -> DemoRun:
     """Start the edge once the registry answers, wait for the rounds, roll back and forth."""
     start = time.monotonic()
     timings: dict[str, float] = {}
@@ -395,13 +311,17 @@ def drive(
     operator.services.start("edge-agent", edge, operator.config.threads_per_service)
     operator.wait_for("the edge's first model", operator.events.running)
     timings["edge running"] = time.monotonic() - start
-    operator.wait_for(f"{operator.config.rounds} fine-tuning rounds", operator.rounds_done)
+    rounds = operator.wait_for(f"{operator.config.rounds} fine-tuning rounds", operator.rounds_done)
     timings["rounds done"] = time.monotonic() - start
-    newest = 1 + operator.config.rounds
-    for version in (newest - 1, newest):
-        timings[f"rollback to v{version} running on the edge"] = operator.rollback(version)
     listing = registry(operator.session, operator.config, RegistryRequest(op="list"))
-    return listing, operator.fetch_all(listing), timings
+    if len(listing.versions) < 2:
+        log.warning("the gate published no version: nothing to roll back")
+    else:
+        newest = listing.versions[-1].version
+        for version in (listing.versions[-2].version, newest):
+            timings[f"rollback to v{version} running on the edge"] = operator.rollback(version)
+        listing = registry(operator.session, operator.config, RegistryRequest(op="list"))
+    return DemoRun(listing, operator.fetch_all(listing), rounds, timings)
 
 
 def size_demo(config: DemoConfig) -> Sizing:
@@ -435,7 +355,7 @@ def run(config: DemoConfig) -> int:
             session.declare_subscriber(keys.model_progress(config.channel), watch.on_sample)
             operator = Operator(session, config, services, events, watch, sizing)
             edge = edge_args(config, link, public_key) + sizing.plan.edge_args()
-            listing, bundles, timings = drive(operator, edge)
+            demo = drive(operator, edge)
     finally:
         services.stop()
         background.shutdown()
@@ -445,32 +365,29 @@ def run(config: DemoConfig) -> int:
     torch.set_num_threads(1)
     scoring_started = time.monotonic()
     scores = score_versions(
-        listing,
-        bundles,
+        demo.listing,
+        demo.bundles,
         trusted=[load_public_key(public_key)],
         held_out=config.held_out,
         workers=config.scoring_workers,
     )
+    timings = demo.timings
     timings["scoring"] = time.monotonic() - scoring_started
     timings["measuring"] = measured
     timings["total"] = time.monotonic() - start
-    return report(config, listing, scores, timings, sizing)
+    return report(config, demo, scores, sizing)
 
 
-def report(
-    config: DemoConfig,
-    listing: RegistryReply,
-    scores: list[VersionScore],
-    timings: dict[str, float],
-    sizing: Sizing,
-) -> int:
-    table = version_table(listing, scores)
-    print(table)
-    (config.out / "versions.md").write_text(table + "\n")
+def report(config: DemoConfig, demo: DemoRun, scores: list[VersionScore], sizing: Sizing) -> int:
+    versions, rounds = version_table(demo.listing, scores), round_table(demo.rounds)
+    print(versions + "\n\n" + rounds)
+    (config.out / "versions.md").write_text(versions + "\n\n" + rounds + "\n")
     plot_versions(scores, config.out / "ap_per_version.png")
     shipped, final = scores[0].ap05, scores[-1].ap05
+    timings = demo.timings
     summary = {
         "versions": [s.as_json() for s in scores],
+        "rounds": [r.as_json() for r in demo.rounds],
         "improvement_ap05": round(final - shipped, 2),
         "timings_s": {k: round(v, 1) for k, v in timings.items()},
         "machine": sizing.speeds.model_dump(),
@@ -494,7 +411,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--config", type=Path, help="YAML overrides of DemoConfig")
     parser.add_argument("--out", type=Path, help="demo directory (wiped on a rerun)")
     parser.add_argument("--rounds", type=int)
-    parser.add_argument("--budget", type=float, dest="budget_s", help="seconds (default 450)")
+    parser.add_argument("--budget", type=float, dest="budget_s", help="seconds (default 480)")
     parser.add_argument("--timeout", type=float, dest="timeout_s")
     parser.set_defaults(run=_run)
 

@@ -22,6 +22,7 @@ from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 from common.wire.messages import RegistryReply, VersionSummary, WeightsBundle
 from common.wire.signing import verify_manifest
+from demo.watch import RoundRecord
 
 
 @dataclass(frozen=True)
@@ -132,6 +133,19 @@ def version_table(listing: RegistryReply, scores: Sequence[VersionScore]) -> str
             f"| {s.version} | {s.parent or '—'} | {s.frames_trained or '—'} | {val} | "
             f"{s.ap03:.1f} | {s.ap05:.1f} | {'yes' if s.version == listing.active else ''} |"
         )
+    return "\n".join(rows)
+
+
+def round_table(rounds: Sequence[RoundRecord]) -> str:
+    """Markdown: one row per round the demo waited for, with the gate's verdict."""
+    rows = [
+        "| round | from version | updates | seconds | outcome | gate (trainer's validation) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rounds:
+        seconds = "—" if r.ended is None else f"{r.ended - r.started:.0f}"
+        outcome = f"version {r.version}" if r.outcome == "published" else str(r.outcome)
+        rows.append(f"| {r.round} | {r.parent} | {r.steps} | {seconds} | {outcome} | {r.reason} |")
     return "\n".join(rows)
 
 

@@ -1,13 +1,13 @@
 # edge-agent for `make demo`: the simulated jrdb-like robot, a new place and crowd every
-# 10 s, so that a round's keyframes come from many places. The demo passes --speed and
+# 5 s, so that a round's few hundred keyframes come from twenty places or more. The demo passes --speed and
 # --keyframe-hz as its time budget allows (demo/budget.py). Defaults: edge/config.py.
 source:
   kind: sim
   preset: jrdb-like
   seed: 7
   speed: 3.0
-  sequence_seconds: 10.0
-keyframe_hz: 5.0
+  sequence_seconds: 5.0
+keyframe_hz: 4.0
 stats_interval_s: 20.0
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5

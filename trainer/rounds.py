@@ -286,10 +286,17 @@ class RoundReporter:
     def validating(self, done: int) -> None:
         self._send("validating", done, VALIDATED_VERSIONS)
 
-    def finished(self, outcome: Outcome, version: int | None) -> None:
-        self._send(outcome, VALIDATED_VERSIONS, VALIDATED_VERSIONS, version)
+    def finished(self, outcome: Outcome, version: int | None, reason: str) -> None:
+        self._send(outcome, VALIDATED_VERSIONS, VALIDATED_VERSIONS, version, reason)
 
-    def _send(self, phase: RoundPhase, step: int, steps: int, version: int | None = None) -> None:
+    def _send(
+        self,
+        phase: RoundPhase,
+        step: int,
+        steps: int,
+        version: int | None = None,
+        reason: str = "",
+    ) -> None:
         message = RoundProgress(
             self.channel,
             self.trainer,
@@ -300,6 +307,7 @@ class RoundReporter:
             steps,
             version,
             time.time_ns(),
+            reason,
         )
         try:
             self.sink(message)
@@ -371,7 +379,7 @@ class ChannelTrainer:
         except ValueError as err:  # data it cannot train on (no pseudo-labels, mixed beams)
             result = RoundResult(channel, "failed", parent, None, plan.window, reason=str(err))
             self._events("round_failed", result.event())
-            report.finished("failed", None)
+            report.finished("failed", None, str(err))
             return result
         losses = [s.loss for s in history]
         source = plan.window.val_source or "pseudo_labels"
@@ -416,7 +424,7 @@ class ChannelTrainer:
             verdict,
         )
         self._events(f"candidate_{result.outcome}", result.event())
-        report.finished(result.outcome, version)
+        report.finished(result.outcome, version, verdict)
         _log.info("%s round: %s (%s)", channel, result.outcome, verdict)
         shutil.rmtree(out, ignore_errors=True)
         return result

@@ -530,8 +530,9 @@ class RoundProgress(_JsonMessage):
 
     Put when a round starts, every ``progress_interval_s`` while it trains (``step`` of
     ``steps`` updates), when it validates (``step`` of ``steps`` versions: candidate, then
-    active) and when it ends (``phase`` is the outcome, ``version`` the stored candidate).
-    ``round`` counts this trainer's rounds of the channel since it started.
+    active) and when it ends (``phase`` is the outcome, ``version`` the stored candidate,
+    ``reason`` the gate's verdict or the failure). ``round`` counts this trainer's rounds
+    of the channel since it started.
     """
 
     ENCODING: ClassVar[str] = _encoding(_JSON, "RoundProgress")
@@ -545,6 +546,7 @@ class RoundProgress(_JsonMessage):
     steps: Annotated[int, Field(ge=0)]
     version: Version | None
     stamp_ns: Stamp
+    reason: Text = ""
 
     @property
     def finished(self) -> bool:

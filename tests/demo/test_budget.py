@@ -9,7 +9,7 @@ import pytest
 from common.config import load_config
 from common.wire.messages import RoundProgress
 from demo.budget import MAX_STEPS, MIN_STEPS, PLANNED_FRACTION, DemoPlan, Speeds, plan_demo
-from demo.cli import describe_progress
+from demo.watch import RoundWatch, describe_progress
 from edge.config import EdgeConfig
 from edge.main import cli_overrides, parser
 from trainer.service_config import TrainerServiceConfig
@@ -67,14 +67,34 @@ def test_the_services_read_the_plan_as_their_own_settings() -> None:
 
 
 def test_progress_lines_name_the_round_its_phase_and_step() -> None:
-    def line(phase: str, step: int, steps: int, version: int | None = None) -> str:
-        return describe_progress(
-            RoundProgress("demo", "t", 2, 2, phase, step, steps, version, 0)  # type: ignore[arg-type]
-        )
+    def line(phase: str, step: int, steps: int, version: int | None = None, why: str = "") -> str:
+        message = RoundProgress("demo", "t", 2, 2, phase, step, steps, version, 0, why)  # type: ignore[arg-type]
+        return describe_progress(message)
 
-    assert line("training", 40, 60) == "round 2 (from version 2): training, update 40/60"
-    assert (
-        line("validating", 1, 2) == "round 2 (from version 2): validating the active version (2/2)"
+    head = "round 2 (from version 2)"
+    assert line("training", 40, 60) == f"{head}: training, update 40/60"
+    assert line("validating", 1, 2) == f"{head}: validating the active version (2/2)"
+    assert line("published", 2, 2, 3) == f"{head}: published version 3"
+    assert line("rejected", 2, 2, None, "AP0.5 0.41 < active 0.44") == (
+        f"{head}: rejected (AP0.5 0.41 < active 0.44)"
     )
-    assert line("published", 2, 2, 3) == "round 2 (from version 2): published version 3"
-    assert line("rejected", 2, 2, None) == "round 2 (from version 2): rejected"
+
+
+def test_the_watch_keeps_each_round_and_how_it_ended() -> None:
+    watch = RoundWatch()
+    for message in (
+        RoundProgress("demo", "t", 1, 1, "training", 1, 80, None, 0),
+        RoundProgress("demo", "t", 1, 1, "validating", 0, 2, None, 0),
+        RoundProgress("demo", "t", 1, 1, "rejected", 2, 2, None, 0, "AP0.5 0.41 < active 0.44"),
+        RoundProgress("demo", "t", 2, 1, "training", 80, 80, None, 0),
+    ):
+        watch.record(message)
+    [first] = watch.finished()
+    assert (first.round, first.steps, first.outcome, first.version) == (1, 80, "rejected", None)
+    assert first.reason == "AP0.5 0.41 < active 0.44"
+    watch.record(RoundProgress("demo", "t", 2, 1, "published", 2, 2, 2, 0, "AP0.5 0.5 >= 0.44"))
+    assert [(r.round, r.outcome, r.version) for r in watch.finished()] == [
+        (1, "rejected", None),
+        (2, "published", 2),
+    ]
+    assert watch.describe() == "round 2 (from version 1): published version 2 (AP0.5 0.5 >= 0.44)"

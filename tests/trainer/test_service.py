@@ -208,6 +208,7 @@ def test_a_round_reports_its_progress_on_the_bus(trained: Running) -> None:
         (1, 1, "validating", 1, 2, None),
         (1, 1, "published", 2, 2, 2),
     ]
+    assert trained.client.progress[-1].reason.startswith("AP0.5 ")
 
 
 def registry_query(client: Client, channel: str, parameters: str) -> zenoh.Reply:

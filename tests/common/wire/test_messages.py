@@ -246,7 +246,7 @@ def control_messages() -> list[object]:
         ModelEvent("r1", 5, "refused", 4, SHA_A, "signed by unknown key 0011"),
         ModelEvent("r1", 5, "started", None, None, ""),
         RoundProgress("demo", "gpu0", 1, 1, "training", 40, 120, None, 7),
-        RoundProgress("demo", "gpu0", 2, 2, "published", 2, 2, 3, 8),
+        RoundProgress("demo", "gpu0", 2, 2, "published", 2, 2, 3, 8, "AP0.5 0.61 >= active 0.55"),
         RegistryReply("site-a", 2, {"r2": 1}, [summary(1), summary(2)], [audit], None),
         RegistryReply("site-a", 2, {}, [summary(2)], None, {"format_version": 1, "x": [1.5]}),
         RegistryError("unknown version 9 on channel site-a"),

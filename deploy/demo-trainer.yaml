@@ -3,14 +3,17 @@
 # the validation frames arrive as RANGETEACH_TRAINER_ROUNDS__* environment overrides,
 # logged with the resolved config. Defaults: trainer/service_config.py, trainer/rounds.py.
 rounds:
-  lr: 1.0e-3                # decaying to lr_final over the passes: short rounds need the
-  lr_final: 1.0e-5          # release's fine-tuning step, not the endless stream's 5e-5
-  cutouts_per_scan: 16
-  # BCE, not the paper's partially Huberised loss: a new LiDAR's people are ones the
-  # shipped model scores low, and the Huberised loss bounds exactly their gradient (one
-  # 93-update round: BCE + mixup 21.5 -> 24.0 held-out AP0.5, Huberised + mixup -> 14.3).
+  # Measured on held-out places, DROW3 from the shipped model, rounds of 85 updates on
+  # 380 keyframes (2-core AMD EPYC, AVX2): BCE + mixup at lr 3e-4 decaying to 1e-5 gains
+  # +2.4 AP0.5 in one round and +8.0 in two; lr 1e-4 +0.7, lr 1e-3 -0.7, BCE without
+  # mixup -2.1. The paper's partially Huberised loss (+ mixup, lr 1e-3, 93 updates) lost
+  # 7.2: a new LiDAR's people are ones the shipped model scores low, and that loss bounds
+  # exactly their gradient.
+  lr: 3.0e-4
+  lr_final: 1.0e-5          # decaying over the round's passes
   loss: bce
   mixup: true
+  cutouts_per_scan: 16
 stats_interval_s: 20.0
 announce_interval_s: 1.0
 progress_interval_s: 2.0

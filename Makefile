@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint imports typecheck pytest bench-sim bench-inference experiment-small clean
+.PHONY: demo test lint imports typecheck pytest bench-sim bench-inference bench-round-recipe experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,9 @@ bench-sim: $(STAMP)
 
 bench-inference: $(STAMP)
 	$(BIN)/python -m bench.inference_speed --scans 30
+
+bench-round-recipe: $(STAMP)
+	$(BIN)/python -m bench.round_recipe
 
 experiment-small: $(STAMP)
 	$(BIN)/rangeteach experiment paper --scale small

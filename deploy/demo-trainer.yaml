@@ -3,17 +3,21 @@
 # the validation frames arrive as RANGETEACH_TRAINER_ROUNDS__* environment overrides,
 # logged with the resolved config. Defaults: trainer/service_config.py, trainer/rounds.py.
 rounds:
-  # Measured on held-out places, DROW3 from the shipped model, rounds of 85 updates on
-  # 380 keyframes (2-core AMD EPYC, AVX2): BCE + mixup at lr 3e-4 decaying to 1e-5 gains
-  # +2.4 AP0.5 in one round and +8.0 in two; lr 1e-4 +0.7, lr 1e-3 -0.7, BCE without
-  # mixup -2.1. The paper's partially Huberised loss (+ mixup, lr 1e-3, 93 updates) lost
-  # 7.2: a new LiDAR's people are ones the shipped model scores low, and that loss bounds
-  # exactly their gradient.
+  # Measured on held-out places (`python -m bench.round_recipe --lr L --loss K
+  # [--no-mixup]`; DROW3 from the shipped model, rounds of 85 updates on 380 keyframes,
+  # 2-core AMD EPYC, AVX2): BCE + mixup at lr 3e-4 decaying to 1e-5 gains +2.4 AP0.5 in
+  # one round and +8.0 in two; lr 1e-4 +0.7, lr 1e-3 -0.7, BCE without mixup -2.1. The
+  # paper's partially Huberised loss with mixup lost 1.5 (lr 1e-4) to 7.4 (lr 1e-3) in a
+  # round of 47 updates: a new LiDAR's people are ones the shipped model scores low, and
+  # that loss bounds exactly their gradient.
   lr: 3.0e-4
   lr_final: 1.0e-5          # decaying over the round's passes
   loss: bce
   mixup: true
   cutouts_per_scan: 16
+  # Held-out blocks of 5 keyframes (1.25 s), not 20: with a new place every 5 s a block of
+  # 20 is one place, and a gate on one or two places is a coin toss.
+  validation_block: 5
 stats_interval_s: 20.0
 announce_interval_s: 1.0
 progress_interval_s: 2.0

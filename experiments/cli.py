@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import platform
 import shlex
 import time
 from collections.abc import Sequence
@@ -22,6 +21,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import load_config
+from common.machine import cpu_features
 from common.perception.weights import load_weights
 from experiments.paper import (
     SCALES,
@@ -266,8 +266,11 @@ def _pretrained_description(experiment: Experiment) -> dict[str, Any]:
 
 def machine_description(device: str) -> dict[str, str]:
     """What ran the experiment (timings mean little without it)."""
+    cpu = cpu_features()
     described = {
-        "cpu": _cpu_model(),
+        "cpu": cpu.model,
+        "torch ISA": cpu.capability,
+        "native bf16": "yes" if cpu.native_bf16 else "no",
         "cores": str(os.cpu_count()),
         "torch": torch.__version__,
         "torch threads": str(torch.get_num_threads()),
@@ -276,16 +279,6 @@ def machine_description(device: str) -> dict[str, str]:
     if device.startswith("cuda") and torch.cuda.is_available():
         described["gpu"] = torch.cuda.get_device_name(torch.device(device))
     return described
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def deviations(plan: ExperimentPlan) -> list[str]:

@@ -1,0 +1,114 @@
+"""How much a trainer round's recipe gains on held-out places, offline and in one process.
+
+    .venv/bin/python -m bench.round_recipe --lr 3e-4 --loss bce --mixup --steps 85 --rounds 2
+
+Rounds as `make demo` runs them, without the services: each round fine-tunes the previous
+round's model (the first: the shipped drow-like DROW3) on pseudo-labels of its own fresh
+jrdb-like places (seed 7; ``--places`` 10-s places per round, every ``--every``-th scan
+kept), and every model is scored (AP0.5, SPEC 7) on the demo's held-out places (seed 1000,
+12 places, one scan a second). One torch thread, as the services run; two recipes can run
+side by side on a 2-core machine. The figures in deploy/demo-trainer.yaml come from here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+
+from common.machine import cpu_features
+from common.perception.cli import detect_frames
+from common.perception.detector import load_model
+from common.perception.evaluation import ap_report
+from common.perception.weights import load_weights
+from common.sim.scenarios import jrdb_like
+from common.sim.simulation import simulate_frames
+from trainer.dataset import Recording
+from trainer.schedule import TrainSchedule
+from trainer.train import TrainConfig, train
+
+SHIPPED = Path("models/drow3-drow-like/model")
+TRAIN_SEED = 7
+HELD_OUT = (1000, 12, 10.0, 15)  # seed, places, seconds, every: demo/cli.py's defaults
+BATCH = 8
+
+
+def places(first: int, count: int, every: int) -> list[Recording]:
+    preset = jrdb_like()
+    return [
+        Recording(
+            name=f"seed{TRAIN_SEED}-place{i}",
+            frames=simulate_frames(preset, TRAIN_SEED, 10.0, sequence=i)[::every],
+            rig=preset.rig,
+        )
+        for i in range(first, first + count)
+    ]
+
+
+def held_out_ap05(model_dir: Path) -> float:
+    seed, count, seconds, every = HELD_OUT
+    model = load_model(model_dir)
+    detections, truths = [], []
+    for i in range(count):
+        d, t = detect_frames(
+            model, simulate_frames(jrdb_like(), seed, seconds, sequence=i)[::every]
+        )
+        detections += d
+        truths += t
+    return 100.0 * ap_report(detections, truths)["AP0.5"]
+
+
+def round_config(args: argparse.Namespace, init: Path, frames: int, index: int) -> TrainConfig:
+    """The trainer's round recipe: passes sized so that the decay ends at ``--steps``."""
+    passes = max(1, round(args.steps * BATCH / frames))
+    schedule = TrainSchedule.online_finetune().model_copy(
+        update={"lr0": args.lr, "lr1": args.lr_final, "epochs": passes}
+    )
+    return TrainConfig(
+        arch=load_weights(init)[1].arch,
+        labels="pseudo",
+        loss=args.loss,
+        mixup=args.mixup,
+        schedule=schedule,
+        init=init,
+        seed=index + 1,
+        max_steps=args.steps,
+        cutouts_per_scan=16,
+        checkpoint_every=10**9,
+        out=args.out / f"round{index + 1}",
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--lr", type=float, default=3e-4)
+    parser.add_argument("--lr-final", type=float, default=1e-5)
+    parser.add_argument("--loss", choices=("bce", "huber"), default="bce")
+    parser.add_argument("--mixup", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--steps", type=int, default=85, help="updates per round")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--places", type=int, default=10, help="new places per round")
+    parser.add_argument("--every", type=int, default=4, help="keep every n-th scan")
+    parser.add_argument("--out", type=Path, default=Path("out/bench-round-recipe"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"machine: {cpu_features().describe()}")
+    model = SHIPPED
+    print(f"shipped: held-out AP0.5 {held_out_ap05(model):.1f}")
+    for index in range(args.rounds):
+        data = places(index * args.places, args.places, args.every)
+        frames = sum(len(r.frames) for r in data)
+        started = time.perf_counter()
+        result = train(round_config(args, model, frames, index), data, progress=False)
+        seconds = time.perf_counter() - started
+        model = result.model_dir
+        print(
+            f"round {index + 1}: {len(result.history)} updates on {frames} keyframes in "
+            f"{seconds:.0f} s; held-out AP0.5 {held_out_ap05(model):.1f}"
+        )
+
+
+if __name__ == "__main__":
+    main()

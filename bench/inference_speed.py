@@ -371,7 +371,7 @@ def bench_device(args: argparse.Namespace, device: torch.device, scans: list[Sca
     auto = inference_dtype("auto", device)
     machine += f"; precision auto runs {'bf16' if auto == torch.bfloat16 else 'fp32'}"
     print(
-        f"\n== {device}: {machine}; GEMM {GEMM_SIZE}^2 before / after: "
+        f"\n== {device}: {machine}; GEMM peak (up to {GEMM_SIZE}^2) before / after: "
         f"fp32 {before['fp32']:.0f} / {after['fp32']:.0f} GFLOP/s, "
         f"bf16 {before['bf16']:.0f} / {after['bf16']:.0f} GFLOP/s; "
         f"load average before / after {load_before:.2f} / {os.getloadavg()[0]:.2f}"

@@ -48,7 +48,8 @@ def main() -> None:
     torch.set_num_threads(1)
     peaks = gemm_peaks(torch.device("cpu"))
     print(
-        f"machine: {cpu_features().describe()}; GEMM {GEMM_SIZE}^2 fp32 {peaks['fp32']:.0f}, "
+        f"machine: {cpu_features().describe()}; GEMM peak (up to {GEMM_SIZE}^2) fp32 "
+        f"{peaks['fp32']:.0f}, "
         f"bf16 {peaks['bf16']:.0f} GFLOP/s"
     )
     ref = reference_seconds()

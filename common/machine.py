@@ -29,6 +29,7 @@ NO_BF16_ONEDNN_ISAS = frozenset(
 # torch.backends.cpu.get_cpu_capability() values that cannot reach bf16 instructions.
 NO_BF16_CAPABILITIES = frozenset({"DEFAULT", "AVX2"})
 GEMM_SIZE = 4096
+MIN_GEMM_SIZE = 512
 
 
 @dataclass(frozen=True)
@@ -88,20 +89,31 @@ def _first_processor(cpuinfo: str) -> dict[str, str]:
     return fields
 
 
-def gemm_gflops(dtype: torch.dtype, device: torch.device, reps: int = 5) -> float:
-    """Best throughput of a 4096² matmul after two warm-ups (GFLOP/s): the peak a network's
-    utilisation is measured against."""
-    a = torch.randn(GEMM_SIZE, GEMM_SIZE, device=device).to(dtype)
-    b = torch.randn(GEMM_SIZE, GEMM_SIZE, device=device).to(dtype)
-    best = float("inf")
-    for i in range(reps + 2):
-        _sync(device)
-        started = time.perf_counter()
-        torch.matmul(a, b)
-        _sync(device)
-        if i >= 2:
-            best = min(best, time.perf_counter() - started)
-    return 2.0 * GEMM_SIZE**3 / best / 1e9
+def gemm_gflops(
+    dtype: torch.dtype, device: torch.device, reps: int = 5, budget_s: float = 8.0
+) -> float:
+    """Best throughput of a square matmul after a warm-up (GFLOP/s): the peak a network's
+    utilisation is measured against. The size doubles from 512² up to 4096² while ``reps``
+    calls fit ``budget_s``: emulated bf16 runs 80x slower than fp32 (1.2 vs 95 GFLOP/s on
+    a 2-core AMD EPYC), and one 4096² call of it takes two minutes."""
+    size = MIN_GEMM_SIZE
+    while True:
+        a = torch.randn(size, size, device=device).to(dtype)
+        b = torch.randn(size, size, device=device).to(dtype)
+        one_call = _seconds_of_matmul(a, b, device)  # a warm-up, and the cost of a call
+        if size >= GEMM_SIZE or 8 * one_call * reps > budget_s:  # twice the size: 8x
+            break
+        size *= 2
+    best = min(_seconds_of_matmul(a, b, device) for _ in range(reps))
+    return 2.0 * size**3 / best / 1e9
+
+
+def _seconds_of_matmul(a: torch.Tensor, b: torch.Tensor, device: torch.device) -> float:
+    _sync(device)
+    started = time.perf_counter()
+    torch.matmul(a, b)
+    _sync(device)
+    return time.perf_counter() - started
 
 
 def gemm_peaks(device: torch.device) -> dict[str, float]:

@@ -240,12 +240,12 @@ class Operator:
         deadline = self.deadline if timeout_s is None else time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             self.services.check_alive()
-            value = predicate()
-            if value is not None:
-                return value
             news = self.watch.news()
             if news is not None:
                 log.info("%s", news)
+            value = predicate()
+            if value is not None:
+                return value
             time.sleep(1.0)
         elapsed = time.monotonic() - self.started
         raise TimeoutError(

@@ -18,8 +18,11 @@ rounds:
   window_frames: 5000                  # newest keyframes trained on
   max_steps: null                      # null: one pass over the window (paper V-D)
   cutouts_per_scan: auto               # DROW3 on CPU: 16 per scan; CUDA: all
+  loss: huber                          # the paper's; bce learns a new LiDAR faster (demo-trainer.yaml)
+  mixup: true
   validation_block: 20                 # every 10th block of 20 keyframes is held out
   validation_every: 10
   regression_tolerance: 0.0            # publish only if AP0.5 >= active's - this
 announce_interval_s: 2.0
+progress_interval_s: 2.0               # RoundProgress on rt/models/{channel}/progress while training
 ack_interval_s: 0.2

@@ -26,11 +26,11 @@ from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 
 # What one service thread gets of its measured speed while the other service computes on
-# the other core (the edge's detector never idles): 0.75-0.9 in `make demo` on a 2-core
-# AMD EPYC (AVX2).
-CONTENTION = 0.85
+# the other core (the edge's detector never idles): 0.95-1.1 for the trainer's updates and
+# validation in `make demo` on a 2-core AMD EPYC (AVX2).
+CONTENTION = 0.95
 PLANNED_FRACTION = 0.9  # of the budget; the rest absorbs a noisy machine
-STARTUP_S = 25.0  # two services up, version 1 seeded, the edge's first model running
+STARTUP_S = 10.0  # two services up, version 1 seeded, the edge's first model running (8-10 s)
 ROLLBACKS_S = 10.0  # two rollbacks, the listing and fetching every version
 STOP_S = 5.0
 BATCH = 8  # the rounds' batch (the online schedule's)

@@ -1,10 +1,12 @@
 """``rangeteach demo``: the whole system on one machine, as a user would run it.
 
-trainer-service and edge-agent start as two processes talking Zenoh over loopback; the
+First it measures this machine and sizes the rounds to the time budget (``demo.budget``).
+trainer-service and edge-agent then start as two processes talking Zenoh over loopback; the
 edge drives the simulated ``jrdb-like`` robot from the shipped ``drow-like`` checkpoint.
-This process plays the operator: it watches the registry and the edge's model events,
-waits for the fine-tuning rounds, rolls back one version and forward again through
-registry queries, and finally scores every version on held-out simulated ground truth.
+This process plays the operator: it watches the registry, the edge's model events and the
+rounds' progress, waits for the fine-tuning rounds to end, rolls back one version and
+forward again through registry queries, and finally scores every version on held-out
+simulated ground truth.
 """
 
 from __future__ import annotations

@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from common.data.frame import Frame, GroundTruth
-from common.machine import GEMM_SIZE, cpu_features, gemm_peaks
+from common.machine import GEMM_SIZE, cpu_features, gemm_peaks, synchronize
 from common.perception.cutout import PADDING, scans_to_cutout, scans_to_cutout_torch
 from common.perception.detection import postprocess
 from common.perception.detector import (
@@ -84,11 +84,6 @@ class ScanResult(NamedTuple):
     scores: np.ndarray  # (D,)
 
 
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def numpy_cutouts(scan: ScanInput, device: torch.device) -> torch.Tensor:
     cutouts = scans_to_cutout(scan.ranges[None], scan.phi)[:, 0]  # (N, L)
     return torch.from_numpy(cutouts).to(device)
@@ -113,14 +108,14 @@ class Variant:
     results: list[ScanResult] = field(default_factory=list)
 
     def run(self, scan: ScanInput) -> ScanResult:
-        sync(self.device)
+        synchronize(self.device)
         t0 = time.perf_counter()
         cutouts = self.cutouts(scan, self.device)
-        sync(self.device)
+        synchronize(self.device)
         t1 = time.perf_counter()
         with torch.inference_mode():
             prob_t, reg_t, self.state = self.runner(cutouts, self.state)
-        sync(self.device)
+        synchronize(self.device)
         t2 = time.perf_counter()
         prob = prob_t.float().cpu().numpy()
         reg = reg_t.float().cpu().numpy()

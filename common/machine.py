@@ -109,10 +109,10 @@ def gemm_gflops(
 
 
 def _seconds_of_matmul(a: torch.Tensor, b: torch.Tensor, device: torch.device) -> float:
-    _sync(device)
+    synchronize(device)
     started = time.perf_counter()
     torch.matmul(a, b)
-    _sync(device)
+    synchronize(device)
     return time.perf_counter() - started
 
 
@@ -121,6 +121,7 @@ def gemm_peaks(device: torch.device) -> dict[str, float]:
     return {"fp32": gemm_gflops(torch.float32, device), "bf16": gemm_gflops(torch.bfloat16, device)}
 
 
-def _sync(device: torch.device) -> None:
+def synchronize(device: torch.device) -> None:
+    """Wait for ``device``'s queued work (a no-op on the CPU), so that a timer sees it."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)

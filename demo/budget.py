@@ -76,7 +76,7 @@ class DemoPlan(BaseModel):
 
     @property
     def rounds_s(self) -> float:
-        """Expected seconds from the start until the last round is published."""
+        """Expected seconds from the start until the last round has ended."""
         e = self.estimate_s
         return e["startup"] + e["first keyframes"] + e["rounds"]
 

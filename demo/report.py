@@ -10,9 +10,10 @@ from functools import cache
 from pathlib import Path
 
 import matplotlib.pyplot as plt
+import numpy as np
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from common.data.frame import Frame
+from common.data.frame import Frame, GroundTruth
 from common.figures import save_figure
 from common.perception.cli import detect_frames
 from common.perception.detector import LoadedModel, prepare_model
@@ -91,13 +92,15 @@ def score_versions(
     tasks = [(m, s) for m in range(len(models)) for s in range(len(streams))]
     with ThreadPoolExecutor(max_workers=workers) as pool:
         found = list(pool.map(lambda t: detect_frames(models[t[0]][1], streams[t[1]]), tasks))
+    # (detections as (xy, scores) per frame, truths) of each version, in the models' order
+    per_version: list[tuple[list[tuple[np.ndarray, np.ndarray]], list[GroundTruth]]] = [
+        ([], []) for _ in models
+    ]
+    for (m, _), (d, t) in zip(tasks, found, strict=True):
+        per_version[m][0].extend(d)
+        per_version[m][1].extend(t)
     scores = []
-    for index, (summary, _) in enumerate(models):
-        detections, truths = [], []
-        for (m, _), (d, t) in zip(tasks, found, strict=True):
-            if m == index:
-                detections += d
-                truths += t
+    for (summary, _), (detections, truths) in zip(models, per_version, strict=True):
         report = ap_report(detections, truths)
         frames = summary.data_window.get("frames")
         scores.append(
@@ -143,7 +146,7 @@ def round_table(rounds: Sequence[RoundRecord]) -> str:
         "|---|---|---|---|---|---|",
     ]
     for r in rounds:
-        seconds = "—" if r.ended is None else f"{r.ended - r.started:.0f}"
+        seconds = "—" if r.seconds is None else f"{r.seconds:.0f}"
         outcome = f"version {r.version}" if r.outcome == "published" else str(r.outcome)
         rows.append(f"| {r.round} | {r.parent} | {r.steps} | {seconds} | {outcome} | {r.reason} |")
     return "\n".join(rows)

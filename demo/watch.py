@@ -71,8 +71,13 @@ class RoundRecord:
     version: int | None = None
     reason: str = ""
 
+    @property
+    def seconds(self) -> float | None:
+        """From its first message to its outcome; None while it runs."""
+        return None if self.ended is None else self.ended - self.started
+
     def as_json(self) -> dict[str, object]:
-        seconds = None if self.ended is None else round(self.ended - self.started, 1)
+        seconds = None if self.seconds is None else round(self.seconds, 1)
         return {
             "round": self.round,
             "parent": self.parent,

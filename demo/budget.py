@@ -35,14 +35,17 @@ ROLLBACKS_S = 10.0  # two rollbacks, the listing and fetching every version
 STOP_S = 5.0
 BATCH = 8  # the rounds' batch (the online schedule's)
 CUTOUTS_PER_SCAN = 16  # the rounds' DROW3 sample per scan on a CPU
-VALIDATION_SHARE = 0.1  # every 10th block of keyframes is held out (RoundConfig defaults)
+# The gate of deploy/demo-trainer.yaml: the newest fifth of a window validates (thinned to
+# the plan's validation frames), the place before it (5 s of sensor time) trains nothing.
+HOLDOUT_FRACTION = 0.2
+GUARD_S = 5.0
 MIN_STEPS = 20
 MAX_STEPS = 150
 PASSES = 2
 KEYFRAME_HZ = 4.0  # of sensor time: 20 keyframes of each 5-s place (deploy/demo-edge.yaml)
 FIRST_KEYFRAMES_S = 30.0  # the first round's keyframes should take about this long
 SIM_SPEEDS = (2.0, 3.0)  # faster costs the edge CPU: 45 scans/s simulated, logged, sent
-VAL_FRAMES = (30, 20)  # tried in turn: fewer only when the machine is too slow for more
+VAL_FRAMES = (60, 40)  # tried in turn: fewer only when the machine is too slow for more
 
 
 class Speeds(BaseModel):
@@ -88,8 +91,8 @@ class DemoPlan(BaseModel):
             "WINDOW_FRAMES": self.round_keyframes,
             "PASSES": self.passes,
             "MAX_STEPS": self.round_steps,
-            "MIN_VAL_FRAMES": self.val_frames // 2,
-            "MAX_VAL_FRAMES": self.val_frames,
+            "GATE__MIN_FRAMES": self.val_frames // 2,
+            "GATE__MAX_FRAMES": self.val_frames,
         }
         return {prefix + k: str(v) for k, v in values.items()}
 
@@ -197,17 +200,23 @@ def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: in
 
 
 def min_keyframes(val_frames: int) -> int:
-    """A window whose held-out share holds ``val_frames``."""
-    return math.ceil(val_frames / VALIDATION_SHARE)
+    """A window whose newest segment holds ``val_frames``."""
+    return math.ceil(val_frames / HOLDOUT_FRACTION)
+
+
+def training_keyframes(window: int) -> int:
+    """What trains of a window: all but its newest segment and the guard before it."""
+    return window - math.ceil(HOLDOUT_FRACTION * window) - math.ceil(GUARD_S * KEYFRAME_HZ)
 
 
 def window_for(steps: int, val_frames: int) -> tuple[int, int]:
     """(passes, keyframes) of a round window that ``steps`` updates of batch 8 cover
     exactly, so that the learning rate decays to its end; at most ``PASSES`` passes."""
-    train_share = 1.0 - VALIDATION_SHARE
     smallest = min_keyframes(val_frames)
-    passes = min(PASSES, max(1, round(steps * BATCH / (train_share * smallest))))
-    return passes, max(smallest, math.ceil(steps * BATCH / (passes * train_share)))
+    passes = min(PASSES, max(1, round(steps * BATCH / training_keyframes(smallest))))
+    guard = math.ceil(GUARD_S * KEYFRAME_HZ)
+    wanted = math.ceil((steps * BATCH / passes + guard) / (1.0 - HOLDOUT_FRACTION))
+    return passes, max(smallest, wanted)
 
 
 def sim_speed_for(keyframes: int) -> float:

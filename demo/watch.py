@@ -152,7 +152,7 @@ def describe_progress(p: RoundProgress) -> str:
     if p.phase == "training":
         return f"{head}: training, update {p.step}/{p.steps}"
     if p.phase == "validating":
-        which = ("candidate", "active version")[min(p.step, 1)]
+        which = ("candidate", "active version")[p.step % 2]  # both, on each evidence set
         return f"{head}: validating the {which} ({p.step + 1}/{p.steps})"
     outcome = f"published version {p.version}" if p.phase == "published" else p.phase
     return f"{head}: {outcome} ({p.reason})" if p.reason else f"{head}: {outcome}"

@@ -15,9 +15,12 @@ rounds:
   loss: bce
   mixup: true
   cutouts_per_scan: 16
-  # Held-out blocks of 5 keyframes (1.25 s), not 20: with a new place every 5 s a block of
-  # 20 is one place, and a gate on one or two places is a coin toss.
-  validation_block: 5
+  # The newest fifth of each window validates, thinned to the plan's frames; the 5 s (one
+  # place) before it train nothing, so the gate judges places the candidate never saw.
+  # demo/budget.py sizes windows for exactly these two values.
+  gate:
+    holdout_fraction: 0.2
+    guard_s: 5.0
 stats_interval_s: 20.0
 announce_interval_s: 1.0
 progress_interval_s: 2.0

@@ -20,9 +20,20 @@ rounds:
   cutouts_per_scan: auto               # DROW3 on CPU: 16 per scan; CUDA: all
   loss: huber                          # the paper's; bce learns a new LiDAR faster (demo-trainer.yaml)
   mixup: true
-  validation_block: 20                 # every 10th block of 20 keyframes is held out
-  validation_every: 10
-  regression_tolerance: 0.0            # publish only if AP0.5 >= active's - this
+  gate:                                # trainer/gate.py: what validates, what must hold
+    holdout_fraction: 0.25             # each robot's newest quarter of the window validates
+    guard_s: 30.0                      # and the 30 s of sensor time before it train nothing
+    holdout_robots: []                 # robots that only validate (another site)
+    min_frames: 20                     # a set with fewer frames or people is left out;
+    min_people: 100                    # with no set left there is no round
+    max_frames: 400                    # per set, thinned evenly over its places
+    tolerance: 0.0                     # publish if AP0.5 difference >= -tolerance
+    margin: 0.02                       # and the 90% interval's low end >= -margin
+    confidence: 0.9
+    resamples: 200                     # paired bootstrap over frames
+    # A channel's canary set validates every round too: recorded MCAP datasets with truth
+    # or curated boxes, kept with `rangeteach canary add|list|remove --data-dir var/trainer
+    # --channel jrdb-like FILE.mcap` in var/trainer/registry/{channel}/canary/.
 announce_interval_s: 2.0
 progress_interval_s: 2.0               # RoundProgress on rt/models/{channel}/progress while training
 ack_interval_s: 0.2

@@ -28,6 +28,7 @@ from edge.agent import EdgeAgent
 from edge.config import EdgeConfig, LogConfig, SourceConfig
 from edge.main import open_source
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
+from trainer.gate import GateConfig
 from trainer.rounds import RoundConfig
 from trainer.service import TrainerService
 from trainer.service_config import TrainerServiceConfig
@@ -37,12 +38,10 @@ CHANNEL = "fleet"
 ROUNDS = RoundConfig(
     min_new_frames=24,
     min_frames=24,
-    validation_block=2,
-    validation_every=4,
-    min_val_frames=4,
     max_steps=2,
     batch_size=4,
-    regression_tolerance=1.0,  # publish what two steps made: this tests the plumbing
+    # Publish what two steps made: this tests the plumbing (tests/trainer/test_gate.py the gate).
+    gate=GateConfig(guard_s=0.0, min_frames=4, min_people=1, tolerance=1.0, margin=1.0),
 )
 
 

@@ -1,10 +1,12 @@
-"""``rangeteach train`` and ``rangeteach pseudo-labels stats``.
+"""``rangeteach train``, ``rangeteach pseudo-labels stats`` and ``rangeteach canary``.
 
 ``train`` fits DROW3 or DR-SPAAM to MCAP datasets, from ground truth or from pseudo-labels
 (``trainer.train``). ``pseudo-labels stats`` rates pseudo-labels against the ground truth
 as the paper's Table I does, with the image detector's boxes and, on simulated data, with
 the simulator's true person boxes (the paper's ablation with annotated boxes), and draws
-the distance distribution of labels and annotations (the paper's Fig. 3).
+the distance distribution of labels and annotations (the paper's Fig. 3). ``canary
+add|list|remove`` keeps a channel's canary set: recordings every round validates on
+(``trainer.canary``).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from common.data.sensors import LidarSpec
 from common.perception.cutout import PADDING
 from common.perception.detector import StreamKey
 from common.perception.models.checkpoints import ARCH_NAMES
+from trainer.canary import add_canary, canary_dir, load_canary, remove_canary
 from trainer.dataset import (
     LabelSource,
     Recording,
@@ -40,6 +43,7 @@ from trainer.dataset import (
 from trainer.losses import ClsLossKind
 from trainer.pseudo_labels import PseudoLabelParams, pseudo_labels_for_frame
 from trainer.schedule import TrainSchedule
+from trainer.service_config import TrainerServiceConfig
 from trainer.targets import TargetParams, Targets, label_quality
 from trainer.train import TrainConfig, release_arch, train
 
@@ -58,9 +62,10 @@ HISTOGRAM_RANGE = 20.0  # m, where pseudo-labels end (SPEC 5)
 
 
 def register(subparsers: Any) -> None:
-    """Both commands (for a single entry point)."""
+    """The trainer's commands (for a single entry point)."""
     register_train(subparsers)
     register_pseudo_labels(subparsers)
+    register_canary(subparsers)
 
 
 def register_train(subparsers: Any) -> None:
@@ -274,3 +279,43 @@ def _run_stats(args: argparse.Namespace) -> int:
 
 def _all_boxes_have_truth(recordings: Sequence[Recording]) -> bool:
     return all(b.truth is not None for r in recordings for f in r.frames for b in f.boxes)
+
+
+# ---------------------------------------------------------------- canary
+
+
+def register_canary(subparsers: Any) -> None:
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "canary", help="a channel's canary recordings, validated on in every round"
+    )
+    commands = parser.add_subparsers(dest="canary_command", required=True)
+    for name, help_text in (
+        ("add", "copy MCAP recordings into the canary set"),
+        ("list", "the canary set, with frames and people"),
+        ("remove", "take recordings out of the canary set, by file name"),
+    ):
+        command = commands.add_parser(name, help=help_text)
+        command.add_argument("--data-dir", type=Path, required=True, help="the trainer's")
+        command.add_argument("--channel", required=True)
+        if name != "list":
+            command.add_argument("files", nargs="+", type=Path)
+        command.set_defaults(run=_run_canary)
+
+
+def _run_canary(args: argparse.Namespace) -> int:
+    channel_dir = TrainerServiceConfig(data_dir=args.data_dir).registry_dir / args.channel
+    if not channel_dir.is_dir():
+        raise ValueError(f"no channel {args.channel!r} in {channel_dir.parent}")
+    if args.canary_command == "add":
+        for path in args.files:
+            target, loaded = add_canary(channel_dir, path)
+            print(f"added {target.name}: {len(loaded.frames)} frames")
+    elif args.canary_command == "remove":
+        for path in args.files:
+            print(f"removed {remove_canary(channel_dir, path.name).name}")
+    else:
+        for recording in load_canary(channel_dir):
+            truth = sum(f.truth is not None for f in recording.frames)
+            print(f"{recording.name}: {len(recording.frames)} frames, {truth} with truth")
+        print(f"({canary_dir(channel_dir)})")
+    return 0

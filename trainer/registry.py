@@ -83,7 +83,8 @@ class DataWindow(BaseModel):
     first_stamp_ns: int | None = None
     last_stamp_ns: int | None = None
     val_frames: int = Field(0, ge=0)
-    val_source: Literal["ground_truth", "pseudo_labels"] | None = None
+    val_source: Literal["ground_truth", "pseudo_labels"] | None = None  # of the first set
+    val_sets: tuple[str, ...] = ()  # the gate's evidence sets (trainer.gate)
 
 
 class RegistryState(BaseModel):

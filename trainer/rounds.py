@@ -2,15 +2,13 @@
 
 A round is due after ``min_new_frames`` new keyframes, or after ``max_interval_s`` when at
 least ``min_frames`` new ones came (``round_due``). It fine-tunes the channel's active
-version on pseudo-labels (by default the partially Huberised loss and mixup, paper V-D's
-online schedule) over the newest ``window_frames`` spooled frames, minus a validation slice
-that is never trained on: every ``validation_every``-th block of ``validation_block``
-consecutive keyframes of each robot boot (``is_validation``, by sequence number, so a frame
-stays on its side of the split across rounds and restarts). Candidate and active version
-are validated on that slice as the edge runs them (the detector facade): AP0.5 on ground
-truth when every validation frame has it (the simulator), else agreement with the
-pseudo-labels (metrics prefixed ``pseudo_``). The candidate is published (new version,
-activation) only if it does not regress: candidate >= active - ``regression_tolerance``.
+version on pseudo-labels (the loss and mixup of ``RoundConfig``) over the newest
+``window_frames`` spooled frames, minus what validates: the newest segment of each robot's
+frames, held-out robots and the channel's canary recordings (``trainer.gate``). Candidate
+and active version are run on each evidence set as the edge runs them (the detector
+facade), and the candidate is published (new version, activation) only if the gate passes
+on every set; the verdict, with each set's AP difference and interval, is the round's reason
+and the activation's audit entry.
 """
 
 from __future__ import annotations
@@ -27,15 +25,26 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
-from common.data.frame import VISIBLE_MIN_POINTS, GroundTruth
-from common.perception.detector import Detector, Precision, load_model
-from common.perception.evaluation import ap_report
+from common.perception.detector import Precision
 from common.perception.models.checkpoints import DRSPAAMParams
 from common.perception.weights import Manifest
 from common.wire.messages import AuditEntry, RoundPhase, RoundProgress
+from trainer.canary import load_canary
 from trainer.dataset import Recording
+from trainer.gate import (
+    GATE_METRIC,
+    EvidenceSet,
+    GateConfig,
+    Split,
+    Verdict,
+    compare,
+    detect,
+    judge,
+    metrics_of,
+    scored_detections,
+    split_window,
+)
 from trainer.losses import ClsLossKind
-from trainer.pseudo_labels import pseudo_labels_for_frame
 from trainer.registry import ActiveChangedError, ChannelRegistry, DataWindow
 from trainer.schedule import TrainSchedule
 from trainer.spool import SpooledFrame
@@ -43,18 +52,15 @@ from trainer.train import StepLog, TrainConfig, train
 
 _log = logging.getLogger(__name__)
 
-GATE_METRIC = "AP0.5"
-PSEUDO_PREFIX = "pseudo_"
 CPU_CUTOUTS_PER_SCAN = 16
 
 _AUDIT = TypeAdapter(AuditEntry)
 
-ValSource = Literal["ground_truth", "pseudo_labels"]
 # superseded: passed the gate, but the active version changed (an operator) while training
 Outcome = Literal["published", "rejected", "superseded", "failed"]
 EventSink = Callable[[str, Mapping[str, Any]], None]
 ProgressSink = Callable[[RoundProgress], None]
-VALIDATED_VERSIONS = 2  # the candidate, then the active version
+VERSIONS_PER_SET = 2  # the candidate, then the active version
 
 
 class RoundConfig(BaseModel):
@@ -84,13 +90,7 @@ class RoundConfig(BaseModel):
         "huber", description="cls loss: the paper's partially Huberised one, or bce"
     )
     mixup: bool = True
-    validation_block: int = Field(20, ge=1, description="consecutive keyframes per block")
-    validation_every: int = Field(10, ge=2, description="every n-th block is held out")
-    min_val_frames: int = Field(20, ge=1, description="a round waits for this many")
-    max_val_frames: int | None = Field(400, ge=1, description="newest held-out frames used")
-    regression_tolerance: float = Field(
-        0.0, ge=-1.0, le=1.0, description="publish if candidate >= active - this"
-    )
+    gate: GateConfig = GateConfig()
     precision: Precision = Field("auto", description="validation runs as the edge does")
     seed: int = Field(0, ge=0)
 
@@ -107,13 +107,6 @@ def round_due(config: RoundConfig, new_frames: int, seconds_since_last: float) -
     return seconds_since_last >= config.max_interval_s and new_frames >= config.min_frames
 
 
-def is_validation(seq: int, config: RoundConfig) -> bool:
-    """Whether keyframe ``seq`` of a robot boot is held out (never trained on)."""
-    return (seq // config.validation_block) % config.validation_every == (
-        config.validation_every - 1
-    )
-
-
 def resolve_device(device: str) -> str:
     """``auto``: CUDA when present, else the CPU."""
     if device == "auto":
@@ -126,37 +119,34 @@ class RoundPlan:
     """The data of one round."""
 
     train: list[Recording]
-    val: list[SpooledFrame]
+    evidence: list[EvidenceSet]
     window: DataWindow
+    left_out: list[str]
 
 
-def plan_round(frames: Sequence[SpooledFrame], config: RoundConfig) -> RoundPlan:
-    """Split the newest window into training recordings and the validation slice."""
+def plan_round(
+    frames: Sequence[SpooledFrame], config: RoundConfig, canary: Sequence[Recording] = ()
+) -> RoundPlan:
+    """Split the newest window into training recordings and evidence sets (pure)."""
     window = list(frames)[-config.window_frames :] if config.window_frames else list(frames)
-    train_frames = [f for f in window if not is_validation(f.seq, config)]
-    val = [f for f in window if is_validation(f.seq, config)]
-    source = validation_source(val)
-    if source == "pseudo_labels":
-        # Without paired boxes nothing is known about who was there.
-        val = [f for f in val if f.frame.boxes]
-    if config.max_val_frames is not None:
-        val = val[-config.max_val_frames :]
-    if not train_frames:
+    split: Split = split_window(window, config.gate, canary)
+    if not split.train:
         raise InsufficientDataError("no training frames yet")
-    if len(val) < config.min_val_frames:
+    if not split.evidence:
         raise InsufficientDataError(
-            f"{len(val)} validation frames, waiting for {config.min_val_frames}"
+            "not enough evidence to validate on: " + "; ".join(split.left_out)
         )
-    stamps = [f.frame.scan.stamp_ns for f in train_frames]
+    stamps = [f.frame.scan.stamp_ns for f in split.train]
     data_window = DataWindow(
-        robots=tuple(sorted({f.robot for f in train_frames})),
-        frames=len(train_frames),
+        robots=tuple(sorted({f.robot for f in split.train})),
+        frames=len(split.train),
         first_stamp_ns=min(stamps),
         last_stamp_ns=max(stamps),
-        val_frames=len(val),
-        val_source=source,
+        val_frames=sum(len(s.frames) for s in split.evidence),
+        val_source=split.evidence[0].source,
+        val_sets=tuple(s.name for s in split.evidence),
     )
-    return RoundPlan(recordings(train_frames), val, data_window)
+    return RoundPlan(recordings(split.train), split.evidence, data_window, split.left_out)
 
 
 def recordings(frames: Sequence[SpooledFrame]) -> list[Recording]:
@@ -176,60 +166,6 @@ def recordings(frames: Sequence[SpooledFrame]) -> list[Recording]:
             )
         )
     return out
-
-
-def validation_source(val: Sequence[SpooledFrame]) -> ValSource:
-    return "ground_truth" if all(f.frame.truth is not None for f in val) else "pseudo_labels"
-
-
-def validation_truth(val: Sequence[SpooledFrame], source: ValSource) -> list[GroundTruth]:
-    """What detections are scored against: the truth, or the frames' pseudo-labels as
-    people (each counted visible)."""
-    if source == "ground_truth":
-        return [f.frame.truth for f in val if f.frame.truth is not None]
-    truths = []
-    for f in val:
-        located = pseudo_labels_for_frame(f.frame, f.rig).locations  # (P, 2)
-        truths.append(
-            GroundTruth(
-                stamp_ns=f.frame.scan.stamp_ns,
-                ids=np.arange(len(located), dtype=np.int64),
-                xy=located.astype(np.float32),
-                num_points=np.full(len(located), VISIBLE_MIN_POINTS, dtype=np.int32),
-            )
-        )
-    return truths
-
-
-def validate(
-    model_dir: Path,
-    val: Sequence[SpooledFrame],
-    truths: Sequence[GroundTruth],
-    source: ValSource,
-    *,
-    device: str,
-    precision: Precision,
-) -> dict[str, float]:
-    """AP, peak F1 and EER of a weights directory on the validation slice; one detector per
-    robot boot, scans in time order (DR-SPAAM keeps memory across them)."""
-    model = load_model(model_dir, precision=precision, device=device)
-    order = sorted(
-        range(len(val)), key=lambda i: (val[i].robot, val[i].boot, val[i].frame.scan.stamp_ns)
-    )
-    detectors: dict[tuple[str, str], Detector] = {}
-    found: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for i in order:
-        stream = (val[i].robot, val[i].boot)
-        detector = detectors.setdefault(stream, Detector(model, device=device))
-        detections = detector(val[i].frame.scan)
-        found[i] = (detections.xy, detections.scores)
-    report = ap_report([found[i] for i in range(len(val))], truths)
-    prefix = "" if source == "ground_truth" else PSEUDO_PREFIX
-    return {f"{prefix}{k}": float(v) for k, v in report.items() if np.isfinite(v)}
-
-
-def gate_metric(source: ValSource) -> str:
-    return GATE_METRIC if source == "ground_truth" else f"{PSEUDO_PREFIX}{GATE_METRIC}"
 
 
 @dataclass(frozen=True)
@@ -275,6 +211,7 @@ class RoundReporter:
     parent: int
     interval_s: float
     _last_step_report: float = -float("inf")
+    _validation_runs: int = VERSIONS_PER_SET  # a version per evidence set
 
     def training(self, step: int, steps: int) -> None:
         now = time.monotonic()
@@ -283,11 +220,13 @@ class RoundReporter:
         self._last_step_report = now
         self._send("training", step, steps)
 
-    def validating(self, done: int) -> None:
-        self._send("validating", done, VALIDATED_VERSIONS)
+    def validating(self, done: int, runs: int) -> None:
+        self._validation_runs = runs
+        self._send("validating", done, runs)
 
     def finished(self, outcome: Outcome, version: int | None, reason: str) -> None:
-        self._send(outcome, VALIDATED_VERSIONS, VALIDATED_VERSIONS, version, reason)
+        runs = self._validation_runs
+        self._send(outcome, runs, runs, version, reason)
 
     def _send(
         self,
@@ -349,7 +288,7 @@ class ChannelTrainer:
     ) -> RoundResult:
         """One round on ``frames``: InsufficientDataError if they do not suffice,
         RoundAbandonedError once ``should_stop`` turns true."""
-        plan = plan_round(frames, self.config)
+        plan = plan_round(frames, self.config, load_canary(self.registry.directory))
         channel = self.registry.channel
         parent = self.registry.active()
         started = time.monotonic()
@@ -382,25 +321,11 @@ class ChannelTrainer:
             report.finished("failed", None, str(err))
             return result
         losses = [s.loss for s in history]
-        source = plan.window.val_source or "pseudo_labels"
-        truths = validation_truth(plan.val, source)
-        device, precision = self.device, self.config.precision
-        report.validating(0)
-        candidate = validate(
-            candidate_dir, plan.val, truths, source, device=device, precision=precision
-        )
-        report.validating(1)
         active_dir = self.registry.version_dir(parent)
-        active = validate(active_dir, plan.val, truths, source, device=device, precision=precision)
+        judged, candidate, active = self._validate(plan, candidate_dir, active_dir, report)
         if should_stop():
             raise RoundAbandonedError(f"stopping after validating the candidate of {channel}")
-        key = gate_metric(source)
-        threshold = active.get(key, 0.0) - self.config.regression_tolerance
-        passed = candidate.get(key, 0.0) >= threshold
-        verdict = (
-            f"{key} {candidate.get(key, 0.0):.4f} {'>=' if passed else '<'} active "
-            f"{active.get(key, 0.0):.4f} - tolerance {self.config.regression_tolerance}"
-        )
+        passed, verdict = judged.passed, judged.reason
         version: int | None = None
         outcome: Outcome = "published" if passed else "rejected"
         if passed:
@@ -428,6 +353,40 @@ class ChannelTrainer:
         _log.info("%s round: %s (%s)", channel, result.outcome, verdict)
         shutil.rmtree(out, ignore_errors=True)
         return result
+
+    def _validate(
+        self, plan: RoundPlan, candidate_dir: Path, active_dir: Path, report: RoundReporter
+    ) -> tuple[Verdict, dict[str, float], dict[str, float]]:
+        """Both versions on every evidence set; the verdict, and each version's metrics
+        (the first set's report, and every set's gate figures)."""
+        runs = VERSIONS_PER_SET * len(plan.evidence)
+        comparisons = {}
+        metrics: tuple[dict[str, float], dict[str, float]] = ({}, {})
+        for n, evidence in enumerate(plan.evidence):
+            found = []
+            for k, model_dir in enumerate((candidate_dir, active_dir)):
+                report.validating(VERSIONS_PER_SET * n + k, runs)
+                detections = detect(
+                    model_dir, evidence.frames, device=self.device, precision=self.config.precision
+                )
+                found.append(scored_detections(evidence, detections))
+                if n == 0:
+                    metrics[k].update(metrics_of(evidence, found[-1]))
+            c = compare(evidence, found[0], found[1], self.config.gate)
+            comparisons[evidence.name] = (evidence.source, c)
+            metrics[0].update(
+                {
+                    f"gate_{evidence.name}_difference": c.difference,
+                    f"gate_{evidence.name}_low": c.low,
+                    f"gate_{evidence.name}_high": c.high,
+                }
+            )
+        verdict = judge(comparisons, self.config.gate)
+        if plan.left_out:
+            verdict = Verdict(
+                verdict.passed, f"{verdict.reason}; left out: {'; '.join(plan.left_out)}"
+            )
+        return verdict, metrics[0], metrics[1]
 
     def _train(
         self,

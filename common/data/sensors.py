@@ -9,7 +9,7 @@ panorama, as in the JackRabbot dataset.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from functools import cached_property
 from typing import Annotated, Any, Literal, Self
 
@@ -285,6 +285,15 @@ def project_scan(
     if not uvs:
         return np.zeros((0, n, 2)), np.zeros((0, n), dtype=bool)
     return np.stack(uvs), np.stack(masks)
+
+
+def in_camera_views(cameras: Sequence[CameraModel], xy: np.ndarray) -> np.ndarray:
+    """Which scan-plane points (N, 2) any of the cameras sees -> (N,) bool."""
+    points = np.concatenate([np.reshape(xy, (-1, 2)), np.zeros((len(xy), 1))], axis=1)
+    seen = np.zeros(len(points), dtype=bool)
+    for cam in cameras:
+        seen |= cam.project(points)[1]
+    return seen
 
 
 def mount_camera(

@@ -8,7 +8,17 @@ import pytest
 
 from common.config import load_config
 from common.wire.messages import RoundProgress
-from demo.budget import MAX_STEPS, MIN_STEPS, PLANNED_FRACTION, DemoPlan, Speeds, plan_demo
+from demo.budget import (
+    GUARD_S,
+    HOLDOUT_FRACTION,
+    MAX_STEPS,
+    MIN_STEPS,
+    PLANNED_FRACTION,
+    DemoPlan,
+    Speeds,
+    plan_demo,
+    training_keyframes,
+)
 from demo.watch import RoundWatch, describe_progress
 from edge.config import EdgeConfig
 from edge.main import cli_overrides, parser
@@ -25,8 +35,11 @@ def test_the_plan_fits_the_budget_and_grows_with_the_machine() -> None:
     for plan in (slow, fast):
         assert sum(plan.estimate_s.values()) <= PLANNED_FRACTION * 450.0
         assert MIN_STEPS <= plan.round_steps <= MAX_STEPS
-        # Enough keyframes in a round that its held-out tenth holds the validation frames.
-        assert plan.round_keyframes * 0.1 >= plan.val_frames
+        # Enough keyframes in a round that its newest fifth holds the validation frames.
+        assert plan.round_keyframes * HOLDOUT_FRACTION >= plan.val_frames
+        # The updates cover what trains of the window, up to rounding.
+        covered = plan.round_steps * 8 / plan.passes
+        assert covered <= training_keyframes(plan.round_keyframes) <= covered + 8
     assert fast.round_steps > slow.round_steps
     assert fast.estimate_s["scoring"] < slow.estimate_s["scoring"]
     assert plan_demo(AVX2, 600.0, HELD_OUT).round_steps > slow.round_steps
@@ -52,7 +65,9 @@ def test_the_services_read_the_plan_as_their_own_settings() -> None:
         plan.round_keyframes,
         plan.round_keyframes,
     )
-    assert (rounds.passes, rounds.max_val_frames) == (plan.passes, plan.val_frames)
+    assert (rounds.passes, rounds.gate.max_frames) == (plan.passes, plan.val_frames)
+    # The plan sizes windows for the gate the demo's YAML configures.
+    assert (rounds.gate.holdout_fraction, rounds.gate.guard_s) == (HOLDOUT_FRACTION, GUARD_S)
     args = parser().parse_args(
         ["--config", str(ROOT / "deploy" / "demo-edge.yaml"), *plan.edge_args()]
     )
@@ -74,6 +89,7 @@ def test_progress_lines_name_the_round_its_phase_and_step() -> None:
     head = "round 2 (from version 2)"
     assert line("training", 40, 60) == f"{head}: training, update 40/60"
     assert line("validating", 1, 2) == f"{head}: validating the active version (2/2)"
+    assert line("validating", 2, 4) == f"{head}: validating the candidate (3/4)"
     assert line("published", 2, 2, 3) == f"{head}: published version 3"
     assert line("rejected", 2, 2, None, "AP0.5 0.41 < active 0.44") == (
         f"{head}: rejected (AP0.5 0.41 < active 0.44)"

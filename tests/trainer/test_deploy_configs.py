@@ -16,8 +16,8 @@ def test_the_annotated_example_keeps_the_paper_recipe() -> None:
     assert config.progress_interval_s == 2.0
 
 
-def test_the_demo_trains_with_bce_and_mixup_on_small_validation_blocks() -> None:
+def test_the_demo_trains_with_bce_and_mixup_and_validates_on_its_newest_places() -> None:
     config = load_config(TrainerServiceConfig, path=DEPLOY / "demo-trainer.yaml", environ={})
     rounds = config.rounds
     assert (rounds.loss, rounds.mixup, rounds.lr, rounds.lr_final) == ("bce", True, 3e-4, 1e-5)
-    assert rounds.validation_block == 5
+    assert (rounds.gate.holdout_fraction, rounds.gate.guard_s) == (0.2, 5.0)

@@ -33,6 +33,7 @@ from common.wire.messages import (
 from common.wire.signing import load_public_key, verify_manifest, write_keypair
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer import service_main
+from trainer.gate import GateConfig
 from trainer.registry import DataWindow
 from trainer.rounds import RoundConfig
 from trainer.service import TrainerService, open_registry
@@ -42,18 +43,17 @@ from trainer.spool import read_spool_file
 INIT_MODEL = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"
 CHANNEL = "ward"
 ROBOT = "r1"
-FRAMES = 24  # 18 to train on, 6 held out (blocks of 2, every 4th)
+FRAMES = 24  # 18 to train on, the newest 6 held out
+# Publish whatever two steps did: this tests the plumbing (tests/trainer/test_gate.py the gate).
+LENIENT = GateConfig(guard_s=0.0, min_frames=4, min_people=1, tolerance=1.0, margin=1.0)
 ROUNDS = RoundConfig(
     min_new_frames=FRAMES,
     min_frames=FRAMES,
-    validation_block=2,
-    validation_every=4,
-    min_val_frames=4,
     max_steps=2,
     batch_size=4,
     loss="bce",  # not the defaults: the manifest shows the round trained as configured
     mixup=False,
-    regression_tolerance=1.0,  # publish whatever two steps did: this tests the plumbing
+    gate=LENIENT,
 )
 
 
@@ -208,7 +208,7 @@ def test_a_round_reports_its_progress_on_the_bus(trained: Running) -> None:
         (1, 1, "validating", 1, 2, None),
         (1, 1, "published", 2, 2, 2),
     ]
-    assert trained.client.progress[-1].reason.startswith("AP0.5 ")
+    assert trained.client.progress[-1].reason.startswith("newest: AP0.5 ")
 
 
 def registry_query(client: Client, channel: str, parameters: str) -> zenoh.Reply:
@@ -293,9 +293,9 @@ def test_replay_trains_offline_and_a_regressing_candidate_is_rejected(
     files = [str(p) for p in trained.service.spool.files()]
     config_path = tmp_path / "trainer.yaml"
     config_path.write_text(
-        "rounds:\n  min_new_frames: 24\n  min_frames: 24\n  validation_block: 2\n"
-        "  validation_every: 4\n  min_val_frames: 4\n  max_steps: 1\n  batch_size: 4\n"
-        "  regression_tolerance: -1.0\n"  # must beat the parent by a whole AP point
+        "rounds:\n  min_new_frames: 24\n  min_frames: 24\n  max_steps: 1\n  batch_size: 4\n"
+        "  gate: {guard_s: 0, min_frames: 4, min_people: 1, margin: 1.0,\n"
+        "         tolerance: -1.0}\n"  # must beat the parent by a whole AP point
     )
     write_keypair(tmp_path / "keys", "trainer")
     argv = [

@@ -1,0 +1,147 @@
+"""Is one detector better than another on the same frames, and how sure is that?
+
+A paired bootstrap over frames: each resample draws frames with replacement and scores both
+detectors on the same draw, so what the two share (the same hard frames, the same crowds)
+cancels out of their difference. The interval is the percentile interval of the AP
+difference over the resamples. Frames are the unit because a frame's people are not
+independent of each other (one crowd, one occlusion); a place would be a better unit where
+a dataset names its places, and a frame is the finest one every source has.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.data.frame import GroundTruth
+from common.perception.evaluation import evaluate, filter_visible
+
+FrameDetections = tuple[np.ndarray, np.ndarray]  # xy (D, 2), scores (D,)
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    """AP of a candidate and a reference on the same frames, and the interval of the
+    difference. ``candidate``, ``reference`` and the bounds are NaN without any person."""
+
+    radius: float
+    candidate: float
+    reference: float
+    low: float  # the difference's interval at ``confidence``
+    high: float
+    confidence: float
+    frames: int
+    people: int  # visible ones, the AP's denominator
+    resamples: int
+
+    @property
+    def difference(self) -> float:
+        return self.candidate - self.reference
+
+    def describe(self) -> str:
+        """``AP0.5 0.412 vs 0.388: +0.024 [90% -0.006, +0.051], 120 frames, 612 people``."""
+        return (
+            f"AP{self.radius:g} {self.candidate:.3f} vs {self.reference:.3f}: "
+            f"{self.difference:+.3f} [{100 * self.confidence:.0f}% {self.low:+.3f}, "
+            f"{self.high:+.3f}], {self.frames} frames, {self.people} people"
+        )
+
+
+@dataclass(frozen=True)
+class _Stacked:
+    """Per-frame detections and visible truth, flat, with each frame's slices."""
+
+    dets_xy: np.ndarray  # (D, 2)
+    dets_cls: np.ndarray  # (D,)
+    dets_start: np.ndarray  # (F + 1,) frame f's detections are [start[f], start[f + 1])
+    gts_xy: np.ndarray  # (G, 2) visible people only
+    gts_start: np.ndarray  # (F + 1,)
+
+    def score(self, frames: np.ndarray, radius: float) -> float:
+        """AP over the frames drawn (K,), a repeated frame counting as another frame."""
+        dets = _gather(self.dets_start, frames)  # (D',), (D',) new frame ids
+        gts = _gather(self.gts_start, frames)
+        return evaluate(
+            self.dets_xy[dets[0]],
+            self.dets_cls[dets[0]],
+            dets[1],
+            self.gts_xy[gts[0]],
+            gts[1],
+            radius,
+        ).ap
+
+
+def _gather(start: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of the frames drawn (K,) in a flat array sliced by ``start`` (F + 1,): their
+    indices (R,) and the position of their draw (R,)."""
+    lengths = start[frames + 1] - start[frames]  # (K,)
+    draw = np.repeat(np.arange(len(frames)), lengths)  # (R,)
+    first = np.repeat(start[frames], lengths)  # (R,)
+    offset = np.arange(len(draw)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    return first + offset, draw
+
+
+def _stack(detections: Sequence[FrameDetections], truths: Sequence[GroundTruth]) -> _Stacked:
+    counts = [len(np.ravel(scores)) for _, scores in detections]
+    visible = [filter_visible(t.xy, np.zeros(len(t.ids)), t.num_points)[0] for t in truths]
+    return _Stacked(
+        dets_xy=np.concatenate(
+            [np.reshape(xy, (-1, 2)) for xy, _ in detections] or [np.zeros((0, 2))]
+        ),
+        dets_cls=np.concatenate([np.ravel(s) for _, s in detections] or [np.zeros(0)]),
+        dets_start=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        gts_xy=np.concatenate([np.reshape(v, (-1, 2)) for v in visible] or [np.zeros((0, 2))]),
+        gts_start=np.concatenate([[0], np.cumsum([len(v) for v in visible])]).astype(np.int64),
+    )
+
+
+def compare_paired(
+    candidate: Sequence[FrameDetections],
+    reference: Sequence[FrameDetections],
+    truths: Sequence[GroundTruth],
+    *,
+    radius: float = 0.5,
+    resamples: int = 300,
+    confidence: float = 0.9,
+    seed: int = 0,
+) -> PairedComparison:
+    """Both detectors' AP at ``radius`` on the aligned frames, and a paired bootstrap
+    interval of the difference (seeded: the same inputs give the same interval)."""
+    if not len(candidate) == len(reference) == len(truths):
+        raise ValueError(
+            f"frames: {len(candidate)} of candidate, {len(reference)} of reference, "
+            f"{len(truths)} of truth"
+        )
+    if not 0.0 < confidence < 1.0 or resamples < 1:
+        raise ValueError(
+            f"need 0 < confidence < 1 and resamples >= 1, got {confidence}, {resamples}"
+        )
+    ours, theirs = _stack(candidate, truths), _stack(reference, truths)
+    n = len(truths)
+    people = int(ours.gts_start[-1])
+    everything = np.arange(n)
+    cand_ap = ours.score(everything, radius) if n else math.nan
+    ref_ap = theirs.score(everything, radius) if n else math.nan
+    low = high = math.nan
+    if people:
+        rng = np.random.default_rng(seed)
+        draws = rng.integers(0, n, size=(resamples, n))  # (B, F)
+        diffs = np.array([ours.score(d, radius) - theirs.score(d, radius) for d in draws])
+        # A draw without a visible person has no AP: it says nothing either way.
+        diffs = diffs[np.isfinite(diffs)]
+        tail = 100.0 * (1.0 - confidence) / 2.0
+        low, high = (float(v) for v in np.percentile(diffs, [tail, 100.0 - tail]))
+    return PairedComparison(
+        radius=radius,
+        candidate=float(cand_ap),
+        reference=float(ref_ap),
+        low=low,
+        high=high,
+        confidence=confidence,
+        frames=n,
+        people=people,
+        resamples=resamples,
+    )

@@ -411,14 +411,7 @@ class EdgeAgent:
         """What every scan must look like: the rig's LiDAR (a driver glitch is a ScanError)."""
         known = self._geometry
         if known is None or known[0] is not lidar:
-            span = (lidar.beams - 1) * lidar.angle_increment
-            geometry = ScanGeometry(
-                beams=lidar.beams,
-                angle_min=lidar.angle_min,
-                angle_increment=lidar.angle_increment,
-                fov=span,
-            )
-            known = self._geometry = (lidar, geometry)
+            known = self._geometry = (lidar, ScanGeometry.of_lidar(lidar))
         return known[1]
 
     def _install_handed_over(self) -> None:

@@ -26,12 +26,7 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from common.data.sensors import LidarSpec
-from common.perception.detector import (
-    ANGLE_TOLERANCE,
-    FULL_CIRCLE_TOLERANCE,
-    LoadedModel,
-    load_model,
-)
+from common.perception.detector import FULL_CIRCLE_TOLERANCE, LoadedModel, load_model
 from common.perception.models.checkpoints import DRSPAAMParams
 from common.perception.weights import (
     MANIFEST_FILE,
@@ -98,14 +93,9 @@ def compatibility_problem(
     for another sensor would run and give wrong detections without any error.
     """
     geometry = manifest.scan_geometry
-    if geometry is not None and not (
-        geometry.beams == lidar.beams
-        and abs(geometry.angle_min - lidar.angle_min) < ANGLE_TOLERANCE
-        and abs(geometry.angle_increment - lidar.angle_increment) < ANGLE_TOLERANCE
-    ):
+    if geometry is not None and not geometry.fits(lidar):
         return (
-            f"trained for {geometry.beams} beams from {geometry.angle_min:.6f} rad every "
-            f"{geometry.angle_increment:.6f} rad; this LiDAR has {lidar.beams} beams from "
+            f"trained for {geometry.describe()}; this LiDAR has {lidar.beams} beams from "
             f"{lidar.angle_min:.6f} every {lidar.angle_increment:.6f}"
         )
     arch = manifest.arch.root

@@ -24,10 +24,15 @@ from common.perception.detection import postprocess
 from common.perception.models import DROW3, DRSPAAM
 from common.perception.models.checkpoints import DRSPAAMParams
 from common.perception.models.fast import compile_for_inference
-from common.perception.weights import BeamOrder, Manifest, ScanGeometry, load_weights
+from common.perception.weights import (
+    ANGLE_TOLERANCE,
+    BeamOrder,
+    Manifest,
+    ScanGeometry,
+    load_weights,
+)
 
 FULL_CIRCLE_TOLERANCE = 1.5  # beams: a scan this close to 360 degrees counts as panoramic
-ANGLE_TOLERANCE = 1e-6  # rad, when comparing a scan's geometry with the configured one
 
 
 @dataclass(frozen=True)

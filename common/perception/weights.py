@@ -35,6 +35,7 @@ from safetensors.torch import save as safetensors_save
 from torch import nn
 
 from common.atomicfile import replace_file
+from common.data.sensors import LidarSpec
 from common.perception.cutout import CutoutParams
 from common.perception.models.checkpoints import (
     ArchConfig,
@@ -49,6 +50,7 @@ MANIFEST_FILE = "manifest.json"
 
 BeamOrder = Literal["ccw", "cw"]
 Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+ANGLE_TOLERANCE = 1e-6  # rad, when comparing a scan's or a LiDAR's geometry with a model's
 
 
 class WeightsError(ValueError):
@@ -77,6 +79,31 @@ class ScanGeometry(BaseModel):
                 f"{span + self.angle_increment:.6f})"
             )
         return self
+
+    @classmethod
+    def of_lidar(cls, lidar: LidarSpec) -> ScanGeometry:
+        """The scans ``lidar`` gives; ValueError for one no model could be trained on."""
+        return cls(
+            beams=lidar.beams,
+            angle_min=lidar.angle_min,
+            angle_increment=lidar.angle_increment,
+            fov=(lidar.beams - 1) * lidar.angle_increment,  # to the last beam, as angle_max
+        )
+
+    def fits(self, other: LidarSpec | ScanGeometry) -> bool:
+        """Whether a LiDAR (or another geometry) gives the scans this one describes: the
+        same beams at the same bearings (the fov is not compared: conventions differ, see
+        the validator)."""
+        return (
+            self.beams == other.beams
+            and abs(self.angle_min - other.angle_min) < ANGLE_TOLERANCE
+            and abs(self.angle_increment - other.angle_increment) < ANGLE_TOLERANCE
+        )
+
+    def describe(self) -> str:
+        return (
+            f"{self.beams} beams from {self.angle_min:.6f} rad every {self.angle_increment:.6f} rad"
+        )
 
 
 class ModelInfo(BaseModel):

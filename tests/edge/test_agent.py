@@ -26,6 +26,7 @@ from common.data.dataset import read_frames
 from common.data.mcaplog import McapLog
 from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS
 from common.data.sensors import Rig
+from common.perception.weights import ScanGeometry
 from common.sim.scenarios import budget_robot, drow_like
 from common.wire import bus, keys
 from common.wire.messages import (
@@ -43,7 +44,7 @@ from edge.config import EdgeConfig, FetchConfig, LogConfig, SourceConfig
 from edge.main import open_source, resolve_config, run
 from edge.sources import SimSource, Source, SourceFrame
 from edge.uplink import KeyframeDecimator, Outbox
-from tests.edge.tiny_models import TinyModel, geometry_of, tiny_model
+from tests.edge.tiny_models import TinyModel, tiny_model
 from tests.hermetic import ZenohLink, wait_until
 
 ROBOT = "r1"
@@ -180,7 +181,8 @@ def versions_seen(trainer: StubTrainer, version: int | None) -> int:
 def test_swaps_to_a_new_signed_version_without_missing_a_scan_then_restarts_from_it(
     tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys
 ) -> None:
-    v1 = tiny_model(1, signing_keys.trainer, geometry=geometry_of(budget_robot().rig.lidar))
+    robots_lidar = ScanGeometry.of_lidar(budget_robot().rig.lidar)
+    v1 = tiny_model(1, signing_keys.trainer, geometry=robots_lidar)
     initial = tiny_model(0, None).write(tmp_path / "initial")
     config = edge_config(tmp_path, zenoh_link, signing_keys, initial_model=initial)
     with (
@@ -242,7 +244,7 @@ def test_bad_weights_and_garbage_are_refused_while_detections_continue(
     tmp_path: Path, zenoh_link: ZenohLink, trainer: StubTrainer, signing_keys: Keys
 ) -> None:
     key, rogue = signing_keys.trainer, signing_keys.rogue
-    other_lidar = geometry_of(drow_like().rig.lidar)  # 450 beams, not the robot's 400
+    other_lidar = ScanGeometry.of_lidar(drow_like().rig.lidar)  # 450 beams, not the robot's 400
     offers = {
         2: (corrupted(tiny_model(2, key)), "refused", "sha256"),
         3: (tiny_model(3, None), "refused", "unsigned"),

@@ -9,7 +9,6 @@ from pathlib import Path
 import torch
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from common.data.sensors import LidarSpec
 from common.perception.models import DROW3
 from common.perception.models.checkpoints import ArchConfig
 from common.perception.weights import (
@@ -37,16 +36,6 @@ class TinyModel:
         (directory / MANIFEST_FILE).write_bytes(self.manifest)
         (directory / WEIGHTS_FILE).write_bytes(self.weights)
         return directory
-
-
-def geometry_of(lidar: LidarSpec) -> ScanGeometry:
-    span = (lidar.beams - 1) * lidar.angle_increment
-    return ScanGeometry(
-        beams=lidar.beams,
-        angle_min=lidar.angle_min,
-        angle_increment=lidar.angle_increment,
-        fov=span,
-    )
 
 
 def tiny_model(

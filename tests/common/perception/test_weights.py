@@ -31,6 +31,7 @@ from common.perception.weights import (
     save_weights,
     weights_to_bytes,
 )
+from common.sim.scenarios import PRESET_NAMES, PresetName, preset
 from tests.common.perception.trained_nets import JRDB_SPAAM, trained_like
 
 
@@ -192,6 +193,19 @@ def test_model_info_checks_its_parts() -> None:
         ScanGeometry(beams=450, angle_min=0.0, angle_increment=0.01, fov=math.pi)
     with pytest.raises(ValidationError, match="finite"):
         ModelInfo(arch=ArchConfig.of("drow3"), beam_order="cw", metrics={"ap": math.nan})
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_a_lidars_geometry_fits_it_and_no_other_lidar(name: PresetName) -> None:
+    lidar = preset(name).rig.lidar
+    geometry = ScanGeometry.of_lidar(lidar)
+    assert geometry.beams == lidar.beams and geometry.fits(lidar)
+    assert not any(
+        geometry.fits(preset(other).rig.lidar) for other in PRESET_NAMES if other != name
+    )
+    turned = lidar.model_copy(update={"angle_min": lidar.angle_min + 1e-4})  # same beam count
+    assert not geometry.fits(turned)
+    assert str(lidar.beams) in geometry.describe()
 
 
 def test_saving_checks_the_model_and_keeps_existing_models(tmp_path: Path) -> None:

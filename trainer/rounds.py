@@ -27,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 from common.perception.detector import Precision
 from common.perception.models.checkpoints import DRSPAAMParams
-from common.perception.weights import Manifest
+from common.perception.weights import Manifest, ScanGeometry
 from common.wire.messages import AuditEntry, RoundPhase, RoundProgress
 from trainer.canary import load_canary
 from trainer.dataset import Recording
@@ -403,7 +403,9 @@ class ChannelTrainer:
                 )
 
         active_dir = self.registry.version_dir(parent)
-        config = self._train_config(self.registry.manifest(parent), active_dir, out)
+        # The candidate is for the LiDAR of its frames (train() refuses others).
+        lidar = ScanGeometry.of_lidar(plan.train[0].rig.lidar)
+        config = self._train_config(self.registry.manifest(parent), active_dir, out, lidar)
         result = train(
             config,
             plan.train,
@@ -415,7 +417,9 @@ class ChannelTrainer:
         )
         return result.history, result.model_dir, result.manifest
 
-    def _train_config(self, active: Manifest, active_dir: Path, out: Path) -> TrainConfig:
+    def _train_config(
+        self, active: Manifest, active_dir: Path, out: Path, lidar: ScanGeometry
+    ) -> TrainConfig:
         c = self.config
         base = TrainSchedule.online_finetune()
         updates: dict[str, Any] = {"num_scans": active.num_scans}
@@ -443,6 +447,7 @@ class ChannelTrainer:
             max_steps=c.max_steps,
             cutouts_per_scan=cutouts if drow3 else None,
             beam_order=active.beam_order,
+            scan_geometry=lidar,
             checkpoint_every=10**9,  # a round is never resumed
             out=out,
         )

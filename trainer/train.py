@@ -50,6 +50,7 @@ from common.perception.weights import (
     BeamOrder,
     Manifest,
     ModelInfo,
+    ScanGeometry,
     load_weights,
     parse_manifest,
     save_weights,
@@ -105,6 +106,9 @@ class TrainConfig(BaseModel):
         LabelCorrections(), description="pseudo-label errors corrected from the truth (ablation)"
     )
     beam_order: BeamOrder = "cw"
+    scan_geometry: ScanGeometry | None = Field(
+        None, description="the one LiDAR the data (and the model) is for; None: not tied to one"
+    )
     checkpoint_every: int = Field(500, gt=0, description="steps between resume files")
     out: Path = Path("out/train")
     data: tuple[Path, ...] = ()
@@ -172,7 +176,25 @@ def initial_model(config: TrainConfig) -> tuple[torch.nn.Module, str | None]:
             f"{config.init} was trained on {manifest.beam_order!r} beams, this run feeds "
             f"{config.beam_order!r}"
         )
+    trained_for, run_for = manifest.scan_geometry, config.scan_geometry
+    if trained_for is not None and run_for is not None and not trained_for.fits(run_for):
+        raise ValueError(
+            f"{config.init} is for another LiDAR ({trained_for.describe()}) than this run "
+            f"({run_for.describe()})"
+        )
     return network, manifest.sha256
+
+
+def check_lidar(data: Sequence[Recording], geometry: ScanGeometry | None) -> None:
+    """ValueError naming the recordings of another LiDAR than ``geometry`` (None: any)."""
+    if geometry is None:
+        return
+    others = [r.name for r in data if not geometry.fits(r.rig.lidar)]
+    if others:
+        raise ValueError(
+            f"{len(others)} recordings are not of the run's LiDAR ({geometry.describe()}): "
+            f"{', '.join(others[:5])}"
+        )
 
 
 def epoch_order(seed: int, epoch: int, size: int) -> np.ndarray:
@@ -270,6 +292,7 @@ def train(
     ``on_step`` sees the model after every update (to evaluate it as it learns; copy the
     model before changing it); ``on_progress`` gets (updates done, updates planned).
     """
+    check_lidar(data, config.scan_geometry)
     schedule = resolve_schedule(config)
     samples = sample_config(config, schedule)
     dataset = TrainingSet([prepare_stream(r, samples) for r in data], samples)
@@ -361,6 +384,7 @@ def model_info(
         cutout=dataset.config.cutout,
         num_scans=schedule.num_scans,
         beam_order=config.beam_order,
+        scan_geometry=config.scan_geometry,
         training=json.loads(json.dumps(training)),
         parent=parent,
     )

@@ -16,7 +16,7 @@ import zenoh
 
 from common.data.mcaplog import iter_messages
 from common.data.runlog import TOPIC_EVENTS
-from common.perception.weights import load_weights_bytes
+from common.perception.weights import ScanGeometry, load_weights_bytes
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
 from common.wire import bus, keys
@@ -195,6 +195,7 @@ def test_a_round_publishes_a_signed_version_that_clients_fetch_and_verify(
     assert isinstance(schedule, dict)
     assert (schedule["cls_loss"], schedule["mixup"]) == ("bce", None)
     assert DataWindow.model_validate(manifest.training["data_window"]).robots == (ROBOT,)
+    assert manifest.scan_geometry == ScanGeometry.of_lidar(drow_like().rig.lidar)
 
 
 def test_a_round_reports_its_progress_on_the_bus(trained: Running) -> None:

@@ -17,7 +17,7 @@ from common.data.geometry import polar_to_xy
 from common.perception.detection import vote_positions
 from common.perception.detector import to_scan_frame
 from common.perception.models import ArchConfig
-from common.perception.weights import BeamOrder, ModelInfo, load_weights
+from common.perception.weights import BeamOrder, ModelInfo, ScanGeometry, load_weights
 from common.sim.cli import write_sequence
 from common.sim.scenarios import Preset, budget_robot, jrdb_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
@@ -245,6 +245,7 @@ def test_training_lowers_the_loss_and_raises_ap(
     recorded = trained.manifest.training
     assert recorded["steps"] == TRAIN_STEPS and recorded["labels"] == "gt"
     assert recorded["seed"] == 0 and recorded["command"] == "test"
+    assert trained.manifest.scan_geometry is None  # not asked to be tied to one LiDAR
 
 
 def run_for(out: Path, steps: int, data: Recording) -> TrainResult:
@@ -273,6 +274,35 @@ def test_resume_continues_at_the_step_and_matches_an_uninterrupted_run(
     b, _ = load_weights(resumed.model_dir)
     for key, value in a.state_dict().items():
         assert torch.equal(value, b.state_dict()[key]), key
+
+
+def test_a_run_for_one_lidar_records_it_and_refuses_other_lidars(
+    tmp_path: Path, jrdb_train: Recording
+) -> None:
+    jrdb = ScanGeometry.of_lidar(jrdb_train.rig.lidar)
+    data = Recording("few", jrdb_train.frames[:4], jrdb_train.rig)
+    config = TrainConfig(
+        schedule=TrainSchedule(batch_size=2),
+        cutouts_per_scan=8,
+        max_steps=1,
+        scan_geometry=jrdb,
+        out=tmp_path / "jrdb",
+    )
+    result = train(config, [data], progress=False)
+    assert result.manifest.scan_geometry == jrdb
+    assert load_weights(result.model_dir)[1].scan_geometry == jrdb
+
+    budget = recording(budget_robot(), seed=1, seconds=0.5)
+    mixed = config.model_copy(update={"out": tmp_path / "mixed"})
+    with pytest.raises(ValueError, match=r"1 recordings are not of the run's LiDAR \(1091 beams"):
+        train(mixed, [data, budget], progress=False)
+    budget_lidar = ScanGeometry.of_lidar(budget.rig.lidar)
+    from_jrdb = config.model_copy(
+        update={"scan_geometry": budget_lidar, "init": result.model_dir, "out": tmp_path / "b"}
+    )
+    with pytest.raises(ValueError, match="is for another LiDAR"):
+        train(from_jrdb, [budget], progress=False)
+    assert not (tmp_path / "mixed").exists() and not (tmp_path / "b").exists()
 
 
 def test_resume_refuses_another_runs_file(tmp_path: Path, jrdb_train: Recording) -> None:

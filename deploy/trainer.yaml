@@ -4,7 +4,7 @@
 # RANGETEACH_TRAINER_ROUNDS__MAX_STEPS=200), flags override both.
 name: trainer
 channels: [jrdb-like]
-channel_robots: {}                     # channel -> [robots]; a channel not listed takes all
+channel_robots: {}                     # channel -> [robots]; a channel not listed takes all of its LiDAR
 data_dir: var/trainer                  # registry/, spool/, logs/, rounds/
 signing_key: var/keys/trainer.key      # create with: trainer-service --generate-key var/keys
 init_model: models/drow3-drow-like/model   # version 1 of a channel that has none

@@ -24,7 +24,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Literal, Self
 
@@ -33,6 +33,7 @@ import zenoh
 from pydantic import TypeAdapter
 
 from common.data.runlog import RunLog
+from common.perception.weights import ScanGeometry
 from common.wire import keys
 from common.wire.bus import encoding, open_session, put, session_identity
 from common.wire.inbox import BoundedQueue, DropCounter
@@ -50,6 +51,7 @@ from common.wire.messages import (
     WeightsBundle,
 )
 from common.wire.signing import load_private_key, load_public_key
+from trainer.lidars import report_selection, select_lidar
 from trainer.registry import ChannelRegistry, ModelRegistry, RegistryOpError
 from trainer.rounds import (
     ChannelTrainer,
@@ -97,9 +99,13 @@ class _ChannelRounds:
     """Round bookkeeping of one channel."""
 
     trainer: ChannelTrainer
-    new_frames: int
+    new_frames: int  # of the channel's LiDAR (any while it has none)
     last_round: float  # time.monotonic()
     postponed: str | None = None  # why the last due round could not run
+    # The channel's LiDAR as of its last round (trainer.lidars); None: not chosen yet.
+    lidar: ScanGeometry | None = None
+    other_lidar: Counter[str] = field(default_factory=Counter)  # robot -> keyframes
+    reported: tuple[str, dict[str, int]] | None = None  # the last selection logged
 
 
 class TrainerService:
@@ -156,23 +162,7 @@ class TrainerService:
             max_seconds=config.log.max_seconds,
             flush_interval_s=config.log.flush_interval_s,
         )
-        self._rounds = {
-            channel: _ChannelRounds(
-                ChannelTrainer(
-                    self._registry.channel(channel),
-                    config.rounds,
-                    workdir=config.rounds_dir,
-                    trainer=config.name,
-                    device=config.device,
-                    events=self._event,
-                    progress=self._publish_progress,
-                    progress_interval_s=config.progress_interval_s,
-                ),
-                new_frames=self._unused_frames(channel),
-                last_round=time.monotonic(),
-            )
-            for channel in config.channels
-        }
+        self._rounds = {channel: self._channel_rounds(channel) for channel in config.channels}
         try:
             self._session = open_session(config.zenoh)
             self._declare(self._session)
@@ -227,6 +217,22 @@ class TrainerService:
         if self._events is not None:
             self._events.close()
 
+    def _channel_rounds(self, channel: str) -> _ChannelRounds:
+        config = self.config
+        lidar = self._active_lidar(channel)
+        trainer = ChannelTrainer(
+            self.registry.channel(channel),
+            config.rounds,
+            workdir=config.rounds_dir,
+            trainer=config.name,
+            device=config.device,
+            events=self._event,
+            progress=self._publish_progress,
+            progress_interval_s=config.progress_interval_s,
+        )
+        new_frames = self._unused_frames(channel, lidar)
+        return _ChannelRounds(trainer, new_frames, time.monotonic(), lidar=lidar)
+
     def _declare(self, session: zenoh.Session) -> None:
         def enqueue_query(kind: QueryKind) -> Callable[[zenoh.Query], None]:
             return lambda query: self._enqueue_query(kind, query)
@@ -269,12 +275,15 @@ class TrainerService:
         spool = self.spool
         with self._lock:
             received = dict(self._received)
+            other_lidar = {c: dict(r.other_lidar) for c, r in self._rounds.items()}
         return {
             "received": received,
             "spooled": len(spool),
             "duplicates": spool.duplicates,
             "drops": self.drops.counts(),
             "rounds": len(self.results),
+            # Keyframes that do not train a channel: their LiDAR is not the channel's.
+            "other_lidar": other_lidar,
         }
 
     # ------------------------------------------------------------ callbacks (never block)
@@ -334,11 +343,36 @@ class TrainerService:
             return
         pending.setdefault((keyframe.robot, keyframe.boot), []).append(keyframe.seq)
         if added:
-            with self._lock:
-                self._received[robot] += 1
-                for channel, rounds in self._rounds.items():
-                    if self.config.trains_on(channel, robot):
-                        rounds.new_frames += 1
+            self._count_new(keyframe)
+
+    def _count_new(self, keyframe: Keyframe) -> None:
+        """A newly spooled keyframe is new to each channel of its robot whose LiDAR it has
+        (or that has none yet); the others count it as of another LiDAR (logging the first
+        per robot)."""
+        robot, lidar = keyframe.robot, keyframe.rig.lidar
+        first_of_other_lidar = []
+        with self._lock:
+            self._received[robot] += 1
+            for channel, rounds in self._rounds.items():
+                if not self.config.trains_on(channel, robot):
+                    continue
+                if rounds.lidar is None or rounds.lidar.fits(lidar):
+                    rounds.new_frames += 1
+                    continue
+                rounds.other_lidar[robot] += 1
+                if rounds.other_lidar[robot] == 1:
+                    first_of_other_lidar.append((channel, rounds.lidar))
+        for channel, mine in first_of_other_lidar:
+            _log.warning(
+                "%s's LiDAR (%d beams from %.6f rad every %.6f rad) is not channel %s's (%s): "
+                "its keyframes do not train it; give it a channel of its own (channel_robots)",
+                robot,
+                lidar.beams,
+                lidar.angle_min,
+                lidar.angle_increment,
+                channel,
+                mine.describe(),
+            )
 
     def _acknowledge(self, pending: Mapping[tuple[str, str], list[int]]) -> None:
         """Sync the spool, then ack: an ack always means the frames are on disk."""
@@ -356,8 +390,13 @@ class TrainerService:
 
     # ------------------------------------------------------------ rounds
 
-    def _unused_frames(self, channel: str) -> int:
-        """Spooled frames newer than what the active version was trained on."""
+    def _active_lidar(self, channel: str) -> ScanGeometry | None:
+        registry = self.registry.channel(channel)
+        return registry.manifest(registry.active()).scan_geometry
+
+    def _unused_frames(self, channel: str, lidar: ScanGeometry | None) -> int:
+        """Spooled frames of ``lidar`` (None: any) newer than what the active version was
+        trained on."""
         registry = self.registry.channel(channel)
         window = registry.manifest(registry.active()).training.get("data_window")
         last = window.get("last_stamp_ns") if isinstance(window, dict) else None
@@ -365,6 +404,7 @@ class TrainerService:
             1
             for f in self.spool.frames()
             if self.config.trains_on(channel, f.robot)
+            and (lidar is None or lidar.fits(f.rig.lidar))
             and (not isinstance(last, int) or f.frame.scan.stamp_ns > last)
         )
 
@@ -392,13 +432,25 @@ class TrainerService:
 
     def _run_round(self, channel: str) -> None:
         frames = [f for f in self.spool.frames() if self.config.trains_on(channel, f.robot)]
+        # The active version's LiDAR wins (an operator may have rolled back to another).
+        lidar = self._active_lidar(channel)
         with self._lock:
             rounds = self._rounds[channel]
+            remembered = rounds.lidar
+        selection = select_lidar(frames, lidar if lidar is not None else remembered)
+        summary = (selection.chosen, dict(selection.skipped))
+        with self._lock:
+            if selection.lidar is not None:
+                rounds.lidar = selection.lidar
+            # A postponed round is retried every second: say what it leaves out once.
+            repeated, rounds.reported = rounds.reported == summary, summary
             counted, rounds.new_frames = rounds.new_frames, 0
             rounds.last_round = time.monotonic()
             self._round_channel = channel
+        if not repeated:
+            report_selection(channel, selection, self._event)
         try:
-            result = rounds.trainer.run(frames, self._stop.is_set)
+            result = rounds.trainer.run(selection.frames, self._stop.is_set)
         except InsufficientDataError as err:
             with self._lock:
                 rounds.new_frames += counted  # still new; wait for more

@@ -39,7 +39,8 @@ class TrainerServiceConfig(BaseModel):
     channels: tuple[ChannelName, ...] = Field(default=("default",), min_length=1)
     channel_robots: dict[ChannelName, tuple[RobotName, ...]] = Field(
         default_factory=dict,
-        description="robots whose keyframes train a channel; a channel not listed takes all",
+        description="robots whose keyframes train a channel (those of its LiDAR, "
+        "trainer.lidars); a channel not listed takes all",
     )
     data_dir: Path = Path("var/trainer")
     signing_key: Path | None = Field(
@@ -97,6 +98,6 @@ class TrainerServiceConfig(BaseModel):
         return self.data_dir / "rounds"
 
     def trains_on(self, channel: str, robot: str) -> bool:
-        """Whether ``robot``'s keyframes train ``channel``."""
+        """Whether ``robot``'s keyframes train ``channel`` (if of its LiDAR: trainer.lidars)."""
         robots = self.channel_robots.get(channel)
         return robots is None or robot in robots

@@ -30,6 +30,7 @@ from common.config import ConfigError, load_config
 from common.data.runlog import RunLog
 from common.shutdown import stop_on_signals
 from common.wire.signing import SigningKeyError, write_keypair
+from trainer.lidars import report_selection, select_lidar
 from trainer.rounds import ChannelTrainer, RoundResult, replay_rounds
 from trainer.service import TrainerService, open_registry
 from trainer.service_config import TrainerServiceConfig
@@ -62,8 +63,9 @@ def replay(config: TrainerServiceConfig, files: Sequence[Path]) -> list[RoundRes
             events.write_event(time.time_ns(), kind, payload)
 
         for channel in config.channels:
+            channel_registry = registry.channel(channel)
             trainer = ChannelTrainer(
-                registry.channel(channel),
+                channel_registry,
                 config.rounds,
                 workdir=config.rounds_dir,
                 trainer=config.name,
@@ -71,7 +73,10 @@ def replay(config: TrainerServiceConfig, files: Sequence[Path]) -> list[RoundRes
                 events=event,
             )
             ours = [f for f in frames if config.trains_on(channel, f.robot)]
-            results += replay_rounds(trainer, ours, config.rounds)
+            active = channel_registry.manifest(channel_registry.active())
+            selection = select_lidar(ours, active.scan_geometry)
+            report_selection(channel, selection, event)
+            results += replay_rounds(trainer, selection.frames, config.rounds)
     return results
 
 

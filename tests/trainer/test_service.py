@@ -326,4 +326,4 @@ def test_replay_trains_offline_and_a_regressing_candidate_is_rejected(
         for path in config.log_dir.glob("*.mcap")
         for m in iter_messages(path, [TOPIC_EVENTS])
     ]
-    assert kinds == ["round_started", "candidate_rejected"]
+    assert kinds == ["channel_lidar", "round_started", "candidate_rejected"]

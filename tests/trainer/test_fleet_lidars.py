@@ -24,6 +24,7 @@ from edge.agent import EdgeAgent
 from edge.config import EdgeConfig, LogConfig, SourceConfig
 from edge.main import open_source
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
+from trainer.gate import GateConfig
 from trainer.lidars import select_lidar
 from trainer.rounds import RoundConfig
 from trainer.service import TrainerService
@@ -37,12 +38,10 @@ WIDE_FRAMES, BUDGET_FRAMES = 24, 12  # r1: 18 to train on, 6 held out (blocks of
 ROUNDS = RoundConfig(
     min_new_frames=WIDE_FRAMES + BUDGET_FRAMES,  # the round sees both robots' frames
     min_frames=WIDE_FRAMES + BUDGET_FRAMES,
-    validation_block=2,
-    validation_every=4,
-    min_val_frames=4,
     max_steps=2,
     batch_size=4,
-    regression_tolerance=1.0,  # publish what two steps made: this tests which data
+    # Publish what two steps made: this tests which data.
+    gate=GateConfig(guard_s=0.0, min_frames=4, min_people=1, tolerance=1.0, margin=1.0),
 )
 
 

@@ -39,6 +39,7 @@ from common.data.sensors import Rig, in_camera_views
 from common.perception.comparison import FrameDetections, PairedComparison, compare_paired
 from common.perception.detector import Detector, Precision, load_model
 from common.perception.evaluation import ap_report
+from common.perception.weights import ScanGeometry
 from trainer.dataset import Recording
 from trainer.pseudo_labels import pseudo_labels_for_frame
 from trainer.spool import SpooledFrame
@@ -132,16 +133,17 @@ def split_window(
         older, segment = _newest_segment(frames, config)
         train.extend(older)
         newest.extend(segment)
+    usable, left_out = _of_the_window_lidar(canary, window)
     candidates = [
         evidence_set("newest", [ValFrame.spooled(f) for f in newest], config),
         evidence_set("robots", [ValFrame.spooled(f) for f in robots], config),
         evidence_set(
             "canary",
-            [ValFrame(("canary", r.name), f, r.rig) for r in canary for f in r.frames],
+            [ValFrame(("canary", r.name), f, r.rig) for r in usable for f in r.frames],
             config,
         ),
     ]
-    evidence, left_out = [], []
+    evidence = []
     for s in candidates:
         problem = too_little(s, config)
         if problem is None:
@@ -149,6 +151,23 @@ def split_window(
         elif s.frames or s.name == "newest":
             left_out.append(f"{s.name}: {problem}")
     return Split(train, evidence, left_out)
+
+
+def _of_the_window_lidar(
+    canary: Sequence[Recording], window: Sequence[SpooledFrame]
+) -> tuple[list[Recording], list[str]]:
+    """The canary recordings of the LiDAR the window's frames come from (a channel trains
+    one LiDAR: ``trainer.lidars``), and why any other was left out."""
+    if not window:
+        return [], []
+    lidar = ScanGeometry.of_lidar(window[0].rig.lidar)
+    usable, others = [], []
+    for r in canary:
+        if lidar.fits(r.rig.lidar):
+            usable.append(r)
+        else:
+            others.append(f"canary {Path(r.name).name}: another LiDAR")
+    return usable, others
 
 
 def _by_robot(window: Sequence[SpooledFrame]) -> dict[str, list[SpooledFrame]]:

@@ -14,7 +14,7 @@ from common.cli import main
 from common.data.frame import VISIBLE_MIN_POINTS, Frame
 from common.perception.comparison import FrameDetections, PairedComparison
 from common.sim.cli import write_sequence
-from common.sim.scenarios import drow_like
+from common.sim.scenarios import budget_robot, drow_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
 from trainer.canary import add_canary, load_canary, remove_canary
 from trainer.gate import (
@@ -188,6 +188,10 @@ def test_a_round_without_truth_is_judged_on_pseudo_labels_and_a_canary(
         add_canary(registry.directory, recording)
     (registry.directory / "canary" / "broken.mcap").write_bytes(b"not an mcap file")
     assert [r.name.endswith("ward-canary.mcap") for r in load_canary(registry.directory)] == [True]
+    other_lidar = tmp_path / "budget.mcap"
+    budget = budget_robot()
+    write_sequence(other_lidar, budget, list(SequenceSimulator(budget, 1, 0).run(1.0)), {})
+    add_canary(registry.directory, other_lidar)
 
     gate = GateConfig(guard_s=0.0, min_frames=10, min_people=5, tolerance=1.0, margin=1.0)
     rounds = RoundConfig(max_steps=1, batch_size=4, gate=gate)
@@ -199,9 +203,10 @@ def test_a_round_without_truth_is_judged_on_pseudo_labels_and_a_canary(
     assert result.window.val_source == "pseudo_labels"
     assert "pseudo_AP0.5" in result.candidate and "AP0.5" not in result.candidate
     assert "gate_canary_low" in result.candidate
-    newest, canary = result.reason.split("; ")
+    newest, canary, left_out = result.reason.split("; ")
     assert newest.startswith("newest, agreement with pseudo-labels in the cameras' views: ")
     assert canary.startswith("canary: AP0.5 ")  # the canary recording has truth
+    assert left_out == "left out: canary budget.mcap: another LiDAR"
     assert result.outcome == "published"
     [entry] = [e for e in registry.audit() if e.to_version == result.version]
     assert entry.reason.endswith(result.reason)

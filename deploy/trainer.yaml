@@ -18,7 +18,7 @@ rounds:
   window_frames: 5000                  # newest keyframes trained on
   max_steps: null                      # null: one pass over the window (paper V-D)
   cutouts_per_scan: auto               # DROW3 on CPU: 16 per scan; CUDA: all
-  loss: huber                          # the paper's; bce learns a new LiDAR faster (demo-trainer.yaml)
+  loss: bce                            # huber: the paper's; it learned a new LiDAR slower here (README)
   mixup: true
   gate:                                # trainer/gate.py: what validates, what must hold
     holdout_fraction: 0.25             # each robot's newest quarter of the window validates

@@ -86,9 +86,10 @@ class RoundConfig(BaseModel):
     cutouts_per_scan: int | Literal["auto"] | None = Field(
         "auto", description="DROW3 cutouts per scan; auto: 16 on CPU, all on CUDA"
     )
-    loss: ClsLossKind = Field(
-        "huber", description="cls loss: the paper's partially Huberised one, or bce"
-    )
+    # BCE, not the paper's partially Huberised loss: on a new LiDAR the people the active
+    # version scores low are the ones to learn, and that loss bounds exactly their gradient
+    # (README: Table IV at small scale, bench.round_recipe, the demo).
+    loss: ClsLossKind = Field("bce", description="cls loss: bce, or the paper's huber")
     mixup: bool = True
     gate: GateConfig = GateConfig()
     precision: Precision = Field("auto", description="validation runs as the edge does")

@@ -10,9 +10,9 @@ from trainer.service_config import TrainerServiceConfig
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 
 
-def test_the_annotated_example_keeps_the_paper_recipe() -> None:
+def test_the_annotated_example_spells_out_the_round_recipe() -> None:
     config = load_config(TrainerServiceConfig, path=DEPLOY / "trainer.yaml", environ={})
-    assert (config.rounds.loss, config.rounds.mixup) == ("huber", True)
+    assert (config.rounds.loss, config.rounds.mixup) == ("bce", True)
     assert config.progress_interval_s == 2.0
 
 

@@ -51,7 +51,7 @@ ROUNDS = RoundConfig(
     min_frames=FRAMES,
     max_steps=2,
     batch_size=4,
-    loss="bce",  # not the defaults: the manifest shows the round trained as configured
+    loss="huber",  # not the defaults: the manifest shows the round trained as configured
     mixup=False,
     gate=LENIENT,
 )
@@ -193,7 +193,7 @@ def test_a_round_publishes_a_signed_version_that_clients_fetch_and_verify(
     assert {"AP0.5", "parent_AP0.5", "train_frames"} <= set(manifest.metrics)
     schedule = manifest.training["schedule"]
     assert isinstance(schedule, dict)
-    assert (schedule["cls_loss"], schedule["mixup"]) == ("bce", None)
+    assert (schedule["cls_loss"], schedule["mixup"]) == ("huber", None)
     assert DataWindow.model_validate(manifest.training["data_window"]).robots == (ROBOT,)
     assert manifest.scan_geometry == ScanGeometry.of_lidar(drow_like().rig.lidar)
 

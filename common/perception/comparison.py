@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.data.frame import GroundTruth
-from common.perception.evaluation import evaluate, filter_visible
+from common.perception.evaluation import ap_of_gains, filter_visible, matching_gains
 
 FrameDetections = tuple[np.ndarray, np.ndarray]  # xy (D, 2), scores (D,)
 
@@ -51,50 +51,44 @@ class PairedComparison:
 
 
 @dataclass(frozen=True)
-class _Stacked:
-    """Per-frame detections and visible truth, flat, with each frame's slices."""
+class _Scored:
+    """One detector's detections on the frames, flat, each with its matching gain (which a
+    resample keeps: ``common.perception.evaluation.matching_gains``)."""
 
-    dets_xy: np.ndarray  # (D, 2)
-    dets_cls: np.ndarray  # (D,)
-    dets_start: np.ndarray  # (F + 1,) frame f's detections are [start[f], start[f + 1])
-    gts_xy: np.ndarray  # (G, 2) visible people only
-    gts_start: np.ndarray  # (F + 1,)
+    scores: np.ndarray  # (D,)
+    gains: np.ndarray  # (D,) 0 or 1
+    start: np.ndarray  # (F + 1,) frame f's detections are [start[f], start[f + 1])
+    people: np.ndarray  # (F,) visible people per frame
 
-    def score(self, frames: np.ndarray, radius: float) -> float:
+    def ap(self, frames: np.ndarray) -> float:
         """AP over the frames drawn (K,), a repeated frame counting as another frame."""
-        dets = _gather(self.dets_start, frames)  # (D',), (D',) new frame ids
-        gts = _gather(self.gts_start, frames)
-        return evaluate(
-            self.dets_xy[dets[0]],
-            self.dets_cls[dets[0]],
-            dets[1],
-            self.gts_xy[gts[0]],
-            gts[1],
-            radius,
-        ).ap
+        rows = _rows(self.start, frames)
+        return ap_of_gains(self.scores[rows], self.gains[rows], int(self.people[frames].sum()))
 
 
-def _gather(start: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of the frames drawn (K,) in a flat array sliced by ``start`` (F + 1,): their
-    indices (R,) and the position of their draw (R,)."""
+def _rows(start: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Indices (R,) of the drawn frames' (K,) rows in a flat array sliced by ``start``."""
     lengths = start[frames + 1] - start[frames]  # (K,)
-    draw = np.repeat(np.arange(len(frames)), lengths)  # (R,)
     first = np.repeat(start[frames], lengths)  # (R,)
-    offset = np.arange(len(draw)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-    return first + offset, draw
+    offset = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    return first + offset
 
 
-def _stack(detections: Sequence[FrameDetections], truths: Sequence[GroundTruth]) -> _Stacked:
+def _score(
+    detections: Sequence[FrameDetections], truths: Sequence[GroundTruth], radius: float
+) -> _Scored:
     counts = [len(np.ravel(scores)) for _, scores in detections]
     visible = [filter_visible(t.xy, np.zeros(len(t.ids)), t.num_points)[0] for t in truths]
-    return _Stacked(
-        dets_xy=np.concatenate(
-            [np.reshape(xy, (-1, 2)) for xy, _ in detections] or [np.zeros((0, 2))]
-        ),
-        dets_cls=np.concatenate([np.ravel(s) for _, s in detections] or [np.zeros(0)]),
-        dets_start=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-        gts_xy=np.concatenate([np.reshape(v, (-1, 2)) for v in visible] or [np.zeros((0, 2))]),
-        gts_start=np.concatenate([[0], np.cumsum([len(v) for v in visible])]).astype(np.int64),
+    xy = np.concatenate([np.reshape(d[0], (-1, 2)) for d in detections] or [np.zeros((0, 2))])
+    scores = np.concatenate([np.ravel(d[1]) for d in detections] or [np.zeros(0)])
+    frame = np.repeat(np.arange(len(detections)), counts)
+    gts_xy = np.concatenate([np.reshape(v, (-1, 2)) for v in visible] or [np.zeros((0, 2))])
+    gts_frame = np.repeat(np.arange(len(visible)), [len(v) for v in visible])
+    return _Scored(
+        scores=scores,
+        gains=matching_gains(xy, scores, frame, gts_xy, gts_frame, radius),
+        start=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        people=np.array([len(v) for v in visible], dtype=np.int64),
     )
 
 
@@ -119,17 +113,17 @@ def compare_paired(
         raise ValueError(
             f"need 0 < confidence < 1 and resamples >= 1, got {confidence}, {resamples}"
         )
-    ours, theirs = _stack(candidate, truths), _stack(reference, truths)
+    ours, theirs = _score(candidate, truths, radius), _score(reference, truths, radius)
     n = len(truths)
-    people = int(ours.gts_start[-1])
+    people = int(ours.people.sum())
     everything = np.arange(n)
-    cand_ap = ours.score(everything, radius) if n else math.nan
-    ref_ap = theirs.score(everything, radius) if n else math.nan
+    cand_ap = ours.ap(everything) if n else math.nan
+    ref_ap = theirs.ap(everything) if n else math.nan
     low = high = math.nan
     if people:
         rng = np.random.default_rng(seed)
         draws = rng.integers(0, n, size=(resamples, n))  # (B, F)
-        diffs = np.array([ours.score(d, radius) - theirs.score(d, radius) for d in draws])
+        diffs = np.array([ours.ap(d) - theirs.ap(d) for d in draws])
         # A draw without a visible person has no AP: it says nothing either way.
         diffs = diffs[np.isfinite(diffs)]
         tail = 100.0 * (1.0 - confidence) / 2.0

@@ -62,14 +62,52 @@ def evaluate(
 ) -> EvalResult:
     """Curve over detections xy (D, 2), scores (D,), frame ids (D,) against truth (G, 2), (G,)."""
     _check_inputs(dets_xy, dets_cls, dets_frame, gts_xy, gts_frame)
-    order = np.argsort(dets_cls, kind="stable")[::-1]  # (D,) ties: later input first, as released
+    order = acceptance_order(dets_cls)  # (D,)
     indptr, neighbours = _neighbours_within(dets_xy, dets_frame, gts_xy, gts_frame, radius)
     gains = _matching_gains(order, indptr, neighbours, len(gts_xy))  # (D,)
+    return _curve(dets_cls, order, gains, len(gts_xy))
+
+
+def acceptance_order(dets_cls: np.ndarray) -> np.ndarray:
+    """(D,) detections by descending score; ties later input first, as released."""
+    return np.argsort(dets_cls, kind="stable")[::-1]
+
+
+def matching_gains(
+    dets_xy: np.ndarray,
+    dets_cls: np.ndarray,
+    dets_frame: np.ndarray,
+    gts_xy: np.ndarray,
+    gts_frame: np.ndarray,
+    radius: float,
+) -> np.ndarray:
+    """(D,) in input order: 1 where accepting the detection grows its frame's matching.
+
+    A frame's gains depend only on its own detections' order, so they hold for any set of
+    frames these are drawn from (a bootstrap resample): ``ap_of_gains`` then gives what
+    ``evaluate`` would on the draw, without matching again.
+    """
+    _check_inputs(dets_xy, dets_cls, dets_frame, gts_xy, gts_frame)
+    order = acceptance_order(dets_cls)
+    indptr, neighbours = _neighbours_within(dets_xy, dets_frame, gts_xy, gts_frame, radius)
+    gains = np.empty(len(order), dtype=np.int64)
+    gains[order] = _matching_gains(order, indptr, neighbours, len(gts_xy))
+    return gains
+
+
+def ap_of_gains(dets_cls: np.ndarray, gains: np.ndarray, n_gts: int) -> float:
+    """AP of detections (D,) whose matching gains (D,, input order) are known."""
+    order = acceptance_order(dets_cls)
+    return _curve(dets_cls, order, gains[order], n_gts).ap
+
+
+def _curve(dets_cls: np.ndarray, order: np.ndarray, gains: np.ndarray, n_gts: int) -> EvalResult:
+    """The curve of detections accepted in ``order`` (D,) with their gains (D,, that order)."""
     true_positives = np.cumsum(gains)  # (D,)
     precisions = true_positives / np.arange(1, len(order) + 1)
     # Without ground truth recall is undefined: NaN, as in the release.
-    recalls = true_positives / len(gts_xy) if len(gts_xy) else np.full(len(order), np.nan)
-    ap, peak_f1, eer = _summarise(recalls, precisions, len(gts_xy))
+    recalls = true_positives / n_gts if n_gts else np.full(len(order), np.nan)
+    ap, peak_f1, eer = _summarise(recalls, precisions, n_gts)
     return EvalResult(
         ap=ap,
         peak_f1=peak_f1,

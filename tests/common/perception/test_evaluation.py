@@ -12,12 +12,14 @@ from scipy.optimize import linear_sum_assignment
 from common.data.frame import Frame, GroundTruth
 from common.perception.evaluation import (
     EvalResult,
+    ap_of_gains,
     ap_report,
     count_scan_points,
     evaluate,
     evaluate_by_distance,
     filter_visible,
     format_report,
+    matching_gains,
     stack_truth,
 )
 from common.perception.evaluation_plot import plot_pr
@@ -264,3 +266,35 @@ def test_ten_thousand_frames_evaluate_in_seconds() -> None:
     print(f"{len(dets_xy)} detections, {n_frames} frames: {elapsed:.2f} s")
     assert len(result.precisions) == 200_000
     assert elapsed < 30.0
+
+
+def test_known_gains_give_what_matching_again_gives_on_any_draw_of_frames() -> None:
+    # A bootstrap draws frames with repeats; gains computed once must score the draw exactly
+    # as evaluate() does, ties (the scores are rounded) included.
+    rng = np.random.default_rng(4)
+    frames, radius = 12, 0.5
+    gts_frame = rng.integers(0, frames, 40)
+    gts_xy = rng.uniform(-5.0, 5.0, (40, 2))
+    near = gts_xy[rng.integers(0, 40, 90)] + rng.normal(0.0, 0.3, (90, 2))
+    dets_xy = np.concatenate([near, rng.uniform(-5.0, 5.0, (60, 2))])
+    dets_frame = np.concatenate([gts_frame[rng.integers(0, 40, 90)], rng.integers(0, frames, 60)])
+    dets_cls = np.round(rng.uniform(0.0, 1.0, 150), 1)
+    gains = matching_gains(dets_xy, dets_cls, dets_frame, gts_xy, gts_frame, radius)
+    assert ap_of_gains(dets_cls, gains, 40) == evaluate(
+        dets_xy, dets_cls, dets_frame, gts_xy, gts_frame, radius
+    ).ap
+    draw = rng.integers(0, frames, frames)  # (K,) with repeats
+    rows = [np.flatnonzero(dets_frame == f) for f in draw]
+    truth_rows = [np.flatnonzero(gts_frame == f) for f in draw]
+    d = np.concatenate(rows)
+    t = np.concatenate(truth_rows)
+    redrawn = evaluate(
+        dets_xy[d],
+        dets_cls[d],
+        np.repeat(np.arange(len(draw)), [len(r) for r in rows]),
+        gts_xy[t],
+        np.repeat(np.arange(len(draw)), [len(r) for r in truth_rows]),
+        radius,
+    )
+    assert ap_of_gains(dets_cls[d], gains[d], len(t)) == redrawn.ap
+    assert 0.0 < redrawn.ap < 1.0

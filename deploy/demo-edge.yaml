@@ -1,12 +1,13 @@
 # edge-agent for `make demo`: the simulated jrdb-like robot, a new place and crowd every
-# 5 s, so that a round's few hundred keyframes come from twenty places or more. The demo passes --speed and
+# 2.5 s, so that a round's few hundred keyframes come from thirty places or more and its
+# validation frames from six or more. The demo passes --speed and
 # --keyframe-hz as its time budget allows (demo/budget.py). Defaults: edge/config.py.
 source:
   kind: sim
   preset: jrdb-like
   seed: 7
   speed: 3.0
-  sequence_seconds: 5.0
+  sequence_seconds: 2.5
 keyframe_hz: 4.0
 stats_interval_s: 20.0
 zenoh:

@@ -25,7 +25,9 @@ rounds:
     guard_s: 30.0                      # and the 30 s of sensor time before it train nothing
     holdout_robots: []                 # robots that only validate (another site)
     min_frames: 20                     # a set with fewer frames or people is left out;
-    min_people: 100                    # with no set left there is no round
+    min_people: 100                    # or blocks (below); with no set left there is no round
+    min_blocks: 5
+    block_s: 10.0                      # the bootstrap resamples 10-s stretches, not frames
     max_frames: 400                    # per set, thinned evenly over its places
     tolerance: 0.0                     # publish if AP0.5 difference >= -tolerance
     margin: 0.02                       # and the 90% interval's low end >= -margin

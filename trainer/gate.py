@@ -15,11 +15,14 @@ truth). Otherwise (every real robot) it is scored against the pseudo-labels of i
 which the candidate never trained on, and only inside the views of the cameras whose boxes
 came with the frame, where those labels say anything: a proxy, named ``pseudo_`` wherever
 it is reported. Each set needs ``min_frames`` frames and ``min_people`` people; a set with
-fewer is left out and says so, and with no set left there is no round.
+fewer, or frames from fewer than ``min_blocks`` stretches of ``block_s`` seconds, is left
+out and says so, and with no set left there is no round.
 
 A set passes when the candidate's AP0.5 is at least the active version's minus
 ``tolerance`` and the low end of the paired bootstrap interval of the difference is at
-least ``-margin`` (the candidate is not credibly worse by more than that). The candidate
+least ``-margin`` (the candidate is not credibly worse by more than that). The bootstrap
+resamples blocks of ``block_s`` seconds, not frames: the frames of one place are alike, and
+counting them one by one would claim as much from one corridor as from twenty. The candidate
 is published only when every set passes, and the reason names each set's figures.
 """
 
@@ -62,8 +65,9 @@ class GateConfig(BaseModel):
         30.0, ge=0.0, description="sensor seconds before it that train nothing (same place)"
     )
     holdout_robots: tuple[str, ...] = Field((), description="robots that only validate")
-    min_frames: int = Field(20, ge=1, description="a set with fewer frames is left out")
-    min_people: int = Field(100, ge=1, description="a set with fewer people is left out")
+    min_frames: int = Field(20, ge=1, description="a set with fewer frames...")
+    min_people: int = Field(100, ge=1, description="...or fewer people...")
+    min_blocks: int = Field(5, ge=2, description="...or fewer blocks of block_s is left out")
     max_frames: int | None = Field(
         400, ge=1, description="frames per set, thinned evenly over it; None: all"
     )
@@ -72,6 +76,9 @@ class GateConfig(BaseModel):
     )
     margin: float = Field(
         0.02, ge=0.0, le=1.0, description="...and its interval's low end >= -margin"
+    )
+    block_s: float = Field(
+        10.0, gt=0.0, description="sensor seconds of a stream resampled as one (one place)"
     )
     confidence: float = Field(0.9, gt=0.0, lt=1.0, description="of the bootstrap interval")
     resamples: int = Field(200, ge=10, description="bootstrap resamples of the frames")
@@ -244,6 +251,12 @@ def too_little(s: EvidenceSet, config: GateConfig) -> str | None:
         return f"{len(s.frames)} frames, need {config.min_frames}"
     if s.people < config.min_people:
         return f"{s.people} people in {len(s.frames)} frames, need {config.min_people}"
+    blocks = len(set(time_blocks(s.frames, config.block_s)))
+    if blocks < config.min_blocks:
+        return (
+            f"{blocks} blocks of {config.block_s:g} s in {len(s.frames)} frames, need "
+            f"{config.min_blocks}"
+        )
     return None
 
 
@@ -300,7 +313,21 @@ def compare(
         resamples=config.resamples,
         confidence=config.confidence,
         seed=config.seed,
+        blocks=time_blocks(s.frames, config.block_s),
     )
+
+
+def time_blocks(frames: Sequence[ValFrame], block_s: float) -> list[tuple[tuple[str, str], int]]:
+    """A label per frame: its stream and which ``block_s`` of the stream's sensor time it
+    falls in, counted from the stream's first frame here."""
+    starts: dict[tuple[str, str], int] = {}
+    for f in frames:
+        stamp = f.frame.scan.stamp_ns
+        starts[f.stream] = min(stamp, starts.get(f.stream, stamp))
+    return [
+        (f.stream, int((f.frame.scan.stamp_ns - starts[f.stream]) // int(block_s * 1e9)))
+        for f in frames
+    ]
 
 
 @dataclass(frozen=True)

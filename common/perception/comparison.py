@@ -1,17 +1,18 @@
 """Is one detector better than another on the same frames, and how sure is that?
 
-A paired bootstrap over frames: each resample draws frames with replacement and scores both
+A paired bootstrap: each resample draws blocks of frames with replacement and scores both
 detectors on the same draw, so what the two share (the same hard frames, the same crowds)
 cancels out of their difference. The interval is the percentile interval of the AP
-difference over the resamples. Frames are the unit because a frame's people are not
-independent of each other (one crowd, one occlusion); a place would be a better unit where
-a dataset names its places, and a frame is the finest one every source has.
+difference over the resamples. A block is the unit of independence: the frames of one
+stretch of time (one place, one crowd) are alike, and resampling them one by one would
+claim as much certainty from twenty frames of one corridor as from twenty corridors. Without
+blocks every frame is its own.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,17 +37,19 @@ class PairedComparison:
     frames: int
     people: int  # visible ones, the AP's denominator
     resamples: int
+    blocks: int  # the units resampled
 
     @property
     def difference(self) -> float:
         return self.candidate - self.reference
 
     def describe(self) -> str:
-        """``AP0.5 0.412 vs 0.388: +0.024 [90% -0.006, +0.051], 120 frames, 612 people``."""
-        return (
+        """``AP0.5 0.412 vs 0.388: +0.024 [90% -0.006, +0.051], ...``."""
+        return (  # e.g. "..., 60 frames in 12 blocks, 412 people"
             f"AP{self.radius:g} {self.candidate:.3f} vs {self.reference:.3f}: "
             f"{self.difference:+.3f} [{100 * self.confidence:.0f}% {self.low:+.3f}, "
-            f"{self.high:+.3f}], {self.frames} frames, {self.people} people"
+            f"{self.high:+.3f}], {self.frames} frames in {self.blocks} blocks, "
+            f"{self.people} people"
         )
 
 
@@ -101,14 +104,18 @@ def compare_paired(
     resamples: int = 300,
     confidence: float = 0.9,
     seed: int = 0,
+    blocks: Sequence[Hashable] | None = None,
 ) -> PairedComparison:
     """Both detectors' AP at ``radius`` on the aligned frames, and a paired bootstrap
-    interval of the difference (seeded: the same inputs give the same interval)."""
+    interval of the difference over ``blocks`` (a label per frame; None: each frame its
+    own). Seeded: the same inputs give the same interval."""
     if not len(candidate) == len(reference) == len(truths):
         raise ValueError(
             f"frames: {len(candidate)} of candidate, {len(reference)} of reference, "
             f"{len(truths)} of truth"
         )
+    if blocks is not None and len(blocks) != len(truths):
+        raise ValueError(f"{len(blocks)} block labels for {len(truths)} frames")
     if not 0.0 < confidence < 1.0 or resamples < 1:
         raise ValueError(
             f"need 0 < confidence < 1 and resamples >= 1, got {confidence}, {resamples}"
@@ -119,11 +126,13 @@ def compare_paired(
     everything = np.arange(n)
     cand_ap = ours.ap(everything) if n else math.nan
     ref_ap = theirs.ap(everything) if n else math.nan
+    members = _members(n if blocks is None else blocks)
     low = high = math.nan
     if people:
         rng = np.random.default_rng(seed)
-        draws = rng.integers(0, n, size=(resamples, n))  # (B, F)
-        diffs = np.array([ours.ap(d) - theirs.ap(d) for d in draws])
+        draws = rng.integers(0, len(members), size=(resamples, len(members)))  # (B, K)
+        frames = [np.concatenate([members[k] for k in draw]) for draw in draws]
+        diffs = np.array([ours.ap(f) - theirs.ap(f) for f in frames])
         # A draw without a visible person has no AP: it says nothing either way.
         diffs = diffs[np.isfinite(diffs)]
         tail = 100.0 * (1.0 - confidence) / 2.0
@@ -138,4 +147,16 @@ def compare_paired(
         frames=n,
         people=people,
         resamples=resamples,
+        blocks=len(members),
     )
+
+
+def _members(blocks: int | Sequence[Hashable]) -> list[np.ndarray]:
+    """The frames (indices) of each block, blocks in order of first appearance; an int
+    ``n``: n blocks of one frame each."""
+    if isinstance(blocks, int):
+        return [np.array([i]) for i in range(blocks)]
+    found: dict[Hashable, list[int]] = {}
+    for i, label in enumerate(blocks):
+        found.setdefault(label, []).append(i)
+    return [np.array(members) for members in found.values()]

@@ -20,4 +20,8 @@ def test_the_demo_trains_with_bce_and_mixup_and_validates_on_its_newest_places()
     config = load_config(TrainerServiceConfig, path=DEPLOY / "demo-trainer.yaml", environ={})
     rounds = config.rounds
     assert (rounds.loss, rounds.mixup, rounds.lr, rounds.lr_final) == ("bce", True, 3e-4, 1e-5)
-    assert (rounds.gate.holdout_fraction, rounds.gate.guard_s) == (0.2, 5.0)
+    assert (rounds.gate.holdout_fraction, rounds.gate.guard_s, rounds.gate.block_s) == (
+        0.2,
+        2.5,
+        2.5,
+    )

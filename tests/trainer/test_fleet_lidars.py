@@ -41,7 +41,9 @@ ROUNDS = RoundConfig(
     max_steps=2,
     batch_size=4,
     # Publish what two steps made: this tests which data.
-    gate=GateConfig(guard_s=0.0, min_frames=4, min_people=1, tolerance=1.0, margin=1.0),
+    gate=GateConfig(
+        guard_s=0.0, min_frames=4, min_people=1, block_s=0.2, tolerance=1.0, margin=1.0
+    ),
 )
 
 

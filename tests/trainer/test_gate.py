@@ -32,7 +32,8 @@ from trainer.spool import SpooledFrame
 INIT_MODEL = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"
 PRESET = drow_like()
 GAP_S = 1.0  # between the two places' recordings
-GATE = GateConfig(holdout_fraction=0.25, guard_s=0.0, min_frames=10, min_people=20)
+# Half-second blocks: the newest place (3 s) is six of them.
+GATE = GateConfig(holdout_fraction=0.25, guard_s=0.0, min_frames=10, min_people=20, block_s=0.5)
 
 
 def shifted(frame: Frame, offset_ns: int) -> Frame:
@@ -102,6 +103,9 @@ def test_too_little_evidence_is_no_round_and_says_why(two_places: list[SpooledFr
     assert split.left_out[0].startswith("newest: ") and "need 10000" in split.left_out[0]
     with pytest.raises(InsufficientDataError, match="not enough evidence"):
         plan_round(two_places, RoundConfig(gate=strict))
+    # Fifteen frames of one place are one block of 10 s: one unit of evidence, not fifteen.
+    [problem] = split_window(two_places, GATE.model_copy(update={"block_s": 10.0})).left_out
+    assert problem == "newest: 1 blocks of 10 s in 15 frames, need 5"
 
 
 def test_a_large_set_is_thinned_evenly_over_its_places(two_places: list[SpooledFrame]) -> None:
@@ -141,7 +145,7 @@ def test_a_candidate_no_worse_but_too_uncertain_is_refused(two_places: list[Spoo
 
 
 def test_no_figure_or_no_set_is_no_publish() -> None:
-    nan = PairedComparison(0.5, math.nan, math.nan, math.nan, math.nan, 0.9, 30, 0, 200)
+    nan = PairedComparison(0.5, math.nan, math.nan, math.nan, math.nan, 0.9, 30, 0, 200, 3)
     assert not judge({}, GATE).passed
     verdict = judge({"newest": ("ground_truth", nan)}, GATE)
     assert not verdict.passed and "no figure" in verdict.reason
@@ -193,7 +197,9 @@ def test_a_round_without_truth_is_judged_on_pseudo_labels_and_a_canary(
     write_sequence(other_lidar, budget, list(SequenceSimulator(budget, 1, 0).run(1.0)), {})
     add_canary(registry.directory, other_lidar)
 
-    gate = GateConfig(guard_s=0.0, min_frames=10, min_people=5, tolerance=1.0, margin=1.0)
+    gate = GateConfig(
+        guard_s=0.0, min_frames=10, min_people=5, block_s=0.2, tolerance=1.0, margin=1.0
+    )
     rounds = RoundConfig(max_steps=1, batch_size=4, gate=gate)
     trainer = ChannelTrainer(
         registry, rounds, workdir=tmp_path / "rounds", trainer="t", device="cpu"

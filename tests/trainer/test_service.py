@@ -45,7 +45,9 @@ CHANNEL = "ward"
 ROBOT = "r1"
 FRAMES = 24  # 18 to train on, the newest 6 held out
 # Publish whatever two steps did: this tests the plumbing (tests/trainer/test_gate.py the gate).
-LENIENT = GateConfig(guard_s=0.0, min_frames=4, min_people=1, tolerance=1.0, margin=1.0)
+LENIENT = GateConfig(
+    guard_s=0.0, min_frames=4, min_people=1, block_s=0.2, tolerance=1.0, margin=1.0
+)
 ROUNDS = RoundConfig(
     min_new_frames=FRAMES,
     min_frames=FRAMES,
@@ -295,7 +297,7 @@ def test_replay_trains_offline_and_a_regressing_candidate_is_rejected(
     config_path = tmp_path / "trainer.yaml"
     config_path.write_text(
         "rounds:\n  min_new_frames: 24\n  min_frames: 24\n  max_steps: 1\n  batch_size: 4\n"
-        "  gate: {guard_s: 0, min_frames: 4, min_people: 1, margin: 1.0,\n"
+        "  gate: {guard_s: 0, min_frames: 4, min_people: 1, block_s: 0.2, margin: 1.0,\n"
         "         tolerance: -1.0}\n"  # must beat the parent by a whole AP point
     )
     write_keypair(tmp_path / "keys", "trainer")

@@ -92,3 +92,19 @@ def test_misaligned_inputs_are_refused() -> None:
         compare_paired(finding(truths, 1.0), finding(truths[:2], 1.0), truths)
     with pytest.raises(ValueError, match="confidence"):
         compare_paired(finding(truths, 1.0), finding(truths, 1.0), truths, confidence=1.0)
+
+
+def test_blocks_of_alike_frames_are_one_unit_of_evidence() -> None:
+    # Four places of ten alike frames each; the candidate wins two and loses two. Frame by
+    # frame, forty frames look like much evidence; place by place they are four.
+    truths = [t for place in range(4) for t in people(1, 4, seed=place) * 10]
+    shares = [(1.0, 0.5), (0.5, 1.0), (1.0, 0.25), (0.25, 1.0)]
+    cand = [finding([t], shares[i // 10][0])[0] for i, t in enumerate(truths)]
+    ref = [finding([t], shares[i // 10][1])[0] for i, t in enumerate(truths)]
+    frames = compare_paired(cand, ref, truths, resamples=300)
+    places = compare_paired(cand, ref, truths, resamples=300, blocks=[i // 10 for i in range(40)])
+    assert (frames.blocks, places.blocks) == (40, 4)
+    assert places.difference == frames.difference
+    assert places.high - places.low > 1.5 * (frames.high - frames.low)
+    with pytest.raises(ValueError, match="block labels"):
+        compare_paired(cand, ref, truths, blocks=[0, 1])

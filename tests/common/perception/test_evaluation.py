@@ -280,9 +280,10 @@ def test_known_gains_give_what_matching_again_gives_on_any_draw_of_frames() -> N
     dets_frame = np.concatenate([gts_frame[rng.integers(0, 40, 90)], rng.integers(0, frames, 60)])
     dets_cls = np.round(rng.uniform(0.0, 1.0, 150), 1)
     gains = matching_gains(dets_xy, dets_cls, dets_frame, gts_xy, gts_frame, radius)
-    assert ap_of_gains(dets_cls, gains, 40) == evaluate(
-        dets_xy, dets_cls, dets_frame, gts_xy, gts_frame, radius
-    ).ap
+    assert (
+        ap_of_gains(dets_cls, gains, 40)
+        == evaluate(dets_xy, dets_cls, dets_frame, gts_xy, gts_frame, radius).ap
+    )
     draw = rng.integers(0, frames, frames)  # (K,) with repeats
     rows = [np.flatnonzero(dets_frame == f) for f in draw]
     truth_rows = [np.flatnonzero(gts_frame == f) for f in draw]

@@ -7,9 +7,9 @@ jrdb-like places (seed 7, as ``bench.round_recipe``), and each is compared with 
 model three ways:
 - ``interleaved``: the gate before issue 13: every 10th block of 5 keyframes of the places
   it trained on, held out of its training;
-- ``newest``: the gate now (``trainer.gate``): the next places of the same robot, which it
-  never saw, on ground truth, and again without it (``proxy``: pseudo-labels inside the
-  cameras' views, what a real robot's gate has);
+- ``newest``: the gate now (``trainer.gate``): the next six places of the same robot, which
+  it never saw, on ground truth, and again without it (``proxy``: pseudo-labels inside the
+  cameras' views, what a real robot's gate has); its bootstrap resamples places;
 - ``held-out``: the demo's held-out places (seed 1000, 120 frames), the answer.
 Each line prints the AP0.5 difference with its paired-bootstrap interval and the verdict;
 a gate agrees when it publishes exactly the candidates that are not worse on held-out.
@@ -51,7 +51,7 @@ TRAIN_SEED = 7
 HELD_OUT = (1000, 12, 10.0, 15)  # seed, places, seconds, every: demo/cli.py's defaults
 EVERY = 4  # keyframes: every 4th scan
 BLOCK, BLOCKS_EVERY = 5, 10  # the interleaved split of the old gate
-GATE = GateConfig(max_frames=None)
+GATE = GateConfig(max_frames=None, block_s=10.0)  # a block: one 10-s place
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +74,13 @@ RECIPES = (
 
 
 def place_frames(seed: int, sequence: int, seconds: float, every: int) -> list[Frame]:
-    return simulate_frames(jrdb_like(), seed, seconds, sequence=sequence)[::every]
+    """One place's keyframes, stamped as if the robot came there ``sequence`` hours in (the
+    simulator starts every sequence at the same time; the gate's blocks follow time)."""
+    offset = sequence * 3600 * 10**9
+    return [
+        dataclasses.replace(f, scan=dataclasses.replace(f.scan, stamp_ns=f.scan.stamp_ns + offset))
+        for f in simulate_frames(jrdb_like(), seed, seconds, sequence=sequence)[::every]
+    ]
 
 
 def interleaved(frames: list[Frame]) -> tuple[list[Frame], list[Frame]]:
@@ -116,7 +122,8 @@ def fine_tune(recipe: Recipe, data: list[Recording], out: Path) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/bench-gate-agreement"))
-    parser.add_argument("--new-places", type=int, default=2, help="of the newest segment")
+    parser.add_argument("--new-places", type=int, default=6, help="of the newest segment")
+    parser.add_argument("--new-every", type=int, default=12, help="scans per newest keyframe")
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"machine: {cpu_features().describe()}")
@@ -135,7 +142,7 @@ def main() -> None:
         new = [
             f
             for i in range(recipe.places, recipe.places + args.new_places)
-            for f in place_frames(TRAIN_SEED, i, 10.0, EVERY)
+            for f in place_frames(TRAIN_SEED, i, 10.0, args.new_every)
         ]
         sets = [
             as_set("interleaved", interleaved_frames, truth=True),

@@ -29,7 +29,7 @@ is published only when every set passes, and the reason names each set's figures
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -261,10 +261,16 @@ def too_little(s: EvidenceSet, config: GateConfig) -> str | None:
 
 
 def detect(
-    model_dir: Path, frames: Sequence[ValFrame], *, device: str, precision: Precision
+    model_dir: Path,
+    frames: Sequence[ValFrame],
+    *,
+    device: str,
+    precision: Precision,
+    check: Callable[[], None] = lambda: None,
 ) -> list[FrameDetections]:
     """A version's detections on each frame, run as the edge runs it: one detector per
-    stream, each stream's scans in time order (DR-SPAAM keeps memory across them)."""
+    stream, each stream's scans in time order (DR-SPAAM keeps memory across them).
+    ``check`` runs before each frame; what it raises ends the run (a service stopping)."""
     model = load_model(model_dir, precision=precision, device=device)
     order = sorted(
         range(len(frames)), key=lambda i: (frames[i].stream, frames[i].frame.scan.stamp_ns)
@@ -272,6 +278,7 @@ def detect(
     detectors: dict[tuple[str, str], Detector] = {}
     found: dict[int, FrameDetections] = {}
     for i in order:
+        check()
         detector = detectors.setdefault(frames[i].stream, Detector(model, device=device))
         detections = detector(frames[i].frame.scan)
         found[i] = (detections.xy, detections.scores)

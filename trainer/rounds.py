@@ -323,9 +323,15 @@ class ChannelTrainer:
             return result
         losses = [s.loss for s in history]
         active_dir = self.registry.version_dir(parent)
-        judged, candidate, active = self._validate(plan, candidate_dir, active_dir, report)
-        if should_stop():
-            raise RoundAbandonedError(f"stopping after validating the candidate of {channel}")
+
+        def check_stop() -> None:
+            if should_stop():
+                raise RoundAbandonedError(f"stopping while validating a {channel} candidate")
+
+        judged, candidate, active = self._validate(
+            plan, candidate_dir, active_dir, report, check_stop
+        )
+        check_stop()
         passed, verdict = judged.passed, judged.reason
         version: int | None = None
         outcome: Outcome = "published" if passed else "rejected"
@@ -356,7 +362,12 @@ class ChannelTrainer:
         return result
 
     def _validate(
-        self, plan: RoundPlan, candidate_dir: Path, active_dir: Path, report: RoundReporter
+        self,
+        plan: RoundPlan,
+        candidate_dir: Path,
+        active_dir: Path,
+        report: RoundReporter,
+        check_stop: Callable[[], None],
     ) -> tuple[Verdict, dict[str, float], dict[str, float]]:
         """Both versions on every evidence set; the verdict, and each version's metrics
         (the first set's report, and every set's gate figures)."""
@@ -368,7 +379,11 @@ class ChannelTrainer:
             for k, model_dir in enumerate((candidate_dir, active_dir)):
                 report.validating(VERSIONS_PER_SET * n + k, runs)
                 detections = detect(
-                    model_dir, evidence.frames, device=self.device, precision=self.config.precision
+                    model_dir,
+                    evidence.frames,
+                    device=self.device,
+                    precision=self.config.precision,
+                    check=check_stop,
                 )
                 found.append(scored_detections(evidence, detections))
                 if n == 0:

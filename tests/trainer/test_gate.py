@@ -16,6 +16,7 @@ from common.perception.comparison import FrameDetections, PairedComparison
 from common.sim.cli import write_sequence
 from common.sim.scenarios import budget_robot, drow_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
+from common.wire.messages import RoundProgress
 from trainer.canary import add_canary, load_canary, remove_canary
 from trainer.gate import (
     EvidenceSet,
@@ -26,7 +27,13 @@ from trainer.gate import (
     split_window,
 )
 from trainer.registry import ChannelRegistry
-from trainer.rounds import ChannelTrainer, InsufficientDataError, RoundConfig, plan_round
+from trainer.rounds import (
+    ChannelTrainer,
+    InsufficientDataError,
+    RoundAbandonedError,
+    RoundConfig,
+    plan_round,
+)
 from trainer.spool import SpooledFrame
 
 INIT_MODEL = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"
@@ -240,3 +247,18 @@ def test_operators_keep_the_canary_set_from_the_command_line(
     assert "removed lobby.mcap" in out
     assert main(["canary", "list", "--data-dir", str(data_dir), "--channel", "lab"]) == 2
     assert "no channel 'lab'" in capsys.readouterr().err
+
+
+def test_a_service_stopping_mid_validation_ends_the_round_before_the_next_frame(
+    tmp_path: Path, registry: ChannelRegistry, two_places: list[SpooledFrame]
+) -> None:
+    phases: list[RoundProgress] = []
+    rounds = RoundConfig(max_steps=1, batch_size=4, gate=GATE)
+    trainer = ChannelTrainer(
+        registry, rounds, workdir=tmp_path / "rounds", trainer="t", device="cpu",
+        progress=phases.append,
+    )  # fmt: skip
+    with pytest.raises(RoundAbandonedError, match="while validating"):
+        trainer.run(two_places, should_stop=lambda: any(p.phase == "validating" for p in phases))
+    assert [p.phase for p in phases][-1] == "validating" and phases[-1].step == 0
+    assert registry.versions() == [1]

@@ -45,7 +45,7 @@ PASSES = 2
 KEYFRAME_HZ = 4.0  # of sensor time: 10 keyframes of each 2.5-s place (deploy/demo-edge.yaml)
 FIRST_KEYFRAMES_S = 30.0  # the first round's keyframes should take about this long
 SIM_SPEEDS = (2.0, 3.0)  # faster costs the edge CPU: 45 scans/s simulated, logged, sent
-VAL_FRAMES = (60, 40)  # tried in turn: fewer only when the machine is too slow for more
+VAL_FRAMES = (40, 30)  # tried in turn; 40: five of each of the newest 8 places
 
 
 class Speeds(BaseModel):

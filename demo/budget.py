@@ -36,16 +36,16 @@ STOP_S = 5.0
 BATCH = 8  # the rounds' batch (the online schedule's)
 CUTOUTS_PER_SCAN = 16  # the rounds' DROW3 sample per scan on a CPU
 # The gate of deploy/demo-trainer.yaml: the newest fifth of a window validates (thinned to
-# the plan's validation frames), the place before it (2.5 s of sensor time) trains nothing.
+# the plan's validation frames), the place before it (1 s of sensor time) trains nothing.
 HOLDOUT_FRACTION = 0.2
-GUARD_S = 2.5
+GUARD_S = 1.0
 MIN_STEPS = 20
 MAX_STEPS = 150
 PASSES = 2
-KEYFRAME_HZ = 4.0  # of sensor time: 10 keyframes of each 2.5-s place (deploy/demo-edge.yaml)
+KEYFRAME_HZ = 4.0  # of sensor time: 4 keyframes of each 1-s place (deploy/demo-edge.yaml)
 FIRST_KEYFRAMES_S = 30.0  # the first round's keyframes should take about this long
 SIM_SPEEDS = (2.0, 3.0)  # faster costs the edge CPU: 45 scans/s simulated, logged, sent
-VAL_FRAMES = (40, 30)  # tried in turn; 40: five of each of the newest 8 places
+VAL_FRAMES = (40, 30)  # tried in turn; 40: two of each of the newest twenty places
 
 
 class Speeds(BaseModel):

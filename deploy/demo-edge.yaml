@@ -1,13 +1,13 @@
 # edge-agent for `make demo`: the simulated jrdb-like robot, a new place and crowd every
-# 2.5 s, so that a round's few hundred keyframes come from thirty places or more and its
-# validation frames from six or more. The demo passes --speed and
+# second of sensor time, so that a round's few hundred keyframes come from seventy places
+# or more and its validation frames from fifteen or more (a place's frames are alike). The demo passes --speed and
 # --keyframe-hz as its time budget allows (demo/budget.py). Defaults: edge/config.py.
 source:
   kind: sim
   preset: jrdb-like
   seed: 7
   speed: 3.0
-  sequence_seconds: 2.5
+  sequence_seconds: 1.0
 keyframe_hz: 4.0
 stats_interval_s: 20.0
 zenoh:

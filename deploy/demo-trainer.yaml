@@ -15,13 +15,13 @@ rounds:
   loss: bce
   mixup: true
   cutouts_per_scan: 16
-  # The newest fifth of each window validates, thinned to the plan's frames; the 2.5 s (one
-  # place) before it train nothing, so the gate judges places the candidate never saw, and
-  # its bootstrap resamples places. demo/budget.py sizes windows for these values.
+  # The newest fifth of each window validates, thinned to the plan's frames; the second
+  # (one place) before it trains nothing, so the gate judges places the candidate never
+  # saw, and its bootstrap resamples places. demo/budget.py sizes windows for these values.
   gate:
     holdout_fraction: 0.2
-    guard_s: 2.5
-    block_s: 2.5
+    guard_s: 1.0
+    block_s: 1.0
 stats_interval_s: 20.0
 announce_interval_s: 1.0
 progress_interval_s: 2.0

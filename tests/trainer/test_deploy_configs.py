@@ -22,6 +22,6 @@ def test_the_demo_trains_with_bce_and_mixup_and_validates_on_its_newest_places()
     assert (rounds.loss, rounds.mixup, rounds.lr, rounds.lr_final) == ("bce", True, 3e-4, 1e-5)
     assert (rounds.gate.holdout_fraction, rounds.gate.guard_s, rounds.gate.block_s) == (
         0.2,
-        2.5,
-        2.5,
+        1.0,
+        1.0,
     )

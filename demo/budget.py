@@ -39,6 +39,9 @@ CUTOUTS_PER_SCAN = 16  # the rounds' DROW3 sample per scan on a CPU
 # the plan's validation frames), the place before it (1 s of sensor time) trains nothing.
 HOLDOUT_FRACTION = 0.2
 GUARD_S = 1.0
+# Keyframes that become training samples: one whose camera boxes did not pair with the scan
+# has nothing labelled (0.76-0.77 of the training keyframes in `make demo` runs).
+SAMPLE_SHARE = 0.76
 MIN_STEPS = 20
 MAX_STEPS = 150
 PASSES = 2
@@ -149,12 +152,15 @@ def _training_update(network: torch.nn.Module) -> Callable[[], object]:
 
 
 def _seconds_per_call(work: Callable[[], object], repeats: int) -> float:
-    """Mean seconds of ``repeats`` calls of ``work``, after one untimed warm-up call."""
+    """The fastest of ``repeats`` calls of ``work``, after one untimed warm-up call: a busy
+    moment only ever slows a call down (``CONTENTION`` covers the services' sharing)."""
     work()
-    started = time.perf_counter()
+    seconds = []
     for _ in range(repeats):
+        started = time.perf_counter()
         work()
-    return (time.perf_counter() - started) / repeats
+        seconds.append(time.perf_counter() - started)
+    return min(seconds)
 
 
 def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: int = 3) -> DemoPlan:
@@ -210,12 +216,14 @@ def training_keyframes(window: int) -> int:
 
 
 def window_for(steps: int, val_frames: int) -> tuple[int, int]:
-    """(passes, keyframes) of a round window that ``steps`` updates of batch 8 cover
-    exactly, so that the learning rate decays to its end; at most ``PASSES`` passes."""
+    """(passes, keyframes) of a round window whose samples ``steps`` updates of batch 8
+    cover exactly, so that the learning rate decays to its end; at most ``PASSES`` passes."""
     smallest = min_keyframes(val_frames)
-    passes = min(PASSES, max(1, round(steps * BATCH / training_keyframes(smallest))))
+    samples = SAMPLE_SHARE * training_keyframes(smallest)
+    passes = min(PASSES, max(1, round(steps * BATCH / samples)))
     guard = math.ceil(GUARD_S * KEYFRAME_HZ)
-    wanted = math.ceil((steps * BATCH / passes + guard) / (1.0 - HOLDOUT_FRACTION))
+    training = steps * BATCH / (passes * SAMPLE_SHARE)
+    wanted = math.ceil((training + guard) / (1.0 - HOLDOUT_FRACTION))
     return passes, max(smallest, wanted)
 
 

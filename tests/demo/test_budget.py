@@ -14,6 +14,7 @@ from demo.budget import (
     MAX_STEPS,
     MIN_STEPS,
     PLANNED_FRACTION,
+    SAMPLE_SHARE,
     DemoPlan,
     Speeds,
     plan_demo,
@@ -37,9 +38,10 @@ def test_the_plan_fits_the_budget_and_grows_with_the_machine() -> None:
         assert MIN_STEPS <= plan.round_steps <= MAX_STEPS
         # Enough keyframes in a round that its newest fifth holds the validation frames.
         assert plan.round_keyframes * HOLDOUT_FRACTION >= plan.val_frames
-        # The updates cover what trains of the window, up to rounding.
+        # The updates cover the samples of what trains of the window, up to rounding.
         covered = plan.round_steps * 8 / plan.passes
-        assert covered <= training_keyframes(plan.round_keyframes) <= covered + 8
+        samples = SAMPLE_SHARE * training_keyframes(plan.round_keyframes)
+        assert abs(samples - covered) <= 8
     assert fast.round_steps > slow.round_steps
     assert fast.estimate_s["scoring"] < slow.estimate_s["scoring"]
     assert plan_demo(AVX2, 600.0, HELD_OUT).round_steps > slow.round_steps

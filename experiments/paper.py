@@ -44,6 +44,7 @@ from common.perception.detector import (
     loaded_model,
 )
 from common.perception.models.checkpoints import ArchName
+from common.perception.pseudo_labels import PseudoLabelParams
 from common.perception.weights import Manifest, load_weights
 from common.sim.cli import SimConfig, run_config, sequence_path
 from common.sim.scenarios import PresetName, preset
@@ -51,7 +52,6 @@ from trainer.cli import label_stats, plot_distances
 from trainer.corrections import LabelCorrections
 from trainer.dataset import LabelSource, Recording, load_recording
 from trainer.losses import ClsLossKind
-from trainer.pseudo_labels import PseudoLabelParams
 from trainer.schedule import TrainSchedule
 from trainer.train import MODEL_DIR, RESUME_FILE, SampleOrder, TrainConfig, release_arch, train
 

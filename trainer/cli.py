@@ -31,6 +31,7 @@ from common.data.sensors import LidarSpec
 from common.perception.cutout import PADDING
 from common.perception.detector import StreamKey
 from common.perception.models.checkpoints import ARCH_NAMES
+from common.perception.pseudo_labels import PseudoLabelParams, pseudo_labels_for_frame
 from trainer.canary import add_canary, canary_dir, load_canary, remove_canary
 from trainer.dataset import (
     LabelSource,
@@ -41,7 +42,6 @@ from trainer.dataset import (
     view_of,
 )
 from trainer.losses import ClsLossKind
-from trainer.pseudo_labels import PseudoLabelParams, pseudo_labels_for_frame
 from trainer.schedule import TrainSchedule
 from trainer.service_config import TrainerServiceConfig
 from trainer.targets import TargetParams, Targets, label_quality

@@ -35,10 +35,10 @@ from common.data.frame import Frame
 from common.data.sensors import Rig
 from common.perception.cutout import CutoutParams, scans_to_cutout
 from common.perception.detector import StreamKey, network_view
+from common.perception.pseudo_labels import PseudoLabelParams, PseudoLabels, pseudo_labels_for_frame
 from common.perception.weights import BeamOrder
 from trainer.corrections import LabelCorrections, correct_targets
 from trainer.mixup import TrainBatch
-from trainer.pseudo_labels import PseudoLabelParams, PseudoLabels, pseudo_labels_for_frame
 from trainer.targets import (
     IGNORED,
     NEGATIVE,

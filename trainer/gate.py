@@ -38,13 +38,13 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.data.frame import VISIBLE_MIN_POINTS, Frame, GroundTruth
-from common.data.sensors import Rig, in_camera_views
+from common.data.sensors import Rig
 from common.perception.comparison import FrameDetections, PairedComparison, compare_paired
 from common.perception.detector import Detector, Precision, load_model
 from common.perception.evaluation import ap_report
+from common.perception.pseudo_labels import in_frame_views, pseudo_truth
 from common.perception.weights import ScanGeometry
 from trainer.dataset import Recording
-from trainer.pseudo_labels import pseudo_labels_for_frame
 from trainer.spool import SpooledFrame
 
 ValSource = Literal["ground_truth", "pseudo_labels"]
@@ -229,20 +229,7 @@ def truth_of(f: ValFrame, source: ValSource) -> GroundTruth:
     if source == "ground_truth":
         assert f.frame.truth is not None
         return f.frame.truth
-    located = pseudo_labels_for_frame(f.frame, f.rig).locations  # (P, 2)
-    located = located[_in_views(f, located)]
-    return GroundTruth(
-        stamp_ns=f.frame.scan.stamp_ns,
-        ids=np.arange(len(located), dtype=np.int64),
-        xy=located.astype(np.float32),
-        num_points=np.full(len(located), VISIBLE_MIN_POINTS, dtype=np.int32),
-    )
-
-
-def _in_views(f: ValFrame, xy: np.ndarray) -> np.ndarray:
-    """(N,) whether each point lies in the view of a camera whose boxes the frame has."""
-    cameras = [f.rig.camera(b.camera) for b in f.frame.boxes]
-    return in_camera_views(cameras, np.asarray(xy, dtype=np.float64))
+    return pseudo_truth(f.frame, f.rig)
 
 
 def too_little(s: EvidenceSet, config: GateConfig) -> str | None:
@@ -294,7 +281,7 @@ def scored_detections(
         return list(detections)
     out = []
     for f, (xy, scores) in zip(s.frames, detections, strict=True):
-        keep = _in_views(f, xy)
+        keep = in_frame_views(f.frame, f.rig, xy)
         out.append((xy[keep], scores[keep]))
     return out
 

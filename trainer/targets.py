@@ -21,7 +21,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.data.geometry import global_to_canonical, polar_to_xy
-from trainer.pseudo_labels import PseudoLabels
+from common.perception.pseudo_labels import PseudoLabels
 
 POSITIVE = 1
 NEGATIVE = 0

@@ -46,6 +46,7 @@ from common.perception.detector import Detector, prepare_model
 from common.perception.evaluation import ap_report
 from common.perception.models import ArchConfig
 from common.perception.models.checkpoints import ArchName, DRSPAAMParams
+from common.perception.pseudo_labels import PseudoLabelParams
 from common.perception.weights import (
     BeamOrder,
     Manifest,
@@ -60,7 +61,6 @@ from trainer.corrections import LabelCorrections
 from trainer.dataset import LabelSource, Recording, SampleConfig, TrainingSet, prepare_stream
 from trainer.losses import ClsLossKind, cls_loss, detection_loss
 from trainer.mixup import MixupConfig, TrainBatch, mixup_step
-from trainer.pseudo_labels import PseudoLabelParams
 from trainer.schedule import TrainSchedule, fractional_epoch, make_optimizer, set_learning_rate
 
 log = logging.getLogger("rangeteach.train")

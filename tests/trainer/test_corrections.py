@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from common.perception.detection import vote_positions
+from common.perception.pseudo_labels import PseudoLabels
 from trainer.corrections import LabelCorrections, correct_targets
 from trainer.dataset import SampleConfig
-from trainer.pseudo_labels import PseudoLabels
 from trainer.targets import IGNORED, NEGATIVE, POSITIVE, make_pseudo_targets, make_targets
 
 

@@ -3,9 +3,9 @@ import pytest
 
 from common.data.geometry import canonical_to_global
 from common.perception.cutout import PADDING, sanitize_ranges
+from common.perception.pseudo_labels import PseudoLabels, pseudo_labels_for_frame
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
-from trainer.pseudo_labels import PseudoLabels, pseudo_labels_for_frame
 from trainer.targets import (
     IGNORED,
     NEGATIVE,

@@ -17,6 +17,7 @@ from common.data.geometry import polar_to_xy
 from common.perception.detection import vote_positions
 from common.perception.detector import to_scan_frame
 from common.perception.models import ArchConfig
+from common.perception.pseudo_labels import pseudo_labels_for_frame
 from common.perception.weights import BeamOrder, ModelInfo, ScanGeometry, load_weights
 from common.sim.cli import write_sequence
 from common.sim.scenarios import Preset, budget_robot, jrdb_like
@@ -35,7 +36,6 @@ from trainer.dataset import (
     view_of,
 )
 from trainer.mixup import TrainBatch
-from trainer.pseudo_labels import pseudo_labels_for_frame
 from trainer.schedule import TrainSchedule, make_optimizer
 from trainer.targets import IGNORED, POSITIVE, TargetParams
 from trainer.train import (

@@ -6,6 +6,10 @@ and mean-shift from the close cluster to the person's location. Points a camera 
 outside all of its (widened) boxes are negatives. The numbers are those of the release's
 ``generate_pseudo_labels``; the docstrings say where this module differs from it.
 
+Without ground truth (every real robot) the trainer's gate and the edge's probation score
+detections against these labels, and only inside the views of the cameras whose boxes came
+with the frame, where the labels say anything (``pseudo_truth``, ``in_frame_views``).
+
 Ranges are expected as the networks see them, no-returns padded to 29.99 m
 (``common.perception.cutout.sanitize_ranges``): padded points lie beyond ``max_range`` and so never
 join a label, but, as in the release, they may be negatives. Non-finite or non-positive
@@ -21,9 +25,9 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from common.data.frame import Frame
+from common.data.frame import VISIBLE_MIN_POINTS, Frame, GroundTruth
 from common.data.geometry import polar_to_xy
-from common.data.sensors import Rig, project_scan
+from common.data.sensors import Rig, in_camera_views, project_scan
 from common.perception.cutout import sanitize_ranges
 
 
@@ -350,3 +354,28 @@ def pseudo_labels_for_frame(
         for uv, seen, boxes in zip(pixel_uv, in_view, frame.boxes, strict=True)
     ]
     return generate_pseudo_labels_multi(ranges, angles, views, params=params)
+
+
+# ---------------------------------------------------------------- pseudo-labels as truth
+
+
+def in_frame_views(frame: Frame, rig: Rig, xy: npt.ArrayLike) -> np.ndarray:
+    """(N,) whether each scan-plane point (N, 2) lies in the view of a camera whose boxes
+    came with the frame: outside them the frame's pseudo-labels know nothing."""
+    cameras = [rig.camera(b.camera) for b in frame.boxes]
+    return in_camera_views(cameras, np.asarray(xy, dtype=np.float64).reshape(-1, 2))
+
+
+def pseudo_truth(
+    frame: Frame, rig: Rig, *, params: PseudoLabelParams = DEFAULT_PARAMS
+) -> GroundTruth:
+    """The frame's pseudo-labels inside its cameras' views, as visible people to score
+    detections against (a proxy for truth, never the truth)."""
+    located = pseudo_labels_for_frame(frame, rig, params=params).locations  # (P, 2)
+    located = located[in_frame_views(frame, rig, located)]
+    return GroundTruth(
+        stamp_ns=frame.scan.stamp_ns,
+        ids=np.arange(len(located), dtype=np.int64),
+        xy=located.astype(np.float32),
+        num_points=np.full(len(located), VISIBLE_MIN_POINTS, dtype=np.int32),
+    )

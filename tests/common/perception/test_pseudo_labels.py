@@ -4,24 +4,26 @@ import pytest
 from common.data.frame import Frame
 from common.data.sensors import project_scan
 from common.perception.cutout import PADDING, sanitize_ranges
-from common.sim.scenarios import budget_robot, jrdb_like
-from common.sim.simulation import simulate_frames
-from trainer.pseudo_labels import (
+from common.perception.pseudo_labels import (
     CameraView,
     ConvergenceError,
     PseudoLabelParams,
     deduplicate,
     generate_pseudo_labels,
     generate_pseudo_labels_multi,
+    in_frame_views,
     in_widened_boxes,
     mean_shift,
     overlap_ratios,
     points_in_boxes,
     pseudo_labels_for_frame,
+    pseudo_truth,
     seed_point,
     select_boxes,
     split_close_far,
 )
+from common.sim.scenarios import budget_robot, jrdb_like
+from common.sim.simulation import simulate_frames
 
 # A toy camera for hand-made scenes: u falls with the bearing, every scan point lands on
 # row SCAN_V, inside the bottom half of boxes spanning rows BOX_TOP..BOX_BOTTOM.
@@ -294,6 +296,22 @@ def test_frame_labels_of_a_pinhole_camera_stay_in_its_view() -> None:
         assert not labels.negative[~in_view[0]].any()
         assert labels.negative.any()
         assert (labels.camera == 0).all()
+
+
+def test_pseudo_truth_keeps_labels_and_views_of_the_cameras_whose_boxes_came() -> None:
+    preset = budget_robot()  # one 90-degree camera looking forward
+    frames = [f for f in simulate_frames(preset, 4, 2.0) if f.boxes]
+    truths = [pseudo_truth(f, preset.rig) for f in frames]
+    labelled = sum(len(t.xy) for t in truths)
+    assert labelled == sum(len(pseudo_labels_for_frame(f, preset.rig).locations) for f in frames)
+    assert labelled > 0 and all(t.visible.all() for t in truths)  # each one counts as a person
+    ahead, behind = [[3.0, 0.0]], [[-3.0, 0.0]]
+    assert in_frame_views(frames[0], preset.rig, ahead).tolist() == [True]
+    assert in_frame_views(frames[0], preset.rig, behind).tolist() == [False]
+    # Without the camera's boxes it says nothing about what the camera saw.
+    unpaired = Frame(scan=frames[0].scan)
+    assert in_frame_views(unpaired, preset.rig, ahead).tolist() == [False]
+    assert len(pseudo_truth(unpaired, preset.rig).xy) == 0
 
 
 def test_unseen_points_are_negatives_only_under_the_release_rule() -> None:

@@ -8,8 +8,10 @@ for the receiver, not a crash.
 Binary messages (``Keyframe``, ``WeightsBundle``) start with a 4-byte magic, a u16 version
 and a u32 length of the part after it (little-endian). ``ScanMsg`` is the dataset's
 ``/scan/raw`` payload byte for byte (it carries its own u16 version), so a received scan
-can be logged without re-encoding. JSON messages are objects with ``"v": 1``; decoders
-reject other versions and unknown fields. Nested dataset payloads (boxes, odometry, truth)
+can be logged without re-encoding. JSON messages are objects with ``"v"``, the message's
+version (1 unless its class says otherwise, and its ``ENCODING`` names it too); decoders
+read every version up to their own, each with the fields it had (fields added later take
+their defaults), and reject newer versions and unknown fields. Nested dataset payloads (boxes, odometry, truth)
 are embedded verbatim as the dataset writes them (``common.data.dataset``).
 """
 
@@ -77,8 +79,8 @@ class MessageError(ValueError):
     """A payload that is not a valid message (or a message that cannot be encoded)."""
 
 
-def _encoding(base: str, name: str) -> str:
-    return f"{base};rangeteach.{name}/{WIRE_VERSION}"
+def _encoding(base: str, name: str, version: int = WIRE_VERSION) -> str:
+    return f"{base};rangeteach.{name}/{version}"
 
 
 # ---------------------------------------------------------------- shared decoding
@@ -115,13 +117,20 @@ def _as_bytes(data: object) -> bytes:
 
 def _load_object(data: object) -> dict[str, Any]:
     """A JSON object of this wire version, without its ``v``."""
+    obj, _ = _load_versioned(data, WIRE_VERSION)
+    return obj
+
+
+def _load_versioned(data: object, newest: int) -> tuple[dict[str, Any], int]:
+    """A JSON object of a version from 1 to ``newest``, without its ``v``, and that version."""
     obj = orjson.loads(_as_bytes(data))
     if not isinstance(obj, dict):
         raise MessageError(f"expected a JSON object, got {type(obj).__name__}")
     version = obj.pop("v", None)
-    if version != WIRE_VERSION or isinstance(version, bool):
-        raise MessageError(f"unsupported version {version!r} (this reader knows {WIRE_VERSION})")
-    return obj
+    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= newest:
+        known = WIRE_VERSION if newest == WIRE_VERSION else f"1 to {newest}"
+        raise MessageError(f"unsupported version {version!r} (this reader knows {known})")
+    return obj, version
 
 
 def _frame_binary(magic: bytes, first: bytes, rest: bytes) -> bytes:
@@ -443,20 +452,36 @@ Text = Annotated[str, AfterValidator(lambda text: text[:MAX_TEXT])]
 
 
 class _JsonMessage:
-    """encode/decode of a pydantic dataclass as a versioned JSON object."""
+    """encode/decode of a pydantic dataclass as a versioned JSON object.
+
+    ``VERSION`` is raised when a message gains fields (``ADDED_IN`` says which version added
+    each, and they need defaults), so that a reader of the old version refuses the new one
+    instead of misreading it, and a new reader still reads what old senders send.
+    """
 
     ENCODING: ClassVar[str]
+    VERSION: ClassVar[int] = WIRE_VERSION
+    ADDED_IN: ClassVar[Mapping[str, int]] = {}
     __pydantic_validator__: ClassVar[SchemaValidator]
     __pydantic_serializer__: ClassVar[SchemaSerializer]
 
     def encode(self) -> bytes:
         fields = self.__pydantic_serializer__.to_python(self, mode="json")
-        return orjson.dumps({"v": WIRE_VERSION, **fields})
+        return orjson.dumps({"v": self.VERSION, **fields})
+
+    @classmethod
+    def _check_version(cls, obj: Mapping[str, Any], version: int) -> None:
+        """Refuse fields that ``version`` of the message did not have."""
+        later = sorted(k for k in obj if cls.ADDED_IN.get(k, WIRE_VERSION) > version)
+        if later:
+            raise MessageError(f"fields {later} are not in version {version}")
 
     @classmethod
     def decode(cls, data: bytes) -> Self:
         with _decoding(cls.__name__):
-            message = cls.__pydantic_validator__.validate_python(_load_object(data))
+            obj, version = _load_versioned(data, cls.VERSION)
+            cls._check_version(obj, version)
+            message = cls.__pydantic_validator__.validate_python(obj)
             if not isinstance(message, cls):
                 raise MessageError(f"decoded {type(message).__name__}, not {cls.__name__}")
             return message
@@ -503,14 +528,34 @@ class Announce(_JsonMessage):
         return (pin.version, pin.sha256) if pin is not None else (self.active, self.sha256)
 
 
-EventKind = Literal["started", "activated", "refused", "fallback", "fetch_failed"]
+EventKind = Literal[
+    "started",
+    "activated",
+    "refused",
+    "fallback",
+    "fetch_failed",
+    "probation_started",
+    "probation_passed",
+    "probation_refused",
+    "rolled_back_collapse",
+]
+_EVENT_KINDS_V1 = frozenset({"started", "activated", "refused", "fallback", "fetch_failed"})
+MAX_FIGURES = 32
+FigureName = Annotated[str, StringConstraints(min_length=1, max_length=64)]
 
 
 @pydantic_dataclass(frozen=True, config=_STRICT_JSON)
 class ModelEvent(_JsonMessage):
-    """Edge -> anyone: what the edge runs, and what it refused and why."""
+    """Edge -> anyone: what the edge runs, and what it refused and why.
 
-    ENCODING: ClassVar[str] = _encoding(_JSON, "ModelEvent")
+    Version 2 added the probation kinds, ``channel`` (whose version it is: the trainer marks
+    a refusal in that channel's registry) and ``figures`` (the numbers behind a probation or
+    collapse decision, by name). A version-1 event reads as one of no channel, no figures.
+    """
+
+    VERSION: ClassVar[int] = 2
+    ADDED_IN: ClassVar[Mapping[str, int]] = {"channel": 2, "figures": 2}
+    ENCODING: ClassVar[str] = _encoding(_JSON, "ModelEvent", VERSION)
 
     robot: RobotName
     stamp_ns: Stamp
@@ -518,6 +563,16 @@ class ModelEvent(_JsonMessage):
     version: Version | None
     sha256: Sha256 | None
     reason: Text
+    channel: ChannelName | None = None
+    figures: Annotated[Mapping[FigureName, FiniteFloat], Field(max_length=MAX_FIGURES)] = (
+        dataclasses.field(default_factory=dict)
+    )
+
+    @classmethod
+    def _check_version(cls, obj: Mapping[str, Any], version: int) -> None:
+        super()._check_version(obj, version)
+        if version < 2 and obj.get("kind") not in _EVENT_KINDS_V1:
+            raise MessageError(f"kind {obj.get('kind')!r} is not in version {version}")
 
 
 RoundPhase = Literal["training", "validating", "published", "rejected", "superseded", "failed"]

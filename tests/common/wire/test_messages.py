@@ -245,6 +245,16 @@ def control_messages() -> list[object]:
         Announce("c", 1, SHA_B, {}, 0, 0, "t"),
         ModelEvent("r1", 5, "refused", 4, SHA_A, "signed by unknown key 0011"),
         ModelEvent("r1", 5, "started", None, None, ""),
+        ModelEvent(
+            "r1",
+            6,
+            "probation_refused",
+            4,
+            SHA_A,
+            "AP0.5 0.210 vs 0.402: -0.192 [90% -0.260, -0.120], 60 frames, 400 people",
+            channel="site-a",
+            figures={"candidate": 0.21, "reference": 0.402, "low": -0.26, "people": 400.0},
+        ),
         RoundProgress("demo", "gpu0", 1, 1, "training", 40, 120, None, 7),
         RoundProgress("demo", "gpu0", 2, 2, "published", 2, 2, 3, 8, "AP0.5 0.61 >= active 0.55"),
         RegistryReply("site-a", 2, {"r2": 1}, [summary(1), summary(2)], [audit], None),
@@ -257,10 +267,44 @@ def control_messages() -> list[object]:
 def test_control_messages_round_trip(message: object) -> None:
     cls = type(message)
     data = message.encode()  # type: ignore[attr-defined]
-    assert orjson.loads(data)["v"] == 1
+    version = cls.VERSION  # type: ignore[attr-defined]
+    assert orjson.loads(data)["v"] == version
     assert cls.decode(data) == message  # type: ignore[attr-defined]
-    expected = f"application/json;rangeteach.{cls.__name__}/1"
+    expected = f"application/json;rangeteach.{cls.__name__}/{version}"
     assert expected == cls.ENCODING  # type: ignore[attr-defined]
+
+
+V1_EVENT = {
+    "v": 1,
+    "robot": "r1",
+    "stamp_ns": 5,
+    "kind": "refused",
+    "version": 4,
+    "sha256": SHA_A,
+    "reason": "unsigned",
+}
+
+
+def test_a_model_event_of_version_1_still_reads_and_newer_fields_need_version_2() -> None:
+    assert ModelEvent.VERSION == 2 and ModelEvent.ENCODING.endswith("ModelEvent/2")
+    old = ModelEvent.decode(orjson.dumps(V1_EVENT))  # an edge of the previous release
+    assert old == ModelEvent("r1", 5, "refused", 4, SHA_A, "unsigned")
+    assert (old.channel, old.figures) == (None, {})
+    later = [
+        {**V1_EVENT, "channel": "site-a"},
+        {**V1_EVENT, "figures": {"low": -0.1}},
+        {**V1_EVENT, "kind": "probation_refused"},
+        {**V1_EVENT, "v": 3},
+        {**V1_EVENT, "v": 0},
+        {**V1_EVENT, "v": True},
+    ]
+    for payload in later:
+        with pytest.raises(MessageError, match="ModelEvent.*version"):
+            ModelEvent.decode(orjson.dumps(payload))
+    assert ModelEvent.decode(orjson.dumps({**V1_EVENT, "v": 2, "channel": "site-a"})).channel
+    with pytest.raises(MessageError, match="figures"):
+        too_many = {f"f{i}": 1.0 for i in range(33)}
+        ModelEvent.decode(orjson.dumps({**V1_EVENT, "v": 2, "figures": too_many}))
 
 
 def test_round_progress_knows_when_a_round_ended() -> None:
@@ -400,14 +444,16 @@ def test_json_fields_of_the_wrong_kind_are_message_errors(message: object) -> No
         cls.decode(orjson.dumps({**valid, "extra": 1}))  # type: ignore[attr-defined]
 
 
-@pytest.mark.parametrize("version", [0, 2, "1", None, True])
+@pytest.mark.parametrize("version", [0, "next", "1", None, True])
 def test_other_json_versions_are_refused(version: object) -> None:
     for message in control_messages():
-        body = {**orjson.loads(message.encode()), "v": version}  # type: ignore[attr-defined]
+        newest = type(message).VERSION  # type: ignore[attr-defined]
+        v = newest + 1 if version == "next" else version
+        body = {**orjson.loads(message.encode()), "v": v}  # type: ignore[attr-defined]
         with pytest.raises(MessageError, match="version"):
             type(message).decode(orjson.dumps(body))  # type: ignore[attr-defined]
     detections = DetectionsMsg("r", 1, 1, np.zeros((1, 2)), np.ones(1), 1)
-    body = {**orjson.loads(detections.encode()), "v": version}
+    body = {**orjson.loads(detections.encode()), "v": 2 if version == "next" else version}
     with pytest.raises(MessageError, match="version"):
         DetectionsMsg.decode(orjson.dumps(body))
 

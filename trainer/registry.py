@@ -4,7 +4,8 @@ Layout, per channel, under ``ROOT/CHANNEL/``::
 
     versions/000001/{model.safetensors, manifest.json}   signed; written as .tmp-000001, renamed
     state.json     {active, pins, next_version, activation}, replaced atomically
-    audit.jsonl    one AuditEntry per line: every activation, rollback, pin and unpin
+    audit.jsonl    one AuditEntry per line: every activation, rollback, pin and unpin, and
+                   the refusals robots reported (marks that change nothing)
 
 Crash safety. A version number is reserved in ``state.json`` before its directory is
 written, so a number is never handed out twice, whatever is interrupted. The audit log is
@@ -99,7 +100,9 @@ class RegistryState(BaseModel):
 
 
 def apply_entry(state: RegistryState, entry: AuditEntry) -> RegistryState:
-    """The state after an audited change."""
+    """The state after an audited change (a refusal is a mark: it changes nothing)."""
+    if entry.action == "refused":
+        return state
     pins = dict(state.pins)
     active = state.active
     if entry.action in ("activate", "rollback"):
@@ -334,6 +337,44 @@ class ChannelRegistry:
             if current is None:
                 return None
             return self._record("unpin", current, self.active(), robot, by, reason)
+
+    def mark_refused(
+        self, version: int, sha256: str, *, robot: str, by: str, reason: str
+    ) -> AuditEntry | None:
+        """Note in the audit log that ``robot`` refused ``version`` (its probation failed or
+        it rolled the version back); None if that robot's refusal is already noted.
+
+        A mark for the operator (``rangeteach models show``), never a change of what runs:
+        the state, and so the announcement and its activation counter, stay as they are.
+        The report comes from a robot and is not authenticated, so it is trusted for nothing
+        more than this. RegistryOpError if the channel has no such version.
+        """
+        check_name(robot, "robot")
+        with self._lock:
+            known = self.manifest(version).sha256
+            if known != sha256:
+                raise RegistryOpError(
+                    f"channel {self.channel} version {version} has sha256 {known[:12]}, "
+                    f"not {sha256[:12]}"
+                )
+            if any(
+                e.action == "refused" and e.to_version == version and e.robot == robot
+                for e in self.audit()
+            ):
+                return None
+            entry = AuditEntry(
+                activation=self._state.activation,  # not an activation: the counter stays
+                stamp_ns=self._clock_ns(),
+                by=by,
+                action="refused",
+                from_version=self._state.active,
+                to_version=version,
+                robot=robot,
+                reason=reason,
+            )
+            _append_synced(self.directory / AUDIT_FILE, _AUDIT.dump_json(entry) + b"\n")
+            _log.warning("%s: %s refused version %d: %s", self.channel, robot, version, reason)
+            return entry
 
     def _record(
         self,

@@ -41,8 +41,9 @@ def zenoh_settings(connect: str | None, config_file: Path | None) -> ZenohSettin
 # ---------------------------------------------------------------- output
 
 
-def format_reply(reply: RegistryReply, action: str) -> str:
-    """The channel as a table of versions, its pins and its latest audit entries."""
+def format_reply(reply: RegistryReply, action: str, shown: int | None = None) -> str:
+    """The channel as a table of versions, its pins and its latest audit entries; for
+    ``show``, the robots that refused the version shown."""
     lines = [
         f"channel {reply.channel}: active version {reply.active}",
         "",
@@ -56,6 +57,10 @@ def format_reply(reply: RegistryReply, action: str) -> str:
     if reply.audit and action != "show":
         lines += ["", "audit (newest last):"]
         lines += [_audit_row(e) for e in reply.audit[-AUDIT_SHOWN:]]
+    refusals = [e for e in reply.audit or () if e.action == "refused" and e.to_version == shown]
+    if action == "show" and refusals:
+        lines += ["", "refused by robots (their own reports, not authenticated):"]
+        lines += [_audit_row(e) for e in refusals]
     if reply.manifest is not None:
         lines += ["", "manifest:", json.dumps(reply.manifest, indent=2)]
     if reply.note:
@@ -80,6 +85,8 @@ def _version_row(v: VersionSummary) -> str:
 
 def _audit_row(e: AuditEntry) -> str:
     when = datetime.fromtimestamp(e.stamp_ns / 1e9, UTC).strftime("%Y-%m-%d %H:%M:%S")
+    if e.action == "refused":  # a robot's report, not an activation: no number of its own
+        return f"  {when} {e.robot} refused version {e.to_version} (by {e.by}): {e.reason}"
     target = f" for {e.robot}" if e.robot else ""
     why = f": {e.reason}" if e.reason else ""
     return (
@@ -130,5 +137,5 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         print(orjson.dumps(orjson.loads(reply.encode()), option=orjson.OPT_INDENT_2).decode())
     else:
-        print(format_reply(reply, args.registry_op))
+        print(format_reply(reply, args.registry_op, args.version))
     return 0

@@ -11,8 +11,9 @@ and a u32 length of the part after it (little-endian). ``ScanMsg`` is the datase
 can be logged without re-encoding. JSON messages are objects with ``"v"``, the message's
 version (1 unless its class says otherwise, and its ``ENCODING`` names it too); decoders
 read every version up to their own, each with the fields it had (fields added later take
-their defaults), and reject newer versions and unknown fields. Nested dataset payloads (boxes, odometry, truth)
-are embedded verbatim as the dataset writes them (``common.data.dataset``).
+their defaults), and reject newer versions and unknown fields. Nested dataset payloads
+(boxes, odometry, truth) are embedded verbatim as the dataset writes them
+(``common.data.dataset``).
 """
 
 from __future__ import annotations
@@ -641,7 +642,9 @@ class WeightsBundle:
 # ---------------------------------------------------------------- registry queries
 
 RegistryOp = Literal["list", "show", "rollback", "pin", "unpin"]
-AuditAction = Literal["activate", "rollback", "pin", "unpin"]
+# ``refused``: a robot reported that it refused a version on probation or rolled it back; a
+# mark for the operator, never a change of what runs.
+AuditAction = Literal["activate", "rollback", "pin", "unpin", "refused"]
 _NEEDS_VERSION = frozenset({"show", "rollback", "pin"})
 _NEEDS_ROBOT = frozenset({"pin", "unpin"})
 
@@ -726,9 +729,14 @@ class AuditEntry:
 
 @pydantic_dataclass(frozen=True, config=_STRICT_JSON)
 class RegistryReply(_JsonMessage):
-    """The registry's answer to any op: the channel's state after it."""
+    """The registry's answer to any op: the channel's state after it.
 
-    ENCODING: ClassVar[str] = _encoding(_JSON, "RegistryReply")
+    Version 2: audit entries may be robots' refusals (action ``refused``), which a
+    version-1 reader could not read.
+    """
+
+    VERSION: ClassVar[int] = 2
+    ENCODING: ClassVar[str] = _encoding(_JSON, "RegistryReply", VERSION)
 
     channel: ChannelName
     active: Version

@@ -19,6 +19,7 @@ from common.perception.weights import (
     parse_manifest,
     save_weights,
 )
+from common.wire.cli import format_reply
 from common.wire.messages import AuditEntry, RegistryRequest
 from common.wire.signing import verify_manifest
 from trainer.registry import (
@@ -262,3 +263,39 @@ def test_requests_reply_the_channel_state_or_a_clear_error(
         registry.handle("nope", RegistryRequest(op="list"))
     with pytest.raises(RegistryOpError, match="no version 7"):
         registry.handle(CHANNEL, RegistryRequest(op="rollback", version=7))
+
+
+def test_a_robots_refusal_is_a_mark_that_changes_nothing_that_runs(
+    tmp_path: Path, seeded: ChannelRegistry, models: list[Path], key: Ed25519PrivateKey
+) -> None:
+    add(seeded, models[1])
+    seeded.activate(2, by="trainer", reason="round")
+    before, announced = seeded.state, seeded.announce("t")
+    sha = seeded.manifest(2).sha256
+    entry = seeded.mark_refused(2, sha, robot="r7", by="edge r7", reason="probation: -0.19")
+    assert entry is not None
+    assert (entry.action, entry.robot, entry.from_version, entry.to_version) == (
+        "refused",
+        "r7",
+        2,
+        2,
+    )
+    assert seeded.mark_refused(2, sha, robot="r7", by="edge r7", reason="again") is None
+    assert seeded.mark_refused(2, sha, robot="r8", by="edge r8", reason="too") is not None
+    after = seeded.announce("t")
+    assert seeded.state == before and seeded.active() == 2
+    assert (after.active, after.activation) == (announced.active, announced.activation)
+    assert [e.action for e in seeded.audit()] == ["activate", "activate", "refused", "refused"]
+    reopened = open_registry(tmp_path, key)  # recovery re-applies nothing for a mark
+    assert reopened.state == before
+    with pytest.raises(RegistryOpError, match="sha256"):
+        seeded.mark_refused(2, "0" * 64, robot="r7", by="edge r7", reason="")
+    with pytest.raises(RegistryOpError, match="no version 9"):
+        seeded.mark_refused(9, sha, robot="r7", by="edge r7", reason="")
+    # What the operator reads: the refusal under `models show`, and in the audit list.
+    reply = ModelRegistry({CHANNEL: seeded}, "t").reply(CHANNEL)
+    shown = format_reply(reply, "show", 2)
+    assert "r7 refused version 2 (by edge r7): probation: -0.19" in shown
+    assert "r8 refused version 2" in shown and "not authenticated" in shown
+    assert "refused" not in format_reply(reply, "show", 1)
+    assert "r7 refused version 2" in format_reply(reply, "list")

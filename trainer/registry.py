@@ -48,6 +48,8 @@ from common.wire.messages import (
     Announce,
     AuditAction,
     AuditEntry,
+    EventKind,
+    ModelEvent,
     PinnedVersion,
     RegistryReply,
     RegistryRequest,
@@ -64,6 +66,9 @@ _VERSION_DIR = re.compile(r"[0-9]{6,}")
 _TMP_DIR = re.compile(r"\.tmp-([0-9]{6,})")
 _AUDIT = TypeAdapter(AuditEntry)
 AUDIT_REPLY_ENTRIES = 50  # newest audit entries in a list reply
+# What a robot reports that the registry marks: it refused the version on probation, or
+# rolled it back when its detections collapsed.
+MARKED_EVENTS: frozenset[EventKind] = frozenset({"probation_refused", "rolled_back_collapse"})
 
 
 class RegistryOpError(ValueError):
@@ -515,6 +520,22 @@ class ModelRegistry:
 
     def announce(self, channel: str) -> Announce:
         return self.channel(channel).announce(self.trainer)
+
+    def note_event(self, event: ModelEvent) -> AuditEntry | None:
+        """Mark a robot's refusal in its channel's audit log (``ChannelRegistry.mark_refused``);
+        None for events that are not refusals and for a refusal already noted.
+        RegistryOpError if the event names no channel or version this trainer has."""
+        if event.kind not in MARKED_EVENTS:
+            return None
+        if event.channel is None or event.version is None or event.sha256 is None:
+            raise RegistryOpError(f"{event.kind} of {event.robot} names no channel and version")
+        return self.channel(event.channel).mark_refused(
+            event.version,
+            event.sha256,
+            robot=event.robot,
+            by=f"robot {event.robot}",
+            reason=f"{event.kind}: {event.reason}",
+        )
 
     def handle(
         self, channel: str, request: RegistryRequest

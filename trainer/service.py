@@ -11,6 +11,9 @@ training:
 - announcer: puts every channel's Announce at once on any change and every
   ``announce_interval_s`` (heartbeat; a restarted trainer republishes at start).
 - queries: answers announce, weights and registry queries from the inbox.
+- events: reads the robots' ModelEvents and marks each refusal (a version a robot refused
+  on probation or rolled back) in its channel's audit log. Robots are not authenticated
+  yet: a refusal is a mark for the operator and changes nothing that runs.
 
 Stopping (``stop``, SIGINT/SIGTERM in the entry point) ends a running round at its next
 step boundary without publishing, spools and acknowledges what was already received,
@@ -43,6 +46,7 @@ from common.wire.messages import (
     FrameAck,
     Keyframe,
     MessageError,
+    ModelEvent,
     RegistryError,
     RegistryReply,
     RegistryRequest,
@@ -121,6 +125,7 @@ class TrainerService:
         self._queries: BoundedQueue[tuple[QueryKind, zenoh.Query]] = BoundedQueue(
             config.inbox_queries
         )
+        self._robot_events: BoundedQueue[tuple[str, bytes]] = BoundedQueue(config.inbox_events)
         self._lock = threading.Lock()
         self._results: list[RoundResult] = []
         self._received: Counter[str] = Counter()
@@ -182,6 +187,7 @@ class TrainerService:
             ("rounds", self._round_loop),
             ("announce", self._announce_loop),
             ("queries", self._query_loop),
+            ("events", self._robot_event_loop),
         ]
         for name, target in workers:
             thread = threading.Thread(target=target, name=f"trainer-{name}", daemon=True)
@@ -239,6 +245,7 @@ class TrainerService:
 
         self._declared = [
             session.declare_subscriber(keys.ALL_FRAMES, self._on_frame),
+            session.declare_subscriber(keys.ALL_EVENTS, self._on_robot_event),
             session.declare_queryable(keys.ALL_ANNOUNCES, enqueue_query("announce")),
             session.declare_queryable(keys.ALL_WEIGHTS, enqueue_query("weights")),
             session.declare_queryable(keys.ALL_REGISTRIES, enqueue_query("registry")),
@@ -291,6 +298,10 @@ class TrainerService:
     def _on_frame(self, sample: zenoh.Sample) -> None:
         if not self._frames_in.put((str(sample.key_expr), sample.payload.to_bytes())):
             self.drops.drop("inbox_full", "ingest is behind; the edge resends unacked frames")
+
+    def _on_robot_event(self, sample: zenoh.Sample) -> None:
+        if not self._robot_events.put((str(sample.key_expr), sample.payload.to_bytes())):
+            self.drops.drop("events_full", "robots' events arrive faster than they are read")
 
     def _enqueue_query(self, kind: QueryKind, query: zenoh.Query) -> None:
         if not self._queries.put((kind, query)):
@@ -560,6 +571,35 @@ class TrainerService:
                 keys.model_registry(channel),
                 reply.encode(),
                 encoding=encoding(RegistryReply.ENCODING),
+            )
+
+    # ------------------------------------------------------------ robots' events
+
+    def _robot_event_loop(self) -> None:
+        while not self._stop.is_set():
+            item = self._robot_events.get(timeout=0.2)
+            if item is not None:
+                self._robot_event(*item)
+
+    def _robot_event(self, key: str, payload: bytes) -> None:
+        """Mark a robot's refusal in the registry; anything malformed is a counted drop."""
+        try:
+            robot = keys.robot_of(key)
+            event = ModelEvent.decode(payload)
+        except (ValueError, MessageError) as err:
+            self.drops.drop("garbage_event", f"{key}: {err}")
+            return
+        if event.robot != robot:
+            self.drops.drop("wrong_robot_event", f"{key} carries an event of {event.robot}")
+            return
+        try:
+            entry = self.registry.note_event(event)
+        except RegistryOpError as err:
+            self.drops.drop("refusal_not_ours", str(err))
+            return
+        if entry is not None:
+            self._event(
+                "refusal", {"channel": event.channel, **_AUDIT.dump_python(entry, mode="json")}
             )
 
     # ------------------------------------------------------------ event log

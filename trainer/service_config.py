@@ -66,6 +66,9 @@ class TrainerServiceConfig(BaseModel):
         default=2048, ge=1, description="keyframes queued for the spool; more drop (resent)"
     )
     inbox_queries: int = Field(default=256, ge=1, description="queries queued for answers")
+    inbox_events: int = Field(
+        default=256, ge=1, description="robots' model events queued to be read; more drop"
+    )
     stats_interval_s: float = Field(default=30.0, gt=0.0)
 
     @model_validator(mode="after")

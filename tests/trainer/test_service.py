@@ -22,8 +22,11 @@ from common.sim.simulation import simulate_frames
 from common.wire import bus, keys
 from common.wire.messages import (
     Announce,
+    AuditEntry,
+    EventKind,
     FrameAck,
     Keyframe,
+    ModelEvent,
     RegistryError,
     RegistryReply,
     RegistryRequest,
@@ -235,6 +238,41 @@ def test_rollback_by_query_is_audited_idempotent_and_announced(trained: Running)
     back = RegistryRequest(op="rollback", version=2, by="alice")
     assert registry_query(client, CHANNEL, back.to_parameters()).ok is not None
     assert wait_until(lambda: (a := client.latest()) is not None and a.active == 2, 3.0)
+
+
+def refusals(service: TrainerService) -> list[AuditEntry]:
+    return [e for e in service.registry.channel(CHANNEL).audit() if e.action == "refused"]
+
+
+def test_a_robots_refusal_is_marked_in_the_audit_log_and_changes_nothing(
+    trained: Running,
+) -> None:
+    service, client = trained.service, trained.client
+    registry = service.registry.channel(CHANNEL)
+    state, sha = registry.state, registry.manifest(1).sha256
+
+    def report(robot: str, kind: EventKind, sha256: str, channel: str | None = CHANNEL) -> None:
+        event = ModelEvent(robot, 1, kind, 1, sha256, "AP0.5 -0.2", channel=channel)
+        bus.put(client.session, keys.robot_events(robot), event.encode(), ModelEvent.ENCODING)
+
+    report("r9", "probation_started", sha)  # not a refusal: nothing to mark
+    report("r9", "probation_refused", "0" * 64)  # not the version the channel has
+    report("r9", "probation_refused", sha, channel="elsewhere")  # a channel of another trainer
+    bus.put(client.session, keys.robot_events("r9"), b"{garbage", ModelEvent.ENCODING)
+    wrong = ModelEvent("r8", 1, "probation_refused", 1, sha, "", channel=CHANNEL).encode()
+    bus.put(client.session, keys.robot_events("r9"), wrong, ModelEvent.ENCODING)
+    expected = {"garbage_event": 1, "wrong_robot_event": 1, "refusal_not_ours": 2}
+    drops = service.drops.counts
+    assert wait_until(lambda: all(drops().get(k) == n for k, n in expected.items()), 5.0)
+    assert refusals(service) == []
+    for _ in range(2):  # the edge reports once a boot; a repeat is not marked twice
+        report("r9", "probation_refused", sha)
+    report("r9", "rolled_back_collapse", sha)
+    assert wait_until(lambda: len(refusals(service)) == 1, 5.0)
+    [marked] = refusals(service)
+    assert (marked.robot, marked.to_version, marked.by) == ("r9", 1, "robot r9")
+    assert marked.reason == "probation_refused: AP0.5 -0.2"
+    assert registry.state == state  # a mark, not an activation
 
 
 @pytest.mark.parametrize(

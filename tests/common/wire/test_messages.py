@@ -299,7 +299,7 @@ def test_a_model_event_of_version_1_still_reads_and_newer_fields_need_version_2(
         {**V1_EVENT, "v": True},
     ]
     for payload in later:
-        with pytest.raises(MessageError, match="ModelEvent.*version"):
+        with pytest.raises(MessageError, match=r"ModelEvent.*version"):
             ModelEvent.decode(orjson.dumps(payload))
     assert ModelEvent.decode(orjson.dumps({**V1_EVENT, "v": 2, "channel": "site-a"})).channel
     with pytest.raises(MessageError, match="figures"):

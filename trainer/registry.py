@@ -102,6 +102,9 @@ class RegistryState(BaseModel):
     pins: dict[str, int] = Field(default_factory=dict)
     next_version: int = Field(1, ge=1)
     activation: int = Field(0, ge=0)
+    # The active version came from an operator's rollback, not from a round (announced:
+    # edges take it without probation). A state.json of before this field reads as False.
+    active_by_operator: bool = False
 
 
 def apply_entry(state: RegistryState, entry: AuditEntry) -> RegistryState:
@@ -109,14 +112,20 @@ def apply_entry(state: RegistryState, entry: AuditEntry) -> RegistryState:
     if entry.action == "refused":
         return state
     pins = dict(state.pins)
-    active = state.active
+    active, by_operator = state.active, state.active_by_operator
     if entry.action in ("activate", "rollback"):
-        active = entry.to_version
+        active, by_operator = entry.to_version, entry.action == "rollback"
     elif entry.action == "pin" and entry.robot is not None:
         pins[entry.robot] = entry.to_version
     elif entry.action == "unpin" and entry.robot is not None:
         pins.pop(entry.robot, None)
-    return state.model_copy(update={"active": active, "pins": pins, "activation": entry.activation})
+    update = {
+        "active": active,
+        "pins": pins,
+        "activation": entry.activation,
+        "active_by_operator": by_operator,
+    }
+    return state.model_copy(update=update)
 
 
 def version_name(version: int) -> str:
@@ -236,6 +245,7 @@ class ChannelRegistry:
                 activation=state.activation,
                 stamp_ns=self._clock_ns(),
                 trainer=trainer,
+                by_operator=state.active_by_operator,
             )
 
     def summary(self, version: int) -> VersionSummary:

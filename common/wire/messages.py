@@ -511,9 +511,15 @@ class Announce(_JsonMessage):
 
     ``activation`` increases with every activation, rollback and pin change, so an edge
     can ignore an announcement older than the one it acted on.
+
+    Version 2 added ``by_operator``: the active version was chosen by an operator (a
+    rollback), not published by a round. An edge puts a round's new version on probation
+    but takes an operator's choice, like a pin, at once.
     """
 
-    ENCODING: ClassVar[str] = _encoding(_JSON, "Announce")
+    VERSION: ClassVar[int] = 2
+    ADDED_IN: ClassVar[Mapping[str, int]] = {"by_operator": 2}
+    ENCODING: ClassVar[str] = _encoding(_JSON, "Announce", VERSION)
 
     channel: ChannelName
     active: Version
@@ -522,11 +528,16 @@ class Announce(_JsonMessage):
     activation: Annotated[int, Field(ge=0)]
     stamp_ns: Stamp
     trainer: TrainerName
+    by_operator: bool = False
 
     def wanted(self, robot: str) -> tuple[int, str]:
         """(version, sha256) that ``robot`` must run: its pin if any, else the active one."""
         pin = self.pins.get(robot)
         return (pin.version, pin.sha256) if pin is not None else (self.active, self.sha256)
+
+    def chosen_by_operator(self, robot: str) -> bool:
+        """Whether an operator chose what ``robot`` must run (its pin, or a rollback)."""
+        return robot in self.pins or self.by_operator
 
 
 EventKind = Literal[

@@ -155,12 +155,15 @@ def test_rollback_is_a_new_audited_activation_and_idempotent(
         1,
         "alice",
     )
-    assert seeded.active() == 1
+    assert seeded.active() == 1 and seeded.announce("t").by_operator
     assert seeded.rollback(1, by="alice", reason="again") is None
     history = seeded.audit()
     assert [e.action for e in history] == ["activate", "activate", "rollback"]
     assert [e.activation for e in history] == [1, 2, 3]
     assert seeded.announce("trainer").activation == 3
+    add(seeded, models[2])
+    seeded.activate(3, by="trainer", reason="a round")  # a round's version: not an operator's
+    assert not seeded.announce("trainer").by_operator
 
 
 def test_a_candidate_never_undoes_an_activation_made_while_it_trained(
@@ -181,7 +184,13 @@ def test_state_and_audit_files_are_whole_after_each_change(
     seeded.activate(2, by="t", reason="")
     seeded.pin("r1", 1, by="t", reason="")
     state = json.loads((seeded.directory / STATE_FILE).read_text())
-    assert state == {"active": 2, "pins": {"r1": 1}, "next_version": 3, "activation": 3}
+    assert state == {
+        "active": 2,
+        "pins": {"r1": 1},
+        "next_version": 3,
+        "activation": 3,
+        "active_by_operator": False,
+    }
     lines = (seeded.directory / AUDIT_FILE).read_bytes().splitlines()
     assert [orjson.loads(line)["action"] for line in lines] == ["activate", "activate", "pin"]
     leftovers = [p.name for p in seeded.directory.rglob("*") if p.name.startswith(".")]

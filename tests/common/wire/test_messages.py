@@ -243,6 +243,7 @@ def control_messages() -> list[object]:
         FrameAck("r1", "b00t", ()),
         announce(),
         Announce("c", 1, SHA_B, {}, 0, 0, "t"),
+        Announce("c", 1, SHA_B, {}, 4, 0, "t", by_operator=True),
         ModelEvent("r1", 5, "refused", 4, SHA_A, "signed by unknown key 0011"),
         ModelEvent("r1", 5, "started", None, None, ""),
         ModelEvent(
@@ -321,6 +322,14 @@ def test_announce_says_what_each_robot_runs() -> None:
     a = announce()
     assert a.wanted("r2") == (1, SHA_B)
     assert a.wanted("r1") == (3, SHA_A)
+    assert a.chosen_by_operator("r2") and not a.chosen_by_operator("r1")  # r2's pin
+    rolled_back = dataclasses.replace(a, by_operator=True)
+    assert rolled_back.chosen_by_operator("r1")
+    v1 = {**orjson.loads(a.encode()), "v": 1}
+    del v1["by_operator"]
+    assert Announce.decode(orjson.dumps(v1)) == a  # a trainer of the previous release
+    with pytest.raises(MessageError, match="not in version 1"):
+        Announce.decode(orjson.dumps({**v1, "by_operator": True}))
 
 
 def test_weights_bundle_round_trip() -> None:

@@ -13,3 +13,24 @@ stats_interval_s: 20.0
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5
   listen: [tcp/127.0.0.1:0]   # the demo passes --connect to the trainer's port
+# Probation sized so that a published version is decided within the demo: the edge detects
+# about 1.6 scans/s on a 2-core AVX2 CPU, the panorama camera has boxes with nearly every
+# scan and about 7 pseudo-labelled people in view, so 20 shadow scans on every scan (half
+# the detector's time while it lasts) take about 25 s, and the watch about 15 s.
+probation:
+  enabled: true
+  every_k: 1               # every scan with boxes...
+  cpu_share: 0.5           # ...as long as the shadow took at most half the thread's time
+  min_scans: 20
+  min_people: 100
+  max_scans: 200
+  radius: 0.5
+  tolerance: 0.02
+  margin: 0.05
+  confidence: 0.9
+  resamples: 200
+  seed: 0
+  watch_scans: 20
+  collapse_score: 0.5
+  collapse_rate_ratio: 0.2
+  collapse_top_score_ratio: 0.3

@@ -25,3 +25,23 @@ log:
   max_seconds: 600
 outbox_size: 256
 ack_timeout_s: 5.0
+# A version a round published first runs in shadow beside the running one, then is
+# watched once it takes over; an operator's rollback or pin runs at once (README, "Probation
+# on the robot"). These are the defaults, for a robot detecting 3-20 scans/s.
+probation:
+  enabled: true
+  every_k: 3               # the shadow runs on 1 in 3 scans that came with camera boxes...
+  cpu_share: 0.3           # ...while it has used at most 30 % of the detector thread's time
+  min_scans: 100           # decide once after 100 shadow scans...
+  min_people: 200          # ...with 200 pseudo-labelled people in the cameras' views
+  max_scans: 2000          # fewer people than that in 2000 shadow scans: refused
+  radius: 0.5              # AP0.5, as the trainer's gate
+  tolerance: 0.02          # takes over if AP(new) - AP(running) >= -0.02...
+  margin: 0.05             # ...and the 90 % interval's low end >= -0.05
+  confidence: 0.9
+  resamples: 200
+  seed: 0
+  watch_scans: 300         # then watched for 300 scans against the version it replaced:
+  collapse_score: 0.5      # detections scoring >= 0.5 per scan...
+  collapse_rate_ratio: 0.2     # ...below 0.2 x the replaced version's, or
+  collapse_top_score_ratio: 0.3  # the mean top score below 0.3 x its: rolled back

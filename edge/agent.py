@@ -9,7 +9,12 @@ Threads, and why each exists:
 - ``detect``: takes the newest scan (older ones are counted as dropped, never queued),
   installs a model handed over by the follower between two scans, runs the detector,
   publishes and logs the detections. A bad scan, a failing model or a garbage message is
-  counted and logged; nothing stops this loop.
+  counted and logged; nothing stops this loop. Then, only after the detections are out,
+  a version on probation runs in shadow on the same scan when it is due and within its
+  share of this thread's time (``edge.probation``): the shadow never delays the running
+  version's detections of a scan; what it costs the loop, the newest-scan slot turns into
+  a lower detection rate, never into latency. The watch of a version that just took over
+  runs here too.
 - ``uplink``: sends keyframes (``BLOCK``, ``DATA_LOW``) and resends those the trainer has
   not acknowledged; applies acknowledgements.
 - the follower's worker (``edge.follower``): announcements, fetch, verification, loading.
@@ -25,7 +30,7 @@ import secrets
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -39,6 +44,7 @@ from common.data.frame import Frame
 from common.data.runlog import RunLog
 from common.data.sensors import LidarSpec, Rig
 from common.perception.detector import Detector, ScanDetections, ScanError, check_scan
+from common.perception.pseudo_labels import ConvergenceError, pseudo_truth
 from common.perception.weights import ScanGeometry
 from common.wire import bus, keys
 from common.wire.inbox import BoundedQueue, DropCounter, LatestSlot
@@ -54,7 +60,18 @@ from common.wire.messages import (
 from common.wire.signing import load_public_key
 from edge.cache import ModelCache
 from edge.config import EdgeConfig
-from edge.follower import ModelFollower, RunningModel
+from edge.follower import Handover, ModelFollower, RunningModel
+from edge.probation import (
+    DetectionStats,
+    ShadowEvidence,
+    StatsWindow,
+    collapse_problem,
+    decide,
+    in_views,
+    shadow_due,
+    stats_figures,
+    within_budget,
+)
 from edge.recorder import Recorder
 from edge.sources.base import Source, SourceFrame
 from edge.uplink import KeyframeDecimator, Outbox
@@ -78,6 +95,30 @@ class _Trial:
 
     model: RunningModel
     previous: RunningModel | None
+    baseline: DetectionStats | None  # the previous version's, when the new one is watched
+
+
+@dataclass
+class _Probation:
+    """A version in shadow beside the running one (``edge.probation``)."""
+
+    model: RunningModel
+    detector: Detector  # its own: a multi-scan model's memory sees only the shadow scans
+    beside: RunningModel | None  # the running version its evidence compares it with
+    evidence: ShadowEvidence = field(default_factory=ShadowEvidence)
+    scans_with_boxes: int = 0
+    shadow_s: float = 0.0  # in the shadow: detecting, labelling, deciding
+    busy_s: float = 0.0  # of the detector thread since the probation began, shadow included
+    over_budget: int = 0
+
+
+@dataclass(frozen=True)
+class _Watch:
+    """A version that just took over, watched against the one it replaced."""
+
+    model: RunningModel
+    previous: RunningModel  # the last known good: where a collapse goes back to
+    baseline: DetectionStats
 
 
 @dataclass(frozen=True)
@@ -101,6 +142,10 @@ class EdgeStats:
     model_sha256: str | None
     swaps: int
     last_activation_ms: float | None  # hand-off to the first detections with the new model
+    probation_version: int | None  # in shadow now
+    watched_version: int | None  # took over and is watched now
+    shadow_scans: int  # detected by versions in shadow
+    shadow_over_budget: int  # due, but skipped: the shadow had used its share of the time
     loop_overhead_ms_p50: float | None  # per scan, everything but the detector call
     loop_overhead_ms_p99: float | None
     detector_ms_p50: float | None  # cutouts + network + NMS
@@ -129,7 +174,7 @@ class EdgeAgent:
         self._finished = threading.Event()
         self._drops = DropCounter(f"edge {config.robot}")
         self._latest: LatestSlot[_TakenScan] = LatestSlot()
-        self._handoff: LatestSlot[RunningModel] = LatestSlot()
+        self._handoff: LatestSlot[Handover] = LatestSlot()
         self._acks: BoundedQueue[bytes] = BoundedQueue(ACK_INBOX_SIZE)
         self._outbox = Outbox(config.outbox_size, config.ack_timeout_s)
         self._decimator = KeyframeDecimator(config.keyframe_hz)
@@ -151,6 +196,9 @@ class EdgeAgent:
         self._running: RunningModel | None = None
         self._detector: Detector | None = None
         self._trial: _Trial | None = None
+        self._probation: _Probation | None = None
+        self._watch: _Watch | None = None
+        self._recent = self._stats_window()  # of the running version since it took over
         self._geometry: tuple[LidarSpec, ScanGeometry] | None = None
         self._last_sensor_ns = 0
         self._last_boxes: dict[str, int] = {}
@@ -172,6 +220,8 @@ class EdgeAgent:
         self._keyframes_sent = 0
         self._keyframes_resent = 0
         self._swaps = 0
+        self._shadow_scans = 0
+        self._shadow_over_budget = 0
         self._last_activation_ms: float | None = None
         self._overhead_ms: deque[float] = deque(maxlen=TIMING_WINDOW)
         self._detector_ms: deque[float] = deque(maxlen=TIMING_WINDOW)
@@ -235,7 +285,7 @@ class EdgeAgent:
         _log.info("edge %s stopped: %s", self.config.robot, self.stats())
 
     def stats(self) -> EdgeStats:
-        model = self._running
+        model, probation, watch = self._running, self._probation, self._watch
         return EdgeStats(
             frames_read=self._frames_read,
             scans_taken=self._scans_taken,
@@ -254,6 +304,10 @@ class EdgeAgent:
             model_sha256=None if model is None else model.sha256,
             swaps=self._swaps,
             last_activation_ms=self._last_activation_ms,
+            probation_version=None if probation is None else probation.model.version,
+            watched_version=None if watch is None else watch.model.version,
+            shadow_scans=self._shadow_scans,
+            shadow_over_budget=self._shadow_over_budget,
             loop_overhead_ms_p50=_percentile(self._overhead_ms, 50),
             loop_overhead_ms_p99=_percentile(self._overhead_ms, 99),
             detector_ms_p50=_percentile(self._detector_ms, 50),
@@ -355,11 +409,18 @@ class EdgeAgent:
         started = time.perf_counter()
         self._scans_taken += 1
         self._install_handed_over()
-        if self._run_model(taken, started) == "rolled_back":
-            self._run_model(taken, started)  # the restored model takes the scan: none is missed
+        result = self._run_model(taken, started)
+        if result == "rolled_back":
+            result = self._run_model(taken, started)  # the restored model takes the scan
+        if isinstance(result, ScanDetections):  # out: now what may wait on the next scan
+            self._watch_step()
+            self._shadow_step(taken, result, started)
 
-    def _run_model(self, taken: _TakenScan, started: float) -> Literal["done", "rolled_back"]:
-        """Detect, publish and log one scan with the running model."""
+    def _run_model(
+        self, taken: _TakenScan, started: float
+    ) -> ScanDetections | Literal["done", "rolled_back"]:
+        """Detect, publish and log one scan with the running model; its detections once
+        they are out ("done" without any, "rolled_back" if the model failed its trial)."""
         detector, model = self._detector, self._running
         if detector is None or model is None:
             self._scans_without_model += 1
@@ -382,10 +443,11 @@ class EdgeAgent:
         self._confirm_trial(model, returned)
         self._scans_detected += 1
         self._output(detections, model, latency_s=returned - taken.arrived)
+        self._recent.add(detections.scores)
         done = time.perf_counter()
         self._detector_ms.append(1e3 * (returned - called))
         self._overhead_ms.append(1e3 * ((called - started) + (done - returned)))
-        return "done"
+        return detections
 
     def _output(self, detections: ScanDetections, model: RunningModel, latency_s: float) -> None:
         robot = self.config.robot
@@ -415,12 +477,41 @@ class EdgeAgent:
         return known[1]
 
     def _install_handed_over(self) -> None:
-        """Swap in a model the follower loaded: between two scans, one reference assignment."""
-        model = self._handoff.take(timeout=0)
-        if model is not None:
-            self._trial = _Trial(model, self._running)
-            self._install(model)
-            self._swaps += 1
+        """Take a model the follower loaded, between two scans: into the shadow, or swapped
+        in (one reference assignment, no pause). The newest handover ends a probation."""
+        handover = self._handoff.take(timeout=0)
+        if handover is None:
+            return
+        model, running = handover.model, self._running
+        replaced = None if self._probation is None else self._probation.model
+        self._probation = None
+        if running is not None and model.key == running.key:
+            return  # the channel wants what runs: a probation, if any, is over
+        if handover.admission == "probation" and running is not None:
+            detector = Detector(model.loaded, device=self.config.device)
+            self._probation = _Probation(model, detector, running)
+            self._follower.probation_started(model, running, replaced)
+            return
+        self._watch = None  # a version handed over directly ends the watch of another
+        watched = handover.admission == "watched"
+        self._trial = _Trial(model, running, self._baseline() if watched else None)
+        self._swap_to(model)
+
+    def _swap_to(self, model: RunningModel | None) -> None:
+        self._install(model)
+        self._recent = self._stats_window()
+        self._swaps += 1
+
+    def _stats_window(self) -> StatsWindow:
+        probation = self.config.probation
+        return StatsWindow(probation.watch_scans, probation.collapse_score)
+
+    def _baseline(self) -> DetectionStats | None:
+        """The running version's statistics, if it ran a whole watch's worth of scans."""
+        scans = self.config.probation.watch_scans
+        if scans == 0 or self._running is None or len(self._recent) < scans:
+            return None
+        return self._recent.stats()
 
     def _install(self, model: RunningModel | None) -> None:
         self._running = model
@@ -438,7 +529,10 @@ class EdgeAgent:
         self._trial = None
         activation_s = now - model.ready_at
         self._last_activation_ms = 1e3 * activation_s
-        self._follower.activated(model, activation_s)
+        watched = trial.previous is not None and trial.baseline is not None
+        if trial.previous is not None and trial.baseline is not None:
+            self._watch = _Watch(model, trial.previous, trial.baseline)
+        self._follower.activated(model, activation_s, watched=watched)
 
     def _model_failed(self, model: RunningModel, err: Exception) -> Literal["done", "rolled_back"]:
         """A model that fails its first scan is rolled back; later failures are counted."""
@@ -449,8 +543,105 @@ class EdgeAgent:
             return "done"
         self._trial = None
         self._install(trial.previous)
+        self._recent = self._stats_window()
         self._follower.failed(model, trial.previous, f"failed on its first scan: {err!r}")
         return "rolled_back"
+
+    # ------------------------------------------------------------ probation and watch
+
+    def _shadow_step(self, taken: _TakenScan, active: ScanDetections, started: float) -> None:
+        """The version on probation on this scan, if due and within its share of the time;
+        scored with the running version's detections against the scan's pseudo-labels."""
+        probation, config = self._probation, self.config.probation
+        if probation is None:
+            return
+        probation.busy_s += time.perf_counter() - started
+        frame, rig = taken.item.frame, taken.item.rig
+        if not frame.boxes:
+            return  # no camera boxes, no pseudo-labels: nothing to score against
+        probation.scans_with_boxes += 1
+        if not shadow_due(probation.scans_with_boxes, config.every_k):
+            return
+        if not within_budget(probation.shadow_s, probation.busy_s, config.cpu_share):
+            probation.over_budget += 1
+            self._shadow_over_budget += 1
+            return
+        began = time.perf_counter()
+        try:
+            found = probation.detector(frame.scan)
+            if not (np.isfinite(found.xy).all() and np.isfinite(found.scores).all()):
+                raise ArithmeticError("non-finite detections")
+        except Exception as err:  # a version that fails in shadow never runs here
+            self._end_probation(probation, False, f"failed in shadow: {err!r}", {})
+            return
+        try:  # boxes of a camera the rig lacks, labels that would not settle: not scored
+            scored = (
+                in_views(frame, rig, found.xy, found.scores),
+                in_views(frame, rig, active.xy, active.scores),
+                pseudo_truth(frame, rig),
+            )
+        except (ConvergenceError, KeyError, ValueError) as err:
+            self._drops.drop("shadow_unlabelled", repr(err))
+            return
+        if probation.beside is not self._running:
+            # The version it is compared with changed (a fallback, a rollback): start over.
+            probation.beside, probation.evidence = self._running, ShadowEvidence()
+        probation.evidence.add(*scored)
+        self._shadow_scans += 1
+        decision = decide(probation.evidence, config)
+        spent = time.perf_counter() - began
+        probation.shadow_s += spent
+        probation.busy_s += spent
+        if decision is not None:
+            self._end_probation(probation, decision.passed, decision.reason, decision.figures)
+
+    def _end_probation(
+        self, probation: _Probation, passed: bool, reason: str, figures: Mapping[str, float]
+    ) -> None:
+        """Refuse the version, or let it take over (watched against the one it replaces)."""
+        self._probation = None
+        figures = {
+            **figures,
+            "shadow_s": probation.shadow_s,
+            "busy_s": probation.busy_s,
+            "over_budget": float(probation.over_budget),
+        }
+        previous, baseline = self._running, self._baseline()
+        watched = passed and previous is not None and baseline is not None
+        if passed:
+            self._watch = None
+            self._swap_to(probation.model)
+            if previous is not None and baseline is not None:
+                self._watch = _Watch(probation.model, previous, baseline)
+        self._follower.probation_decided(
+            probation.model, passed=passed, reason=reason, figures=figures, watched=watched
+        )
+
+    def _watch_step(self) -> None:
+        """After a watch's worth of scans: commit the new version, or, collapsed next to
+        the version it replaced, go back to that one."""
+        watch = self._watch
+        if watch is None or watch.model is not self._running:
+            return
+        if len(self._recent) < self.config.probation.watch_scans:
+            return
+        self._watch = None
+        current = self._recent.stats()
+        figures = stats_figures(watch.baseline, current)
+        problem = collapse_problem(watch.baseline, current, self.config.probation)
+        if problem is None:
+            self._follower.watch_ended(
+                watch.model, restored=None, reason=current.describe(), figures=figures
+            )
+            return
+        self._swap_to(watch.previous)
+        reason = (
+            f"collapsed: {problem} ({current.describe()}; {watch.previous.describe()}: "
+            f"{watch.baseline.describe()})"
+        )
+        self._follower.watch_ended(
+            watch.model, restored=watch.previous, reason=reason, figures=figures
+        )
 
     # ------------------------------------------------------------ uplink thread
 
@@ -502,6 +693,8 @@ class EdgeAgent:
                 "version": event.version,
                 "sha256": event.sha256,
                 "reason": event.reason,
+                "channel": event.channel,
+                "figures": dict(event.figures),
             }
             self._recorder.event(self._last_sensor_ns, event.kind, payload)
 

@@ -72,6 +72,65 @@ class FetchConfig(BaseModel):
     backoff_s: float = Field(default=0.5, ge=0.0, description="doubles after each failure")
 
 
+class ProbationConfig(BaseModel):
+    """A round's new version on trial beside the running one, then watched once it runs.
+
+    In shadow, the new version detects every ``every_k``-th scan that came with camera
+    boxes, after the running version's detections are out, within ``cpu_share`` of the
+    detector thread's time. Both are scored against that scan's pseudo-labels inside the
+    cameras' views (the trainer's rule, a proxy for truth). After ``min_scans`` shadow scans
+    with ``min_people`` labelled people, the paired bootstrap interval of the AP difference
+    decides once: the new version takes over when the difference is at least
+    ``-tolerance`` and the interval's low end at least ``-margin``; otherwise it is refused
+    (also when ``max_scans`` shadow scans bring too few people, or it fails on a scan).
+    Then, for ``watch_scans`` scans, its detection statistics are compared with those of the
+    version it replaced: a collapse rolls back to that version (the last known good).
+    """
+
+    model_config = _FROZEN
+
+    enabled: bool = Field(
+        default=True, description="False: a new version runs at once (still watched)"
+    )
+    every_k: int = Field(default=3, ge=1, description="shadow every k-th scan with boxes")
+    cpu_share: float = Field(
+        default=0.3, gt=0.0, lt=1.0, description="of the detector thread's time, at most"
+    )
+    min_scans: int = Field(default=100, ge=1, description="shadow scans before deciding")
+    min_people: int = Field(default=200, ge=1, description="labelled people before deciding")
+    max_scans: int = Field(
+        default=2000, ge=1, description="shadow scans without min_people: refused"
+    )
+    radius: float = Field(default=0.5, gt=0.0, description="m, AP's match radius")
+    tolerance: float = Field(
+        default=0.02, ge=0.0, le=1.0, description="take over if the AP difference >= -this"
+    )
+    margin: float = Field(
+        default=0.05, ge=0.0, le=1.0, description="...and its interval's low end >= -this"
+    )
+    confidence: float = Field(default=0.9, gt=0.0, lt=1.0, description="of the interval")
+    resamples: int = Field(default=200, ge=10, description="bootstrap resamples of the scans")
+    seed: int = Field(default=0, ge=0, description="of the bootstrap")
+    watch_scans: int = Field(
+        default=300, ge=0, description="scans a new version is watched for; 0: no watch"
+    )
+    collapse_score: float = Field(
+        default=0.5, gt=0.0, lt=1.0, description="the rate counts detections above this"
+    )
+    collapse_rate_ratio: float = Field(
+        default=0.2, ge=0.0, le=1.0, description="collapse: rate below this x the last good's"
+    )
+    collapse_top_score_ratio: float = Field(
+        default=0.3, ge=0.0, le=1.0, description="collapse: mean top score below this x"
+    )
+
+    @model_validator(mode="after")
+    def _enough_scans(self) -> Self:
+        if self.max_scans < self.min_scans:
+            raise ValueError(f"max_scans {self.max_scans} < min_scans {self.min_scans}")
+        return self
+
+
 class EdgeConfig(BaseModel):
     """The edge agent: one robot following one model channel."""
 
@@ -96,4 +155,5 @@ class EdgeConfig(BaseModel):
     outbox_size: int = Field(default=256, ge=1, description="keyframes kept until acknowledged")
     ack_timeout_s: float = Field(default=5.0, gt=0.0, description="resend unacked keyframes")
     fetch: FetchConfig = FetchConfig()
+    probation: ProbationConfig = ProbationConfig()
     stats_interval_s: float = Field(default=30.0, gt=0.0)

@@ -9,6 +9,16 @@ stores it in the cache, loads it beside the running model and hands it to the ag
 swaps it in between two scans and reports back. Only then is it committed as the version
 to start from. Every outcome is a ``ModelEvent``; refused weights never reach the detector.
 None of this runs on the scan loop or in a Zenoh callback.
+
+How a version starts (``edge.probation.admission``): a version a round published goes on
+probation (in shadow beside the running one, then watched once it runs) and is committed
+only after its watch; an operator's choice (a pin or a rollback, ``Announce.by_operator``),
+the running weights again, or a version this robot already found good run at once. A
+version handed over while another is on probation replaces it (the newest wins). A version
+refused on probation or rolled back after a collapse is held back: the channel's
+announcements of it are ignored until an operator chooses it (a pin, or a rollback to it);
+a newer version is taken as usual. Held back versions are forgotten on restart, when the
+robot tries them again (and the trainer, which marks a robot's refusal once, is told again).
 """
 
 from __future__ import annotations
@@ -17,7 +27,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -42,6 +52,7 @@ from common.wire.messages import Announce, EventKind, MessageError, ModelEvent, 
 from common.wire.signing import verify_manifest
 from edge.cache import CachedVersion, ModelCache
 from edge.config import EdgeConfig
+from edge.probation import Admission, admission
 
 _log = logging.getLogger("rangeteach.edge.follower")
 
@@ -52,6 +63,7 @@ FETCH_RETRY_BASE_S = 2.0
 FETCH_RETRY_MAX_S = 60.0
 
 Origin = Literal["cache", "initial", "channel"]
+_INFO_EVENTS = frozenset({"started", "activated", "probation_started", "probation_passed"})
 
 
 @dataclass(frozen=True)
@@ -75,6 +87,15 @@ class RunningModel:
         if self.version is None:
             return f"initial model {self.sha256[:12]}"
         return f"v{self.version} ({self.sha256[:12]}, from the {self.origin})"
+
+
+@dataclass(frozen=True)
+class Handover:
+    """A loaded model for the agent, and how it is to start (``edge.probation.admission``).
+    A handover of the running model itself ends a probation: the channel wants it again."""
+
+    model: RunningModel
+    admission: Admission
 
 
 class FetchError(RuntimeError):
@@ -153,6 +174,7 @@ class _Ask:
 class _Activated:
     model: RunningModel
     activation_s: float
+    watched: bool  # committed only after its watch
 
 
 @dataclass(frozen=True)
@@ -162,7 +184,39 @@ class _Failed:
     reason: str
 
 
-_Item = _AnnouncePayload | _Ask | _Activated | _Failed
+@dataclass(frozen=True)
+class _ProbationStarted:
+    model: RunningModel
+    beside: RunningModel
+    replaced: RunningModel | None
+
+
+@dataclass(frozen=True)
+class _ProbationDecided:
+    model: RunningModel
+    passed: bool
+    reason: str
+    figures: Mapping[str, float]
+    watched: bool
+
+
+@dataclass(frozen=True)
+class _WatchEnded:
+    model: RunningModel
+    restored: RunningModel | None  # None: it passed; else the version it collapsed back to
+    reason: str
+    figures: Mapping[str, float]
+
+
+_Item = (
+    _AnnouncePayload
+    | _Ask
+    | _Activated
+    | _Failed
+    | _ProbationStarted
+    | _ProbationDecided
+    | _WatchEnded
+)
 
 
 class ModelFollower:
@@ -176,7 +230,7 @@ class ModelFollower:
         trusted: Sequence[Ed25519PublicKey],
         *,
         lidar: Callable[[], LidarSpec],
-        handoff: Callable[[RunningModel], None],
+        handoff: Callable[[Handover], None],
         emit: Callable[[ModelEvent], None],
         drops: DropCounter,
     ) -> None:
@@ -194,7 +248,10 @@ class ModelFollower:
         self._worker = threading.Thread(target=self._work, name="edge-follower", daemon=True)
         self._running: RunningModel | None = None
         self._pending: RunningModel | None = None
-        self._refused: set[tuple[int, str]] = set()
+        self._refused: set[tuple[int, str]] = set()  # weights that must never run here
+        # Refused on probation or rolled back; passed probation in this run.
+        self._held_back: set[tuple[int | None, str]] = set()
+        self._passed: set[tuple[int | None, str]] = set()
         self._failures: dict[tuple[int, str], tuple[int, float]] = {}  # (count, retry at)
         self._activation_seen = -1
         self._declared: list[zenoh.Subscriber[None]] = []
@@ -289,16 +346,55 @@ class ModelFollower:
         if self._worker.is_alive():
             self._worker.join()
 
-    def activated(self, model: RunningModel, activation_s: float) -> None:
-        """The agent ran ``model`` on its first scan (called from the scan loop: no waiting)."""
-        self._inbox.put(_Activated(model, activation_s))
+    # The agent reports from the scan loop: each of these only enqueues.
+
+    def activated(self, model: RunningModel, activation_s: float, *, watched: bool) -> None:
+        """The agent ran ``model`` on its first scan; ``watched``: commit after its watch."""
+        self._inbox.put(_Activated(model, activation_s, watched))
 
     def failed(self, model: RunningModel, restored: RunningModel | None, reason: str) -> None:
         """``model`` failed on its first scan and the agent went back to ``restored``."""
         self._inbox.put(_Failed(model, restored, reason))
 
-    def event(self, kind: EventKind, version: int | None, sha256: str | None, reason: str) -> None:
-        log = _log.info if kind in ("started", "activated") else _log.warning
+    def probation_started(
+        self, model: RunningModel, beside: RunningModel, replaced: RunningModel | None
+    ) -> None:
+        """``model`` runs in shadow beside ``beside`` (instead of ``replaced``, if any)."""
+        self._inbox.put(_ProbationStarted(model, beside, replaced))
+
+    def probation_decided(
+        self,
+        model: RunningModel,
+        *,
+        passed: bool,
+        reason: str,
+        figures: Mapping[str, float],
+        watched: bool,
+    ) -> None:
+        """``model`` passed its probation and runs now (watched or not), or was refused."""
+        self._inbox.put(_ProbationDecided(model, passed, reason, figures, watched))
+
+    def watch_ended(
+        self,
+        model: RunningModel,
+        *,
+        restored: RunningModel | None,
+        reason: str,
+        figures: Mapping[str, float],
+    ) -> None:
+        """``model``'s watch ended: it passed (``restored`` None) or collapsed and the agent
+        went back to ``restored``."""
+        self._inbox.put(_WatchEnded(model, restored, reason, figures))
+
+    def event(
+        self,
+        kind: EventKind,
+        version: int | None,
+        sha256: str | None,
+        reason: str,
+        figures: Mapping[str, float] | None = None,
+    ) -> None:
+        log = _log.info if kind in _INFO_EVENTS else _log.warning
         label = "(no version)" if version is None else f"v{version}"
         log("model %s %s: %s", kind, label, reason)
         event = ModelEvent(
@@ -308,6 +404,8 @@ class ModelFollower:
             version=version,
             sha256=sha256,
             reason=reason[:2000],
+            channel=self._config.channel,
+            figures={k: v for k, v in (figures or {}).items() if math.isfinite(v)},
         )
         self._emit(event)
 
@@ -335,10 +433,16 @@ class ModelFollower:
                 _log.info("asking for the announcement of %r (%s)", self._config.channel, why)
                 for announce in self._query_announces():
                     self._follow(announce)
-            case _Activated(model, activation_s):
-                self._commit(model, activation_s)
+            case _Activated(model, activation_s, watched):
+                self._activated(model, activation_s, watched)
             case _Failed(model, restored, reason):
                 self._fall_back(model, restored, reason)
+            case _ProbationStarted(model, beside, replaced):
+                self._probation_started(model, beside, replaced)
+            case _ProbationDecided(model, passed, reason, figures, watched):
+                self._probation_decided(model, passed, reason, figures, watched)
+            case _WatchEnded(model, restored, reason, figures):
+                self._watch_ended(model, restored, reason, figures)
 
     def _decode_announce(self, data: bytes, source: str) -> Announce | None:
         try:
@@ -379,10 +483,26 @@ class ModelFollower:
         if announce.activation < self._activation_seen:
             return  # an older state than one already acted on (reordered or late reply)
         self._activation_seen = announce.activation
-        version, sha256 = announce.wanted(self._config.robot)
+        robot = self._config.robot
+        version, sha256 = announce.wanted(robot)
         wanted = (version, sha256)
+        by_operator = announce.chosen_by_operator(robot)
+        if by_operator and wanted in self._held_back:
+            _log.info("v%d is held back here, but an operator chose it: taking it", version)
+            self._held_back.discard(wanted)
+        running = self._running
+        if running is not None and running.key == wanted and self._pending is not None:
+            # The channel went back to what runs while a candidate was on probation.
+            _log.info("%s no longer wanted: ending its probation", self._pending.describe())
+            self._pending = None
+            self._handoff(Handover(running, "direct"))
         busy = [m.key for m in (self._running, self._pending) if m is not None]
-        if wanted in busy or wanted in self._refused or self._backing_off(wanted):
+        if (
+            wanted in busy
+            or wanted in self._refused
+            or wanted in self._held_back
+            or self._backing_off(wanted)
+        ):
             return
         started = time.monotonic()
         try:
@@ -400,7 +520,16 @@ class ModelFollower:
         self._failures.pop(wanted, None)
         ready = time.monotonic()
         self._pending = _with_timing(model, ready_at=ready, prepare_s=ready - started)
-        self._handoff(self._pending)
+        committed = self._cache.committed()
+        how = admission(
+            self._config.probation,
+            chosen_by_operator=by_operator,
+            same_weights=running is not None and running.sha256 == sha256,
+            known_good=wanted in self._passed
+            or (committed is not None and (committed.version, committed.sha256) == wanted),
+            has_running=running is not None,
+        )
+        self._handoff(Handover(self._pending, how))
 
     def _backing_off(self, wanted: tuple[int, str]) -> bool:
         failure = self._failures.get(wanted)
@@ -471,18 +600,86 @@ class ModelFollower:
                     problem = str(err)
         raise FetchError(f"{key}: {fetch.retries + 1} tries, last: {problem}")
 
-    def _commit(self, model: RunningModel, activation_s: float) -> None:
-        self._running = model
-        if self._pending is not None and self._pending.key == model.key:
-            self._pending = None
-        if model.cached is not None:
-            self._cache.commit(model.cached)
+    def _activated(self, model: RunningModel, activation_s: float, watched: bool) -> None:
+        self._runs(model, watched)
         self.event(
             "activated",
             model.version,
             model.sha256,
             f"{model.describe()}: ready in {model.prepare_s:.3f} s, "
-            f"first detections {1e3 * activation_s:.1f} ms after the hand-off",
+            f"first detections {1e3 * activation_s:.1f} ms after the hand-off"
+            + (", watched before it is committed" if watched else ""),
+        )
+
+    def _runs(self, model: RunningModel, watched: bool) -> None:
+        """``model`` produces the detections now; committed unless it is watched first."""
+        self._running = model
+        if self._pending is not None and self._pending.key == model.key:
+            self._pending = None
+        if not watched and model.cached is not None:
+            self._cache.commit(model.cached)
+
+    def _probation_started(
+        self, model: RunningModel, beside: RunningModel, replaced: RunningModel | None
+    ) -> None:
+        p = self._config.probation
+        instead = "" if replaced is None else f", replacing {replaced.describe()} on probation"
+        self.event(
+            "probation_started",
+            model.version,
+            model.sha256,
+            f"{model.describe()} in shadow beside {beside.describe()}{instead}: on 1 in "
+            f"{p.every_k} scans with camera boxes, at most {p.cpu_share:g} of the detector's "
+            f"time, decided after {p.min_scans} scans with {p.min_people} labelled people",
+        )
+
+    def _probation_decided(
+        self,
+        model: RunningModel,
+        passed: bool,
+        reason: str,
+        figures: Mapping[str, float],
+        watched: bool,
+    ) -> None:
+        if passed:
+            self._passed.add(model.key)
+            self.event("probation_passed", model.version, model.sha256, reason, figures)
+            self._runs(model, watched)
+            self.event(
+                "activated",
+                model.version,
+                model.sha256,
+                f"{model.describe()} after its probation"
+                + (", watched before it is committed" if watched else ""),
+            )
+            return
+        self._held_back.add(model.key)
+        if self._pending is not None and self._pending.key == model.key:
+            self._pending = None
+        if model.cached is not None:
+            self._cache.discard(model.cached)
+        self.event("probation_refused", model.version, model.sha256, reason, figures)
+
+    def _watch_ended(
+        self,
+        model: RunningModel,
+        restored: RunningModel | None,
+        reason: str,
+        figures: Mapping[str, float],
+    ) -> None:
+        if restored is None:
+            _log.info("%s passed its watch (%s): committed", model.describe(), reason)
+            if model.cached is not None:
+                self._cache.commit(model.cached)
+            return
+        self._held_back.add(model.key)
+        self._running = restored
+        self.event(
+            "rolled_back_collapse",
+            model.version,
+            model.sha256,
+            f"{reason}; back to {restored.describe()}",
+            figures,
         )
 
     def _fall_back(self, model: RunningModel, restored: RunningModel | None, reason: str) -> None:

@@ -25,7 +25,7 @@ from common.wire.messages import ModelEvent, RegistryRequest
 from common.wire.registry_client import query_registry
 from common.wire.signing import write_keypair
 from edge.agent import EdgeAgent
-from edge.config import EdgeConfig, LogConfig, SourceConfig
+from edge.config import EdgeConfig, LogConfig, ProbationConfig, SourceConfig
 from edge.main import open_source
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer.gate import GateConfig
@@ -35,6 +35,7 @@ from trainer.service_config import TrainerServiceConfig
 
 INIT_MODEL = Path(__file__).resolve().parents[1] / "models" / "drow3-drow-like" / "model"
 CHANNEL = "fleet"
+REFUSALS = ("refused", "fetch_failed", "fallback", "probation_refused", "rolled_back_collapse")
 ROUNDS = RoundConfig(
     min_new_frames=24,
     min_frames=24,
@@ -67,7 +68,7 @@ class Events:
 
     def refused(self) -> list[ModelEvent]:
         with self._lock:
-            return [e for e in self._events if e.kind in ("refused", "fetch_failed", "fallback")]
+            return [e for e in self._events if e.kind in REFUSALS]
 
 
 def trainer_config(data_dir: Path, link: ZenohSettings, key: Path) -> TrainerServiceConfig:
@@ -96,6 +97,10 @@ def edge_config(robot: str, work: Path, link: ZenohSettings, public_key: Path) -
         trusted_keys=(public_key,),
         initial_model=INIT_MODEL,
         log=LogConfig(directory=work / robot / "logs"),
+        # The drow-like robot's narrow camera labels a person every few seconds: probation
+        # (tests/edge/test_probation.py) would take minutes. New versions run at once here,
+        # watched against the version they replace.
+        probation=ProbationConfig(enabled=False, watch_scans=10),
     )
 
 

@@ -1,7 +1,8 @@
 """The edge agent over real Zenoh on 127.0.0.1 against a test trainer: swaps, refusals, uplink.
 
-The test trainer is a Zenoh session in the test that serves an Announce and WeightsBundles
-from queryables, puts announcements, and listens to what the edge publishes.
+The test trainer (``tests.edge.stub_trainer``) is a Zenoh session in the test that serves an
+Announce and WeightsBundles from queryables, puts announcements, and listens to what the
+edge publishes. New versions run at once here; probation is ``test_probation.py``'s.
 """
 
 from __future__ import annotations
@@ -10,16 +11,13 @@ import itertools
 import os
 import signal
 import threading
-import time
 from collections import Counter
-from collections.abc import Iterator
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
 import pytest
 import zenoh
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from pydantic import ValidationError
 
 from common.data.dataset import read_frames
@@ -29,137 +27,15 @@ from common.data.sensors import Rig
 from common.perception.weights import ScanGeometry
 from common.sim.scenarios import budget_robot, drow_like
 from common.wire import bus, keys
-from common.wire.messages import (
-    Announce,
-    DetectionsMsg,
-    FrameAck,
-    Keyframe,
-    ModelEvent,
-    WeightsBundle,
-)
-from common.wire.signing import load_private_key, write_keypair
 from edge.agent import EdgeAgent
 from edge.cache import ModelCache
-from edge.config import EdgeConfig, FetchConfig, LogConfig, SourceConfig
+from edge.config import SourceConfig
 from edge.main import open_source, resolve_config, run
 from edge.sources import SimSource, Source, SourceFrame
 from edge.uplink import KeyframeDecimator, Outbox
+from tests.edge.stub_trainer import CHANNEL, ROBOT, Keys, StubTrainer, edge_config
 from tests.edge.tiny_models import TinyModel, tiny_model
 from tests.hermetic import ZenohLink, wait_until
-
-ROBOT = "r1"
-CHANNEL = "test"
-
-
-class StubTrainer:
-    """Serves one channel like trainer-service does and records what the edge sends."""
-
-    def __init__(self, session: zenoh.Session, name: str = "test-trainer") -> None:
-        self.session = session
-        self.name = name
-        self.bundles: dict[int, bytes] = {}
-        self.state: Announce | None = None
-        self.announce_queries = 0
-        self.events: list[ModelEvent] = []
-        self.detections: list[DetectionsMsg] = []
-        self.keyframes: list[Keyframe] = []
-        self._activation = itertools.count(1)
-        self._declared: list[
-            zenoh.Queryable[None] | zenoh.Subscriber[None] | zenoh.LivelinessToken
-        ] = [
-            session.declare_queryable(keys.ALL_ANNOUNCES, self._on_announce_query),
-            session.declare_queryable(keys.model_weights_all(CHANNEL), self._on_weights_query),
-            session.declare_subscriber(keys.robot_events(ROBOT), self._event),
-            session.declare_subscriber(keys.robot_detections(ROBOT), self._detection),
-            session.declare_subscriber(keys.robot_frames(ROBOT), self._keyframe),
-            session.liveliness().declare_token(keys.alive_trainer(name)),
-        ]
-
-    def close(self) -> None:
-        for declared in self._declared:
-            declared.undeclare()  # type: ignore[no-untyped-call]
-
-    def serve(self, version: int, model: TinyModel) -> None:
-        self.bundles[version] = WeightsBundle(model.manifest, model.weights).encode()
-
-    def announce(self, version: int, sha256: str) -> None:
-        self.state = Announce(
-            channel=CHANNEL,
-            active=version,
-            sha256=sha256,
-            pins={},
-            activation=next(self._activation),
-            stamp_ns=time.time_ns(),
-            trainer=self.name,
-        )
-        bus.put(self.session, keys.model_announce(CHANNEL), self.state.encode(), Announce.ENCODING)
-
-    def ack(self, boot: str, seqs: tuple[int, ...]) -> None:
-        ack = FrameAck(robot=ROBOT, boot=boot, seqs=seqs)
-        bus.put(self.session, keys.robot_acks(ROBOT), ack.encode(), FrameAck.ENCODING)
-
-    def events_of(self, kind: str) -> list[ModelEvent]:
-        return [e for e in self.events if e.kind == kind]
-
-    def _on_announce_query(self, query: zenoh.Query) -> None:
-        with query:
-            self.announce_queries += 1
-            if self.state is not None:
-                query.reply(keys.model_announce(CHANNEL), self.state.encode())
-
-    def _on_weights_query(self, query: zenoh.Query) -> None:
-        with query:
-            version = keys.version_of(str(query.key_expr))
-            if version in self.bundles:
-                query.reply(str(query.key_expr), self.bundles[version])
-            else:
-                query.reply_err(f"no version {version}")
-
-    def _event(self, sample: zenoh.Sample) -> None:
-        self.events.append(ModelEvent.decode(sample.payload.to_bytes()))
-
-    def _detection(self, sample: zenoh.Sample) -> None:
-        self.detections.append(DetectionsMsg.decode(sample.payload.to_bytes()))
-
-    def _keyframe(self, sample: zenoh.Sample) -> None:
-        self.keyframes.append(Keyframe.decode(sample.payload.to_bytes()))
-
-
-@dataclass(frozen=True)
-class Keys:
-    trainer: Ed25519PrivateKey
-    rogue: Ed25519PrivateKey
-    trusted: Path
-
-
-@pytest.fixture(scope="module")
-def signing_keys(tmp_path_factory: pytest.TempPathFactory) -> Keys:
-    directory = tmp_path_factory.mktemp("keys")
-    trainer_key, trainer_pub = write_keypair(directory, "trainer")
-    rogue_key, _ = write_keypair(directory, "rogue")
-    return Keys(load_private_key(trainer_key), load_private_key(rogue_key), trainer_pub)
-
-
-def edge_config(tmp_path: Path, link: ZenohLink, keys_: Keys, **fields: object) -> EdgeConfig:
-    base = EdgeConfig(
-        robot=ROBOT,
-        channel=CHANNEL,
-        source=SourceConfig(preset="budget-robot", seed=1),
-        zenoh=link.connector,
-        cache_dir=tmp_path / "cache",
-        trusted_keys=(keys_.trusted,),
-        log=LogConfig(directory=tmp_path / "logs"),
-        fetch=FetchConfig(timeout_s=2.0, retries=1, backoff_s=0.05),
-    )
-    return base.model_copy(update=fields)
-
-
-@pytest.fixture
-def trainer(zenoh_link: ZenohLink) -> Iterator[StubTrainer]:
-    with zenoh.open(bus.zenoh_config(zenoh_link.listener)) as session:
-        test_trainer = StubTrainer(session)
-        yield test_trainer
-        test_trainer.close()
 
 
 def logged_topics(segments: list[Path]) -> Counter[str]:

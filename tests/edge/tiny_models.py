@@ -1,8 +1,10 @@
-"""Tiny signed models for the edge tests: a fresh DROW3 in the project's weights format."""
+"""Tiny signed models for the edge tests: a fresh DROW3 in the project's weights format, and
+edited copies of the shipped model (worse, no worse, collapsed) for probation."""
 
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +18,7 @@ from common.perception.weights import (
     WEIGHTS_FILE,
     ModelInfo,
     ScanGeometry,
+    load_weights,
     parse_manifest,
     weights_to_bytes,
 )
@@ -61,3 +64,47 @@ def tiny_model(
     if key is not None:
         manifest = sign_manifest(manifest, key)
     return TinyModel(manifest.model_dump_json(indent=2).encode(), payload.weights)
+
+
+SHIPPED = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"
+
+
+def edited(
+    key: Ed25519PrivateKey | None, edit: Callable[[DROW3], None], model_dir: Path = SHIPPED
+) -> TinyModel:
+    """The DROW3 of ``model_dir`` with ``edit`` applied to it, signed with ``key``."""
+    network, manifest = load_weights(model_dir)
+    assert isinstance(network, DROW3)
+    with torch.no_grad():
+        edit(network)
+    info = ModelInfo(**{name: getattr(manifest, name) for name in ModelInfo.model_fields})
+    payload = weights_to_bytes(network, info)
+    signed = parse_manifest(payload.manifest)
+    if key is not None:
+        signed = sign_manifest(signed, key)
+    return TinyModel(signed.model_dump_json(indent=2).encode(), payload.weights)
+
+
+def _bias(layer: torch.nn.Conv1d) -> torch.Tensor:
+    assert layer.bias is not None
+    return layer.bias
+
+
+def nudged(by: float = 1e-6) -> Callable[[DROW3], None]:
+    """Other bytes (so another sha256), the same detections to the last digit shown."""
+
+    def edit(network: DROW3) -> None:
+        _bias(network.conv_cls).add_(by)
+
+    return edit
+
+
+def displaced(network: DROW3) -> None:
+    """Every detection about 1.4 m from where the person is: confident and wrong."""
+    _bias(network.conv_reg).add_(1.0)
+
+
+def collapsed(network: DROW3) -> None:
+    """Scores of about 1e-13 on every scan: a version that has stopped seeing people."""
+    network.conv_cls.weight.zero_()
+    _bias(network.conv_cls).fill_(-30.0)

@@ -276,7 +276,9 @@ class Operator:
             log.info("versions %s, active %d, edge runs %s", *state)
             self._last_state = state
         finished = self.watch.finished()
-        done = len(finished) >= self.config.rounds and running == listing.active
+        # The edge runs the active version, or decided against it (probation, a collapse).
+        settled = running == listing.active or self.events.held_back(listing.active)
+        done = len(finished) >= self.config.rounds and settled
         return finished[: self.config.rounds] if done else None
 
     def rollback(self, version: int) -> float:
@@ -287,6 +289,9 @@ class Operator:
         )
         reply = registry(self.session, self.config, request)
         log.info("rollback to %d: active is now %d", version, reply.active)
+        if self.events.running() == version:  # it refused the newer one: nothing to switch
+            log.info("the edge already runs version %d", version)
+            return 0.0
         return self.wait_for(
             f"the edge to run version {version}",
             lambda: self.events.activated_since(version, sent),

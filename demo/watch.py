@@ -29,6 +29,7 @@ class EdgeEvents:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._activations: list[Activation] = []
+        self._held_back: set[int] = set()  # refused on probation or rolled back by the edge
         self.garbage = 0
 
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -40,14 +41,27 @@ class EdgeEvents:
         if event.kind in ("activated", "started") and event.version is not None:
             with self._lock:
                 self._activations.append(Activation(event.version, time.monotonic()))
-        if event.kind in ("refused", "fetch_failed"):
+        if event.kind in ("probation_refused", "rolled_back_collapse") and event.version:
+            with self._lock:
+                self._held_back.add(event.version)
+        if event.kind in ("refused", "fetch_failed", "probation_refused", "rolled_back_collapse"):
             log.warning(
+                "edge %s %s version %s: %s", event.robot, event.kind, event.version, event.reason
+            )
+        elif event.kind in ("probation_started", "probation_passed"):
+            log.info(
                 "edge %s %s version %s: %s", event.robot, event.kind, event.version, event.reason
             )
 
     def running(self) -> int | None:
         with self._lock:
             return self._activations[-1].version if self._activations else None
+
+    def held_back(self, version: int) -> bool:
+        """Whether the edge refused ``version`` on probation or rolled it back: it keeps
+        running the previous one until an operator chooses that version."""
+        with self._lock:
+            return version in self._held_back
 
     def activated_since(self, version: int, since: float) -> float | None:
         """Seconds from ``since`` to the edge activating ``version`` (None: not yet)."""

@@ -673,6 +673,7 @@ class ModelFollower:
                 self._cache.commit(model.cached)
             return
         self._held_back.add(model.key)
+        self._passed.discard(model.key)  # good in shadow, not once it ran everything
         self._running = restored
         self.event(
             "rolled_back_collapse",

@@ -59,13 +59,15 @@ from trainer.service import TrainerService
 from trainer.service_config import TrainerServiceConfig
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
-# Small enough to decide within a test on two shared cores, the rule as on a robot.
+# Small enough to decide within a test on two shared cores, the rule as on a robot, but
+# no loss at all tolerated: on a dozen scans the shipped model's own AP is small.
 PROBATION = ProbationConfig(
     every_k=1,
     cpu_share=0.5,
     min_scans=12,
     min_people=12,
     max_scans=120,
+    tolerance=0.0,
     watch_scans=8,
 )
 WAIT_S = 240.0  # generous: the machine is shared; nothing here depends on how fast it is
@@ -414,9 +416,9 @@ def test_a_worse_version_is_refused_on_probation_and_the_trainer_marks_it(
             s.undeclare()  # type: ignore[no-untyped-call]
 
     refused = heard.event("probation_refused", 2)
-    assert refused is not None and "worse by more than 0.02" in refused.reason
+    assert refused is not None and "worse by more than 0" in refused.reason
     assert refused.figures["candidate_ap"] < refused.figures["reference_ap"]
-    assert refused.figures["low"] < -PROBATION.margin
+    assert refused.figures["low"] < 0.0 and refused.figures["scans"] >= PROBATION.min_scans
     assert heard.kinds(2) == ["probation_started", "probation_refused", "activated"]
     versions = heard.versions()
     took_over = versions.index(2)

@@ -23,6 +23,8 @@ probation:
   cpu_share: 0.5           # ...as long as the shadow took at most half the thread's time
   min_scans: 20
   min_people: 100
+  min_blocks: 5            # the demo's places last 1 s of sensor time
+  block_s: 1.0
   max_scans: 200
   radius: 0.5
   tolerance: 0.02

@@ -34,6 +34,8 @@ probation:
   cpu_share: 0.3           # ...while it has used at most 30 % of the detector thread's time
   min_scans: 100           # decide once after 100 shadow scans...
   min_people: 200          # ...with 200 pseudo-labelled people in the cameras' views
+  min_blocks: 5            # ...over 5 stretches of 10 s (places: the bootstrap resamples them)
+  block_s: 10.0
   max_scans: 2000          # fewer people than that in 2000 shadow scans: refused
   radius: 0.5              # AP0.5, as the trainer's gate
   tolerance: 0.02          # takes over if AP(new) - AP(running) >= -0.02...

@@ -79,10 +79,12 @@ class ProbationConfig(BaseModel):
     boxes, after the running version's detections are out, within ``cpu_share`` of the
     detector thread's time. Both are scored against that scan's pseudo-labels inside the
     cameras' views (the trainer's rule, a proxy for truth). After ``min_scans`` shadow scans
-    with ``min_people`` labelled people, the paired bootstrap interval of the AP difference
-    decides once: the new version takes over when the difference is at least
-    ``-tolerance`` and the interval's low end at least ``-margin``; otherwise it is refused
-    (also when ``max_scans`` shadow scans bring too few people, or it fails on a scan).
+    with ``min_people`` labelled people over ``min_blocks`` stretches of ``block_s`` seconds
+    of sensor time (places: the bootstrap resamples them, as the trainer's gate does), the
+    paired bootstrap interval of the AP difference decides once: the new version takes
+    over when the difference is at least ``-tolerance`` and the interval's low end at least
+    ``-margin``; otherwise it is refused (also when ``max_scans`` shadow scans bring too
+    little evidence, or it fails on a scan).
     Then, for ``watch_scans`` scans, its detection statistics are compared with those of the
     version it replaced: a collapse rolls back to that version (the last known good).
     """
@@ -98,8 +100,12 @@ class ProbationConfig(BaseModel):
     )
     min_scans: int = Field(default=100, ge=1, description="shadow scans before deciding")
     min_people: int = Field(default=200, ge=1, description="labelled people before deciding")
+    min_blocks: int = Field(default=5, ge=2, description="...in this many stretches...")
+    block_s: float = Field(
+        default=10.0, gt=0.0, description="...of this many sensor seconds (one place)"
+    )
     max_scans: int = Field(
-        default=2000, ge=1, description="shadow scans without min_people: refused"
+        default=2000, ge=1, description="shadow scans without that evidence: refused"
     )
     radius: float = Field(default=0.5, gt=0.0, description="m, AP's match radius")
     tolerance: float = Field(

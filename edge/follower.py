@@ -630,7 +630,8 @@ class ModelFollower:
             model.sha256,
             f"{model.describe()} in shadow beside {beside.describe()}{instead}: on 1 in "
             f"{p.every_k} scans with camera boxes, at most {p.cpu_share:g} of the detector's "
-            f"time, decided after {p.min_scans} scans with {p.min_people} labelled people",
+            f"time, decided after {p.min_scans} scans with {p.min_people} labelled people in "
+            f"{p.min_blocks} blocks of {p.block_s:g} s",
         )
 
     def _probation_decided(

@@ -96,6 +96,14 @@ class ShadowEvidence:
     def scans(self) -> int:
         return len(self.truths)
 
+    def blocks(self, block_s: float) -> list[int]:
+        """A label per scan: which ``block_s`` of sensor time since the first it falls in
+        (scans of one stretch are of one place, and resampled together)."""
+        if not self.truths:
+            return []
+        first = self.truths[0].stamp_ns
+        return [(t.stamp_ns - first) // int(block_s * 1e9) for t in self.truths]
+
 
 @dataclass(frozen=True)
 class Decision:
@@ -110,15 +118,25 @@ def decide(evidence: ShadowEvidence, config: ProbationConfig) -> Decision | None
     One decision, at the first moment there is enough: looking again and again until the
     candidate happens to pass would make a loss pass by chance.
     """
-    enough = evidence.scans >= config.min_scans and evidence.people >= config.min_people
+    blocks = evidence.blocks(config.block_s)
+    enough = (
+        evidence.scans >= config.min_scans
+        and evidence.people >= config.min_people
+        and len(set(blocks)) >= config.min_blocks
+    )
     if not enough:
         if evidence.scans < config.max_scans:
             return None
         return Decision(
             False,
             f"too little evidence: {evidence.people} labelled people in {evidence.scans} "
-            f"shadow scans, need {config.min_people}",
-            {"scans": float(evidence.scans), "people": float(evidence.people)},
+            f"shadow scans over {len(set(blocks))} blocks of {config.block_s:g} s, need "
+            f"{config.min_people} people in {config.min_blocks} blocks",
+            {
+                "scans": float(evidence.scans),
+                "people": float(evidence.people),
+                "blocks": float(len(set(blocks))),
+            },
         )
     comparison = compare_paired(
         evidence.candidate,
@@ -128,6 +146,7 @@ def decide(evidence: ShadowEvidence, config: ProbationConfig) -> Decision | None
         resamples=config.resamples,
         confidence=config.confidence,
         seed=config.seed,
+        blocks=blocks,
     )
     passed, why = _passes(comparison, config)
     return Decision(
@@ -158,6 +177,7 @@ def comparison_figures(c: PairedComparison) -> dict[str, float]:
         "high": c.high,
         "confidence": c.confidence,
         "scans": float(c.frames),
+        "blocks": float(c.blocks),
         "people": float(c.people),
     }
     return {k: float(v) for k, v in values.items() if math.isfinite(v)}

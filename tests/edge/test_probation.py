@@ -67,6 +67,8 @@ PROBATION = ProbationConfig(
     min_scans=12,
     min_people=12,
     max_scans=120,
+    min_blocks=3,
+    block_s=1.0,  # the test's robot stays in one place: its seconds stand in for places
     tolerance=0.0,
     watch_scans=8,
 )
@@ -99,9 +101,10 @@ def test_the_shadow_takes_at_most_its_share_of_the_detector_thread() -> None:
     assert [shadow_due(n, 3) for n in range(1, 8)] == [True, False, False, True, False, False, True]
 
 
-def frame_of(people: list[tuple[float, float]]) -> GroundTruth:
+def frame_of(people: list[tuple[float, float]], stamp_s: float) -> GroundTruth:
     xy = np.array(people, dtype=np.float32).reshape(-1, 2)
-    return GroundTruth(0, np.arange(len(xy)), xy, np.full(len(xy), VISIBLE_MIN_POINTS))
+    visible = np.full(len(xy), VISIBLE_MIN_POINTS)
+    return GroundTruth(int(stamp_s * 1e9), np.arange(len(xy)), xy, visible)
 
 
 def at(truth: GroundTruth, offset: float, score: float = 0.9) -> FrameDetections:
@@ -109,24 +112,28 @@ def at(truth: GroundTruth, offset: float, score: float = 0.9) -> FrameDetections
 
 
 def evidence(
-    scans: int, candidate_offset: Callable[[int], float], people: int = 3
+    scans: int, candidate_offset: Callable[[int], float], people: int = 3, every_s: float = 1.0
 ) -> ShadowEvidence:
-    """Scans of ``people`` each: the running version finds them all; the candidate finds
-    them ``candidate_offset(scan)`` m off (0: the same)."""
+    """Scans ``every_s`` seconds apart of ``people`` each: the running version finds them
+    all; the candidate finds them ``candidate_offset(scan)`` m off (0: the same)."""
     found = ShadowEvidence()
     for i in range(scans):
-        truth = frame_of([(2.0 + j, float(i % 3)) for j in range(people)])
+        truth = frame_of([(2.0 + j, float(i % 3)) for j in range(people)], i * every_s)
         found.add(at(truth, candidate_offset(i)), at(truth, 0.0), truth)
     return found
 
 
 def test_a_version_decides_once_there_is_evidence_enough_and_only_then() -> None:
-    config = ProbationConfig(min_scans=10, min_people=30, max_scans=40, resamples=100)
+    config = ProbationConfig(
+        min_scans=10, min_people=30, min_blocks=5, block_s=2.0, max_scans=40, resamples=100
+    )
     assert decide(evidence(9, lambda i: 0.0), config) is None  # too few scans
     assert decide(evidence(10, lambda i: 0.0, people=2), config) is None  # too few people
+    assert decide(evidence(10, lambda i: 0.0, every_s=0.5), config) is None  # 3 places only
     same = decide(evidence(10, lambda i: 0.0), config)
     assert same is not None and same.passed and "no significant loss" in same.reason
     assert same.figures["difference"] == 0.0 and same.figures["people"] == 30.0
+    assert same.figures["blocks"] == 5.0 and "10 frames in 5 blocks" in same.reason
     worse = decide(evidence(10, lambda i: 2.0), config)  # every detection 2 m off
     assert worse is not None and not worse.passed and "worse by more than 0.02" in worse.reason
     assert worse.figures["candidate_ap"] < worse.figures["reference_ap"]
@@ -136,6 +143,8 @@ def test_a_version_decides_once_there_is_evidence_enough_and_only_then() -> None
     assert unsure is not None and not unsure.passed and "could be worse" in unsure.reason
     empty = decide(evidence(40, lambda i: 0.0, people=0), config)
     assert empty is not None and not empty.passed and "too little evidence" in empty.reason
+    one_place = decide(evidence(40, lambda i: 0.0, every_s=0.0), config)
+    assert one_place is not None and not one_place.passed and "1 blocks" in one_place.reason
 
 
 def test_a_collapse_is_a_fall_in_confident_detections_or_in_scores() -> None:

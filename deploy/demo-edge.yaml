@@ -14,9 +14,10 @@ zenoh:
   config_file: deploy/zenoh-peer-loopback.json5
   listen: [tcp/127.0.0.1:0]   # the demo passes --connect to the trainer's port
 # Probation sized so that a published version is decided within the demo: the edge detects
-# about 1.6 scans/s on a 2-core AVX2 CPU, the panorama camera has boxes with nearly every
-# scan and about 7 pseudo-labelled people in view, so 20 shadow scans on every scan (half
-# the detector's time while it lasts) take about 25 s, and the watch about 15 s.
+# about 1.4-1.6 scans/s on a 2-core AVX2 CPU, the panorama camera has boxes with nearly every
+# scan and 5-7 pseudo-labelled people in view, so it decides after 20-23 shadow scans on every
+# scan (half the detector's time while it lasts): 65-76 s next to a training round in one
+# run on the 2-core AMD EPYC (versions 2 and 3 passed), each well before the next round.
 probation:
   enabled: true
   every_k: 1               # every scan with boxes...

@@ -10,7 +10,7 @@ model three ways:
 - ``newest``: the gate now (``trainer.gate``): the next six places of the same robot, which
   it never saw, on ground truth, and again without it (``proxy``: pseudo-labels inside the
   cameras' views, what a real robot's gate has); its bootstrap resamples places;
-- ``held-out``: the demo's held-out places (seed 1000, 40 places, 120 frames), the answer.
+- ``held-out``: the demo's held-out places (seed 1000, 40 places, 80 frames), the answer.
 Each line prints the AP0.5 difference with its paired-bootstrap interval and the verdict;
 a gate agrees when it publishes exactly the candidates that are not worse on held-out.
 """
@@ -48,7 +48,7 @@ from trainer.train import TrainConfig, train
 
 SHIPPED = Path("models/drow3-drow-like/model")
 TRAIN_SEED = 7
-HELD_OUT = (1000, 40, 3.0, 15)  # seed, places, seconds, every: demo/cli.py's defaults
+HELD_OUT = (1000, 40, 2.0, 15)  # seed, places, seconds, every: demo/cli.py's defaults
 EVERY = 4  # keyframes: every 4th scan
 BLOCK, BLOCKS_EVERY = 5, 10  # the interleaved split of the old gate
 GATE = GateConfig(max_frames=None, block_s=10.0)  # a block: one 10-s place

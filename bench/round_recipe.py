@@ -6,7 +6,7 @@ Rounds as `make demo` runs them, without the services: each round fine-tunes the
 round's model (the first: the shipped drow-like DROW3) on pseudo-labels of its own fresh
 jrdb-like places (seed 7; ``--places`` 10-s places per round, every ``--every``-th scan
 kept), and every model is scored (AP0.5, SPEC 7) on the demo's held-out places (seed 1000,
-40 places of 3 s, one scan a second). One torch thread, as the services run; two recipes can run
+40 places of 2 s, one scan a second). One torch thread, as the services run; two recipes can run
 side by side on a 2-core machine. The figures in deploy/demo-trainer.yaml come from here.
 """
 
@@ -31,7 +31,7 @@ from trainer.train import TrainConfig, train
 
 SHIPPED = Path("models/drow3-drow-like/model")
 TRAIN_SEED = 7
-HELD_OUT = (1000, 40, 3.0, 15)  # seed, places, seconds, every: demo/cli.py's defaults
+HELD_OUT = (1000, 40, 2.0, 15)  # seed, places, seconds, every: demo/cli.py's defaults
 BATCH = 8
 
 

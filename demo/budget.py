@@ -25,14 +25,16 @@ from common.perception.weights import load_weights
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 
-# What one service thread gets of its measured speed while the other service computes on
-# the other core (the edge's detector never idles): 0.95-1.1 for the trainer's updates and
-# validation in `make demo` on a 2-core AMD EPYC (AVX2).
-CONTENTION = 0.95
+# What the trainer and the simulator get of their measured speed beside the edge, whose
+# detector never idles and which also runs a new version in shadow (probation) and the
+# simulated robot: 0.63 of the updates, 0.72 of the validation scans and 0.7 of the
+# simulation speed in `make demo` on a 2-core AMD EPYC (AVX2), with probation on.
+CONTENTION = 0.7
 PLANNED_FRACTION = 0.9  # of the budget; the rest absorbs a noisy machine
 STARTUP_S = 10.0  # two services up, version 1 seeded, the edge's first model running (8-10 s)
 ROLLBACKS_S = 10.0  # two rollbacks, the listing and fetching every version
 STOP_S = 5.0
+PROBATION_S = 50.0  # the last round's version in shadow on the edge (20 scans: 48-52 s)
 BATCH = 8  # the rounds' batch (the online schedule's)
 CUTOUTS_PER_SCAN = 16  # the rounds' DROW3 sample per scan on a CPU
 # The gate of deploy/demo-trainer.yaml: the newest fifth of a window validates (thinned to
@@ -170,13 +172,13 @@ def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: in
     trainer_scans = speeds.scans_per_s * CONTENTION
     # After the services stop, both cores score the versions' held-out frames.
     scoring = versions * heldout_frames / (2.0 * speeds.scans_per_s)
-    fixed = STARTUP_S + ROLLBACKS_S + STOP_S + scoring
+    fixed = STARTUP_S + PROBATION_S + ROLLBACKS_S + STOP_S + scoring
     for val_frames in VAL_FRAMES:
         validation = 2 * val_frames / trainer_scans
         # The first keyframes' wait depends on the window the updates need: two guesses.
         keyframes = min_keyframes(val_frames)
         for _ in range(2):
-            first_keyframes = keyframes / (KEYFRAME_HZ * sim_speed_for(keyframes))
+            first_keyframes = keyframes / (KEYFRAME_HZ * CONTENTION * sim_speed_for(keyframes))
             training = PLANNED_FRACTION * budget_s - fixed - first_keyframes - 2 * validation
             steps = min(MAX_STEPS, math.floor(trainer_updates * training / 2))
             passes, keyframes = window_for(steps, val_frames)
@@ -197,8 +199,9 @@ def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: in
         sim_speed=sim_speed,
         estimate_s={
             "startup": STARTUP_S,
-            "first keyframes": keyframes / (KEYFRAME_HZ * sim_speed),
+            "first keyframes": keyframes / (KEYFRAME_HZ * CONTENTION * sim_speed),
             "rounds": 2 * (steps / trainer_updates + validation),
+            "probation": PROBATION_S,
             "rollbacks": ROLLBACKS_S,
             "scoring": scoring,
         },

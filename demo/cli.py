@@ -80,7 +80,7 @@ class DemoConfig(BaseModel):
     # Many places, few frames of each: a place's frames are alike, and the places' crowds
     # (0 to 25 people) make most of the score's spread.
     heldout_sequences: int = Field(40, ge=1, description="places: one crowd is no test")
-    heldout_seconds: float = Field(3.0, gt=0.0)
+    heldout_seconds: float = Field(2.0, gt=0.0)
     heldout_every: int = Field(15, ge=1, description="scans kept: one a second of each place")
     threads_per_service: int = Field(1, ge=1, description="torch threads of each service")
     timeout_s: float | None = Field(

@@ -28,7 +28,7 @@ from trainer.service_config import TrainerServiceConfig
 ROOT = Path(__file__).resolve().parents[2]
 AVX2 = Speeds(updates_per_s=1.1, scans_per_s=1.6, cpu="AMD EPYC; torch ISA AVX2")
 AMX = Speeds(updates_per_s=2.0, scans_per_s=6.0, cpu="Xeon; torch ISA AVX512; native bf16")
-HELD_OUT = 120
+HELD_OUT = 80
 
 
 def test_the_plan_fits_the_budget_and_grows_with_the_machine() -> None:

@@ -34,7 +34,7 @@ from trainer.spool import SpooledFrame
 INIT_MODEL = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"
 CHANNEL = "ward"
 WIDE, BUDGET = "r1", "r2"  # drow-like (450 beams) and budget-robot (400 beams)
-WIDE_FRAMES, BUDGET_FRAMES = 24, 12  # r1: 18 to train on, 6 held out (blocks of 2, every 4th)
+WIDE_FRAMES, BUDGET_FRAMES = 24, 12  # r1: 18 to train on, its newest 6 held out
 ROUNDS = RoundConfig(
     min_new_frames=WIDE_FRAMES + BUDGET_FRAMES,  # the round sees both robots' frames
     min_frames=WIDE_FRAMES + BUDGET_FRAMES,

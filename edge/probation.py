@@ -148,23 +148,13 @@ def decide(evidence: ShadowEvidence, config: ProbationConfig) -> Decision | None
         seed=config.seed,
         blocks=blocks,
     )
-    passed, why = _passes(comparison, config)
+    loss = comparison.loss(config.tolerance, config.margin)
     return Decision(
-        passed,
-        f"{comparison.describe()} against pseudo-labels in the cameras' views: {why}",
+        loss is None,
+        f"{comparison.describe()} against pseudo-labels in the cameras' views: "
+        f"{loss or 'no significant loss'}",
         comparison_figures(comparison),
     )
-
-
-def _passes(c: PairedComparison, config: ProbationConfig) -> tuple[bool, str]:
-    """The gate's rule (trainer.gate), with the edge's own tolerance and margin."""
-    if not all(math.isfinite(v) for v in (c.candidate, c.reference, c.low, c.high)):
-        return False, "no figure to judge by"
-    if c.difference < -config.tolerance:
-        return False, f"worse by more than {config.tolerance:g}"
-    if c.low < -config.margin:
-        return False, f"could be worse by more than {config.margin:g}"
-    return True, "no significant loss"
 
 
 def comparison_figures(c: PairedComparison) -> dict[str, float]:

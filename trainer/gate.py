@@ -338,23 +338,12 @@ def judge(
         return Verdict(False, "no evidence set to validate on")
     parts, passed = [], True
     for name, (source, c) in comparisons.items():
-        ok, why = _set_passes(c, config)
-        passed &= ok
+        loss = c.loss(config.tolerance, config.margin)
+        passed &= loss is None
         proxy = (
             ", agreement with pseudo-labels in the cameras' views"
             if source == "pseudo_labels"
             else ""
         )
-        parts.append(f"{name}{proxy}: {c.describe()}: {why}")
+        parts.append(f"{name}{proxy}: {c.describe()}: {loss or 'pass'}")
     return Verdict(passed, "; ".join(parts))
-
-
-def _set_passes(c: PairedComparison, config: GateConfig) -> tuple[bool, str]:
-    figures = (c.candidate, c.reference, c.low, c.high)
-    if not all(math.isfinite(v) for v in figures):
-        return False, "no figure to judge by"
-    if c.difference < -config.tolerance:
-        return False, f"worse by more than {config.tolerance:g}"
-    if c.low < -config.margin:
-        return False, f"could be worse by more than {config.margin:g}"
-    return True, "pass"

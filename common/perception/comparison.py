@@ -18,7 +18,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.data.frame import GroundTruth
-from common.perception.evaluation import ap_of_gains, filter_visible, matching_gains
+from common.perception.evaluation import (
+    ap_of_gains,
+    filter_visible,
+    matching_gains,
+    stack_detections,
+    stack_truth,
+)
 
 FrameDetections = tuple[np.ndarray, np.ndarray]  # xy (D, 2), scores (D,)
 
@@ -42,6 +48,19 @@ class PairedComparison:
     @property
     def difference(self) -> float:
         return self.candidate - self.reference
+
+    def loss(self, tolerance: float, margin: float) -> str | None:
+        """Why the candidate may be worse than the reference, or None: it is worse when the
+        difference is below ``-tolerance``, possibly worse when the interval's low end is
+        below ``-margin``, and no figure judges nothing (the trainer's gate, the edge's
+        probation)."""
+        if not all(math.isfinite(v) for v in (self.candidate, self.reference, self.low, self.high)):
+            return "no figure to judge by"
+        if self.difference < -tolerance:
+            return f"worse by more than {tolerance:g}"
+        if self.low < -margin:
+            return f"could be worse by more than {margin:g}"
+        return None
 
     def describe(self) -> str:
         """``AP0.5 0.412 vs 0.388: +0.024 [90% -0.006, +0.051], ...``."""
@@ -80,18 +99,14 @@ def _rows(start: np.ndarray, frames: np.ndarray) -> np.ndarray:
 def _score(
     detections: Sequence[FrameDetections], truths: Sequence[GroundTruth], radius: float
 ) -> _Scored:
-    counts = [len(np.ravel(scores)) for _, scores in detections]
-    visible = [filter_visible(t.xy, np.zeros(len(t.ids)), t.num_points)[0] for t in truths]
-    xy = np.concatenate([np.reshape(d[0], (-1, 2)) for d in detections] or [np.zeros((0, 2))])
-    scores = np.concatenate([np.ravel(d[1]) for d in detections] or [np.zeros(0)])
-    frame = np.repeat(np.arange(len(detections)), counts)
-    gts_xy = np.concatenate([np.reshape(v, (-1, 2)) for v in visible] or [np.zeros((0, 2))])
-    gts_frame = np.repeat(np.arange(len(visible)), [len(v) for v in visible])
+    xy, scores, frame = stack_detections(detections)  # (D, 2), (D,), (D,)
+    gts_xy, gts_frame = filter_visible(*stack_truth(truths))  # (G, 2), (G,)
+    counts = np.bincount(frame, minlength=len(detections))  # (F,)
     return _Scored(
         scores=scores,
         gains=matching_gains(xy, scores, frame, gts_xy, gts_frame, radius),
         start=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-        people=np.array([len(v) for v in visible], dtype=np.int64),
+        people=np.bincount(gts_frame, minlength=len(truths)).astype(np.int64),
     )
 
 

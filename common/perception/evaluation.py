@@ -61,11 +61,9 @@ def evaluate(
     radius: float,
 ) -> EvalResult:
     """Curve over detections xy (D, 2), scores (D,), frame ids (D,) against truth (G, 2), (G,)."""
-    _check_inputs(dets_xy, dets_cls, dets_frame, gts_xy, gts_frame)
+    gains = matching_gains(dets_xy, dets_cls, dets_frame, gts_xy, gts_frame, radius)  # (D,)
     order = acceptance_order(dets_cls)  # (D,)
-    indptr, neighbours = _neighbours_within(dets_xy, dets_frame, gts_xy, gts_frame, radius)
-    gains = _matching_gains(order, indptr, neighbours, len(gts_xy))  # (D,)
-    return _curve(dets_cls, order, gains, len(gts_xy))
+    return _curve(dets_cls, order, gains[order], len(gts_xy))
 
 
 def acceptance_order(dets_cls: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Does the gate's verdict agree with what a candidate does on places nobody trained on?
 
-    .venv/bin/python -m bench.gate_agreement            # about 12 min on 2 AVX2 cores
+    .venv/bin/python -m bench.gate_agreement
 
 Candidates of several recipes are fine-tuned from the shipped drow-like DROW3 on the same
 jrdb-like places (seed 7, as ``bench.round_recipe``), and each is compared with the shipped

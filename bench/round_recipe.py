@@ -30,17 +30,17 @@ from trainer.schedule import TrainSchedule
 from trainer.train import TrainConfig, train
 
 SHIPPED = Path("models/drow3-drow-like/model")
-TRAIN_SEED = 7
+TRAIN_SEED = 7  # the demo's robot
 HELD_OUT = (1000, 40, 2.0, 15)  # seed, places, seconds, every: demo/cli.py's defaults
 BATCH = 8
 
 
-def places(first: int, count: int, every: int) -> list[Recording]:
+def places(first: int, count: int, seconds: float, every: int, seed: int) -> list[Recording]:
     preset = jrdb_like()
     return [
         Recording(
-            name=f"seed{TRAIN_SEED}-place{i}",
-            frames=simulate_frames(preset, TRAIN_SEED, 10.0, sequence=i)[::every],
+            name=f"seed{seed}-place{i}",
+            frames=simulate_frames(preset, seed, seconds, sequence=i)[1::every],  # 0: no boxes yet
             rig=preset.rig,
         )
         for i in range(first, first + count)
@@ -73,7 +73,7 @@ def round_config(args: argparse.Namespace, init: Path, frames: int, index: int) 
         mixup=args.mixup,
         schedule=schedule,
         init=init,
-        seed=index + 1,
+        seed=args.seed + index + 1,
         max_steps=args.steps,
         cutouts_per_scan=16,
         checkpoint_every=10**9,
@@ -90,15 +90,21 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=85, help="updates per round")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--places", type=int, default=10, help="new places per round")
+    parser.add_argument("--place-seconds", type=float, default=10.0, help="sensor time of each")
+    parser.add_argument("--seed", type=int, default=TRAIN_SEED, help="places and sampling")
     parser.add_argument("--every", type=int, default=4, help="keep every n-th scan")
+    parser.add_argument(
+        "--score-shipped", action=argparse.BooleanOptionalAction, default=True, help="21.6 here"
+    )
     parser.add_argument("--out", type=Path, default=Path("out/bench-round-recipe"))
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"machine: {cpu_features().describe()}")
     model = SHIPPED
-    print(f"shipped: held-out AP0.5 {held_out_ap05(model):.1f}")
+    if args.score_shipped:
+        print(f"shipped: held-out AP0.5 {held_out_ap05(model):.1f}")
     for index in range(args.rounds):
-        data = places(index * args.places, args.places, args.every)
+        data = places(index * args.places, args.places, args.place_seconds, args.every, args.seed)
         frames = sum(len(r.frames) for r in data)
         started = time.perf_counter()
         result = train(round_config(args, model, frames, index), data, progress=False)

@@ -7,8 +7,12 @@ source:
   preset: jrdb-like
   seed: 7
   speed: 3.0
-  sequence_seconds: 1.0
+  sequence_seconds: 0.5
 keyframe_hz: 4.0
+# On a robot the trainer has a GPU box of its own; here both share two cores, and a
+# detector that never idles takes one of them whole. Busy half the time, it leaves the
+# trainer most of a core (demo/budget.py counts on it) and still detects every scan it takes.
+detector_duty: 0.5
 stats_interval_s: 20.0
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5
@@ -25,7 +29,7 @@ probation:
   min_scans: 20
   min_people: 100
   min_blocks: 5            # the demo's places last 1 s of sensor time
-  block_s: 1.0
+  block_s: 0.5
   max_scans: 200
   radius: 0.5
   tolerance: 0.02

@@ -21,7 +21,7 @@ rounds:
   gate:
     holdout_fraction: 0.2
     guard_s: 1.0
-    block_s: 1.0
+    block_s: 0.5
 stats_interval_s: 20.0
 announce_interval_s: 1.0
 progress_interval_s: 2.0

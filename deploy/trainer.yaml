@@ -32,10 +32,11 @@ rounds:
     tolerance: 0.0                     # publish if AP0.5 difference >= -tolerance
     margin: 0.02                       # and the 90% interval's low end >= -margin
     confidence: 0.9
-    resamples: 200                     # paired bootstrap over frames
+    resamples: 200                     # paired bootstrap over blocks
     # A channel's canary set validates every round too: recorded MCAP datasets with truth
     # or curated boxes, kept with `rangeteach canary add|list|remove --data-dir var/trainer
     # --channel jrdb-like FILE.mcap` in var/trainer/registry/{channel}/canary/.
+  carry_rounds: 2                      # a candidate refused as unsure starts the next round (trainer/carry.py)
 announce_interval_s: 2.0
 progress_interval_s: 2.0               # RoundProgress on rt/models/{channel}/progress while training
 ack_interval_s: 0.2

@@ -149,6 +149,7 @@ class EdgeStats:
     loop_overhead_ms_p50: float | None  # per scan, everything but the detector call
     loop_overhead_ms_p99: float | None
     detector_ms_p50: float | None  # cutouts + network + NMS
+    rested_s: float  # the detector loop's rests (``detector_duty``)
     drops: dict[str, int] = field(default_factory=dict)  # garbage and other drops by reason
 
 
@@ -212,6 +213,7 @@ class EdgeAgent:
         # Counters, each written by one thread only.
         self._frames_read = 0
         self._scans_taken = 0
+        self._rested_s = 0.0
         self._scans_detected = 0
         self._scans_without_model = 0
         self._scan_errors = 0
@@ -311,6 +313,7 @@ class EdgeAgent:
             loop_overhead_ms_p50=_percentile(self._overhead_ms, 50),
             loop_overhead_ms_p99=_percentile(self._overhead_ms, 99),
             detector_ms_p50=_percentile(self._detector_ms, 50),
+            rested_s=self._rested_s,
             drops=self._drops.counts(),
         )
 
@@ -392,11 +395,22 @@ class EdgeAgent:
             while not self._stop.is_set():
                 taken = self._latest.take(timeout=READ_TIMEOUT_S)
                 if taken is not None:
+                    began = time.perf_counter()
                     self._detect_guarded(taken)
+                    self._rest(time.perf_counter() - began)
                 elif self._source_done.is_set():
                     break  # the source put its last scan before it said so: all taken
         finally:
             self._finished.set()
+
+    def _rest(self, busy_s: float) -> None:
+        """Rest after ``busy_s`` of work so that the loop is busy ``detector_duty`` of the
+        time; the newest-scan slot turns the rest into a lower detection rate."""
+        duty = self.config.detector_duty
+        if duty < 1.0:
+            rest_s = busy_s * (1.0 / duty - 1.0)
+            self._rested_s += rest_s
+            self._stop.wait(rest_s)
 
     def _detect_guarded(self, taken: _TakenScan) -> None:
         try:

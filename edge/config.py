@@ -157,6 +157,13 @@ class EdgeConfig(BaseModel):
     )
     precision: Precision = "auto"
     device: str = "cpu"
+    detector_duty: float = Field(
+        default=1.0,
+        gt=0.0,
+        le=1.0,
+        description="the detector loop's busy share of wall time: after each scan it rests "
+        "so that the robot's other work keeps the rest of a core (1: never rests)",
+    )
     log: LogConfig = LogConfig()
     outbox_size: int = Field(default=256, ge=1, description="keyframes kept until acknowledged")
     ack_timeout_s: float = Field(default=5.0, gt=0.0, description="resend unacked keyframes")

@@ -328,6 +328,8 @@ def time_blocks(frames: Sequence[ValFrame], block_s: float) -> list[tuple[tuple[
 class Verdict:
     passed: bool
     reason: str
+    # Refused only for want of evidence: no set was credibly worse, one could not tell.
+    unsure: bool = False
 
 
 def judge(
@@ -336,14 +338,15 @@ def judge(
     """Publish only when every set passes; no set, or no figure, is no publish."""
     if not comparisons:
         return Verdict(False, "no evidence set to validate on")
-    parts, passed = [], True
+    parts, passed, unsure = [], True, True
     for name, (source, c) in comparisons.items():
         loss = c.loss(config.tolerance, config.margin)
         passed &= loss is None
+        unsure &= loss is None or c.unsure(config.tolerance, config.margin)
         proxy = (
             ", agreement with pseudo-labels in the cameras' views"
             if source == "pseudo_labels"
             else ""
         )
         parts.append(f"{name}{proxy}: {c.describe()}: {loss or 'pass'}")
-    return Verdict(passed, "; ".join(parts))
+    return Verdict(passed, "; ".join(parts), unsure=not passed and unsure)

@@ -8,11 +8,13 @@ frames, held-out robots and the channel's canary recordings (``trainer.gate``). 
 and active version are run on each evidence set as the edge runs them (the detector
 facade), and the candidate is published (new version, activation) only if the gate passes
 on every set; the verdict, with each set's AP difference and interval, is the round's reason
-and the activation's audit entry.
+and the activation's audit entry. A candidate refused only because the gate could not tell
+is where the next round starts (``trainer.carry``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import shutil
 import time
@@ -30,6 +32,7 @@ from common.perception.models.checkpoints import DRSPAAMParams
 from common.perception.weights import Manifest, ScanGeometry
 from common.wire.messages import AuditEntry, RoundPhase, RoundProgress
 from trainer.canary import load_canary
+from trainer.carry import Carried, CarryStore, next_carry
 from trainer.dataset import Recording
 from trainer.gate import (
     GATE_METRIC,
@@ -92,6 +95,12 @@ class RoundConfig(BaseModel):
     loss: ClsLossKind = Field("bce", description="cls loss: bce, or the paper's huber")
     mixup: bool = True
     gate: GateConfig = GateConfig()
+    carry_rounds: int = Field(
+        2,
+        ge=0,
+        description="an unsure candidate starts the next round, at most this many "
+        "rounds in a row (trainer.carry); 0: every round starts from the active version",
+    )
     precision: Precision = Field("auto", description="validation runs as the edge does")
     seed: int = Field(0, ge=0)
 
@@ -302,19 +311,22 @@ class ChannelTrainer:
             parent,
             self._progress_interval_s,
         )
+        carry = CarryStore(self.workdir / channel / "carried")
+        carried = carry.load(parent) if self.config.carry_rounds else None
         self._events(
             "round_started",
             {
                 "channel": channel,
                 "parent": parent,
+                "carried_rounds": carried.state.rounds if carried else 0,
                 "data_window": plan.window.model_dump(mode="json"),
             },
         )
-        out = self.workdir / channel
+        out = self.workdir / channel / "round"
         shutil.rmtree(out, ignore_errors=True)  # a crashed round's files: never resumed
         try:
             history, candidate_dir, candidate_manifest = self._train(
-                plan, parent, out, should_stop, report
+                plan, parent, carried, out, should_stop, report
             )
         except ValueError as err:  # data it cannot train on (no pseudo-labels, mixed beams)
             result = RoundResult(channel, "failed", parent, None, plan.window, reason=str(err))
@@ -333,16 +345,33 @@ class ChannelTrainer:
         )
         check_stop()
         passed, verdict = judged.passed, judged.reason
+        if carried is not None:
+            verdict = f"{verdict}; {carried_note(carried)}"
         version: int | None = None
         outcome: Outcome = "published" if passed else "rejected"
         if passed:
             version = self._store(
-                candidate_dir, candidate_manifest, plan, parent, candidate, active, losses
+                candidate_dir, candidate_manifest, plan, parent, carried, candidate, active, losses
             )
             try:
                 self._activate(version, parent, verdict)
             except ActiveChangedError as err:
                 outcome, verdict = "superseded", f"{verdict}; stored, not activated: {err}"
+        handed_on = next_carry(
+            carried.state if carried else None,
+            judged,
+            parent,
+            len(losses),
+            self.config.carry_rounds,
+        )
+        if handed_on is None:
+            carry.discard()
+        else:
+            carry.keep(candidate_dir, handed_on)
+            verdict = (
+                f"{verdict}; the next round trains on from this candidate "
+                f"({handed_on.rounds} of at most {self.config.carry_rounds} rounds)"
+            )
         result = RoundResult(
             channel,
             outcome,
@@ -399,15 +428,15 @@ class ChannelTrainer:
             )
         verdict = judge(comparisons, self.config.gate)
         if plan.left_out:
-            verdict = Verdict(
-                verdict.passed, f"{verdict.reason}; left out: {'; '.join(plan.left_out)}"
-            )
+            reason = f"{verdict.reason}; left out: {'; '.join(plan.left_out)}"
+            verdict = dataclasses.replace(verdict, reason=reason)
         return verdict, metrics[0], metrics[1]
 
     def _train(
         self,
         plan: RoundPlan,
         parent: int,
+        carried: Carried | None,
         out: Path,
         should_stop: Callable[[], bool],
         report: RoundReporter,
@@ -418,15 +447,17 @@ class ChannelTrainer:
                     f"stopping at step {step} of a {self.registry.channel} round"
                 )
 
-        active_dir = self.registry.version_dir(parent)
+        init = carried.model_dir if carried else self.registry.version_dir(parent)
         # The candidate is for the LiDAR of its frames (train() refuses others).
         lidar = ScanGeometry.of_lidar(plan.train[0].rig.lidar)
-        config = self._train_config(self.registry.manifest(parent), active_dir, out, lidar)
+        rounds_before = carried.state.rounds if carried else 0
+        config = self._train_config(self.registry.manifest(parent), init, out, lidar, rounds_before)
+        carrying = f", carrying {rounds_before} refused round(s)" if carried else ""
         result = train(
             config,
             plan.train,
             command=f"trainer-service {self.trainer}: round on {self.registry.channel} "
-            f"from version {parent}",
+            f"from version {parent}{carrying}",
             progress=False,
             on_step=check_stop,
             on_progress=report.training,
@@ -434,8 +465,9 @@ class ChannelTrainer:
         return result.history, result.model_dir, result.manifest
 
     def _train_config(
-        self, active: Manifest, active_dir: Path, out: Path, lidar: ScanGeometry
+        self, active: Manifest, init: Path, out: Path, lidar: ScanGeometry, rounds_before: int
     ) -> TrainConfig:
+        """``init``: the active version's weights, or the carried candidate's."""
         c = self.config
         base = TrainSchedule.online_finetune()
         updates: dict[str, Any] = {"num_scans": active.num_scans}
@@ -457,8 +489,9 @@ class ChannelTrainer:
             loss=c.loss,
             mixup=c.mixup,
             schedule=schedule,
-            init=active_dir,
-            seed=c.seed + self.registry.state.next_version,
+            init=init,
+            # A carried round draws afresh: the version number has not moved.
+            seed=c.seed + self.registry.state.next_version + rounds_before,
             device=self.device,
             max_steps=c.max_steps,
             cutouts_per_scan=cutouts if drow3 else None,
@@ -474,11 +507,13 @@ class ChannelTrainer:
         manifest: Manifest,
         plan: RoundPlan,
         parent: int,
+        carried: Carried | None,
         candidate: Mapping[str, float],
         active: Mapping[str, float],
         losses: Sequence[float],
     ) -> int:
-        """The candidate as a new (not yet active) version, with its lineage and metrics."""
+        """The candidate as a new (not yet active) version, with its lineage and metrics:
+        its parent is the active version, and the refused rounds it carries are named."""
         metrics = {
             **candidate,
             **{f"parent_{k}": v for k, v in active.items() if k.endswith(GATE_METRIC)},
@@ -488,7 +523,13 @@ class ChannelTrainer:
         }
         if losses:
             metrics["final_loss"] = float(np.mean(losses[-10:]))
-        registry_manifest = manifest.model_copy(update={"parent": str(parent), "metrics": metrics})
+        training = dict(manifest.training)
+        if carried is not None:
+            metrics["carried_rounds"] = float(carried.state.rounds)
+            metrics["carried_steps"] = float(carried.state.steps)
+            training["carried_verdicts"] = list(carried.state.reasons)
+        update = {"parent": str(parent), "metrics": metrics, "training": training}
+        registry_manifest = manifest.model_copy(update=update)
         return self.registry.add_version(model_dir, registry_manifest, plan.window)
 
     def _activate(self, version: int, parent: int, verdict: str) -> None:
@@ -498,6 +539,13 @@ class ChannelTrainer:
         )
         if entry is not None:
             self._events("activation", {"channel": self.registry.channel, **_audit_json(entry)})
+
+
+def carried_note(carried: Carried) -> str:
+    """How a round that trains on from a carried candidate says so in its verdict."""
+    s = carried.state
+    whose = "the previous round's" if s.rounds == 1 else f"the previous {s.rounds} rounds'"
+    return f"trained on from {whose} candidate, refused as unsure ({s.steps} updates)"
 
 
 def _audit_json(entry: AuditEntry) -> dict[str, Any]:

@@ -62,6 +62,12 @@ class PairedComparison:
             return f"could be worse by more than {margin:g}"
         return None
 
+    def unsure(self, tolerance: float, margin: float) -> bool:
+        """A loss (``loss``) that is not credible: the figures are there and the interval
+        still reaches up to ``-tolerance``. Too little evidence to tell either way, where a
+        whole interval below it would be evidence of a loss."""
+        return self.loss(tolerance, margin) is not None and self.high >= -tolerance
+
     def describe(self) -> str:
         """``AP0.5 0.412 vs 0.388: +0.024 [90% -0.006, +0.051], ...``."""
         return (  # e.g. "..., 60 frames in 12 blocks, 412 people"

@@ -79,6 +79,7 @@ def test_swaps_to_a_new_signed_version_without_missing_a_scan_then_restarts_from
 
     assert [(e.kind, e.version) for e in trainer.events] == [("started", None), ("activated", 1)]
     assert stats.scans_taken == stats.scans_detected > 0  # every scan the loop took
+    assert stats.rested_s == 0.0  # detector_duty 1: the loop never rests
     versions = [d.model_version for d in trainer.detections]
     switch = versions.index(1)
     assert set(versions[:switch]) == {None} and set(versions[switch:]) == {1}
@@ -103,6 +104,25 @@ def test_swaps_to_a_new_signed_version_without_missing_a_scan_then_restarts_from
     ):
         assert restarted.stats().model_version == 1
         assert wait_until(lambda: restarted.stats().scans_detected >= 2, 10)
+
+
+def test_a_detector_on_a_duty_cycle_rests_as_long_as_it_worked(
+    tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys
+) -> None:
+    initial = tiny_model(0, None).write(tmp_path / "initial")
+    config = edge_config(
+        tmp_path, zenoh_link, signing_keys, initial_model=initial, detector_duty=0.5
+    )
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source) as agent,
+    ):
+        assert wait_until(lambda: agent.stats().scans_detected >= 3, 20)
+        stats = agent.stats()
+    # At duty 0.5 it rests as long as each scan took, at least its detector call.
+    assert stats.detector_ms_p50 is not None
+    assert stats.rested_s >= 0.5 * stats.scans_detected * stats.detector_ms_p50 / 1e3 > 0.0
 
 
 def corrupted(model: TinyModel) -> TinyModel:

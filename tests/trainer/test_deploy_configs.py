@@ -23,5 +23,5 @@ def test_the_demo_trains_with_bce_and_mixup_and_validates_on_its_newest_places()
     assert (rounds.gate.holdout_fraction, rounds.gate.guard_s, rounds.gate.block_s) == (
         0.2,
         1.0,
-        1.0,
+        0.5,
     )

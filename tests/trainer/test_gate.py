@@ -11,12 +11,13 @@ import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from common.cli import main
-from common.data.frame import VISIBLE_MIN_POINTS, Frame
+from common.data.frame import VISIBLE_MIN_POINTS
 from common.perception.comparison import FrameDetections, PairedComparison
 from common.sim.cli import write_sequence
-from common.sim.scenarios import budget_robot, drow_like
-from common.sim.simulation import SequenceSimulator, simulate_frames
+from common.sim.scenarios import budget_robot
+from common.sim.simulation import SequenceSimulator
 from common.wire.messages import RoundProgress
+from tests.trainer.places import GAP_S, PRESET
 from trainer.canary import add_canary, load_canary, remove_canary
 from trainer.gate import (
     EvidenceSet,
@@ -37,27 +38,8 @@ from trainer.rounds import (
 from trainer.spool import SpooledFrame
 
 INIT_MODEL = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"
-PRESET = drow_like()
-GAP_S = 1.0  # between the two places' recordings
 # Half-second blocks: the newest place (3 s) is six of them.
 GATE = GateConfig(holdout_fraction=0.25, guard_s=0.0, min_frames=10, min_people=20, block_s=0.5)
-
-
-def shifted(frame: Frame, offset_ns: int) -> Frame:
-    return dataclasses.replace(
-        frame, scan=dataclasses.replace(frame.scan, stamp_ns=frame.scan.stamp_ns + offset_ns)
-    )
-
-
-@pytest.fixture(scope="module")
-def two_places() -> list[SpooledFrame]:
-    """A robot's window: 45 keyframes of one place, then 15 of the next (the newest)."""
-    first = simulate_frames(PRESET, seed=24, seconds=9.0)[::3][:45]
-    second = simulate_frames(PRESET, seed=41, seconds=3.0)[::3][:15]
-    offset = first[-1].scan.stamp_ns + int(GAP_S * 1e9) - second[0].scan.stamp_ns
-    second = [shifted(f, offset) for f in second]
-    assert (len(first), len(second)) == (45, 15)
-    return [SpooledFrame("r1", "boot1", seq, PRESET.rig, f) for seq, f in enumerate(first + second)]
 
 
 def without_truth(frames: list[SpooledFrame]) -> list[SpooledFrame]:

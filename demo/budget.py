@@ -26,31 +26,38 @@ from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 
 # What the trainer and the simulator get of their measured speed beside the edge, whose
-# detector never idles and which also runs a new version in shadow (probation) and the
-# simulated robot: 0.63 of the updates, 0.72 of the validation scans and 0.7 of the
-# simulation speed in `make demo` on a 2-core AMD EPYC (AVX2), with probation on.
-CONTENTION = 0.7
+# detector is busy half the time (`detector_duty` 0.5 in deploy/demo-edge.yaml) and which
+# also runs the simulated robot and a new version in shadow: the trainer took 88-94 % of a
+# core and its rounds ran at 0.92 of the measured speeds in `make demo` on a 2-core AMD
+# EPYC (AVX2).
+CONTENTION = 0.9
 PLANNED_FRACTION = 0.9  # of the budget; the rest absorbs a noisy machine
 STARTUP_S = 10.0  # two services up, version 1 seeded, the edge's first model running (8-10 s)
 ROLLBACKS_S = 10.0  # two rollbacks, the listing and fetching every version
 STOP_S = 5.0
-PROBATION_S = 50.0  # the last round's version in shadow on the edge (20 scans: 48-52 s)
+# The last round's version in shadow on the edge: 20 shadow scans, each beside a detection
+# and its duty cycle's rest, while the trainer runs its next round.
+PROBATION_S = 75.0
 BATCH = 8  # the rounds' batch (the online schedule's)
 CUTOUTS_PER_SCAN = 16  # the rounds' DROW3 sample per scan on a CPU
 # The gate of deploy/demo-trainer.yaml: the newest fifth of a window validates (thinned to
-# the plan's validation frames), the place before it (1 s of sensor time) trains nothing.
+# the plan's validation frames), the two places before it (1 s of sensor time) train nothing.
 HOLDOUT_FRACTION = 0.2
 GUARD_S = 1.0
 # Keyframes that become training samples: one whose camera boxes did not pair with the scan
-# has nothing labelled (0.76-0.77 of the training keyframes in `make demo` runs).
-SAMPLE_SHARE = 0.76
+# (the first scan of a place) or that has no one in view has nothing labelled (0.87-0.88 of
+# the training keyframes in `make demo` runs).
+SAMPLE_SHARE = 0.87
 MIN_STEPS = 20
 MAX_STEPS = 150
 PASSES = 2
-KEYFRAME_HZ = 4.0  # of sensor time: 4 keyframes of each 1-s place (deploy/demo-edge.yaml)
+KEYFRAME_HZ = 4.0  # of sensor time: 2 keyframes of each 0.5-s place (deploy/demo-edge.yaml)
 FIRST_KEYFRAMES_S = 30.0  # the first round's keyframes should take about this long
 SIM_SPEEDS = (2.0, 3.0)  # faster costs the edge CPU: 45 scans/s simulated, logged, sent
-VAL_FRAMES = (40, 30)  # tried in turn; 40: two of each of the newest twenty places
+# Tried in turn. 30 frames of the newest fifteen places are fewer than the gate could use,
+# but each validation frame costs what two training updates do, and the updates are what
+# the demo lacks (20-30 a round learn in about half the rounds; the round-recipe bench).
+VAL_FRAMES = (30, 20)
 
 
 class Speeds(BaseModel):
@@ -81,6 +88,16 @@ class DemoPlan(BaseModel):
     keyframe_hz: float
     sim_speed: float
     estimate_s: dict[str, float]
+    budget_s: float
+    version_scoring_s: float = Field(description="one version on the held-out frames")
+
+    def room_for_another_round(self, elapsed_s: float) -> bool:
+        """Whether, with nothing published yet, one more round and what follows a publish
+        (probation, rollbacks, scoring two versions, stopping) still end within the budget."""
+        e = self.estimate_s
+        one_round = e["rounds"] / 2
+        after = e["probation"] + e["rollbacks"] + 2 * self.version_scoring_s + STOP_S
+        return elapsed_s + one_round + after <= self.budget_s
 
     @property
     def rounds_s(self) -> float:
@@ -205,6 +222,8 @@ def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: in
             "rollbacks": ROLLBACKS_S,
             "scoring": scoring,
         },
+        budget_s=budget_s,
+        version_scoring_s=scoring / versions,
     )
 
 

@@ -73,6 +73,9 @@ class DemoConfig(BaseModel):
     channel: str = "demo"
     robot: str = "sim-jrdb"
     rounds: int = Field(2, ge=1, description="fine-tuning rounds to wait for")
+    max_rounds: int = Field(
+        4, ge=1, description="...or more, while the gate published none and the budget has room"
+    )
     budget_s: float = Field(
         480.0, gt=0.0, description="the demo's time on this machine; the rounds are sized to it"
     )
@@ -232,9 +235,11 @@ class Operator:
         self.watch = watch
         self.sizing = sizing
         self.started = time.monotonic()
-        timeout_s = config.timeout_s or 2.0 * sizing.plan.rounds_s
+        timeout_s = config.timeout_s or 2.0 * sizing.plan.budget_s
         self.deadline = self.started + timeout_s
         self._last_state: tuple[list[int], int, int | None] | None = None
+        self._wanted = config.rounds  # rounds to wait for; grows in rounds_done
+        self._probation_left = False  # the edge's probation outlasted the plan's time for it
 
     def wait_for(
         self, what: str, predicate: Callable[[], T | None], timeout_s: float | None = None
@@ -266,7 +271,7 @@ class Operator:
 
     def rounds_done(self) -> list[RoundRecord] | None:
         """The rounds, once ``config.rounds`` of them ended (published or rejected by the
-        gate) and the edge runs the channel's active version."""
+        gate), or more (``_more_wanted``), and the edge runs the channel's active version."""
         listing = self.listing()
         if listing is None:
             return None
@@ -276,10 +281,50 @@ class Operator:
             log.info("versions %s, active %d, edge runs %s", *state)
             self._last_state = state
         finished = self.watch.finished()
-        # The edge runs the active version, or decided against it (probation, a collapse).
-        settled = running == listing.active or self.events.held_back(listing.active)
-        done = len(finished) >= self.config.rounds and settled
-        return finished[: self.config.rounds] if done else None
+        # The edge runs the active version, or decided against it (probation, a collapse),
+        # or has not decided in the time the plan gave its probation.
+        settled = (
+            running == listing.active
+            or self.events.held_back(listing.active)
+            or self._probation_overdue(finished, listing.active)
+        )
+        if self._more_wanted(finished):
+            self._wanted += 1
+            log.info(
+                "no version published in %d rounds and the budget has room: waiting for round %d",
+                len(finished),
+                self._wanted,
+            )
+        done = len(finished) >= self._wanted and settled
+        return finished[: self._wanted] if done else None
+
+    def _probation_overdue(self, finished: Sequence[RoundRecord], active: int) -> bool:
+        """Whether the rounds waited for ended longer ago than the plan's probation, with
+        the edge still trying the active version in shadow (it goes on deciding after)."""
+        ended = finished[self._wanted - 1].ended if len(finished) >= self._wanted else None
+        if ended is None:
+            return False
+        waited = time.monotonic() - ended
+        if waited < self.sizing.plan.estimate_s["probation"]:
+            return False
+        if not self._probation_left:
+            log.info(
+                "the edge has not decided on version %d in %.0f s of probation: going on",
+                active,
+                waited,
+            )
+            self._probation_left = True
+        return True
+
+    def _more_wanted(self, finished: Sequence[RoundRecord]) -> bool:
+        """Whether the rounds waited for all ended with nothing published (the gate could
+        not tell, say) while the budget has room for another, up to ``max_rounds``."""
+        return (
+            self._wanted < self.config.max_rounds
+            and len(finished) >= self._wanted
+            and not any(r.outcome == "published" for r in finished[: self._wanted])
+            and self.sizing.plan.room_for_another_round(time.monotonic() - self.started)
+        )
 
     def rollback(self, version: int) -> float:
         """Roll the channel to ``version``; seconds until the edge reported running it."""

@@ -1,7 +1,8 @@
 # edge-agent for `make demo`: the simulated jrdb-like robot, a new place and crowd every
-# second of sensor time, so that a round's few hundred keyframes come from seventy places
-# or more and its validation frames from fifteen or more (a place's frames are alike). The demo passes --speed and
-# --keyframe-hz as its time budget allows (demo/budget.py). Defaults: edge/config.py.
+# half second of sensor time, so that a round's two hundred keyframes come from a hundred
+# places and its validation frames from fifteen or more (a place's frames are alike, and
+# the gate's bootstrap resamples places). The demo passes --speed and --keyframe-hz as its
+# time budget allows (demo/budget.py). Defaults: edge/config.py.
 source:
   kind: sim
   preset: jrdb-like
@@ -17,18 +18,18 @@ stats_interval_s: 20.0
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5
   listen: [tcp/127.0.0.1:0]   # the demo passes --connect to the trainer's port
-# Probation sized so that a published version is decided within the demo: the edge detects
-# about 1.4-1.6 scans/s on a 2-core AVX2 CPU, the panorama camera has boxes with nearly every
-# scan and 5-7 pseudo-labelled people in view, so it decides after 20-23 shadow scans on every
-# scan (half the detector's time while it lasts): 65-76 s next to a training round in one
-# run on the 2-core AMD EPYC (versions 2 and 3 passed), each well before the next round.
+# Probation sized so that a published version is decided within the demo: the panorama
+# camera has boxes with nearly every scan and 5-7 pseudo-labelled people in view, so it
+# decides after 20-23 shadow scans, one beside each detection. Next to a training round on
+# the 2-core AMD EPYC the detector takes 0.9-1.4 s a scan there, so a decision takes 1-2
+# minutes; the demo waits for it as long as its plan allows (demo/budget.py, PROBATION_S).
 probation:
   enabled: true
   every_k: 1               # every scan with boxes...
-  cpu_share: 0.5           # ...as long as the shadow took at most half the thread's time
+  cpu_share: 0.6           # ...as long as the shadow took at most 0.6 of the thread's time
   min_scans: 20
   min_people: 100
-  min_blocks: 5            # the demo's places last 1 s of sensor time
+  min_blocks: 5            # the demo's places last 0.5 s of sensor time
   block_s: 0.5
   max_scans: 200
   radius: 0.5

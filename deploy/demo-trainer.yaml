@@ -16,12 +16,16 @@ rounds:
   mixup: true
   cutouts_per_scan: 16
   # The newest fifth of each window validates, thinned to the plan's frames; the second
-  # (one place) before it trains nothing, so the gate judges places the candidate never
+  # (two places) before it trains nothing, so the gate judges places the candidate never
   # saw, and its bootstrap resamples places. demo/budget.py sizes windows for these values.
   gate:
     holdout_fraction: 0.2
     guard_s: 1.0
     block_s: 0.5
+  # A round of 20-40 updates (what fits here) is refused as unsure about half the time;
+  # the next round trains on from it (trainer/carry.py), and with that the demo's second
+  # round published in most runs (README).
+  carry_rounds: 2
 stats_interval_s: 20.0
 announce_interval_s: 1.0
 progress_interval_s: 2.0

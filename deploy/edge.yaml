@@ -19,6 +19,7 @@ keep_versions: 3
 trusted_keys: [var/keys/trainer.pub]   # the trainer's public signing key
 initial_model: null                    # e.g. models/drow3-drow-like, used only if nothing is cached
 precision: auto
+detector_duty: 1.0                     # the detector's busy share of its loop; 0.5 leaves half a core to the robot
 log:
   directory: var/edge/logs
   max_bytes: 268435456

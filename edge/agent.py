@@ -214,6 +214,7 @@ class EdgeAgent:
         self._frames_read = 0
         self._scans_taken = 0
         self._rested_s = 0.0
+        self._shadow_total_s = 0.0  # every version in shadow, for the duty cycle's rest
         self._scans_detected = 0
         self._scans_without_model = 0
         self._scan_errors = 0
@@ -395,17 +396,20 @@ class EdgeAgent:
             while not self._stop.is_set():
                 taken = self._latest.take(timeout=READ_TIMEOUT_S)
                 if taken is not None:
-                    began = time.perf_counter()
+                    began, shadow_before = time.perf_counter(), self._shadow_total_s
                     self._detect_guarded(taken)
-                    self._rest(time.perf_counter() - began)
+                    shadow_s = self._shadow_total_s - shadow_before
+                    self._rest(time.perf_counter() - began - shadow_s)
                 elif self._source_done.is_set():
                     break  # the source put its last scan before it said so: all taken
         finally:
             self._finished.set()
 
     def _rest(self, busy_s: float) -> None:
-        """Rest after ``busy_s`` of work so that the loop is busy ``detector_duty`` of the
-        time; the newest-scan slot turns the rest into a lower detection rate."""
+        """Rest after ``busy_s`` of the running version's work so that it keeps the loop
+        busy ``detector_duty`` of the time (a version in shadow has its own share,
+        ``probation.cpu_share``); the newest-scan slot turns the rest into a lower
+        detection rate."""
         duty = self.config.detector_duty
         if duty < 1.0:
             rest_s = busy_s * (1.0 / duty - 1.0)
@@ -605,6 +609,7 @@ class EdgeAgent:
         decision = decide(probation.evidence, config)
         spent = time.perf_counter() - began
         probation.shadow_s += spent
+        self._shadow_total_s += spent
         probation.busy_s += spent
         if decision is not None:
             self._end_probation(probation, decision.passed, decision.reason, decision.figures)

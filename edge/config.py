@@ -161,8 +161,9 @@ class EdgeConfig(BaseModel):
         default=1.0,
         gt=0.0,
         le=1.0,
-        description="the detector loop's busy share of wall time: after each scan it rests "
-        "so that the robot's other work keeps the rest of a core (1: never rests)",
+        description="the running version's busy share of the detector loop's wall time: "
+        "after each scan it rests so that the robot's other work keeps the rest of a core "
+        "(1: never rests); a version in shadow has probation.cpu_share on top",
     )
     log: LogConfig = LogConfig()
     outbox_size: int = Field(default=256, ge=1, description="keyframes kept until acknowledged")

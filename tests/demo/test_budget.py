@@ -15,6 +15,7 @@ from demo.budget import (
     MIN_STEPS,
     PLANNED_FRACTION,
     SAMPLE_SHARE,
+    STOP_S,
     DemoPlan,
     Speeds,
     plan_demo,
@@ -45,6 +46,16 @@ def test_the_plan_fits_the_budget_and_grows_with_the_machine() -> None:
     assert fast.round_steps > slow.round_steps
     assert fast.estimate_s["scoring"] < slow.estimate_s["scoring"]
     assert plan_demo(AVX2, 600.0, HELD_OUT).round_steps > slow.round_steps
+
+
+def test_another_round_is_waited_for_only_while_what_follows_still_fits() -> None:
+    plan = plan_demo(AVX2, 450.0, HELD_OUT)
+    e = plan.estimate_s
+    # A third round, then its version's probation, the rollbacks, scoring it and version 1.
+    follows = e["rounds"] / 2 + e["probation"] + e["rollbacks"] + 2 * plan.version_scoring_s
+    last_moment = 450.0 - follows - STOP_S
+    assert plan.room_for_another_round(last_moment - 1.0)
+    assert not plan.room_for_another_round(last_moment + 1.0)
 
 
 def test_a_machine_too_slow_for_the_budget_is_told_what_was_measured() -> None:

@@ -170,7 +170,7 @@ def test_the_deploy_files_spell_out_the_probation() -> None:
     robot = load_config(EdgeConfig, path=DEPLOY / "edge.yaml", environ={}).probation
     assert robot == ProbationConfig()  # the annotated example is the defaults
     demo = load_config(EdgeConfig, path=DEPLOY / "demo-edge.yaml", environ={}).probation
-    assert (demo.every_k, demo.cpu_share, demo.min_scans, demo.watch_scans) == (1, 0.5, 20, 20)
+    assert (demo.every_k, demo.cpu_share, demo.min_scans, demo.watch_scans) == (1, 0.6, 20, 20)
     with pytest.raises(ValueError, match="max_scans"):
         ProbationConfig(min_scans=50, max_scans=10)
 

@@ -4,10 +4,14 @@
 
 Rounds as `make demo` runs them, without the services: each round fine-tunes the previous
 round's model (the first: the shipped drow-like DROW3) on pseudo-labels of its own fresh
-jrdb-like places (seed 7; ``--places`` 10-s places per round, every ``--every``-th scan
-kept), and every model is scored (AP0.5, SPEC 7) on the demo's held-out places (seed 1000,
-40 places of 2 s, one scan a second). One torch thread, as the services run; two recipes can run
-side by side on a 2-core machine. The figures in deploy/demo-trainer.yaml come from here.
+jrdb-like places (``--seed`` 7, the demo robot's; ``--places`` places of
+``--place-seconds`` 10 per round, every ``--every``-th scan kept from the second on, the
+first having no camera boxes yet), and every model is scored (AP0.5, SPEC 7) on the demo's
+held-out places (seed 1000, 40 places of 2 s, one scan a second; the shipped model: 21.6,
+skipped with ``--no-score-shipped``). Each round training on from the last is what a
+carried candidate does (trainer/carry.py). One torch thread, as the services run; two
+recipes can run side by side on a 2-core machine. The figures in deploy/demo-trainer.yaml
+come from here.
 """
 
 from __future__ import annotations
@@ -93,9 +97,7 @@ def main() -> None:
     parser.add_argument("--place-seconds", type=float, default=10.0, help="sensor time of each")
     parser.add_argument("--seed", type=int, default=TRAIN_SEED, help="places and sampling")
     parser.add_argument("--every", type=int, default=4, help="keep every n-th scan")
-    parser.add_argument(
-        "--score-shipped", action=argparse.BooleanOptionalAction, default=True, help="21.6 here"
-    )
+    parser.add_argument("--score-shipped", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--out", type=Path, default=Path("out/bench-round-recipe"))
     args = parser.parse_args()
     torch.set_num_threads(1)

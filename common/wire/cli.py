@@ -1,12 +1,15 @@
-"""``rangeteach models list|show|rollback|pin|unpin``: the operator's registry client.
+"""``rangeteach models list|show|rollback|pin|unpin|promote|halt``: the operator's registry client.
 
 Each action is one Zenoh query on ``rt/models/{channel}/registry``
 (``common.wire.registry_client``), answered by the trainer that serves the channel with the
 channel's whole state or a clear error. A rollback or pin is a new audited activation on
-the trainer; the edges follow its announcement.
+the trainer; the edges follow its announcement. ``promote`` and ``halt`` end a staged
+rollout before its canary robots' health does: its version becomes active for all, or its
+canaries go back to the active version.
 
     rangeteach models list --channel site-a --connect tcp/10.0.0.1:7447
     rangeteach models rollback --channel site-a --version 3 --by alice --reason "misses kids"
+    rangeteach models halt --channel site-a --by alice --reason "r7 bumps into carts"
 """
 
 from __future__ import annotations
@@ -21,10 +24,16 @@ import orjson
 import zenoh
 
 from common.wire.bus import ZenohSettings, open_session
-from common.wire.messages import AuditEntry, RegistryReply, RegistryRequest, VersionSummary
+from common.wire.messages import (
+    AuditEntry,
+    RegistryReply,
+    RegistryRequest,
+    RolloutSummary,
+    VersionSummary,
+)
 from common.wire.registry_client import RegistryQueryError, query_registry
 
-ACTIONS = ("list", "show", "rollback", "pin", "unpin")
+ACTIONS = ("list", "show", "rollback", "pin", "unpin", "promote", "halt")
 SHOWN_METRICS = ("AP0.5", "pseudo_AP0.5")
 AUDIT_SHOWN = 10
 
@@ -42,8 +51,8 @@ def zenoh_settings(connect: str | None, config_file: Path | None) -> ZenohSettin
 
 
 def format_reply(reply: RegistryReply, action: str, shown: int | None = None) -> str:
-    """The channel as a table of versions, its pins and its latest audit entries; for
-    ``show``, the robots that refused the version shown."""
+    """The channel as a table of versions, its staged rollout, its pins and its latest
+    audit entries; for ``show``, the robots that refused the version shown."""
     lines = [
         f"channel {reply.channel}: active version {reply.active}",
         "",
@@ -51,6 +60,8 @@ def format_reply(reply: RegistryReply, action: str, shown: int | None = None) ->
         f"{'value':>6} {'frames':>7}  {'robots':<20} sha256",
     ]
     lines += [_version_row(v) for v in reply.versions]
+    if reply.staged is not None:
+        lines += ["", *_staged_lines(reply.staged)]
     if reply.pins:
         pins = ", ".join(f"{robot} -> {version}" for robot, version in sorted(reply.pins.items()))
         lines += ["", f"pins: {pins}"]
@@ -83,14 +94,40 @@ def _version_row(v: VersionSummary) -> str:
     )
 
 
+def _staged_lines(staged: RolloutSummary) -> list[str]:
+    """A staged rollout: its canaries, how far it is from promotion, and its failures."""
+    since = _when(staged.since_ns)
+    running = ", ".join(staged.running) or "none"
+    lines = [
+        f"staged: version {staged.version} on canaries {', '.join(staged.robots)} since {since}",
+        f"  {staged.healthy_robot_minutes:.1f} of {staged.needed_robot_minutes:g} healthy "
+        f"robot-minutes (running it now: {running}); {len(staged.failures)} of "
+        f"{len(staged.robots)} failed (halt at {staged.halt_failures})",
+    ]
+    lines += [f"  {robot} failed: {why}" for robot, why in staged.failures.items()]
+    return lines
+
+
+def _when(stamp_ns: int) -> str:
+    return datetime.fromtimestamp(stamp_ns / 1e9, UTC).strftime("%Y-%m-%d %H:%M:%S")
+
+
 def _audit_row(e: AuditEntry) -> str:
-    when = datetime.fromtimestamp(e.stamp_ns / 1e9, UTC).strftime("%Y-%m-%d %H:%M:%S")
+    when = _when(e.stamp_ns)
     if e.action == "refused":  # a robot's report, not an activation: no number of its own
         return f"  {when} {e.robot} refused version {e.to_version} (by {e.by}): {e.reason}"
     target = f" for {e.robot}" if e.robot else ""
+    robots = ", ".join(e.robots)
+    on = (
+        f" on canaries {robots}"
+        if e.action == "stage"
+        else f" (failed on {robots})"
+        if robots
+        else ""
+    )
     why = f": {e.reason}" if e.reason else ""
     return (
-        f"  #{e.activation} {when} {e.action}{target} {e.from_version} -> {e.to_version} "
+        f"  #{e.activation} {when} {e.action}{target} {e.from_version} -> {e.to_version}{on} "
         f"by {e.by}{why}"
     )
 
@@ -105,7 +142,12 @@ def register_registry_actions(actions: Any) -> None:
             action, help=f"{action} on a channel's registry (a Zenoh query to its trainer)"
         )
         parser.add_argument("--channel", required=True, help="the model channel")
-        parser.add_argument("--version", type=int, required=action in ("show", "rollback", "pin"))
+        parser.add_argument(
+            "--version",
+            type=int,
+            required=action in ("show", "rollback", "pin"),
+            help="promote, halt: only if this is the staged version",
+        )
         parser.add_argument("--robot", required=action in ("pin", "unpin"))
         parser.add_argument("--by", default="anonymous", help="who asks (goes to the audit log)")
         parser.add_argument("--reason", default="", help="why (goes to the audit log)")

@@ -108,6 +108,14 @@ def alive_robot(robot: str) -> str:
     return f"{_ALIVE}/robots/{check_name(robot, 'robot')}"
 
 
+def robot_of_alive(key: str) -> str:
+    """The robot name of an ``rt/alive/robots/{robot}`` liveliness key; ValueError otherwise."""
+    head = f"{_ALIVE}/robots/"
+    if not isinstance(key, str) or not key.startswith(head) or "/" in key[len(head) :]:
+        raise ValueError(f"{key!r} is not a robot's liveliness key ({head}{{robot}})")
+    return check_name(key[len(head) :], "robot")
+
+
 def alive_trainer(name: str) -> str:
     return f"{_ALIVE}/trainers/{check_name(name, 'trainer')}"
 

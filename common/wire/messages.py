@@ -506,19 +506,33 @@ class PinnedVersion:
 
 
 @pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class StagedVersion:
+    """A version a round published to the channel's canary robots only (a staged rollout)."""
+
+    version: Version
+    sha256: Sha256
+    robots: tuple[RobotName, ...]
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
 class Announce(_JsonMessage):
     """A channel's whole state: any one announcement suffices to catch up.
 
-    ``activation`` increases with every activation, rollback and pin change, so an edge
-    can ignore an announcement older than the one it acted on.
+    ``activation`` increases with every activation, rollback, pin change and staged
+    rollout's stage, promotion or halt, so an edge can ignore an announcement older than
+    the one it acted on.
 
     Version 2 added ``by_operator``: the active version was chosen by an operator (a
     rollback), not published by a round. An edge puts a round's new version on probation
     but takes an operator's choice, like a pin, at once.
+
+    Version 3 added ``staged`` (a round's version that only the canary robots it names run
+    until it is promoted to all) and ``recalled`` (the canaries of a halted rollout: they
+    go back to the active version at once, as they ran it before the staged one).
     """
 
-    VERSION: ClassVar[int] = 2
-    ADDED_IN: ClassVar[Mapping[str, int]] = {"by_operator": 2}
+    VERSION: ClassVar[int] = 3
+    ADDED_IN: ClassVar[Mapping[str, int]] = {"by_operator": 2, "staged": 3, "recalled": 3}
     ENCODING: ClassVar[str] = _encoding(_JSON, "Announce", VERSION)
 
     channel: ChannelName
@@ -529,15 +543,35 @@ class Announce(_JsonMessage):
     stamp_ns: Stamp
     trainer: TrainerName
     by_operator: bool = False
+    staged: StagedVersion | None = None
+    recalled: tuple[RobotName, ...] = ()
 
     def wanted(self, robot: str) -> tuple[int, str]:
-        """(version, sha256) that ``robot`` must run: its pin if any, else the active one."""
+        """(version, sha256) that ``robot`` must run: its pin if any, else the staged version
+        if it is one of its canaries, else the active one."""
         pin = self.pins.get(robot)
-        return (pin.version, pin.sha256) if pin is not None else (self.active, self.sha256)
+        if pin is not None:
+            return (pin.version, pin.sha256)
+        if self.canary(robot):
+            assert self.staged is not None
+            return (self.staged.version, self.staged.sha256)
+        return (self.active, self.sha256)
+
+    def canary(self, robot: str) -> bool:
+        """Whether ``robot`` is to run the staged version (it is a canary and has no pin)."""
+        return self.staged is not None and robot in self.staged.robots and robot not in self.pins
 
     def chosen_by_operator(self, robot: str) -> bool:
-        """Whether an operator chose what ``robot`` must run (its pin, or a rollback)."""
-        return robot in self.pins or self.by_operator
+        """Whether an operator chose what ``robot`` must run (its pin, or a rollback); a
+        canary's staged version is a round's, whoever chose the active one."""
+        if robot in self.pins:
+            return True
+        return self.by_operator and not self.canary(robot)
+
+    def without_probation(self, robot: str) -> bool:
+        """Whether ``robot`` is to run what it must at once: an operator's choice, or the
+        active version a halted rollout recalls it to (it ran that one before)."""
+        return self.chosen_by_operator(robot) or (robot in self.recalled and not self.canary(robot))
 
 
 EventKind = Literal[
@@ -550,8 +584,15 @@ EventKind = Literal[
     "probation_passed",
     "probation_refused",
     "rolled_back_collapse",
+    "running",
 ]
 _EVENT_KINDS_V1 = frozenset({"started", "activated", "refused", "fallback", "fetch_failed"})
+_EVENT_KINDS_V2 = _EVENT_KINDS_V1 | {
+    "probation_started",
+    "probation_passed",
+    "probation_refused",
+    "rolled_back_collapse",
+}
 MAX_FIGURES = 32
 FigureName = Annotated[str, StringConstraints(min_length=1, max_length=64)]
 
@@ -563,9 +604,12 @@ class ModelEvent(_JsonMessage):
     Version 2 added the probation kinds, ``channel`` (whose version it is: the trainer marks
     a refusal in that channel's registry) and ``figures`` (the numbers behind a probation or
     collapse decision, by name). A version-1 event reads as one of no channel, no figures.
+
+    Version 3 added the kind ``running``: what the edge runs, sent when a trainer appears,
+    so that a restarted trainer learns which canary robots run a staged version.
     """
 
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
     ADDED_IN: ClassVar[Mapping[str, int]] = {"channel": 2, "figures": 2}
     ENCODING: ClassVar[str] = _encoding(_JSON, "ModelEvent", VERSION)
 
@@ -583,7 +627,8 @@ class ModelEvent(_JsonMessage):
     @classmethod
     def _check_version(cls, obj: Mapping[str, Any], version: int) -> None:
         super()._check_version(obj, version)
-        if version < 2 and obj.get("kind") not in _EVENT_KINDS_V1:
+        kinds = {1: _EVENT_KINDS_V1, 2: _EVENT_KINDS_V2}.get(version)
+        if kinds is not None and obj.get("kind") not in kinds:
             raise MessageError(f"kind {obj.get('kind')!r} is not in version {version}")
 
 
@@ -652,16 +697,24 @@ class WeightsBundle:
 
 # ---------------------------------------------------------------- registry queries
 
-RegistryOp = Literal["list", "show", "rollback", "pin", "unpin"]
-# ``refused``: a robot reported that it refused a version on probation or rolled it back; a
-# mark for the operator, never a change of what runs.
-AuditAction = Literal["activate", "rollback", "pin", "unpin", "refused"]
+RegistryOp = Literal["list", "show", "rollback", "pin", "unpin", "promote", "halt"]
+# ``refused``: a robot reported that it refused a version (on probation, its weights, on its
+# first scan) or rolled it back; a mark for the operator, never a change of what runs.
+# ``stage``, ``promote``, ``halt``: a staged rollout's version goes to its canary robots,
+# then to every robot, or back to none.
+AuditAction = Literal["activate", "rollback", "pin", "unpin", "refused", "stage", "promote", "halt"]
+_AUDIT_ACTIONS_V2 = frozenset({"activate", "rollback", "pin", "unpin", "refused"})
 _NEEDS_VERSION = frozenset({"show", "rollback", "pin"})
 _NEEDS_ROBOT = frozenset({"pin", "unpin"})
 
 
 class RegistryRequest(BaseModel):
-    """An operator's query on ``rt/models/{channel}/registry``, as zenoh query parameters."""
+    """An operator's query on ``rt/models/{channel}/registry``, as zenoh query parameters.
+
+    ``promote`` and ``halt`` act on the channel's staged rollout; with ``version``, only if
+    that is the staged version (so that an operator never promotes one staged after they
+    looked).
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -726,7 +779,12 @@ class VersionSummary:
 
 @pydantic_dataclass(frozen=True, config=_STRICT_JSON)
 class AuditEntry:
-    """One line of the channel's audit log: who changed what runs, when, and why."""
+    """One line of the channel's audit log: who changed what runs, when, and why.
+
+    ``robots``: the canary robots of a ``stage``, the robots whose failures ``halt`` a
+    rollout (none when an operator halts it); empty for every other action, and in the
+    entries written before staged rollouts.
+    """
 
     activation: Annotated[int, Field(ge=0)]
     stamp_ns: Stamp
@@ -736,6 +794,26 @@ class AuditEntry:
     to_version: Version
     robot: RobotName | None
     reason: Text
+    robots: tuple[RobotName, ...] = ()
+
+
+NonNegative = Annotated[FiniteFloat, Field(ge=0.0)]
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class RolloutSummary:
+    """A channel's staged rollout as the operator sees it: the version, its canary robots,
+    and how far it is from promotion (healthy robot-minutes) or a halt (failures)."""
+
+    version: Version
+    sha256: Sha256
+    robots: tuple[RobotName, ...]
+    since_ns: Stamp
+    healthy_robot_minutes: NonNegative
+    needed_robot_minutes: NonNegative
+    running: tuple[RobotName, ...]  # canaries that run it and are alive now
+    failures: Mapping[RobotName, Text]  # canary -> what it reported
+    halt_failures: Annotated[int, Field(ge=1)]
 
 
 @pydantic_dataclass(frozen=True, config=_STRICT_JSON)
@@ -744,9 +822,13 @@ class RegistryReply(_JsonMessage):
 
     Version 2: audit entries may be robots' refusals (action ``refused``), which a
     version-1 reader could not read.
+
+    Version 3 added ``staged`` (the staged rollout, if any) and audit entries of staged
+    rollouts (actions ``stage``, ``promote``, ``halt``, with ``robots``).
     """
 
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
+    ADDED_IN: ClassVar[Mapping[str, int]] = {"staged": 3}
     ENCODING: ClassVar[str] = _encoding(_JSON, "RegistryReply", VERSION)
 
     channel: ChannelName
@@ -756,6 +838,21 @@ class RegistryReply(_JsonMessage):
     audit: Sequence[AuditEntry] | None = None
     manifest: Mapping[str, JsonValue] | None = None  # op=show: that version's manifest.json
     note: str = ""  # e.g. "version 3 is already active": a request that changed nothing
+    staged: RolloutSummary | None = None
+
+    @classmethod
+    def _check_version(cls, obj: Mapping[str, Any], version: int) -> None:
+        super()._check_version(obj, version)
+        audit = obj.get("audit")
+        if version >= 3 or not isinstance(audit, list):
+            return
+        for entry in audit:
+            if isinstance(entry, dict) and (
+                "robots" in entry or entry.get("action") not in _AUDIT_ACTIONS_V2
+            ):
+                raise MessageError(
+                    f"audit entry {entry.get('action')!r} is not in version {version}"
+                )
 
 
 @pydantic_dataclass(frozen=True, config=_STRICT_JSON)

@@ -3,8 +3,8 @@
 A request goes to ``rt/models/{channel}/registry`` (``common.wire.keys``) and is answered
 with the channel's whole state (``RegistryReply``) or a clear error (``RegistryError``). A
 rollback or pin is a new audited activation on the trainer; the edges follow its
-announcement. ``rangeteach models list|show|rollback|pin|unpin`` (``common.wire.cli``) and
-the demo's operator ask through it.
+announcement. ``rangeteach models list|show|rollback|pin|unpin|promote|halt``
+(``common.wire.cli``) and the demo's operator ask through it.
 """
 
 from __future__ import annotations

@@ -41,6 +41,16 @@ def test_names_are_read_back_from_keys() -> None:
     assert keys.channel_of(keys.model_weights("line.A", 3)) == "line.A"
     assert keys.channel_of(keys.model_registry("line.A")) == "line.A"
     assert keys.version_of(keys.model_weights("line.A", 12)) == 12
+    assert keys.robot_of_alive(keys.alive_robot("jr_2")) == "jr_2"
+
+
+@pytest.mark.parametrize(
+    "key",
+    ["rt/alive/robots/", "rt/alive/robots/r1/x", "rt/alive/trainers/t1", "rt/alive/robots/*"],
+)
+def test_robot_of_alive_refuses_other_keys(key: str) -> None:
+    with pytest.raises(ValueError):
+        keys.robot_of_alive(key)
 
 
 @pytest.mark.parametrize(

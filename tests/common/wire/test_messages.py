@@ -34,8 +34,10 @@ from common.wire.messages import (
     RegistryReply,
     RegistryRequest,
     RigCache,
+    RolloutSummary,
     RoundProgress,
     ScanMsg,
+    StagedVersion,
     VersionSummary,
     WeightsBundle,
 )
@@ -236,15 +238,38 @@ def summary(version: int) -> VersionSummary:
     )
 
 
+def staged_announce() -> Announce:
+    staged = StagedVersion(4, SHA_B, ("r1", "r3"))
+    return dataclasses.replace(announce(), staged=staged, activation=8)
+
+
+def rollout_summary() -> RolloutSummary:
+    return RolloutSummary(
+        version=4,
+        sha256=SHA_B,
+        robots=("r1", "r3"),
+        since_ns=100,
+        healthy_robot_minutes=12.5,
+        needed_robot_minutes=60.0,
+        running=("r1",),
+        failures={"r3": "probation_refused: AP0.5 -0.1"},
+        halt_failures=2,
+    )
+
+
 def control_messages() -> list[object]:
     audit = AuditEntry(8, 100, "alice", "rollback", 3, 2, None, "AP dropped on site A")
+    stage = AuditEntry(9, 101, "gpu0", "stage", 2, 4, None, "round from 2", ("r1", "r3"))
     return [
         FrameAck("r1", "b00t", (1, 2, 5)),
         FrameAck("r1", "b00t", ()),
         announce(),
         Announce("c", 1, SHA_B, {}, 0, 0, "t"),
         Announce("c", 1, SHA_B, {}, 4, 0, "t", by_operator=True),
+        staged_announce(),
+        dataclasses.replace(announce(), recalled=("r1", "r3")),
         ModelEvent("r1", 5, "refused", 4, SHA_A, "signed by unknown key 0011"),
+        ModelEvent("r1", 5, "running", 4, SHA_A, "v4", channel="site-a"),
         ModelEvent("r1", 5, "started", None, None, ""),
         ModelEvent(
             "r1",
@@ -260,6 +285,7 @@ def control_messages() -> list[object]:
         RoundProgress("demo", "gpu0", 2, 2, "published", 2, 2, 3, 8, "AP0.5 0.61 >= active 0.55"),
         RegistryReply("site-a", 2, {"r2": 1}, [summary(1), summary(2)], [audit], None),
         RegistryReply("site-a", 2, {}, [summary(2)], None, {"format_version": 1, "x": [1.5]}),
+        RegistryReply("site-a", 2, {}, [summary(2)], [audit, stage], staged=rollout_summary()),
         RegistryError("unknown version 9 on channel site-a"),
     ]
 
@@ -287,7 +313,7 @@ V1_EVENT = {
 
 
 def test_a_model_event_of_version_1_still_reads_and_newer_fields_need_version_2() -> None:
-    assert ModelEvent.VERSION == 2 and ModelEvent.ENCODING.endswith("ModelEvent/2")
+    assert ModelEvent.VERSION == 3 and ModelEvent.ENCODING.endswith("ModelEvent/3")
     old = ModelEvent.decode(orjson.dumps(V1_EVENT))  # an edge of the previous release
     assert old == ModelEvent("r1", 5, "refused", 4, SHA_A, "unsigned")
     assert (old.channel, old.figures) == (None, {})
@@ -295,7 +321,7 @@ def test_a_model_event_of_version_1_still_reads_and_newer_fields_need_version_2(
         {**V1_EVENT, "channel": "site-a"},
         {**V1_EVENT, "figures": {"low": -0.1}},
         {**V1_EVENT, "kind": "probation_refused"},
-        {**V1_EVENT, "v": 3},
+        {**V1_EVENT, "v": 4},
         {**V1_EVENT, "v": 0},
         {**V1_EVENT, "v": True},
     ]
@@ -306,6 +332,14 @@ def test_a_model_event_of_version_1_still_reads_and_newer_fields_need_version_2(
     with pytest.raises(MessageError, match="figures"):
         too_many = {f"f{i}": 1.0 for i in range(33)}
         ModelEvent.decode(orjson.dumps({**V1_EVENT, "v": 2, "figures": too_many}))
+
+
+def test_a_model_event_of_version_2_still_reads_and_running_needs_version_3() -> None:
+    v2 = {**V1_EVENT, "v": 2, "kind": "probation_refused", "channel": "site-a"}
+    assert ModelEvent.decode(orjson.dumps(v2)).kind == "probation_refused"
+    with pytest.raises(MessageError, match="kind 'running' is not in version 2"):
+        ModelEvent.decode(orjson.dumps({**v2, "kind": "running"}))
+    assert ModelEvent.decode(orjson.dumps({**v2, "v": 3, "kind": "running"})).kind == "running"
 
 
 def test_round_progress_knows_when_a_round_ended() -> None:
@@ -326,10 +360,66 @@ def test_announce_says_what_each_robot_runs() -> None:
     rolled_back = dataclasses.replace(a, by_operator=True)
     assert rolled_back.chosen_by_operator("r1")
     v1 = {**orjson.loads(a.encode()), "v": 1}
-    del v1["by_operator"]
-    assert Announce.decode(orjson.dumps(v1)) == a  # a trainer of the previous release
+    for later in ("by_operator", "staged", "recalled"):
+        del v1[later]
+    assert Announce.decode(orjson.dumps(v1)) == a  # a trainer of two releases ago
     with pytest.raises(MessageError, match="not in version 1"):
         Announce.decode(orjson.dumps({**v1, "by_operator": True}))
+
+
+def test_a_staged_version_goes_to_its_canaries_as_a_rounds_version() -> None:
+    a = dataclasses.replace(staged_announce(), by_operator=True)  # active: a rollback
+    assert a.wanted("r1") == (4, SHA_B) and a.wanted("r3") == (4, SHA_B)
+    assert a.wanted("r7") == (3, SHA_A)  # not a canary: the active version
+    assert a.wanted("r2") == (1, SHA_B)  # a canary or not, a pin wins
+    # A canary's staged version is a round's: probation, whoever chose the active one.
+    assert not a.chosen_by_operator("r1") and not a.without_probation("r1")
+    assert a.chosen_by_operator("r7") and a.without_probation("r7")
+    pinned = dataclasses.replace(a, staged=StagedVersion(4, SHA_B, ("r2",)))
+    assert not pinned.canary("r2") and pinned.chosen_by_operator("r2")
+    # A halt recalls the canaries: back to the active version at once, not on probation.
+    halted = dataclasses.replace(announce(), recalled=("r1",))
+    assert halted.wanted("r1") == (3, SHA_A)
+    assert halted.without_probation("r1") and not halted.chosen_by_operator("r1")
+    assert not halted.without_probation("r3")
+
+
+def test_an_announce_of_version_2_still_reads_and_staged_fields_need_version_3() -> None:
+    v2 = {**orjson.loads(announce().encode()), "v": 2, "by_operator": True}
+    del v2["staged"], v2["recalled"]
+    assert Announce.decode(orjson.dumps(v2)) == dataclasses.replace(announce(), by_operator=True)
+    staged = orjson.loads(staged_announce().encode())["staged"]
+    for later in ({"staged": staged}, {"recalled": ["r1"]}):
+        with pytest.raises(MessageError, match="not in version 2"):
+            Announce.decode(orjson.dumps({**v2, **later}))
+
+
+def test_a_registry_reply_of_version_2_still_reads_and_rollouts_need_version_3() -> None:
+    audit = [
+        {"activation": 8, "stamp_ns": 100, "by": "alice", "action": "rollback",
+         "from_version": 3, "to_version": 2, "robot": None, "reason": "worse"},
+        {"activation": 8, "stamp_ns": 101, "by": "robot r7", "action": "refused",
+         "from_version": 2, "to_version": 2, "robot": "r7", "reason": "probation_refused"},
+    ]  # fmt: skip
+    v2 = {
+        **orjson.loads(RegistryReply("site-a", 2, {}, [summary(2)]).encode()),
+        "v": 2,
+        "audit": audit,
+    }
+    del v2["staged"]
+    old = RegistryReply.decode(orjson.dumps(v2))  # a trainer of the previous release
+    assert old.audit is not None and [e.robots for e in old.audit] == [(), ()]
+    assert old.staged is None
+    staged = orjson.loads(RegistryReply("c", 1, {}, [], staged=rollout_summary()).encode())
+    stage = {**audit[0], "action": "stage", "robots": ["r1"]}
+    for later in (
+        {"staged": staged["staged"]},
+        {"audit": [stage]},
+        {"audit": [{**audit[0], "action": "halt"}]},
+        {"audit": [{**audit[0], "robots": []}]},
+    ):
+        with pytest.raises(MessageError, match="not in version 2"):
+            RegistryReply.decode(orjson.dumps({**v2, **later}))
 
 
 def test_weights_bundle_round_trip() -> None:

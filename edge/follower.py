@@ -12,13 +12,17 @@ None of this runs on the scan loop or in a Zenoh callback.
 
 How a version starts (``edge.probation.admission``): a version a round published goes on
 probation (in shadow beside the running one, then watched once it runs) and is committed
-only after its watch; an operator's choice (a pin or a rollback, ``Announce.by_operator``),
-the running weights again, or a version this robot already found good run at once. A
+only after its watch, whether it is active or staged on this robot as a canary; an
+operator's choice (a pin or a rollback, ``Announce.by_operator``), the active version a
+halted rollout recalls this canary to (``Announce.recalled``), the running weights again,
+or a version this robot already found good run at once. A
 version handed over while another is on probation replaces it (the newest wins). A version
 refused on probation or rolled back after a collapse is held back: the channel's
 announcements of it are ignored until an operator chooses it (a pin, or a rollback to it);
 a newer version is taken as usual. Held back versions are forgotten on restart, when the
 robot tries them again (and the trainer, which marks a robot's refusal once, is told again).
+Whenever a trainer appears the follower reports what runs (a ``running`` event), so that a
+restarted trainer knows which canaries run a staged version.
 """
 
 from __future__ import annotations
@@ -63,7 +67,9 @@ FETCH_RETRY_BASE_S = 2.0
 FETCH_RETRY_MAX_S = 60.0
 
 Origin = Literal["cache", "initial", "channel"]
-_INFO_EVENTS = frozenset({"started", "activated", "probation_started", "probation_passed"})
+_INFO_EVENTS = frozenset(
+    {"started", "activated", "running", "probation_started", "probation_passed"}
+)
 
 
 @dataclass(frozen=True)
@@ -168,6 +174,7 @@ class _AnnouncePayload:
 @dataclass(frozen=True)
 class _Ask:
     why: str
+    report: bool = False  # a trainer appeared: tell it what runs
 
 
 @dataclass(frozen=True)
@@ -411,7 +418,7 @@ class ModelFollower:
 
     def _on_trainer_liveliness(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
-            self._inbox.put(_Ask(f"trainer {sample.key_expr} appeared"))
+            self._inbox.put(_Ask(f"trainer {sample.key_expr} appeared", report=True))
 
     # ------------------------------------------------------------ worker
 
@@ -429,7 +436,9 @@ class ModelFollower:
                 announce = self._decode_announce(data, "announce")
                 if announce is not None:
                     self._follow(announce)
-            case _Ask(why):
+            case _Ask(why, report):
+                if report:
+                    self._report_running()
                 _log.info("asking for the announcement of %r (%s)", self._config.channel, why)
                 for announce in self._query_announces():
                     self._follow(announce)
@@ -443,6 +452,11 @@ class ModelFollower:
                 self._probation_decided(model, passed, reason, figures, watched)
             case _WatchEnded(model, restored, reason, figures):
                 self._watch_ended(model, restored, reason, figures)
+
+    def _report_running(self) -> None:
+        running = self._running
+        if running is not None and running.version is not None:
+            self.event("running", running.version, running.sha256, running.describe())
 
     def _decode_announce(self, data: bytes, source: str) -> Announce | None:
         try:
@@ -523,7 +537,7 @@ class ModelFollower:
         committed = self._cache.committed()
         how = admission(
             self._config.probation,
-            chosen_by_operator=by_operator,
+            at_once=announce.without_probation(robot),
             same_weights=running is not None and running.sha256 == sha256,
             known_good=wanted in self._passed
             or (committed is not None and (committed.version, committed.sha256) == wanted),

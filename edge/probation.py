@@ -37,19 +37,20 @@ Admission = Literal["direct", "probation", "watched"]
 def admission(
     config: ProbationConfig,
     *,
-    chosen_by_operator: bool,
+    at_once: bool,
     same_weights: bool,
     known_good: bool,
     has_running: bool,
 ) -> Admission:
     """How a version handed to the agent starts running.
 
-    ``direct``: at once and trusted (an operator's pin or rollback, the running weights
-    again, a version this robot already found good, or nothing running to compare with);
-    ``probation``: in shadow first, then watched; ``watched``: at once, then watched
-    (probation disabled).
+    ``direct``: at once and trusted (what the channel says to run at once: an operator's pin
+    or rollback, or the active version a halted rollout recalls a canary to; the running
+    weights again, a version this robot already found good, or nothing running to compare
+    with); ``probation``: in shadow first, then watched; ``watched``: at once, then watched
+    (probation disabled). A round's version, staged on canaries or active, is neither.
     """
-    if chosen_by_operator or same_weights or known_good or not has_running:
+    if at_once or same_weights or known_good or not has_running:
         return "direct"
     return "probation" if config.enabled else "watched"
 

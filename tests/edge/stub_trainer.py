@@ -21,6 +21,7 @@ from common.wire.messages import (
     FrameAck,
     Keyframe,
     ModelEvent,
+    StagedVersion,
     WeightsBundle,
 )
 from edge.config import EdgeConfig, FetchConfig, LogConfig, ProbationConfig, SourceConfig
@@ -62,8 +63,17 @@ class StubTrainer:
     def serve(self, version: int, model: TinyModel) -> None:
         self.bundles[version] = WeightsBundle(model.manifest, model.weights).encode()
 
-    def announce(self, version: int, sha256: str, *, by_operator: bool = False) -> None:
-        """A new channel state: ``version`` active (an operator's rollback if ``by_operator``)."""
+    def announce(
+        self,
+        version: int,
+        sha256: str,
+        *,
+        by_operator: bool = False,
+        staged: StagedVersion | None = None,
+        recalled: tuple[str, ...] = (),
+    ) -> None:
+        """A new channel state: ``version`` active (an operator's rollback if ``by_operator``),
+        ``staged`` on its canaries, the canaries of a halted rollout ``recalled``."""
         self.state = Announce(
             channel=CHANNEL,
             active=version,
@@ -73,6 +83,8 @@ class StubTrainer:
             stamp_ns=time.time_ns(),
             trainer=self.name,
             by_operator=by_operator,
+            staged=staged,
+            recalled=recalled,
         )
         bus.put(self.session, keys.model_announce(CHANNEL), self.state.encode(), Announce.ENCODING)
 

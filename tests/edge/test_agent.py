@@ -73,11 +73,20 @@ def test_swaps_to_a_new_signed_version_without_missing_a_scan_then_restarts_from
             assert trainer.announce_queries >= 1
             trainer.announce(1, v1.sha256)
             assert wait_until(lambda: versions_seen(trainer, 1) >= 3, 20)
+            # A trainer that appears (a restarted one, say) is told what runs here.
+            appeared = StubTrainer(trainer_session, name="restarted")
+            assert wait_until(lambda: bool(trainer.events_of("running")), 10)
+            appeared.close()
         stats = agent.stats()
         assert wait_until(lambda: len(trainer.detections) == stats.scans_detected, 2)
         trainer.close()
 
-    assert [(e.kind, e.version) for e in trainer.events] == [("started", None), ("activated", 1)]
+    assert [(e.kind, e.version) for e in trainer.events] == [
+        ("started", None),
+        ("activated", 1),
+        ("running", 1),
+    ]
+    assert trainer.events[-1].sha256 == v1.sha256
     assert stats.scans_taken == stats.scans_detected > 0  # every scan the loop took
     assert stats.rested_s == 0.0  # detector_duty 1: the loop never rests
     versions = [d.model_version for d in trainer.detections]
@@ -91,7 +100,7 @@ def test_swaps_to_a_new_signed_version_without_missing_a_scan_then_restarts_from
     assert committed is not None and (committed.version, committed.sha256) == (1, v1.sha256)
     logged = logged_topics(agent.log_segments)
     assert logged["/scan/raw"] == stats.frames_read  # every scan, also those not detected
-    assert logged[TOPIC_DETECTIONS] == stats.scans_detected and logged[TOPIC_EVENTS] == 2
+    assert logged[TOPIC_DETECTIONS] == stats.scans_detected and logged[TOPIC_EVENTS] == 3
     replayed = [f for path in agent.log_segments for f in read_frames(path)]
     assert len(replayed) == stats.frames_read and any(f.boxes for f in replayed)
 

@@ -26,7 +26,13 @@ from common.perception.comparison import FrameDetections
 from common.perception.weights import parse_manifest
 from common.wire import bus, keys
 from common.wire.cli import format_reply
-from common.wire.messages import Announce, DetectionsMsg, ModelEvent, RegistryRequest
+from common.wire.messages import (
+    Announce,
+    DetectionsMsg,
+    ModelEvent,
+    RegistryRequest,
+    StagedVersion,
+)
 from common.wire.registry_client import query_registry
 from common.wire.signing import write_keypair
 from edge.agent import EdgeAgent, EdgeStats
@@ -79,7 +85,7 @@ WAIT_S = 240.0  # generous: the machine is shared; nothing here depends on how f
 
 def test_only_a_rounds_new_version_goes_on_probation() -> None:
     on = ProbationConfig()
-    new = {"chosen_by_operator": False, "same_weights": False, "known_good": False}
+    new = {"at_once": False, "same_weights": False, "known_good": False}
     assert admission(on, **new, has_running=True) == "probation"
     assert admission(ProbationConfig(enabled=False), **new, has_running=True) == "watched"
     for trusted in new:  # an operator's pin or rollback, the same weights, a good one again
@@ -298,6 +304,42 @@ def test_a_version_no_worse_takes_over_after_its_probation_and_the_newest_one_wi
     assert switch >= PROBATION.min_scans  # v1's detections of every shadow scan came first
     assert during.shadow_scans >= PROBATION.min_scans and every_scan_detected(stats)
     assert stats.model_version == 4 and stats.probation_version is None
+
+
+def test_a_staged_version_goes_on_probation_on_its_canary_and_a_halt_recalls_it_at_once(
+    tmp_path: Path,
+    zenoh_link: ZenohLink,
+    stub: tuple[StubTrainer, Heard],
+    signing_keys: Keys,
+) -> None:
+    trainer, heard = stub
+    key = signing_keys.trainer
+    v1 = served(trainer, 1, edited(key, nudged(0.0)))
+    v2 = served(trainer, 2, edited(key, nudged(1e-6)))
+    config = edge_config(tmp_path, zenoh_link, signing_keys, probation=PROBATION)
+    trainer.announce(1, v1.sha256, by_operator=True)  # an operator rolled the channel back
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source) as agent,
+    ):
+        assert wait_until(lambda: heard.event("activated", 1) is not None, WAIT_S)
+        # A round's version staged on this robot: on probation, whoever chose the active one.
+        staged = StagedVersion(2, v2.sha256, (ROBOT, "r2"))
+        trainer.announce(1, v1.sha256, by_operator=True, staged=staged)
+        assert wait_until(lambda: heard.event("activated", 2) is not None, WAIT_S)
+        # Another canary failed it: the rollout halts and recalls this one to v1 at once.
+        trainer.announce(1, v1.sha256, recalled=(ROBOT, "r2"))
+        assert wait_until(lambda: heard.kinds(1).count("activated") == 2, WAIT_S)
+    stats = agent.stats()
+
+    assert heard.kinds(2) == ["probation_started", "probation_passed", "activated"]
+    assert heard.kinds(1) == ["activated", "activated"]  # back without a probation
+    assert stats.model_version == 1 and stats.probation_version is None
+    versions = heard.versions()
+    back = len(versions) - versions[::-1].index(2)  # after v2's last detections
+    assert set(versions[versions.index(2) : back]) == {2} and set(versions[back:]) == {1}
+    assert every_scan_detected(stats)
 
 
 def test_a_collapsed_version_is_rolled_back_to_the_last_known_good_and_held_back(

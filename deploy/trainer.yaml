@@ -37,6 +37,12 @@ rounds:
     # or curated boxes, kept with `rangeteach canary add|list|remove --data-dir var/trainer
     # --channel jrdb-like FILE.mcap` in var/trainer/registry/{channel}/canary/.
   carry_rounds: 2                      # a candidate refused as unsure starts the next round (trainer/carry.py)
+rollout:                               # staged rollout (trainer/rollout.py): off while both of the next two are empty
+  canary_robots: []                    # robots that run a new version first ...
+  canary_fraction: 0.0                 # ... and this share of the channel's robots (at least one, by a hash of the name)
+  min_healthy_robot_minutes: 60.0      # canaries' time running it while alive that promotes it to every robot
+  halt_failures: 1                     # canaries' refusals or rollbacks of it that halt it (they go back to the active one)
+channel_rollout: {}                    # channel -> its own rollout settings, in place of the above
 announce_interval_s: 2.0
 progress_interval_s: 2.0               # RoundProgress on rt/models/{channel}/progress while training
 ack_interval_s: 0.2

@@ -4,7 +4,8 @@ Zenoh session, meeting only through a router (the fleet topology, not peer-to-pe
 The simulated robot streams keyframes, the trainer spools them, pseudo-labels and
 fine-tunes (a tiny round), publishes a signed version, and the edge swaps to it; an
 operator rolls back and forward by query and the edge follows; a robot that joins late
-gets the channel's active version.
+gets the channel's active version. With a staged rollout, a version reaches its canary
+robot first and every robot once the canary ran it healthy long enough.
 """
 
 from __future__ import annotations
@@ -19,16 +20,22 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from common.perception.weights import MANIFEST_FILE, parse_manifest
 from common.wire import bus, keys
 from common.wire.bus import ZenohSettings
-from common.wire.messages import ModelEvent, RegistryRequest
+from common.wire.cli import format_reply
+from common.wire.messages import Announce, ModelEvent, RegistryRequest
 from common.wire.registry_client import query_registry
 from common.wire.signing import write_keypair
 from edge.agent import EdgeAgent
 from edge.config import EdgeConfig, LogConfig, ProbationConfig, SourceConfig
 from edge.main import open_source
+from tests.clock import ManualClock
+from tests.edge.tiny_models import edited, nudged
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer.gate import GateConfig
+from trainer.registry import DataWindow
+from trainer.rollout import RolloutConfig
 from trainer.rounds import RoundConfig
 from trainer.service import TrainerService
 from trainer.service_config import TrainerServiceConfig
@@ -60,11 +67,15 @@ class Events:
             self._events.append(ModelEvent.decode(sample.payload.to_bytes()))
 
     def activated(self, robot: str, version: int) -> bool:
+        return bool(self.activations(robot, version))
+
+    def activations(self, robot: str, version: int) -> list[ModelEvent]:
         with self._lock:
-            return any(
-                e.robot == robot and e.kind == "activated" and e.version == version
+            return [
+                e
                 for e in self._events
-            )
+                if e.robot == robot and e.kind == "activated" and e.version == version
+            ]
 
     def refused(self) -> list[ModelEvent]:
         with self._lock:
@@ -160,3 +171,83 @@ def test_keyframes_become_a_version_the_edges_follow_through_rollbacks(
     assert wait_until(lambda: events.activated("r2-late", 2), 30.0), late.stats()
     assert events.refused() == []
     assert first.stats().scans_detected > 0 and late.stats().scans_detected > 0
+
+
+class Staged:
+    """Counts the channel's announcements of a staged version, heard by the operator."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.count = 0
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        staged = Announce.decode(sample.payload.to_bytes()).staged is not None
+        with self._lock:
+            self.count += staged
+
+    def heard(self) -> int:
+        with self._lock:
+            return self.count
+
+
+def test_a_staged_version_reaches_its_canary_first_then_every_robot(
+    tmp_path: Path, fleet: tuple[ExitStack, ZenohSettings, Path, Path]
+) -> None:
+    stack, client, private, public = fleet
+    events, staged = Events(), Staged()
+    operator = stack.enter_context(bus.open_session(client))
+    operator.declare_subscriber(keys.ALL_EVENTS, events.on_sample)
+    operator.declare_subscriber(keys.model_announce(CHANNEL), staged.on_sample)
+    clock = ManualClock()  # the trainer's: robot-minutes pass when the test says so
+    rollout = RolloutConfig(canary_robots=("r1",), min_healthy_robot_minutes=30.0)
+    config = trainer_config(tmp_path / "t", client, private).model_copy(
+        update={"rollout": rollout, "rounds": RoundConfig()}  # no round runs meanwhile
+    )
+    service = stack.enter_context(TrainerService(config, clock=clock))
+    edges = [
+        start_edge(stack, edge_config(robot, tmp_path, client, public).model_copy(
+            update={"keyframe_hz": 0.5}))
+        for robot in ("r1", "r2")
+    ]  # fmt: skip
+    assert wait_until(lambda: events.activated("r1", 1) and events.activated("r2", 1), 60.0)
+    # The watch of a version needs the statistics of the one it replaces: scans of v1 first.
+    detected = edges[1].stats().scans_detected + edges[1].config.probation.watch_scans
+
+    # A round's candidate, staged as a round with this rollout stages it.
+    registry = service.registry.channel(CHANNEL)
+    candidate = edited(None, nudged(1e-6)).write(tmp_path / "candidate")
+    manifest = parse_manifest((candidate / MANIFEST_FILE).read_bytes())
+    version = registry.add_version(candidate, manifest, DataWindow(robots=("r1", "r2")))
+    registry.stage(version, ["r1"], by=config.name, reason="a round's candidate")
+    assert wait_until(lambda: events.activated("r1", 2), 60.0)
+
+    def running_it() -> tuple[str, ...]:
+        summary = query_registry(operator, CHANNEL, RegistryRequest(op="list"), 10.0).staged
+        return () if summary is None else summary.running
+
+    assert wait_until(lambda: running_it() == ("r1",), 10.0)  # the trainer heard r1
+    seen = staged.heard()
+    assert wait_until(lambda: staged.heard() >= seen + 3, 10.0)  # r2 heard them too ...
+    assert not events.activated("r2", 2)  # ... and keeps the active version
+    clock.advance(29 * 60.0)
+    listing = query_registry(operator, CHANNEL, RegistryRequest(op="list"), 10.0)
+    assert listing.active == 1 and listing.staged is not None
+    assert "29.0 of 30 healthy robot-minutes (running it now: r1)" in format_reply(listing, "list")
+
+    assert wait_until(lambda: edges[1].stats().scans_detected > detected, 60.0)
+    clock.advance(1 * 60.0)  # 30 robot-minutes of r1 on it: promoted, for r2 too
+    assert wait_until(lambda: events.activated("r2", 2), 60.0)
+    [r2_took_it] = events.activations("r2", 2)
+    assert "watched before it is committed" in r2_took_it.reason  # a round's, not an operator's
+    assert len(events.activations("r1", 2)) == 1  # the canary already ran it
+    listing = query_registry(operator, CHANNEL, RegistryRequest(op="list"), 10.0)
+    assert listing.active == 2 and listing.staged is None
+    stage, promote = [e for e in listing.audit or () if e.action in ("stage", "promote")]
+    assert (stage.to_version, stage.robots, promote.to_version, promote.by) == (
+        2,
+        ("r1",),
+        2,
+        config.name,
+    )
+    assert promote.reason.startswith("30.0 healthy robot-minutes on canaries r1 (30 needed)")
+    assert events.refused() == []

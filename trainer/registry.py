@@ -3,8 +3,10 @@
 Layout, per channel, under ``ROOT/CHANNEL/``::
 
     versions/000001/{model.safetensors, manifest.json}   signed; written as .tmp-000001, renamed
-    state.json     {active, pins, next_version, activation}, replaced atomically
-    audit.jsonl    one AuditEntry per line: every activation, rollback, pin and unpin, and
+    state.json     {active, pins, next_version, activation, active_by_operator, staged,
+                   recalled}, replaced atomically
+    audit.jsonl    one AuditEntry per line: every activation, rollback, pin and unpin, every
+                   staged rollout's stage, promotion and halt (``trainer.rollout``), and
                    the refusals robots reported (marks that change nothing)
 
 Crash safety. A version number is reserved in ``state.json`` before its directory is
@@ -12,6 +14,12 @@ written, so a number is never handed out twice, whatever is interrupted. The aud
 the write-ahead log of what runs: an entry is appended and fsynced before ``state.json``
 changes, and on open every entry newer than the state's activation counter is applied
 again. History is never rewritten: a rollback is a new activation.
+
+A staged rollout: ``stage`` makes a version the one its canary robots run (every other robot
+keeps the active version); ``promote`` makes it active for all; ``halt`` ends it and recalls
+the canaries to the active version. A newer stage replaces a staged version, and an
+activation or rollback ends it (an operator who rolls back chooses what every robot runs);
+a pin still wins for its robot.
 
 Each manifest names its channel and version (``training.registry``) and carries the data
 window, the validation metrics, the parent version and the trainer's Ed25519 signature, so
@@ -27,7 +35,7 @@ import re
 import shutil
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -53,9 +61,12 @@ from common.wire.messages import (
     PinnedVersion,
     RegistryReply,
     RegistryRequest,
+    RobotName,
+    StagedVersion,
     VersionSummary,
 )
 from common.wire.signing import sign_manifest, verify_manifest
+from trainer.rollout import FAILURES, FleetWatch, RolloutConfig, RolloutDecision, StagedRollout
 
 _log = logging.getLogger(__name__)
 
@@ -66,9 +77,10 @@ _VERSION_DIR = re.compile(r"[0-9]{6,}")
 _TMP_DIR = re.compile(r"\.tmp-([0-9]{6,})")
 _AUDIT = TypeAdapter(AuditEntry)
 AUDIT_REPLY_ENTRIES = 50  # newest audit entries in a list reply
-# What a robot reports that the registry marks: it refused the version on probation, or
-# rolled it back when its detections collapsed.
-MARKED_EVENTS: frozenset[EventKind] = frozenset({"probation_refused", "rolled_back_collapse"})
+# What a robot reports that the registry marks: it refused the version (on probation, its
+# weights, or on its first scan) or rolled it back when its detections collapsed; each is
+# a canary's failure of a staged version too.
+MARKED_EVENTS: frozenset[EventKind] = FAILURES
 
 
 class RegistryOpError(ValueError):
@@ -77,6 +89,10 @@ class RegistryOpError(ValueError):
 
 class ActiveChangedError(RegistryOpError):
     """The active version is no longer the one an activation was meant to replace."""
+
+
+class StagedChangedError(RegistryOpError):
+    """The staged version is no longer the one a promotion or halt was meant for."""
 
 
 class DataWindow(BaseModel):
@@ -105,26 +121,39 @@ class RegistryState(BaseModel):
     # The active version came from an operator's rollback, not from a round (announced:
     # edges take it without probation). A state.json of before this field reads as False.
     active_by_operator: bool = False
+    # The version only its canary robots run, and the canaries a halt sent back to the
+    # active version (announced: they take it at once). A state.json of before staged
+    # rollouts reads as none of either.
+    staged: StagedRollout | None = None
+    recalled: tuple[RobotName, ...] = ()
 
 
 def apply_entry(state: RegistryState, entry: AuditEntry) -> RegistryState:
     """The state after an audited change (a refusal is a mark: it changes nothing)."""
     if entry.action == "refused":
         return state
-    pins = dict(state.pins)
-    active, by_operator = state.active, state.active_by_operator
-    if entry.action in ("activate", "rollback"):
-        active, by_operator = entry.to_version, entry.action == "rollback"
+    update: dict[str, object] = {"activation": entry.activation}
+    if entry.action in ("activate", "rollback", "promote"):
+        update |= {
+            "active": entry.to_version,
+            "active_by_operator": entry.action == "rollback",
+            "staged": None,
+            "recalled": (),
+        }
+    elif entry.action == "stage":
+        staged = StagedRollout(
+            version=entry.to_version,
+            robots=entry.robots,
+            since_ns=entry.stamp_ns,
+            activation=entry.activation,
+        )
+        update |= {"staged": staged, "recalled": ()}
+    elif entry.action == "halt":
+        update |= {"staged": None, "recalled": () if state.staged is None else state.staged.robots}
     elif entry.action == "pin" and entry.robot is not None:
-        pins[entry.robot] = entry.to_version
+        update["pins"] = {**state.pins, entry.robot: entry.to_version}
     elif entry.action == "unpin" and entry.robot is not None:
-        pins.pop(entry.robot, None)
-    update = {
-        "active": active,
-        "pins": pins,
-        "activation": entry.activation,
-        "active_by_operator": by_operator,
-    }
+        update["pins"] = {r: v for r, v in state.pins.items() if r != entry.robot}
     return state.model_copy(update=update)
 
 
@@ -228,6 +257,13 @@ class ChannelRegistry:
                 raise RegistryOpError(f"channel {self.channel} has no active version")
             return self._state.active
 
+    @property
+    def staged(self) -> StagedRollout | None:
+        return self.state.staged
+
+    def sha256(self, version: int) -> str:
+        return self.manifest(version).sha256
+
     def announce(self, trainer: str) -> Announce:
         """The channel's whole state as the edges need it."""
         with self._lock:
@@ -237,6 +273,7 @@ class ChannelRegistry:
                 robot: PinnedVersion(version=v, sha256=self.manifest(v).sha256)
                 for robot, v in sorted(state.pins.items())
             }
+            staged = state.staged
             return Announce(
                 channel=self.channel,
                 active=active,
@@ -246,6 +283,10 @@ class ChannelRegistry:
                 stamp_ns=self._clock_ns(),
                 trainer=trainer,
                 by_operator=state.active_by_operator,
+                staged=None
+                if staged is None
+                else StagedVersion(staged.version, self.sha256(staged.version), staged.robots),
+                recalled=state.recalled,
             )
 
     def summary(self, version: int) -> VersionSummary:
@@ -334,6 +375,76 @@ class ChannelRegistry:
     def rollback(self, version: int, *, by: str, reason: str) -> AuditEntry | None:
         return self.activate(version, by=by, reason=reason, action="rollback")
 
+    def stage(
+        self,
+        version: int,
+        robots: Collection[str],
+        *,
+        by: str,
+        reason: str,
+        replacing: int | None = None,
+    ) -> AuditEntry | None:
+        """Make ``version`` the one the canary ``robots`` run, replacing a staged version;
+        None if it already is, on those robots.
+
+        With ``replacing``, only if that version is still the active one (ActiveChangedError
+        otherwise), as for ``activate``.
+        """
+        canaries = tuple(sorted({check_name(r, "robot") for r in robots}))
+        if not canaries:
+            raise RegistryOpError(f"channel {self.channel}: a staged version needs canaries")
+        with self._lock:
+            self.verify(version)
+            current, staged = self._state.active, self._state.staged
+            if replacing is not None and current != replacing:
+                raise ActiveChangedError(
+                    f"channel {self.channel}: version {current} became active while "
+                    f"{version} was made from {replacing}"
+                )
+            if version == current:
+                raise RegistryOpError(f"channel {self.channel}: version {version} is active")
+            if staged is not None and (staged.version, staged.robots) == (version, canaries):
+                return None
+            if staged is not None:
+                reason = f"{reason}; replaces staged version {staged.version}"
+            return self._record("stage", current, version, None, by, reason, canaries)
+
+    def promote(self, *, by: str, reason: str, version: int | None = None) -> AuditEntry:
+        """The staged version becomes active for every robot (``version``: only if it is the
+        staged one, StagedChangedError otherwise). RegistryOpError if none is staged."""
+        with self._lock:
+            staged = self._staged(version)
+            self.verify(staged.version)
+            return self._record("promote", self._state.active, staged.version, None, by, reason)
+
+    def halt(
+        self,
+        *,
+        by: str,
+        reason: str,
+        version: int | None = None,
+        robots: Collection[str] = (),
+    ) -> AuditEntry:
+        """End the staged rollout and recall its canaries to the active version; ``robots``:
+        the canaries whose failures halt it. ``version`` as for ``promote``."""
+        with self._lock:
+            staged = self._staged(version)
+            failed = tuple(sorted(robots))
+            return self._record("halt", staged.version, self.active(), None, by, reason, failed)
+
+    def _staged(self, version: int | None) -> StagedRollout:
+        staged = self._state.staged
+        if staged is None and version is not None:
+            raise StagedChangedError(f"channel {self.channel}: version {version} is not staged")
+        if staged is None:
+            raise RegistryOpError(f"channel {self.channel} has no staged version")
+        if version is not None and version != staged.version:
+            raise StagedChangedError(
+                f"channel {self.channel}: version {version} is not staged "
+                f"(version {staged.version} is)"
+            )
+        return staged
+
     def pin(self, robot: str, version: int, *, by: str, reason: str) -> AuditEntry | None:
         """``robot`` runs ``version`` whatever is active; None if it already was pinned so."""
         check_name(robot, "robot")
@@ -356,8 +467,9 @@ class ChannelRegistry:
     def mark_refused(
         self, version: int, sha256: str, *, robot: str, by: str, reason: str
     ) -> AuditEntry | None:
-        """Note in the audit log that ``robot`` refused ``version`` (its probation failed or
-        it rolled the version back); None if that robot's refusal is already noted.
+        """Note in the audit log that ``robot`` refused ``version`` (its probation failed,
+        its weights or its first scan did, or it rolled the version back); None if that
+        robot's refusal is already noted.
 
         A mark for the operator (``rangeteach models show``), never a change of what runs:
         the state, and so the announcement and its activation counter, stay as they are.
@@ -387,7 +499,7 @@ class ChannelRegistry:
                 robot=robot,
                 reason=reason,
             )
-            _append_synced(self.directory / AUDIT_FILE, _AUDIT.dump_json(entry) + b"\n")
+            _append_synced(self.directory / AUDIT_FILE, _audit_line(entry))
             _log.warning("%s: %s refused version %d: %s", self.channel, robot, version, reason)
             return entry
 
@@ -399,6 +511,7 @@ class ChannelRegistry:
         robot: str | None,
         by: str,
         reason: str,
+        robots: tuple[str, ...] = (),
     ) -> AuditEntry:
         entry = AuditEntry(
             activation=self._state.activation + 1,
@@ -409,8 +522,9 @@ class ChannelRegistry:
             to_version=to_version,
             robot=robot,
             reason=reason,
+            robots=robots,
         )
-        _append_synced(self.directory / AUDIT_FILE, _AUDIT.dump_json(entry) + b"\n")
+        _append_synced(self.directory / AUDIT_FILE, _audit_line(entry))
         self._write_state(apply_entry(self._state, entry))
         _log.info(
             "%s: %s %s -> %s%s by %s (%s)",
@@ -418,7 +532,7 @@ class ChannelRegistry:
             action,
             from_version,
             to_version,
-            f" for {robot}" if robot else "",
+            f" for {robot}" if robot else f" for {', '.join(robots)}" if robots else "",
             by,
             reason,
         )
@@ -483,6 +597,12 @@ def _registry_stamp(manifest: Manifest) -> tuple[object, object]:
     return (stamp.get("channel"), stamp.get("version"))
 
 
+def _audit_line(entry: AuditEntry) -> bytes:
+    # Without an empty ``robots``: the lines of every other action stay as a trainer of
+    # before staged rollouts wrote (and reads) them.
+    return _AUDIT.dump_json(entry, exclude_defaults=True) + b"\n"
+
+
 def _append_synced(path: Path, line: bytes) -> None:
     with open(path, "ab") as f:
         f.write(line)
@@ -511,11 +631,21 @@ def _read_audit(path: Path) -> list[AuditEntry]:
 
 
 class ModelRegistry:
-    """Every channel a trainer serves, and the operators' registry requests on them."""
+    """Every channel a trainer serves, the operators' registry requests on them, and what the
+    robots report: refusals (marked) and, for staged rollouts, their health."""
 
-    def __init__(self, channels: Mapping[str, ChannelRegistry], trainer: str) -> None:
+    def __init__(
+        self,
+        channels: Mapping[str, ChannelRegistry],
+        trainer: str,
+        *,
+        rollouts: Mapping[str, RolloutConfig] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self._channels = dict(channels)
         self.trainer = check_name(trainer, "trainer")
+        self._rollouts = dict(rollouts or {})
+        self._watch = FleetWatch(clock)
 
     @property
     def channels(self) -> list[str]:
@@ -528,13 +658,28 @@ class ModelRegistry:
             )
         return self._channels[name]
 
+    def rollout(self, channel: str) -> RolloutConfig:
+        """The channel's staged rollout settings (off unless configured)."""
+        return self._rollouts.get(channel, RolloutConfig())
+
     def announce(self, channel: str) -> Announce:
         return self.channel(channel).announce(self.trainer)
 
+    def followers(self, channel: str) -> set[str]:
+        """Robots heard following ``channel`` (their events named it) since the start."""
+        return self._watch.followers(channel)
+
+    def note_alive(self, robot: str, alive: bool) -> None:
+        """A robot's liveliness token appeared or went: a canary adds time only while up."""
+        self._watch.set_alive(robot, alive)
+
     def note_event(self, event: ModelEvent) -> AuditEntry | None:
-        """Mark a robot's refusal in its channel's audit log (``ChannelRegistry.mark_refused``);
-        None for events that are not refusals and for a refusal already noted.
-        RegistryOpError if the event names no channel or version this trainer has."""
+        """Hear a robot's event (for a staged version's health) and mark a refusal in its
+        channel's audit log (``ChannelRegistry.mark_refused``); None for events that are not
+        refusals and for a refusal already noted. RegistryOpError if a refusal names no
+        channel or version this trainer has."""
+        source = None if event.channel is None else self._channels.get(event.channel)
+        self._watch.hear(event, source)
         if event.kind not in MARKED_EVENTS:
             return None
         if event.channel is None or event.version is None or event.sha256 is None:
@@ -547,24 +692,61 @@ class ModelRegistry:
             reason=f"{event.kind}: {event.reason}",
         )
 
+    def review(self) -> list[tuple[str, AuditEntry]]:
+        """Promote or halt each staged version whose canaries' health calls for it; the
+        audited changes, by channel."""
+        changes = []
+        for name, registry in sorted(self._channels.items()):
+            decision = self._watch.decision(name, registry, self.rollout(name))
+            if decision is None:
+                continue
+            try:
+                changes.append((name, self._apply(registry, decision)))
+            except StagedChangedError:
+                continue  # staged anew meanwhile: the next review judges the new one
+            except RegistryOpError as err:
+                _log.error(
+                    "%s: cannot %s version %d: %s", name, decision.action, decision.version, err
+                )
+        return changes
+
+    def _apply(self, registry: ChannelRegistry, decision: RolloutDecision) -> AuditEntry:
+        by, version = self.trainer, decision.version
+        if decision.action == "promote":
+            try:
+                return registry.promote(by=by, reason=decision.reason, version=version)
+            except StagedChangedError:
+                raise
+            except RegistryOpError as err:
+                # A version that can no longer be verified must not stay on the canaries.
+                return registry.halt(by=by, reason=f"cannot promote: {err}", version=version)
+        return registry.halt(by=by, reason=decision.reason, version=version, robots=decision.robots)
+
     def handle(
         self, channel: str, request: RegistryRequest
     ) -> tuple[RegistryReply, AuditEntry | None]:
         """Run an operator's request: the channel's state after it, and the audited change
         (None for queries and for requests that change nothing, like a repeated rollback)."""
         registry = self.channel(channel)
-        by, reason = request.by, request.reason
+        by, reason, version = request.by, request.reason, request.version
+        staged_before = registry.staged
         changed: AuditEntry | None = None
-        if request.op == "rollback" and request.version is not None:
-            changed = registry.rollback(request.version, by=by, reason=reason)
-        elif request.op == "pin" and request.version is not None and request.robot is not None:
-            changed = registry.pin(request.robot, request.version, by=by, reason=reason)
+        if request.op == "rollback" and version is not None:
+            changed = registry.rollback(version, by=by, reason=reason)
+        elif request.op == "pin" and version is not None and request.robot is not None:
+            changed = registry.pin(request.robot, version, by=by, reason=reason)
         elif request.op == "unpin" and request.robot is not None:
             changed = registry.unpin(request.robot, by=by, reason=reason)
+        elif request.op == "promote":
+            changed = registry.promote(by=by, reason=reason, version=version)
+        elif request.op == "halt":
+            changed = registry.halt(by=by, reason=reason, version=version)
         manifest = None
-        if request.op == "show" and request.version is not None:
-            manifest = _json_manifest(registry.manifest(request.version))
+        if request.op == "show" and version is not None:
+            manifest = _json_manifest(registry.manifest(version))
         note = "" if changed is not None else _unchanged_note(request)
+        if request.op == "rollback" and changed is not None and staged_before is not None:
+            note = f"the staged rollout of version {staged_before.version} ended with it"
         return self.reply(channel, manifest=manifest, note=note), changed
 
     def reply(
@@ -580,6 +762,7 @@ class ModelRegistry:
             audit=registry.audit()[-AUDIT_REPLY_ENTRIES:],
             manifest=manifest,
             note=note,
+            staged=self._watch.summary(channel, registry, self.rollout(channel)),
         )
 
 

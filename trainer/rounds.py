@@ -8,8 +8,10 @@ frames, held-out robots and the channel's canary recordings (``trainer.gate``). 
 and active version are run on each evidence set as the edge runs them (the detector
 facade), and the candidate is published (new version, activation) only if the gate passes
 on every set; the verdict, with each set's AP difference and interval, is the round's reason
-and the activation's audit entry. A candidate refused only because the gate could not tell
-is where the next round starts (``trainer.carry``).
+and the activation's audit entry. With a staged rollout configured (``trainer.rollout``),
+publishing stages the version on canary robots instead of activating it. A candidate
+refused only because the gate could not tell is where the next round starts
+(``trainer.carry``).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import dataclasses
 import logging
 import shutil
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -49,6 +51,7 @@ from trainer.gate import (
 )
 from trainer.losses import ClsLossKind
 from trainer.registry import ActiveChangedError, ChannelRegistry, DataWindow
+from trainer.rollout import RolloutConfig, choose_canaries
 from trainer.schedule import TrainSchedule
 from trainer.spool import SpooledFrame
 from trainer.train import StepLog, TrainConfig, train
@@ -282,7 +285,11 @@ class ChannelTrainer:
         events: EventSink | None = None,
         progress: ProgressSink | None = None,
         progress_interval_s: float = 2.0,
+        rollout: RolloutConfig | None = None,
+        fleet: Callable[[], Collection[str]] = frozenset,
     ) -> None:
+        """``rollout``: stage published versions on canaries (off: activate them);
+        ``fleet``: the channel's robots the trainer knows besides those it trained on."""
         self.registry = registry
         self.config = config
         self.workdir = Path(workdir)
@@ -291,6 +298,8 @@ class ChannelTrainer:
         self._events = events or (lambda kind, payload: None)
         self._progress = progress or (lambda message: None)
         self._progress_interval_s = progress_interval_s
+        self.rollout = rollout or RolloutConfig()
+        self._fleet = fleet
         self.rounds_started = 0
 
     def run(
@@ -354,7 +363,7 @@ class ChannelTrainer:
                 candidate_dir, candidate_manifest, plan, parent, carried, candidate, active, losses
             )
             try:
-                self._activate(version, parent, verdict)
+                verdict += self._publish(version, parent, verdict, plan.window.robots)
             except ActiveChangedError as err:
                 outcome, verdict = "superseded", f"{verdict}; stored, not activated: {err}"
         handed_on = next_carry(
@@ -532,13 +541,24 @@ class ChannelTrainer:
         registry_manifest = manifest.model_copy(update=update)
         return self.registry.add_version(model_dir, registry_manifest, plan.window)
 
-    def _activate(self, version: int, parent: int, verdict: str) -> None:
-        """Activate a stored candidate unless someone changed the active version meanwhile."""
-        entry = self.registry.activate(
-            version, by=self.trainer, reason=f"round from {parent}: {verdict}", replacing=parent
-        )
+    def _publish(self, version: int, parent: int, verdict: str, trained_on: Sequence[str]) -> str:
+        """Activate a stored candidate, or stage it on canary robots when a rollout is on,
+        unless someone changed the active version meanwhile; what to add to the verdict."""
+        reason = f"round from {parent}: {verdict}"
+        canaries = choose_canaries(self.rollout, {*self._fleet(), *trained_on})
+        if canaries:
+            entry = self.registry.stage(
+                version, canaries, by=self.trainer, reason=reason, replacing=parent
+            )
+            note = f"; staged on canary robots {', '.join(canaries)}"
+        else:
+            entry = self.registry.activate(
+                version, by=self.trainer, reason=reason, replacing=parent
+            )
+            note = ""
         if entry is not None:
             self._events("activation", {"channel": self.registry.channel, **_audit_json(entry)})
+        return note
 
 
 def carried_note(carried: Carried) -> str:

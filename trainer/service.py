@@ -11,9 +11,11 @@ training:
 - announcer: puts every channel's Announce at once on any change and every
   ``announce_interval_s`` (heartbeat; a restarted trainer republishes at start).
 - queries: answers announce, weights and registry queries from the inbox.
-- events: reads the robots' ModelEvents and marks each refusal (a version a robot refused
-  on probation or rolled back) in its channel's audit log. Robots are not authenticated
-  yet: a refusal is a mark for the operator and changes nothing that runs.
+- events: reads the robots' ModelEvents and liveliness, marks each refusal (a version a
+  robot refused or rolled back) in its channel's audit log, and promotes or halts a staged
+  rollout when its canary robots' health calls for it (``trainer.rollout``). Robots are not
+  authenticated yet: a refusal is a mark for the operator and changes nothing that runs,
+  but a forged event could halt a rollout or hasten its promotion.
 
 Stopping (``stop``, SIGINT/SIGTERM in the entry point) ends a running round at its next
 step boundary without publishing, spools and acknowledges what was already received,
@@ -74,9 +76,12 @@ _AUDIT = TypeAdapter(AuditEntry)
 _JOIN_TIMEOUT_S = 30.0
 
 
-def open_registry(config: TrainerServiceConfig) -> ModelRegistry:
+def open_registry(
+    config: TrainerServiceConfig, *, clock: Callable[[], float] = time.monotonic
+) -> ModelRegistry:
     """Every served channel's registry, each seeded from ``init_model`` if it has no
-    version; ValueError (RegistryOpError, SigningKeyError) with the fix if it cannot be."""
+    version; ValueError (RegistryOpError, SigningKeyError) with the fix if it cannot be.
+    ``clock`` times the canary robots' healthy minutes of staged rollouts."""
     key_path = config.key_path
     if not key_path.exists():
         raise RegistryOpError(
@@ -95,7 +100,8 @@ def open_registry(config: TrainerServiceConfig) -> ModelRegistry:
                 )
             registry.seed(config.init_model, by=config.name)
         channels[channel] = registry
-    return ModelRegistry(channels, config.name)
+    rollouts = {channel: config.rollout_of(channel) for channel in config.channels}
+    return ModelRegistry(channels, config.name, rollouts=rollouts, clock=clock)
 
 
 @dataclass
@@ -113,10 +119,17 @@ class _ChannelRounds:
 
 
 class TrainerService:
-    """The trainer service in-process: ``start()`` / ``stop()``, or a context manager."""
+    """The trainer service in-process: ``start()`` / ``stop()``, or a context manager.
 
-    def __init__(self, config: TrainerServiceConfig) -> None:
+    ``clock`` (monotonic seconds) times the canary robots' healthy minutes of staged
+    rollouts; tests pass one they advance.
+    """
+
+    def __init__(
+        self, config: TrainerServiceConfig, *, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.config = config
+        self._clock = clock
         self.drops = DropCounter(f"trainer {config.name}", logger=_log)
         self._stop = threading.Event()
         self._wake_rounds = threading.Event()
@@ -126,6 +139,7 @@ class TrainerService:
             config.inbox_queries
         )
         self._robot_events: BoundedQueue[tuple[str, bytes]] = BoundedQueue(config.inbox_events)
+        self._liveliness: BoundedQueue[tuple[str, bool]] = BoundedQueue(config.inbox_events)
         self._lock = threading.Lock()
         self._results: list[RoundResult] = []
         self._received: Counter[str] = Counter()
@@ -157,7 +171,7 @@ class TrainerService:
         config = self.config
         self._stop.clear()
         _log.info("trainer-service %s config: %s", config.name, config.model_dump_json())
-        self._registry = open_registry(config)
+        self._registry = open_registry(config, clock=self._clock)
         self._spool = Spool(config.spool_dir, config.spool)
         self._events = RunLog(
             config.log_dir,
@@ -235,6 +249,8 @@ class TrainerService:
             events=self._event,
             progress=self._publish_progress,
             progress_interval_s=config.progress_interval_s,
+            rollout=config.rollout_of(channel),
+            fleet=lambda: self._fleet(channel),
         )
         new_frames = self._unused_frames(channel, lidar)
         return _ChannelRounds(trainer, new_frames, time.monotonic(), lidar=lidar)
@@ -246,6 +262,9 @@ class TrainerService:
         self._declared = [
             session.declare_subscriber(keys.ALL_FRAMES, self._on_frame),
             session.declare_subscriber(keys.ALL_EVENTS, self._on_robot_event),
+            session.liveliness().declare_subscriber(
+                keys.ALL_ALIVE_ROBOTS, self._on_robot_liveliness, history=True
+            ),
             session.declare_queryable(keys.ALL_ANNOUNCES, enqueue_query("announce")),
             session.declare_queryable(keys.ALL_WEIGHTS, enqueue_query("weights")),
             session.declare_queryable(keys.ALL_REGISTRIES, enqueue_query("registry")),
@@ -302,6 +321,11 @@ class TrainerService:
     def _on_robot_event(self, sample: zenoh.Sample) -> None:
         if not self._robot_events.put((str(sample.key_expr), sample.payload.to_bytes())):
             self.drops.drop("events_full", "robots' events arrive faster than they are read")
+
+    def _on_robot_liveliness(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if not self._liveliness.put((str(sample.key_expr), alive)):
+            self.drops.drop("liveliness_full", "robots come and go faster than they are read")
 
     def _enqueue_query(self, kind: QueryKind, query: zenoh.Query) -> None:
         if not self._queries.put((kind, query)):
@@ -577,9 +601,33 @@ class TrainerService:
 
     def _robot_event_loop(self) -> None:
         while not self._stop.is_set():
+            for key, alive in self._liveliness.drain():
+                self._robot_liveliness(key, alive)
             item = self._robot_events.get(timeout=0.2)
             if item is not None:
                 self._robot_event(*item)
+            self._review_rollouts()
+
+    def _robot_liveliness(self, key: str, alive: bool) -> None:
+        try:
+            robot = keys.robot_of_alive(key)
+        except ValueError as err:
+            self.drops.drop("garbage_liveliness", str(err))
+            return
+        self.registry.note_alive(robot, alive)
+
+    def _review_rollouts(self) -> None:
+        """Promote or halt the staged rollouts whose canaries' health calls for it."""
+        for channel, entry in self.registry.review():
+            self._event(
+                "activation", {"channel": channel, **_AUDIT.dump_python(entry, mode="json")}
+            )
+            self._announce_now.set()
+
+    def _fleet(self, channel: str) -> set[str]:
+        """The channel's robots this trainer knows of (besides those a round trained on):
+        those heard following it, and those ``channel_robots`` lists."""
+        return self.registry.followers(channel) | set(self.config.channel_robots.get(channel, ()))
 
     def _robot_event(self, key: str, payload: bytes) -> None:
         """Mark a robot's refusal in the registry; anything malformed is a counted drop."""

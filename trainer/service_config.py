@@ -6,6 +6,7 @@ Loaded with ``common.config.load_config``: these defaults < ``deploy/trainer.yam
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Self
 
@@ -13,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.wire.bus import ZenohSettings
 from common.wire.messages import ChannelName, RobotName, TrainerName
+from trainer.rollout import RolloutConfig
 from trainer.rounds import RoundConfig
 from trainer.spool import SpoolConfig
 
@@ -54,6 +56,13 @@ class TrainerServiceConfig(BaseModel):
     )
     zenoh: ZenohSettings = ZenohSettings()
     rounds: RoundConfig = RoundConfig()
+    rollout: RolloutConfig = Field(
+        default=RolloutConfig(),
+        description="staged rollout of published versions (trainer.rollout); off by default",
+    )
+    channel_rollout: dict[ChannelName, RolloutConfig] = Field(
+        default_factory=dict, description="a channel's own rollout, in place of `rollout`"
+    )
     device: str = Field(default="auto", description="auto: CUDA when present")
     spool: SpoolConfig = SpoolConfig()
     log: EventLogConfig = EventLogConfig()
@@ -72,10 +81,15 @@ class TrainerServiceConfig(BaseModel):
     stats_interval_s: float = Field(default=30.0, gt=0.0)
 
     @model_validator(mode="after")
-    def _robots_of_served_channels(self) -> Self:
-        unknown = set(self.channel_robots) - set(self.channels)
-        if unknown:
-            raise ValueError(f"channel_robots names channels not served: {sorted(unknown)}")
+    def _settings_of_served_channels(self) -> Self:
+        per_channel: dict[str, Iterable[str]] = {
+            "channel_robots": self.channel_robots,
+            "channel_rollout": self.channel_rollout,
+        }
+        for field, named in per_channel.items():
+            unknown = set(named) - set(self.channels)
+            if unknown:
+                raise ValueError(f"{field} names channels not served: {sorted(unknown)}")
         if len(set(self.channels)) != len(self.channels):
             raise ValueError(f"channels repeat: {list(self.channels)}")
         return self
@@ -99,6 +113,10 @@ class TrainerServiceConfig(BaseModel):
     @property
     def rounds_dir(self) -> Path:
         return self.data_dir / "rounds"
+
+    def rollout_of(self, channel: str) -> RolloutConfig:
+        """``channel``'s staged rollout: its own if ``channel_rollout`` has one."""
+        return self.channel_rollout.get(channel, self.rollout)
 
     def trains_on(self, channel: str, robot: str) -> bool:
         """Whether ``robot``'s keyframes train ``channel`` (if of its LiDAR: trainer.lidars)."""

@@ -71,6 +71,7 @@ def replay(config: TrainerServiceConfig, files: Sequence[Path]) -> list[RoundRes
                 trainer=config.name,
                 device=config.device,
                 events=event,
+                rollout=config.rollout_of(channel),
             )
             ours = [f for f in frames if config.trains_on(channel, f.robot)]
             active = channel_registry.manifest(channel_registry.active())

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+from pydantic import ValidationError
+
 from common.config import load_config
+from trainer.rollout import RolloutConfig
 from trainer.service_config import TrainerServiceConfig
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
@@ -25,3 +29,15 @@ def test_the_demo_trains_with_bce_and_mixup_and_validates_on_its_newest_places()
         1.0,
         0.5,
     )
+
+
+def test_the_annotated_example_spells_out_a_staged_rollout_that_is_off() -> None:
+    config = load_config(TrainerServiceConfig, path=DEPLOY / "trainer.yaml", environ={})
+    assert config.rollout == RolloutConfig() and not config.rollout_of("jrdb-like").enabled
+    text = (DEPLOY / "trainer.yaml").read_text()
+    assert all(f"\n  {field}:" in text for field in RolloutConfig.model_fields)
+    one = RolloutConfig(canary_robots=("r1",))
+    site = TrainerServiceConfig(channels=("a", "b"), channel_rollout={"b": one})
+    assert not site.rollout_of("a").enabled and site.rollout_of("b") == one
+    with pytest.raises(ValidationError, match="channel_rollout names channels not served"):
+        TrainerServiceConfig(channel_rollout={"x": one})

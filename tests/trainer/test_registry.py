@@ -1,4 +1,6 @@
-"""The model registry on disk: versions, activations, rollback, pins, audit, crash recovery."""
+"""The model registry on disk: versions, activations, rollback, pins, staged rollouts, audit,
+crash recovery; and the trainer's view of its channels, which promotes or halts a staged
+rollout on what the canary robots report."""
 
 from __future__ import annotations
 
@@ -20,8 +22,9 @@ from common.perception.weights import (
     save_weights,
 )
 from common.wire.cli import format_reply
-from common.wire.messages import AuditEntry, RegistryRequest
+from common.wire.messages import AuditEntry, EventKind, ModelEvent, RegistryRequest
 from common.wire.signing import verify_manifest
+from tests.clock import ManualClock
 from trainer.registry import (
     AUDIT_FILE,
     STATE_FILE,
@@ -30,8 +33,10 @@ from trainer.registry import (
     DataWindow,
     ModelRegistry,
     RegistryOpError,
+    StagedChangedError,
     version_name,
 )
+from trainer.rollout import RolloutConfig
 
 CHANNEL = "site-a"
 
@@ -190,6 +195,8 @@ def test_state_and_audit_files_are_whole_after_each_change(
         "next_version": 3,
         "activation": 3,
         "active_by_operator": False,
+        "staged": None,
+        "recalled": [],
     }
     lines = (seeded.directory / AUDIT_FILE).read_bytes().splitlines()
     assert [orjson.loads(line)["action"] for line in lines] == ["activate", "activate", "pin"]
@@ -308,3 +315,201 @@ def test_a_robots_refusal_is_a_mark_that_changes_nothing_that_runs(
     assert "r8 refused version 2" in shown and "not authenticated" in shown
     assert "refused" not in format_reply(reply, "show", 1)
     assert "r7 refused version 2" in format_reply(reply, "list")
+
+
+# ---------------------------------------------------------------- staged rollouts
+
+
+def test_a_staged_version_runs_on_its_canaries_until_it_is_promoted(
+    tmp_path: Path, seeded: ChannelRegistry, key: Ed25519PrivateKey, models: list[Path]
+) -> None:
+    add(seeded, models[1])
+    add(seeded, models[2])
+    sha = {v: seeded.sha256(v) for v in (1, 2, 3)}
+    seeded.activate(2, by="trainer", reason="round")
+    seeded.rollback(1, by="alice", reason="")  # the active version is an operator's choice
+    entry = seeded.stage(2, ["r3", "r1"], by="trainer", reason="round from 1: pass")
+    assert entry is not None
+    assert (entry.action, entry.from_version, entry.to_version, entry.robots) == (
+        "stage",
+        1,
+        2,
+        ("r1", "r3"),
+    )
+    announce = seeded.announce("t")
+    assert announce.activation == entry.activation == 4
+    assert (announce.active, announce.wanted("r1"), announce.wanted("r2")) == (
+        1,
+        (2, sha[2]),
+        (1, sha[1]),
+    )
+    assert not announce.without_probation("r1")  # a round's version: probation on r1
+    assert seeded.stage(2, ["r1", "r3"], by="trainer", reason="again") is None
+    newer = seeded.stage(3, ["r1"], by="trainer", reason="round from 1: pass")
+    assert newer is not None and newer.reason.endswith("; replaces staged version 2")
+    assert seeded.announce("t").wanted("r3") == (1, sha[1])  # no longer a canary
+    with pytest.raises(StagedChangedError, match="version 2 is not staged"):
+        seeded.promote(by="trainer", reason="", version=2)
+    promoted = seeded.promote(by="trainer", reason="31.0 healthy robot-minutes", version=3)
+    assert (promoted.action, promoted.from_version, promoted.to_version) == ("promote", 1, 3)
+    assert promoted.activation == 6 and seeded.active() == 3 and seeded.staged is None
+    announce = seeded.announce("t")
+    assert announce.staged is None and not announce.by_operator  # a round's, for every robot
+    with pytest.raises(RegistryOpError, match="no staged version"):
+        seeded.promote(by="trainer", reason="")
+    with pytest.raises(RegistryOpError, match="version 3 is active"):
+        seeded.stage(3, ["r1"], by="trainer", reason="")
+    # The audit log alone rebuilds it all.
+    (seeded.directory / STATE_FILE).unlink()
+    assert open_registry(tmp_path, key).state == seeded.state
+
+
+def test_a_halt_recalls_the_canaries_and_survives_a_crash_before_the_state_is_written(
+    tmp_path: Path, seeded: ChannelRegistry, key: Ed25519PrivateKey, models: list[Path]
+) -> None:
+    add(seeded, models[1])
+    seeded.stage(2, ["r1", "r2"], by="trainer", reason="round from 1: pass")
+    staged_state = (seeded.directory / STATE_FILE).read_bytes()
+    entry = seeded.halt(by="trainer", reason="r2 probation_refused", version=2, robots=["r2"])
+    assert (entry.action, entry.from_version, entry.to_version, entry.robots) == (
+        "halt",
+        2,
+        1,
+        ("r2",),
+    )
+    announce = seeded.announce("t")
+    assert announce.staged is None and announce.recalled == ("r1", "r2")
+    assert announce.wanted("r1") == (1, seeded.sha256(1)) and announce.without_probation("r1")
+    assert not announce.by_operator  # robots that are not canaries take nothing new
+    # The crash came after the halt's audit append, before state.json was replaced.
+    (seeded.directory / STATE_FILE).write_bytes(staged_state)
+    reopened = open_registry(tmp_path, key)
+    assert reopened.state == seeded.state and reopened.state.recalled == ("r1", "r2")
+    reopened.stage(2, ["r3"], by="alice", reason="once more, elsewhere")
+    assert not reopened.state.recalled
+
+
+def test_a_rollback_ends_a_staged_rollout_and_a_pin_still_wins(
+    seeded: ChannelRegistry, models: list[Path]
+) -> None:
+    add(seeded, models[1])
+    add(seeded, models[2])
+    seeded.stage(3, ["r1", "r2"], by="trainer", reason="round")
+    seeded.pin("r2", 2, by="bob", reason="trial")
+    announce = seeded.announce("t")
+    assert announce.wanted("r2") == (2, seeded.sha256(2)) and announce.wanted("r1")[0] == 3
+    registry = ModelRegistry({CHANNEL: seeded}, "t")
+    request = RegistryRequest(op="rollback", version=2, by="alice", reason="all on 2")
+    reply, entry = registry.handle(CHANNEL, request)
+    assert entry is not None and reply.note == "the staged rollout of version 3 ended with it"
+    assert reply.staged is None and seeded.staged is None
+    announce = seeded.announce("t")
+    assert announce.wanted("r1") == (2, seeded.sha256(2)) and announce.without_probation("r1")
+
+
+def test_a_state_and_audit_log_of_before_staged_rollouts_still_load(
+    tmp_path: Path, seeded: ChannelRegistry, key: Ed25519PrivateKey, models: list[Path]
+) -> None:
+    add(seeded, models[1])
+    seeded.pin("r1", 2, by="bob", reason="trial")
+    lines = (seeded.directory / AUDIT_FILE).read_bytes().splitlines()
+    assert all("robots" not in orjson.loads(line) for line in lines)  # as they were written
+    state_path = seeded.directory / STATE_FILE
+    state = json.loads(state_path.read_text())
+    del state["staged"], state["recalled"]  # as the previous release wrote it
+    state_path.write_text(json.dumps(state))
+    reopened = open_registry(tmp_path, key)
+    assert reopened.state == seeded.state
+    assert reopened.state.staged is None and reopened.state.recalled == ()
+
+
+def report(
+    registry: ModelRegistry, robot: str, kind: EventKind, version: int, sha256: str
+) -> AuditEntry | None:
+    event = ModelEvent(robot, 1, kind, version, sha256, "AP0.5 -0.2", channel=CHANNEL)
+    return registry.note_event(event)
+
+
+MINUTE = 60.0
+
+
+def test_the_trainer_promotes_on_the_canaries_healthy_minutes_and_halts_on_their_failures(
+    seeded: ChannelRegistry, models: list[Path]
+) -> None:
+    clock = ManualClock()
+    rollout = RolloutConfig(canary_robots=("r1", "r2"), min_healthy_robot_minutes=30.0)
+    registry = ModelRegistry({CHANNEL: seeded}, "t", rollouts={CHANNEL: rollout}, clock=clock)
+    add(seeded, models[1])
+    add(seeded, models[2])
+    seeded.stage(2, ["r1", "r2"], by="t", reason="round from 1")
+    for robot in ("r1", "r2", "r9"):
+        registry.note_alive(robot, True)
+    report(registry, "r1", "activated", 2, seeded.sha256(2))
+    report(registry, "r9", "activated", 2, seeded.sha256(2))  # r9 is no canary of it
+    clock.advance(20 * MINUTE)
+    assert registry.review() == []
+    report(registry, "r2", "activated", 2, seeded.sha256(2))
+    clock.advance(5 * MINUTE)
+    staged = registry.reply(CHANNEL).staged
+    assert staged is not None and (staged.version, staged.robots, staged.running) == (
+        2,
+        ("r1", "r2"),
+        ("r1", "r2"),
+    )
+    assert staged.healthy_robot_minutes == 30.0 and staged.failures == {}
+    shown = format_reply(registry.reply(CHANNEL), "list")
+    assert "staged: version 2 on canaries r1, r2 since" in shown
+    assert (
+        "30.0 of 30 healthy robot-minutes (running it now: r1, r2); 0 of 2 failed (halt at 1)"
+        in shown
+    )
+    [(channel, promoted)] = registry.review()
+    assert (channel, promoted.action, promoted.to_version, promoted.by) == (
+        CHANNEL,
+        "promote",
+        2,
+        "t",
+    )
+    assert promoted.reason == (
+        "30.0 healthy robot-minutes on canaries r1, r2 (30 needed), 0 of 2 failed (halt at 1)"
+    )
+    assert seeded.active() == 2 and registry.reply(CHANNEL).staged is None
+
+    seeded.stage(3, ["r1", "r2"], by="t", reason="round from 2")
+    report(registry, "r2", "probation_refused", 3, seeded.sha256(3))  # marked in the audit
+    # A trainer that restarts now remembers the refusal: it was marked in the audit log.
+    restarted = ModelRegistry({CHANNEL: seeded}, "t", rollouts={CHANNEL: rollout}, clock=clock)
+    [(_, halted)] = restarted.review()
+    assert (halted.action, halted.from_version, halted.to_version, halted.robots) == (
+        "halt",
+        3,
+        2,
+        ("r2",),
+    )
+    assert halted.reason == ("1 of 2 canaries failed (halt at 1): r2 probation_refused: AP0.5 -0.2")
+    assert seeded.announce("t").recalled == ("r1", "r2") and seeded.active() == 2
+    assert registry.review() == []  # nothing staged any more
+    shown = format_reply(registry.reply(CHANNEL), "list")
+    assert "stage 1 -> 2 on canaries r1, r2 by t: round from 1" in shown
+    assert "halt 3 -> 2 (failed on r2) by t: 1 of 2 canaries failed" in shown
+
+
+def test_an_operator_promotes_or_halts_a_staged_rollout_by_request(
+    seeded: ChannelRegistry, models: list[Path]
+) -> None:
+    registry = ModelRegistry({CHANNEL: seeded}, "t")
+    with pytest.raises(RegistryOpError, match="no staged version"):
+        registry.handle(CHANNEL, RegistryRequest(op="promote"))
+    add(seeded, models[1])
+    seeded.stage(2, ["r1"], by="t", reason="round from 1")
+    with pytest.raises(StagedChangedError, match="version 3 is not staged"):
+        registry.handle(CHANNEL, RegistryRequest(op="promote", version=3))
+    halt = RegistryRequest(op="halt", by="alice", reason="bumps into carts")
+    reply, entry = registry.handle(CHANNEL, halt)
+    assert entry is not None and (entry.action, entry.by, entry.robots) == ("halt", "alice", ())
+    assert reply.staged is None and reply.active == 1
+    assert "halt 2 -> 1 by alice: bumps into carts" in format_reply(reply, "list")
+    seeded.stage(2, ["r1"], by="t", reason="round from 1")
+    reply, entry = registry.handle(CHANNEL, RegistryRequest(op="promote", version=2, by="bob"))
+    assert entry is not None and (entry.action, entry.by) == ("promote", "bob")
+    assert reply.active == 2 and reply.staged is None

@@ -87,7 +87,7 @@ class DemoConfig(BaseModel):
     heldout_every: int = Field(15, ge=1, description="scans kept: one a second of each place")
     threads_per_service: int = Field(1, ge=1, description="torch threads of each service")
     timeout_s: float | None = Field(
-        None, gt=0.0, description="give up waiting for the rounds; None: twice the plan's time"
+        None, gt=0.0, description="give up waiting for the rounds; None: twice the budget"
     )
     query_timeout_s: float = Field(10.0, gt=0.0)
     scoring_workers: int = Field(2, ge=1, description="threads scoring (version, place) pairs")

@@ -194,6 +194,54 @@ class PinholeCamera(_CameraBase):
         return uv, in_front & in_model & in_image
 
 
+class FisheyeCamera(_CameraBase):
+    """A fisheye camera with the equidistant distortion (ROS ``equidistant``,
+    ``cv2.fisheye``): theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8).
+    """
+
+    model: Literal["fisheye"] = "fisheye"
+    fx: float = Field(gt=0.0)
+    fy: float = Field(gt=0.0)
+    cx: float
+    cy: float
+    dist: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+    @cached_property
+    def camera_matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @cached_property
+    def max_theta(self) -> float:
+        """The angle off-axis (rad, below 90 degrees) up to which the distortion still grows.
+
+        Past it the polynomial folds far points back into the image: out of view.
+        """
+        theta = np.linspace(0.0, np.pi / 2.0, _FOLD_SAMPLES, endpoint=False)
+        k1, k2, k3, k4 = self.dist
+        t2 = theta * theta
+        distorted = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))  # (S,)
+        growing = np.diff(distorted) > 0  # (S-1,)
+        return float(theta[-1] if growing.all() else theta[int(np.argmin(growing))])
+
+    def project(self, points_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pts = np.asarray(points_lidar, dtype=float).reshape(-1, 3)
+        if len(pts) == 0:
+            return np.zeros((0, 2)), np.zeros(0, dtype=bool)
+        cam = self.transform.apply(pts)  # (N, 3) optical frame
+        off_axis = np.arctan2(np.hypot(cam[:, 0], cam[:, 1]), cam[:, 2])  # (N,)
+        uv, _ = cv2.fisheye.projectPoints(
+            cam.reshape(-1, 1, 3),
+            np.zeros(3),
+            np.zeros(3),
+            self.camera_matrix,
+            np.array(self.dist, dtype=float),
+        )
+        uv = uv.reshape(-1, 2)
+        in_image = (uv[:, 0] >= 0) & (uv[:, 0] < self.width)
+        in_image &= (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
+        return uv, (cam[:, 2] > 1e-3) & (off_axis < self.max_theta) & in_image
+
+
 class CylindricalCamera(_CameraBase):
     """A stitched 360-degree cylindrical panorama (JackRabbot dataset, SPEC section 9).
 
@@ -216,7 +264,7 @@ class CylindricalCamera(_CameraBase):
         return np.stack([u, v], axis=-1), in_view
 
 
-CameraModel = PinholeCamera | CylindricalCamera
+CameraModel = PinholeCamera | FisheyeCamera | CylindricalCamera
 Camera = Annotated[CameraModel, Field(discriminator="model")]
 
 # Scan-plane probe used to reject cameras that can never see a scan point.

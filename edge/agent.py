@@ -57,6 +57,7 @@ from common.wire.messages import (
     ModelEvent,
     ScanMsg,
 )
+from common.wire.rmw_zenoh import RosNode
 from common.wire.signing import load_public_key
 from edge.cache import ModelCache
 from edge.config import EdgeConfig
@@ -73,6 +74,7 @@ from edge.probation import (
     within_budget,
 )
 from edge.recorder import Recorder
+from edge.ros_outputs import RosOutputs
 from edge.sources.base import Source, SourceFrame
 from edge.uplink import KeyframeDecimator, Outbox
 
@@ -164,7 +166,13 @@ class EdgeAgent:
     The caller owns the Zenoh session and the source: the agent closes neither.
     """
 
-    def __init__(self, config: EdgeConfig, session: zenoh.Session, source: Source) -> None:
+    def __init__(
+        self,
+        config: EdgeConfig,
+        session: zenoh.Session,
+        source: Source,
+        ros_node: RosNode | None = None,
+    ) -> None:
         self.config = config
         self.boot = secrets.token_hex(8)
         self._session = session
@@ -180,6 +188,8 @@ class EdgeAgent:
         self._outbox = Outbox(config.outbox_size, config.ack_timeout_s)
         self._decimator = KeyframeDecimator(config.keyframe_hz)
         self._recorder: Recorder | None = None
+        self._ros_node = ros_node if config.ros2_outputs_on() else None
+        self._ros_outputs: RosOutputs | None = None
         self._cache = ModelCache(config.cache_dir, keep=config.keep_versions)
         trusted = load_trusted_keys(config.trusted_keys)
         if not trusted:
@@ -252,6 +262,8 @@ class EdgeAgent:
         config = self.config
         _log.info("edge %s (boot %s) on channel %r", config.robot, self.boot, config.channel)
         self._recorder = self._open_recorder()
+        if self._ros_node is not None:
+            self._ros_outputs = RosOutputs(self._ros_node, config.ros2.outputs)
         self._install(self._follower.startup_model())
         model = self._running
         if model is None:
@@ -315,7 +327,8 @@ class EdgeAgent:
             loop_overhead_ms_p99=_percentile(self._overhead_ms, 99),
             detector_ms_p50=_percentile(self._detector_ms, 50),
             rested_s=self._rested_s,
-            drops=self._drops.counts(),
+            drops=self._drops.counts()
+            | {f"source_{reason}": n for reason, n in self._source.counts().items()},
         )
 
     @property
@@ -377,6 +390,9 @@ class EdgeAgent:
             self._publish(keys.robot_boxes(robot, boxes.camera), BoxesMsg(boxes), "boxes")
 
     def _queue_keyframe(self, item: SourceFrame) -> None:
+        if item.uplink_problem is not None:
+            self._drops.drop("keyframe_uncalibrated", item.uplink_problem)
+            return
         seq = self._keyframe_seq
         try:
             payload = Keyframe(self.config.robot, self.boot, seq, item.rig, item.frame).encode()
@@ -460,14 +476,16 @@ class EdgeAgent:
         returned = time.perf_counter()
         self._confirm_trial(model, returned)
         self._scans_detected += 1
-        self._output(detections, model, latency_s=returned - taken.arrived)
+        self._output(detections, model, scan.frame_id, latency_s=returned - taken.arrived)
         self._recent.add(detections.scores)
         done = time.perf_counter()
         self._detector_ms.append(1e3 * (returned - called))
         self._overhead_ms.append(1e3 * ((called - started) + (done - returned)))
         return detections
 
-    def _output(self, detections: ScanDetections, model: RunningModel, latency_s: float) -> None:
+    def _output(
+        self, detections: ScanDetections, model: RunningModel, frame_id: str, latency_s: float
+    ) -> None:
         robot = self.config.robot
         try:
             message = DetectionsMsg(
@@ -482,6 +500,13 @@ class EdgeAgent:
             self._drops.drop("detections_invalid", str(err))
             return
         self._publish(keys.robot_detections(robot), message, "detections")
+        if self._ros_outputs is not None:
+            try:
+                self._ros_outputs.publish(
+                    message.stamp_ns, frame_id, message.xy, message.scores, model.version
+                )
+            except (zenoh.ZError, ValueError, TypeError) as err:
+                self._drops.drop("ros2_output_failed", f"{type(err).__name__}: {err}")
         if self._recorder is not None:
             self._recorder.detections(
                 detections.stamp_ns, message.xy, message.scores, model.version

@@ -12,6 +12,8 @@ from typing import Any, Literal, Self
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.config import deep_merge
+from common.data.ros.messages import RosDistro
+from common.data.ros.scans import PERSON_CLASSES
 from common.perception.detector import Precision
 from common.sim.scenarios import Preset, PresetName, preset
 from common.wire.bus import ZenohSettings
@@ -22,11 +24,12 @@ MIB = 1 << 20
 
 
 class SourceConfig(BaseModel):
-    """Where scans come from: the simulator as a live robot, or a replayed recording."""
+    """Where scans come from: the simulator as a live robot, a replayed recording, or a ROS 2
+    robot's topics (``ros2``: the settings are ``EdgeConfig.ros2``)."""
 
     model_config = _FROZEN
 
-    kind: Literal["sim", "replay"] = "sim"
+    kind: Literal["sim", "replay", "ros2"] = "sim"
     speed: float = Field(default=1.0, gt=0.0, le=1000.0, description="x real time")
     # sim
     preset: PresetName = "jrdb-like"
@@ -49,6 +52,96 @@ class SourceConfig(BaseModel):
         """The preset with ``preset_overrides`` applied and validated."""
         base = preset(self.preset)
         return Preset.model_validate(deep_merge(base.model_dump(), self.preset_overrides))
+
+
+class Ros2Camera(BaseModel):
+    """One camera of a ROS 2 robot: its image detector's boxes and, usually, its CameraInfo."""
+
+    model_config = _FROZEN
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_\-]+$", description="rangeteach's name for it")
+    detections_topic: str = Field(description="vision_msgs/Detection2DArray")
+    camera_info_topic: str | None = Field(
+        default=None, description="sensor_msgs/CameraInfo; None: the calibration YAML has it"
+    )
+    rectified: bool = Field(
+        default=False, description="boxes are in the rectified image (P), not the raw one (K, D)"
+    )
+
+
+class Ros2Outputs(BaseModel):
+    """What the edge publishes to the ROS 2 graph, in the scan's frame and stamp."""
+
+    model_config = _FROZEN
+
+    enabled: Literal["auto", "on", "off"] = Field(
+        default="auto", description="auto: when the source is ros2"
+    )
+    poses_topic: str = Field(default="people/poses", description="geometry_msgs/PoseArray")
+    markers_topic: str = Field(
+        default="people/markers", description="visualization_msgs/MarkerArray"
+    )
+    detections_topic: str = Field(
+        default="people/detections", description="vision_msgs/Detection3DArray"
+    )
+    min_score: float = Field(
+        default=0.5, ge=0.0, le=1.0, description="people scored below: left out"
+    )
+
+
+class Ros2Config(BaseModel):
+    """The robot's ROS 2 graph over rmw_zenoh, joined with the agent's own Zenoh session.
+
+    Topics resolve as ROS resolves them: relative names (``scan``) inside ``namespace``,
+    absolute ones (``/tf_static``) as they are. The robot's router is usually
+    ``tcp/localhost:7447`` (``--connect``).
+    """
+
+    model_config = _FROZEN
+
+    domain_id: int = Field(default=0, ge=0, le=232, description="ROS_DOMAIN_ID")
+    namespace: str = Field(default="", pattern=r"^(/?[A-Za-z0-9_]+)*/?$")
+    distro: RosDistro = Field(
+        default="jazzy", description="key format of what the edge publishes (humble: no hashes)"
+    )
+    node: str = Field(default="rangeteach_edge", pattern=r"^[A-Za-z][A-Za-z0-9_]*$")
+    scan_topic: str = Field(default="scan", description="sensor_msgs/LaserScan")
+    cameras: tuple[Ros2Camera, ...] = ()
+    calibration: Path | None = Field(
+        default=None, description="calibration YAML; wins over CameraInfo and /tf_static"
+    )
+    tf_static_topic: str = "/tf_static"
+    odometry_topic: str | None = Field(default=None, description="nav_msgs/Odometry, e.g. odom")
+    person_classes: tuple[str, ...] = Field(default=PERSON_CLASSES, min_length=1)
+    mounting_height: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=3.0,
+        description="scan plane above ground, m; None: from /tf_static (ground_frame -> scan)",
+    )
+    ground_frame: str = "base_footprint"
+    scan_rate_hz: float = Field(
+        default=15.0, gt=0.0, le=200.0, description="when LaserScan.scan_time is 0"
+    )
+    box_wait_s: float = Field(
+        default=0.15,
+        ge=0.0,
+        le=2.0,
+        description="how long a scan waits for camera boxes stamped after it (latency of the "
+        "image detector); the scan's detections wait as long",
+    )
+    startup_timeout_s: float = Field(
+        default=30.0, gt=0.0, description="for the first LaserScan; then edge-agent exits 1"
+    )
+    queue_size: int = Field(default=256, ge=8, description="messages waiting to be decoded")
+    outputs: Ros2Outputs = Ros2Outputs()
+
+    @model_validator(mode="after")
+    def _cameras_unique(self) -> Self:
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"ros2 camera names must be unique, got {names}")
+        return self
 
 
 class LogConfig(BaseModel):
@@ -145,6 +238,7 @@ class EdgeConfig(BaseModel):
     robot: RobotName = "robot0"
     channel: ChannelName = "default"
     source: SourceConfig = SourceConfig()
+    ros2: Ros2Config = Ros2Config()
     keyframe_hz: float = Field(default=2.0, gt=0.0, le=100.0, description="in sensor time")
     zenoh: ZenohSettings = ZenohSettings()
     cache_dir: Path = Path("var/edge/models")
@@ -171,3 +265,8 @@ class EdgeConfig(BaseModel):
     fetch: FetchConfig = FetchConfig()
     probation: ProbationConfig = ProbationConfig()
     stats_interval_s: float = Field(default=30.0, gt=0.0)
+
+    def ros2_outputs_on(self) -> bool:
+        """Whether the edge publishes its detections to the ROS 2 graph."""
+        enabled = self.ros2.outputs.enabled
+        return enabled == "on" or (enabled == "auto" and self.source.kind == "ros2")

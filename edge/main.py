@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 from typing import Any, get_args
 
@@ -22,14 +23,19 @@ from pydantic import ValidationError
 
 from common.config import ConfigError, load_config
 from common.data.dataset import DatasetError
+from common.data.ros.calibration import CalibrationError
+from common.data.ros.messages import RosDistro, RosTypes
 from common.perception.detector import Precision
 from common.shutdown import stop_on_signals
 from common.sim.scenarios import PRESET_NAMES
 from common.wire import bus
+from common.wire.rmw_zenoh import RosNode
 from common.wire.signing import SigningKeyError
 from edge.agent import EdgeAgent
-from edge.config import EdgeConfig, SourceConfig
+from edge.config import EdgeConfig, Ros2Config, SourceConfig
 from edge.sources import ReplaySource, SimSource, Source
+from edge.sources.base import SourceError
+from edge.sources.ros2 import Ros2Source
 
 _log = logging.getLogger("rangeteach.edge")
 
@@ -38,24 +44,45 @@ POLL_S = 0.2
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
-def open_source(config: SourceConfig) -> Source:
-    match config.kind:
+def open_source(
+    source: SourceConfig, ros_node: RosNode | None = None, ros2: Ros2Config | None = None
+) -> Source:
+    """The source ``source`` names; ``ros2`` sources read ``ros2``'s topics through ``ros_node``."""
+    match source.kind:
         case "sim":
             return SimSource(
-                config.resolved_preset(),
-                config.seed,
-                speed=config.speed,
-                seconds=config.seconds,
-                sequence_seconds=config.sequence_seconds,
-                tolerance_s=config.tolerance_s,
+                source.resolved_preset(),
+                source.seed,
+                speed=source.speed,
+                seconds=source.seconds,
+                sequence_seconds=source.sequence_seconds,
+                tolerance_s=source.tolerance_s,
             )
         case "replay":
             return ReplaySource(
-                config.replay,
-                speed=config.speed,
-                loop=config.loop,
-                tolerance_s=config.tolerance_s,
+                source.replay,
+                speed=source.speed,
+                loop=source.loop,
+                tolerance_s=source.tolerance_s,
             )
+        case "ros2":
+            if ros_node is None or ros2 is None:
+                raise SourceError("source kind ros2 needs the agent's ROS 2 node and settings")
+            return Ros2Source(ros_node, ros2, tolerance_s=source.tolerance_s)
+
+
+def ros_node(config: EdgeConfig, session: zenoh.Session) -> AbstractContextManager[RosNode | None]:
+    """The agent's ROS 2 node when it reads or publishes ROS 2 topics, else nothing."""
+    if config.source.kind != "ros2" and not config.ros2_outputs_on():
+        return nullcontext()
+    ros2 = config.ros2
+    return RosNode(
+        session,
+        RosTypes(ros2.distro),
+        domain_id=ros2.domain_id,
+        namespace=ros2.namespace,
+        name=ros2.node,
+    )
 
 
 def run(config: EdgeConfig, *, stop: threading.Event | None = None) -> int:
@@ -63,12 +90,13 @@ def run(config: EdgeConfig, *, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
     _log.info("resolved config: %s", config.model_dump_json())
     with (
-        open_source(config.source) as source,
         bus.open_session(config.zenoh) as session,
+        ros_node(config, session) as node,
+        open_source(config.source, node, config.ros2) as source,
         stop_on_signals(stop),
     ):
         _log.info("zenoh identity: %s", bus.session_identity(session))
-        with EdgeAgent(config, session, source) as agent:
+        with EdgeAgent(config, session, source, node) as agent:
             next_stats = time.monotonic() + config.stats_interval_s
             while not stop.is_set() and not agent.wait(POLL_S):
                 if time.monotonic() >= next_stats:
@@ -82,7 +110,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, help="YAML overrides (see deploy/edge.yaml)")
     p.add_argument("--robot", help="this robot's name (keys rt/robots/ROBOT/...)")
     p.add_argument("--channel", help="the model channel to follow")
-    p.add_argument("--source", choices=("sim", "replay"))
+    p.add_argument("--source", choices=("sim", "replay", "ros2"))
     p.add_argument("--replay", type=Path, nargs="+", metavar="FILE", help="MCAP files to replay")
     p.add_argument("--loop", action="store_true", default=None, help="replay: start over")
     p.add_argument("--preset", choices=PRESET_NAMES, help="sim: the simulated robot")
@@ -98,6 +126,20 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--initial-model", type=Path, help="weights directory if nothing is cached")
     p.add_argument("--trusted-key", type=Path, nargs="+", metavar="PUB", help="Ed25519 PEM")
     p.add_argument("--precision", choices=get_args(Precision))
+    ros = p.add_argument_group("ROS 2 (--source ros2, and the ROS 2 outputs)")
+    ros.add_argument("--ros-domain", type=int, metavar="ID", help="ROS_DOMAIN_ID")
+    ros.add_argument("--ros-namespace", metavar="NS")
+    ros.add_argument("--ros-distro", choices=get_args(RosDistro), help="key format published")
+    ros.add_argument("--scan-topic", metavar="TOPIC", help="sensor_msgs/LaserScan")
+    ros.add_argument(
+        "--camera",
+        action="append",
+        metavar="NAME=DETECTIONS[:CAMERA_INFO]",
+        help="a camera's Detection2DArray topic and its CameraInfo topic (repeat per camera)",
+    )
+    ros.add_argument("--calibration", type=Path, metavar="YAML", help="wins over CameraInfo/TF")
+    ros.add_argument("--mounting-height", type=float, metavar="M", help="scan plane above ground")
+    ros.add_argument("--ros-outputs", choices=("auto", "on", "off"))
     return p
 
 
@@ -122,8 +164,25 @@ def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "initial_model": args.initial_model,
         "trusted_keys": args.trusted_key,
         "precision": args.precision,
+        "ros2.domain_id": args.ros_domain,
+        "ros2.namespace": args.ros_namespace,
+        "ros2.distro": args.ros_distro,
+        "ros2.scan_topic": args.scan_topic,
+        "ros2.cameras": None if args.camera is None else [parse_camera(c) for c in args.camera],
+        "ros2.calibration": args.calibration,
+        "ros2.mounting_height": args.mounting_height,
+        "ros2.outputs.enabled": args.ros_outputs,
     }
     return given
+
+
+def parse_camera(text: str) -> dict[str, str | None]:
+    """``front=/front/detections:/front/camera_info`` -> a Ros2Camera's fields."""
+    name, sep, topics = text.partition("=")
+    if not sep or not name or not topics:
+        raise ConfigError(f"--camera {text!r}: use NAME=DETECTIONS[:CAMERA_INFO]")
+    detections, _, info = topics.partition(":")
+    return {"name": name, "detections_topic": detections, "camera_info_topic": info or None}
 
 
 def resolve_config(
@@ -150,7 +209,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return run(config)
-    except (OSError, SigningKeyError, DatasetError, zenoh.ZError) as err:
+    except (
+        OSError,
+        SigningKeyError,
+        DatasetError,
+        CalibrationError,
+        SourceError,
+        zenoh.ZError,
+    ) as err:
         print(f"edge-agent: cannot start: {err}", file=sys.stderr)
         return 1
 

@@ -14,6 +14,16 @@ Tree (``{robot}``, ``{camera}``, ``{channel}``, ``{name}`` are checked names)::
     rt/models/{channel}/progress         RoundProgress, where a fine-tuning round is
     rt/alive/robots/{robot}              liveliness token of an edge
     rt/alive/trainers/{name}             liveliness token of a trainer
+
+A ROS 2 robot's topics over rmw_zenoh (``ros2_*`` below; ``../shared/notes/ros2.md``)::
+
+    {domain}/{topic}/{pkg}::msg::dds_::{Name}_/{hash}      CDR data; hash RIHS01_... or
+                                                         TypeHashNotSupported (Humble)
+    @ros2_lv/{domain}/{zid}/{nid}/{nid}/NN/%/{ns}/{node}  liveliness: a node
+    @ros2_lv/{domain}/{zid}/{nid}/{eid}/MP|MS/%/{ns}/{node}/{topic}/{type}/{hash}/{qos}
+                                                         liveliness: a publisher/subscriber
+
+(``topic`` without its leading slash in data keys; ``/`` mangled to ``%`` in tokens.)
 """
 
 from __future__ import annotations
@@ -137,3 +147,77 @@ def _chunk_after(key: str, prefix: str, what: str) -> str:
     if len(rest) != 2 or not rest[1]:
         raise ValueError(f"{key!r} has nothing after the {what} name")
     return check_name(rest[0], what)
+
+
+# ---------------------------------------------------------------- ROS 2 over rmw_zenoh
+
+ROS2_LIVELINESS = "@ros2_lv"
+ROS2_DEFAULT_QOS = (
+    "::,10:,:,:,,"  # reliable, volatile, keep last 10: rmw_zenoh leaves defaults empty
+)
+
+
+def ros2_topic_name(namespace: str, topic: str) -> str:
+    """The fully qualified topic: ``scan`` in namespace ``/robot1`` is ``/robot1/scan``;
+    an absolute name (``/scan``) ignores the namespace, as ROS resolves names."""
+    if not topic or topic.endswith("/") or "//" in topic or " " in topic:
+        raise ValueError(f"not a ROS topic name: {topic!r}")
+    if topic.startswith("/"):
+        return topic
+    ns = namespace.strip("/")
+    return f"/{ns}/{topic}" if ns else f"/{topic}"
+
+
+def ros2_topic(domain_id: int, fq_topic: str, dds_type: str, type_hash: str) -> str:
+    """The data key of a fully qualified topic; ``type_hash="*"`` matches any hash."""
+    return f"{_domain(domain_id)}/{fq_topic.strip('/')}/{dds_type}/{type_hash}"
+
+
+def ros2_type_hash_of(key: str) -> str:
+    """The type hash chunk of a ROS 2 data key (its last chunk)."""
+    return key.rsplit("/", 1)[-1]
+
+
+def ros2_node_token(domain_id: int, zid: str, node_id: int, namespace: str, node: str) -> str:
+    return (
+        f"{ROS2_LIVELINESS}/{_domain(domain_id)}/{zid}/{node_id}/{node_id}/NN/%/"
+        f"{_mangle(namespace)}/{check_name(node, 'node')}"
+    )
+
+
+def ros2_endpoint_token(
+    domain_id: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    *,
+    publisher: bool,
+    namespace: str,
+    node: str,
+    fq_topic: str,
+    dds_type: str,
+    type_hash: str,
+    qos: str = ROS2_DEFAULT_QOS,
+) -> str:
+    kind = "MP" if publisher else "MS"
+    return (
+        f"{ROS2_LIVELINESS}/{_domain(domain_id)}/{zid}/{node_id}/{entity_id}/{kind}/%/"
+        f"{_mangle(namespace)}/{check_name(node, 'node')}/{_mangle(fq_topic)}/{dds_type}/"
+        f"{type_hash}/{qos}"
+    )
+
+
+def ros2_liveliness_all(domain_id: int) -> str:
+    """Every node and endpoint token of a domain (``**`` alone does not match ``@ros2_lv``)."""
+    return f"{ROS2_LIVELINESS}/{_domain(domain_id)}/**"
+
+
+def _domain(domain_id: int) -> str:
+    if not 0 <= domain_id <= 232:
+        raise ValueError(f"ROS_DOMAIN_ID must be in 0..232, got {domain_id}")
+    return str(domain_id)
+
+
+def _mangle(name: str) -> str:
+    """A namespace or topic inside a liveliness token: ``/`` -> ``%``; empty -> ``%``."""
+    return name.replace("/", "%") if name.strip("/") else "%"

@@ -19,12 +19,21 @@ from common.data.sensors import Rig
 from edge.sources.timeline import Pacer
 
 
+class SourceError(RuntimeError):
+    """A source that cannot start (e.g. no robot heard), with what to check."""
+
+
 @dataclass(frozen=True)
 class SourceFrame:
-    """One assembled frame and the calibration it was recorded with."""
+    """One assembled frame and the calibration it was recorded with.
+
+    ``uplink_problem``: why the frame must not become a keyframe (an incomplete
+    calibration); it is still detected on.
+    """
 
     frame: Frame
     rig: Rig
+    uplink_problem: str | None = None
 
 
 class Source(ABC):
@@ -47,6 +56,10 @@ class Source(ABC):
     @abstractmethod
     def close(self) -> None:
         """Release what the source holds; ``read`` returns None afterwards."""
+
+    def counts(self) -> dict[str, int]:
+        """Inputs the source dropped, by reason (malformed messages, a full inbox)."""
+        return {}
 
     def __enter__(self) -> Self:
         return self

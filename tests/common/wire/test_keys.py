@@ -111,3 +111,34 @@ def test_version_of_refuses_other_keys(key: str) -> None:
 def test_channel_of_refuses_robot_keys() -> None:
     with pytest.raises(ValueError):
         keys.channel_of(keys.robot_scan("r1"))
+
+
+def test_ros2_keys_and_tokens_are_rmw_zenohs() -> None:
+    scan = keys.ros2_topic_name("", "scan")
+    assert scan == "/scan" and keys.ros2_topic_name("/robot1", "scan") == "/robot1/scan"
+    assert keys.ros2_topic_name("/robot1", "/tf_static") == "/tf_static"  # absolute
+    laser = "sensor_msgs::msg::dds_::LaserScan_"
+    assert keys.ros2_topic(0, "/robot1/scan", laser, "*") == f"0/robot1/scan/{laser}/*"
+    node = keys.ros2_node_token(3, "abc", 0, "/robot1", "edge")
+    assert node == "@ros2_lv/3/abc/0/0/NN/%/%robot1/edge"
+    endpoint = keys.ros2_endpoint_token(
+        0,
+        "abc",
+        0,
+        4,
+        publisher=True,
+        namespace="",
+        node="edge",
+        fq_topic="/scan",
+        dds_type=laser,
+        type_hash="TypeHashNotSupported",
+    )
+    assert (
+        endpoint
+        == f"@ros2_lv/0/abc/0/4/MP/%/%/edge/%scan/{laser}/TypeHashNotSupported/::,10:,:,:,,"
+    )
+    for bad in ("", "scan/", "a//b", "with space"):
+        with pytest.raises(ValueError):
+            keys.ros2_topic_name("", bad)
+    with pytest.raises(ValueError):
+        keys.ros2_topic(233, "/scan", laser, "*")

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint imports typecheck pytest bench-sim bench-inference bench-round-recipe experiment-small clean
+.PHONY: demo test lint imports typecheck pytest bench-sim bench-inference bench-ros2 bench-round-recipe experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -36,6 +36,9 @@ pytest: $(STAMP)
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim_speed
+
+bench-ros2: $(STAMP)
+	$(BIN)/python -m bench.ros2_latency
 
 bench-inference: $(STAMP)
 	$(BIN)/python -m bench.inference_speed --scans 30

@@ -1,8 +1,9 @@
 """The whole system in one process: trainer-service and two edge agents, each with its own
 Zenoh session, meeting only through a router (the fleet topology, not peer-to-peer).
 
-The simulated robot streams keyframes, the trainer spools them, pseudo-labels and
-fine-tunes (a tiny round), publishes a signed version, and the edge swaps to it; an
+The simulated robot (in the edge's process, or as an emulated ROS 2 robot on its own
+session) streams keyframes, the trainer spools them, pseudo-labels and fine-tunes (a tiny
+round), publishes a signed version, and the edge swaps to it; an
 operator rolls back and forward by query and the edge follows; a robot that joins late
 gets the channel's active version. With a staged rollout, a version reaches its canary
 robot first and every robot once the canary ran it healthy long enough.
@@ -17,10 +18,13 @@ from contextlib import ExitStack
 from functools import partial
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
+from common.data.sensors import PinholeCamera
 from common.perception.weights import MANIFEST_FILE, parse_manifest
+from common.sim.scenarios import drow_like
 from common.wire import bus, keys
 from common.wire.bus import ZenohSettings
 from common.wire.cli import format_reply
@@ -28,9 +32,10 @@ from common.wire.messages import Announce, ModelEvent, RegistryRequest
 from common.wire.registry_client import query_registry
 from common.wire.signing import write_keypair
 from edge.agent import EdgeAgent
-from edge.config import EdgeConfig, LogConfig, ProbationConfig, SourceConfig
-from edge.main import open_source
+from edge.config import EdgeConfig, LogConfig, ProbationConfig, Ros2Config, SourceConfig
+from edge.main import open_source, ros_node
 from tests.clock import ManualClock
+from tests.edge.ros2_robot import EmulatedRobot, ros2_cameras
 from tests.edge.tiny_models import edited, nudged
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer.gate import GateConfig
@@ -171,6 +176,42 @@ def test_keyframes_become_a_version_the_edges_follow_through_rollbacks(
     assert wait_until(lambda: events.activated("r2-late", 2), 30.0), late.stats()
     assert events.refused() == []
     assert first.stats().scans_detected > 0 and late.stats().scans_detected > 0
+
+
+def test_a_ros2_robots_keyframes_become_a_version_its_edge_runs(
+    tmp_path: Path, fleet: tuple[ExitStack, ZenohSettings, Path, Path]
+) -> None:
+    """The same loop with the robot's sensors as ROS 2 topics (tests/edge/test_ros2.py)."""
+    stack, client, private, public = fleet
+    events = Events()
+    operator = stack.enter_context(bus.open_session(client))
+    operator.declare_subscriber(keys.ALL_EVENTS, events.on_sample)
+    service = stack.enter_context(TrainerService(trainer_config(tmp_path / "t", client, private)))
+    robot_settings = bus.zenoh_config(client)
+    robot_settings.insert_json5("timestamping/enabled", "true")  # as rmw_zenoh's config has it
+    robot = EmulatedRobot(stack.enter_context(zenoh.open(robot_settings)), drow_like(), speed=3.0)
+    stack.callback(robot.close)
+    robot.start(seconds=120.0)
+    config = edge_config("r1", tmp_path, client, public).model_copy(
+        update={
+            "source": SourceConfig(kind="ros2"),
+            "ros2": Ros2Config(cameras=ros2_cameras(drow_like()), box_wait_s=0.05),
+        }
+    )
+    session = stack.enter_context(bus.open_session(config.zenoh))
+    node = stack.enter_context(ros_node(config, session))
+    source = stack.enter_context(open_source(config.source, node, config.ros2))
+    edge = stack.enter_context(EdgeAgent(config, session, source, node))
+
+    assert wait_until(lambda: events.activated("r1", 2), 120.0), (service.stats(), edge.stats())
+    window = service.registry.channel(CHANNEL).manifest(2).training["data_window"]
+    assert isinstance(window, dict) and window["robots"] == ["r1"]
+    # The trainer labelled with the calibration the edge learnt from CameraInfo and TF.
+    (camera,) = service.spool.frames()[-1].rig.cameras
+    true_camera = drow_like().rig.cameras[0]
+    assert isinstance(camera, PinholeCamera) and isinstance(true_camera, PinholeCamera)
+    assert (camera.fx, camera.cx, camera.dist) == (true_camera.fx, true_camera.cx, true_camera.dist)
+    assert np.allclose(camera.T_camera_lidar, true_camera.T_camera_lidar, atol=1e-9)
 
 
 class Staged:

@@ -25,6 +25,7 @@ import zenoh
 from common.data.sensors import PinholeCamera
 from common.perception.weights import MANIFEST_FILE, parse_manifest
 from common.sim.scenarios import drow_like
+from common.sim_ros2.robot import SimRos2Robot
 from common.wire import bus, keys
 from common.wire.bus import ZenohSettings
 from common.wire.cli import format_reply
@@ -35,7 +36,7 @@ from edge.agent import EdgeAgent
 from edge.config import EdgeConfig, LogConfig, ProbationConfig, Ros2Config, SourceConfig
 from edge.main import open_source, ros_node
 from tests.clock import ManualClock
-from tests.edge.ros2_robot import EmulatedRobot, ros2_cameras
+from tests.edge.ros2_robot import robot_session, ros2_cameras
 from tests.edge.tiny_models import edited, nudged
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer.gate import GateConfig
@@ -187,11 +188,10 @@ def test_a_ros2_robots_keyframes_become_a_version_its_edge_runs(
     operator = stack.enter_context(bus.open_session(client))
     operator.declare_subscriber(keys.ALL_EVENTS, events.on_sample)
     service = stack.enter_context(TrainerService(trainer_config(tmp_path / "t", client, private)))
-    robot_settings = bus.zenoh_config(client)
-    robot_settings.insert_json5("timestamping/enabled", "true")  # as rmw_zenoh's config has it
-    robot = EmulatedRobot(stack.enter_context(zenoh.open(robot_settings)), drow_like(), speed=3.0)
+    robot_side = stack.enter_context(robot_session(client))
+    robot = SimRos2Robot(robot_side, drow_like(), speed=3.0)
     stack.callback(robot.close)
-    robot.start(seconds=120.0)
+    robot.start(seed=1, seconds=120.0)
     config = edge_config("r1", tmp_path, client, public).model_copy(
         update={
             "source": SourceConfig(kind="ros2"),

@@ -1,4 +1,4 @@
-"""The edge on a ROS 2 robot over rmw_zenoh: an emulated robot (``tests.edge.ros2_robot``)
+"""The edge on a ROS 2 robot over rmw_zenoh: the simulated ROS 2 robot (``common.sim_ros2``)
 on one real Zenoh session, the edge on another, the stub trainer listening.
 
 The robot publishes LaserScan, Detection2DArray, latched CameraInfo and /tf_static before
@@ -38,13 +38,14 @@ from common.data.ros.messages import (
 from common.data.ros.scans import detections_2d, laser_scan
 from common.data.sensors import PinholeCamera, matrix_rows
 from common.sim.scenarios import budget_robot, jrdb_like
+from common.sim_ros2.robot import SimRos2Robot
 from common.wire import bus, keys
 from common.wire.rmw_zenoh import parse_attachment
 from edge.agent import EdgeAgent, EdgeStats
 from edge.config import EdgeConfig, Ros2Config, Ros2Outputs, SourceConfig
 from edge.main import open_source, resolve_config, ros_node
 from edge.sources.base import SourceError
-from tests.edge.ros2_robot import EmulatedRobot, ros2_cameras
+from tests.edge.ros2_robot import robot_session, ros2_cameras
 from tests.edge.stub_trainer import Keys, StubTrainer, edge_config
 from tests.edge.tiny_models import tiny_model
 from tests.hermetic import ZenohLink, wait_until
@@ -65,13 +66,6 @@ class Heard:
         self.payloads.append(sample.payload.to_bytes())
         attachment = sample.attachment
         self.attachments.append(b"" if attachment is None else attachment.to_bytes())
-
-
-def robot_session(link: ZenohLink) -> zenoh.Session:
-    # rmw_zenoh's own config enables timestamping: latched publishers need it.
-    config = bus.zenoh_config(link.listener)
-    config.insert_json5("timestamping/enabled", "true")
-    return zenoh.open(config)
 
 
 def ros2_edge_config(tmp_path: Path, link: ZenohLink, signing: Keys, **ros2: object) -> EdgeConfig:
@@ -117,7 +111,7 @@ def test_the_edge_detects_a_ros2_robot_uplinks_calibrated_keyframes_and_publishe
     config = ros2_edge_config(tmp_path, zenoh_link, signing_keys, distro=distro)
     poses, markers, scored = Heard(), Heard(), Heard()
     with ExitStack() as stack:
-        robot_side = stack.enter_context(robot_session(zenoh_link))
+        robot_side = stack.enter_context(robot_session(zenoh_link.listener))
         trainer = StubTrainer(robot_side)
         stack.callback(trainer.close)
         for topic, msgtype, heard in (
@@ -126,9 +120,9 @@ def test_the_edge_detects_a_ros2_robot_uplinks_calibrated_keyframes_and_publishe
             ("/people/detections", DETECTION_3D_ARRAY, scored),
         ):
             stack.enter_context(subscribe(robot_side, topic, msgtype, heard))
-        robot = EmulatedRobot(robot_side, PRESET, distro=distro)
+        robot = SimRos2Robot(robot_side, PRESET, distro=distro)
         stack.callback(robot.close)
-        robot.start(seconds=30.0)
+        robot.start(seed=1, seconds=30.0)
         session = stack.enter_context(bus.open_session(config.zenoh))
         agent = stack.enter_context(running_edge(config, session))
         assert wait_until(lambda: len(trainer.keyframes) >= 3 and len(poses.payloads) >= 5, 30)
@@ -152,7 +146,7 @@ def test_the_edge_detects_a_ros2_robot_uplinks_calibrated_keyframes_and_publishe
         assert keyframe.rig.lidar.mounting_height == pytest.approx(PRESET.rig.lidar.mounting_height)
         assert keyframe.rig.lidar.rate_hz == pytest.approx(PRESET.rig.lidar.rate_hz)
     assert any(kf.frame.boxes for kf in trainer.keyframes)
-    published = {s.stamp_ns for s in robot.scans_published}
+    published = set(robot.recent_stamps)
     assert {kf.frame.scan.stamp_ns for kf in trainer.keyframes} <= published
     assert stats.drops.get("keyframe_uncalibrated", 0) == 0
 
@@ -192,12 +186,12 @@ def test_frames_without_a_calibration_are_detected_but_never_uplinked_until_the_
         tmp_path, zenoh_link, signing_keys, calibration=calibration, mounting_height=0.2
     )
     with ExitStack() as stack:
-        robot_side = stack.enter_context(robot_session(zenoh_link))
+        robot_side = stack.enter_context(robot_session(zenoh_link.listener))
         trainer = StubTrainer(robot_side)
         stack.callback(trainer.close)
-        robot = EmulatedRobot(robot_side, PRESET, publish_tf=False)
+        robot = SimRos2Robot(robot_side, PRESET, publish_tf=False)
         stack.callback(robot.close)
-        robot.start(seconds=60.0)
+        robot.start(seed=1, seconds=60.0)
         session = stack.enter_context(bus.open_session(bare.zenoh))
         with caplog.at_level(logging.WARNING), running_edge(bare, session) as agent:
             assert wait_until(lambda: _uncalibrated_and_detected(agent.stats()), 20)
@@ -229,10 +223,10 @@ def test_garbage_on_every_ros2_topic_is_counted_and_the_edge_keeps_detecting(
     empty_scan = Scan(2, "laser", 0.0, 0.0157, 0.1, 10.0, np.zeros(0, dtype=np.float32))
     bad_box = CameraBoxes(3, "front", np.array([[5, 5, 5, 9]], np.float32), np.ones(1, np.float32))
     with ExitStack() as stack:
-        robot_side = stack.enter_context(robot_session(zenoh_link))
-        robot = EmulatedRobot(robot_side, PRESET)
+        robot_side = stack.enter_context(robot_session(zenoh_link.listener))
+        robot = SimRos2Robot(robot_side, PRESET)
         stack.callback(robot.close)
-        robot.start(seconds=60.0)
+        robot.start(seed=1, seconds=60.0)
         session = stack.enter_context(bus.open_session(config.zenoh))
         agent = stack.enter_context(running_edge(config, session))
         assert wait_until(lambda: agent.stats().scans_detected >= 2, 20)

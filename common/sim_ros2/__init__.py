@@ -1,0 +1,1 @@
+"""The simulated robot on a ROS 2 graph: its drivers' topics over rmw_zenoh (``robot.py``)."""

@@ -1,0 +1,59 @@
+"""``rangeteach sim serve``: the simulated robot publishes a ROS 2 robot's topics until stopped."""
+
+from __future__ import annotations
+
+import threading
+from functools import partial
+from pathlib import Path
+
+from common.config import load_config
+from common.data.ros.messages import LASER_SCAN, ODOMETRY, RosTypes, dds_type_name, stamp_ns
+from common.sim_ros2.cli import SimServeConfig, serve
+from common.wire import bus, keys
+from tests.hermetic import ZenohLink, wait_until
+
+DEPLOY = Path(__file__).resolve().parents[3] / "deploy"
+
+
+def test_serve_publishes_scans_and_odometry_in_its_namespace_until_stopped(
+    zenoh_link: ZenohLink,
+) -> None:
+    config = SimServeConfig(
+        preset="budget-robot", speed=4.0, domain_id=5, namespace="/sim1", zenoh=zenoh_link.listener
+    )
+    heard: dict[str, list[bytes]] = {"scan": [], "odom": []}
+    stop = threading.Event()
+    result: list[int] = []
+    server = threading.Thread(target=lambda: result.append(serve(config, stop)))
+    with bus.open_session(zenoh_link.connector) as session:
+        for topic, msgtype in (("scan", LASER_SCAN), ("odom", ODOMETRY)):
+            key = keys.ros2_topic(5, f"/sim1/{topic}", dds_type_name(msgtype), "*")
+            session.declare_subscriber(
+                key, lambda s, t=topic: heard[t].append(s.payload.to_bytes())
+            )
+        server.start()
+        assert wait_until(lambda: len(heard["scan"]) >= 5 and len(heard["odom"]) >= 5, 20)
+        tokens = [
+            str(r.ok.key_expr)
+            for r in session.liveliness().get(keys.ros2_liveliness_all(5))
+            if r.ok
+        ]
+        stop.set()
+        server.join(10)
+    assert result == [0] and not server.is_alive()
+    types = RosTypes()
+    stamps = [stamp_ns(types.decode(p, LASER_SCAN).header.stamp) for p in heard["scan"]]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+    assert len(types.decode(heard["scan"][0], LASER_SCAN).ranges) == 400
+    assert any(t.endswith("/NN/%/%sim1/rangeteach_sim_robot") for t in tokens)
+
+
+def _keep(into: list[bytes], sample: zenoh.Sample) -> None:
+    into.append(sample.payload.to_bytes())
+
+
+def test_the_example_config_spells_out_every_setting() -> None:
+    config = load_config(SimServeConfig, path=DEPLOY / "sim-robot.yaml", environ={})
+    assert config.zenoh.listen == ("tcp/127.0.0.1:7447",)
+    text = (DEPLOY / "sim-robot.yaml").read_text()
+    assert all(f"\n{name}:" in text for name in SimServeConfig.model_fields)

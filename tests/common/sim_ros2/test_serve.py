@@ -6,6 +6,8 @@ import threading
 from functools import partial
 from pathlib import Path
 
+import zenoh
+
 from common.config import load_config
 from common.data.ros.messages import LASER_SCAN, ODOMETRY, RosTypes, dds_type_name, stamp_ns
 from common.sim_ros2.cli import SimServeConfig, serve
@@ -28,9 +30,7 @@ def test_serve_publishes_scans_and_odometry_in_its_namespace_until_stopped(
     with bus.open_session(zenoh_link.connector) as session:
         for topic, msgtype in (("scan", LASER_SCAN), ("odom", ODOMETRY)):
             key = keys.ros2_topic(5, f"/sim1/{topic}", dds_type_name(msgtype), "*")
-            session.declare_subscriber(
-                key, lambda s, t=topic: heard[t].append(s.payload.to_bytes())
-            )
+            session.declare_subscriber(key, partial(_keep, heard[topic]))
         server.start()
         assert wait_until(lambda: len(heard["scan"]) >= 5 and len(heard["odom"]) >= 5, 20)
         tokens = [

@@ -36,7 +36,7 @@ from common.data.ros.messages import (
     stamp_ns,
 )
 from common.data.ros.scans import detections_2d, laser_scan
-from common.data.sensors import PinholeCamera, matrix_rows
+from common.data.sensors import PinholeCamera, matrix_rows, mount_camera
 from common.sim.scenarios import budget_robot, jrdb_like
 from common.sim_ros2.robot import SimRos2Robot
 from common.wire import bus, keys
@@ -290,3 +290,36 @@ def test_the_ros2_example_config_spells_out_every_setting_and_its_calibration_lo
     np.testing.assert_allclose(
         calibration.cameras[0].T_camera_lidar, jrdb_like().rig.cameras[0].T_camera_lidar, atol=1e-7
     )
+
+
+def test_the_calibration_yaml_wins_over_tf_and_gives_a_panorama_no_camera_info_describes(
+    tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys
+) -> None:
+    panorama = jrdb_like()
+    turned = mount_camera(
+        0.05, 0.0, 0.45, pitch=np.radians(-4.0), yaw=np.radians(1.0), optical=True
+    )
+    calibration = tmp_path / "calibration.yaml"
+    pano = panorama.rig.cameras[0].model_dump(mode="json")
+    calibration.write_text(
+        yaml.safe_dump({"cameras": [pano], "extrinsics": {"front": [list(r) for r in turned]}})
+    )
+    cameras = (*ros2_cameras(PRESET), *ros2_cameras(panorama))  # front (CameraInfo), pano
+    config = ros2_edge_config(
+        tmp_path, zenoh_link, signing_keys, cameras=cameras, calibration=calibration
+    )
+    with ExitStack() as stack:
+        robot_side = stack.enter_context(robot_session(zenoh_link.listener))
+        trainer = StubTrainer(robot_side)
+        stack.callback(trainer.close)
+        robot = SimRos2Robot(robot_side, PRESET)  # publishes the true extrinsics on /tf_static
+        stack.callback(robot.close)
+        robot.start(seed=1, seconds=30.0)
+        session = stack.enter_context(bus.open_session(config.zenoh))
+        stack.enter_context(running_edge(config, session))
+        assert wait_until(lambda: len(trainer.keyframes) >= 2, 20)
+
+    for keyframe in trainer.keyframes:
+        front, pano_camera = keyframe.rig.cameras
+        assert front.T_camera_lidar == turned  # the YAML's, not /tf_static's
+        assert pano_camera == panorama.rig.cameras[0]

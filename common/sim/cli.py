@@ -1,4 +1,8 @@
-"""``rangeteach sim``: simulate sequences of a preset and write them as MCAP datasets."""
+"""``rangeteach sim``: simulate sequences of a preset and write them as MCAP datasets.
+
+``rangeteach sim export`` writes them in the public datasets' layouts instead
+(``common.sim.export``).
+"""
 
 from __future__ import annotations
 
@@ -15,6 +19,7 @@ from common.config import deep_merge, load_config
 from common.data.dataset import DatasetWriter
 from common.data.frame import Frame
 from common.data.frame_plot import plot_frame
+from common.sim import export
 from common.sim.scenarios import PRESET_NAMES, Preset, PresetName, preset
 from common.sim.simulation import (
     Record,
@@ -139,6 +144,9 @@ def register(subparsers: Any) -> None:
         help="fault: rotation of the true camera against its calibration",
     )
     parser.set_defaults(run=_run)
+    # Optional: plain `rangeteach sim ...` simulates to MCAP as it always did.
+    actions = parser.add_subparsers(dest="sim_command", metavar="ACTION")
+    export.register(actions)
 
 
 def _fault_overrides(args: argparse.Namespace) -> dict[str, Any]:

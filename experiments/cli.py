@@ -1,4 +1,5 @@
-"""``rangeteach experiment paper``: the paper's tables on the simulator (``experiments.paper``).
+"""``rangeteach experiment paper``: the paper's tables on the simulator (``experiments.paper``),
+or on DROW and JRDB with ``--drow DIR --jrdb DIR`` (``experiments.datasets``).
 
 Writes OUT/report.md (the tables in the paper's layout beside the paper's numbers, the
 issue's figures, wall times), OUT/results.json and PNG plots; OUT/data holds the
@@ -23,9 +24,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.config import load_config
 from common.machine import cpu_features
 from common.perception.weights import load_weights
+from experiments.datasets import DatasetSpec
 from experiments.paper import (
     SCALES,
-    DataSpec,
+    Data,
     Experiment,
     ExperimentPlan,
     Row,
@@ -35,6 +37,7 @@ from experiments.paper import (
     estimate_seconds,
     plan_for,
     plan_rows,
+    with_real_data,
 )
 from experiments.paper_report import ExperimentRecord, write_report
 
@@ -64,6 +67,9 @@ class PaperConfig(BaseModel):
     seed: int = Field(1, ge=0, description="training seed (the data's seeds are the plan's)")
     only: tuple[str, ...] | None = Field(None, description="run these rows, reuse the rest")
     dry_run: bool = False
+    drow: Path | None = Field(None, description="DROW-data: pre-train on DROW's train split")
+    jrdb: Path | None = Field(None, description="JRDB's root: its train_dataset's two splits")
+    limit: int | None = Field(None, gt=0, description="real data: first N frames per sequence")
 
     @property
     def out_dir(self) -> Path:
@@ -88,9 +94,24 @@ class PaperConfig(BaseModel):
             words += ["--threads", str(self.threads)]
         if self.seed != 1:
             words += ["--seed", str(self.seed)]
+        if self.drow is not None:
+            words += ["--drow", str(self.drow)]
+        if self.jrdb is not None:
+            words += ["--jrdb", str(self.jrdb)]
+        if self.limit is not None:
+            words += ["--limit", str(self.limit)]
         if self.only:
             words += ["--only", *self.only]
         return shlex.join(words)
+
+    def plan(self) -> ExperimentPlan:
+        """The scale's plan, on DROW and JRDB where given."""
+        plan = plan_for(self.scale)
+        if self.drow is None and self.jrdb is None:
+            if self.limit is not None:
+                raise ValueError("--limit takes a subset of real data: give --drow or --jrdb")
+            return plan
+        return with_real_data(plan, drow=self.drow, jrdb=self.jrdb, limit=self.limit)
 
 
 def register(subparsers: Any) -> None:
@@ -116,6 +137,9 @@ def register(subparsers: Any) -> None:
     )
     paper.add_argument("--seed", type=int, help="training seed")
     paper.add_argument("--only", nargs="+", metavar="ROW", help="row ids to run")
+    paper.add_argument("--drow", type=Path, help="DROW-data directory: pre-train on DROW")
+    paper.add_argument("--jrdb", type=Path, help="JRDB root (with train_dataset/): its splits")
+    paper.add_argument("--limit", type=int, help="with --drow/--jrdb: first N frames per sequence")
     paper.add_argument(
         "--dry-run",
         action="store_true",
@@ -135,6 +159,9 @@ def _run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "only": args.only,
         "dry_run": args.dry_run,
+        "drow": args.drow,
+        "jrdb": args.jrdb,
+        "limit": args.limit,
     }
     config = load_config(PaperConfig, path=args.config, env_prefix="RANGETEACH_PAPER_", cli=cli)
     log.info("resolved config: %s", config.model_dump_json())
@@ -155,9 +182,10 @@ def run_paper(config: PaperConfig) -> ExperimentRecord:
 
 def _run_paper(config: PaperConfig) -> ExperimentRecord:
     started = time.perf_counter()
-    plan = plan_for(config.scale)
+    plan = config.plan()
     pretrained = config.pretrained
-    if pretrained is None and DEFAULT_PRETRAINED.exists():
+    # The shipped model learnt the simulated drow-like robot: with DROW, pre-train on DROW.
+    if pretrained is None and config.drow is None and DEFAULT_PRETRAINED.exists():
         pretrained = DEFAULT_PRETRAINED
     experiment = Experiment(
         plan, config.out_dir, pretrained=pretrained, device=config.device, seed=config.seed
@@ -227,17 +255,30 @@ def _record(
     )
 
 
-def _splits(plan: ExperimentPlan) -> list[tuple[str, DataSpec]]:
+def _splits(plan: ExperimentPlan) -> list[tuple[str, Data]]:
+    jrdb = "JRDB" if isinstance(plan.jrdb.train, DatasetSpec) else "jrdb-like"
+    drow = "DROW" if isinstance(plan.pretrain_data, DatasetSpec) else "drow-like"
     return [
-        ("jrdb-like train", plan.jrdb.train),
-        ("jrdb-like test", plan.jrdb.test),
+        (f"{jrdb} train", plan.jrdb.train),
+        (f"{jrdb} test", plan.jrdb.test),
         ("budget-robot train", plan.budget.train),
         ("budget-robot test", plan.budget.test),
-        ("drow-like pre-training", plan.pretrain_data),
+        (f"{drow} pre-training", plan.pretrain_data),
     ]
 
 
-def _data_description(experiment: Experiment, role: str, spec: DataSpec) -> dict[str, Any]:
+def _data_description(experiment: Experiment, role: str, spec: Data) -> dict[str, Any]:
+    if isinstance(spec, DatasetSpec):
+        return {
+            "role": role,
+            "name": spec.name,
+            "dataset": spec.dataset,
+            "sequences": spec.sequences,
+            "paths": [str(p) for p in spec.paths],
+            "limit": spec.limit,
+            "frames": spec.frames(),
+            "stats": None,
+        }
     return {
         "role": role,
         "name": spec.name,
@@ -283,12 +324,35 @@ def machine_description(device: str) -> dict[str, str]:
 
 def deviations(plan: ExperimentPlan) -> list[str]:
     """How this scale differs from the paper's setup, for the report."""
-    found = [
-        "Data: the simulator's jrdb-like robot (two merged SICK-like scanners, a 360-degree "
-        "panorama with a simulated Faster R-CNN), not JRDB; ground truth is the simulator's "
-        "person centres (the paper: 3D box centres).",
-        "Pre-trained model: DROW3 trained on simulated drow-like ground truth (the paper: "
-        "the release's model trained on DROW).",
+    found = []
+    if isinstance(plan.jrdb.train, DatasetSpec):
+        found.append(
+            "Data: JRDB (the release's split of train_dataset where its sequences are there), "
+            "annotated scans only, ground truth the centres of 3D boxes on the ground; the "
+            "budget-robot rows stay simulated."
+            + (
+                f" First {plan.jrdb.train.limit} frames per sequence."
+                if plan.jrdb.train.limit
+                else ""
+            )
+        )
+    else:
+        found.append(
+            "Data: the simulator's jrdb-like robot (two merged SICK-like scanners, a 360-degree "
+            "panorama with a simulated Faster R-CNN), not JRDB; ground truth is the simulator's "
+            "person centres (the paper: 3D box centres)."
+        )
+    if isinstance(plan.pretrain_data, DatasetSpec):
+        found.append(
+            "Pre-trained model (unless --pretrained): DROW3 trained here on DROW's train split "
+            "(persons, wheelchairs and walking aids), with this scale's budget."
+        )
+    else:
+        found.append(
+            "Pre-trained model: DROW3 trained on simulated drow-like ground truth (the paper: "
+            "the release's model trained on DROW)."
+        )
+    found += [
         "Table III follows the release's pl_correction_level: wrong points become ignored, "
         "nothing is added; 'correct reg.' takes the true offsets of the remaining points.",
     ]

@@ -15,6 +15,10 @@ Runs are cached in ``OUT/runs/`` under a hash of everything that decides their r
 run, its data, the training budget, the seed, the pre-trained weights): re-running skips
 finished rows, rows that are the same run (Table III's first row is Table II's second)
 run once, and an interrupted training run resumes from its resume file.
+
+``with_real_data`` swaps the simulated jrdb-like splits for JRDB's and the drow-like
+pre-training data for DROW's (``experiments.datasets``); the budget-robot rows stay
+simulated (no public dataset has that robot).
 """
 
 from __future__ import annotations
@@ -34,7 +38,8 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.atomicfile import replace_file
-from common.perception.cli import evaluate_files, summary
+from common.data.sensors import LidarSpec
+from common.perception.cli import evaluate_files, evaluate_streams, summary
 from common.perception.detector import (
     LoadedModel,
     StreamKey,
@@ -48,6 +53,7 @@ from common.perception.pseudo_labels import PseudoLabelParams
 from common.perception.weights import Manifest, load_weights
 from common.sim.cli import SimConfig, run_config, sequence_path
 from common.sim.scenarios import PresetName, preset
+from experiments.datasets import DatasetSpec, drow_pretrain_spec, jrdb_split_specs, load_recordings
 from trainer.cli import label_stats, plot_distances
 from trainer.corrections import LabelCorrections
 from trainer.dataset import LabelSource, Recording, load_recording
@@ -109,13 +115,17 @@ class DataSpec(BaseModel):
         return [sequence_path(config.out, config, s) for s in range(self.sequences)]
 
 
+# Simulated sequences, or a public dataset's (``--drow``, ``--jrdb``).
+Data = DataSpec | DatasetSpec
+
+
 class SplitData(BaseModel):
     """Training and held-out test sequences of one robot, from different seeds."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    train: DataSpec
-    test: DataSpec
+    train: Data
+    test: Data
 
 
 class ExperimentPlan(BaseModel):
@@ -124,7 +134,7 @@ class ExperimentPlan(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     scale: Scale
-    pretrain_data: DataSpec = Field(description="drow-like, used only without --pretrained")
+    pretrain_data: Data = Field(description="drow-like or DROW, used only without --pretrained")
     jrdb: SplitData
     budget: SplitData
     epochs: int = Field(gt=0, description="DROW3 rows; the schedule's decay shrinks to fit")
@@ -208,6 +218,19 @@ def plan_for(scale: Scale) -> ExperimentPlan:
         online_test_sequences=4,
         robust_init="scratch",
     )
+
+
+def with_real_data(
+    plan: ExperimentPlan, *, drow: Path | None, jrdb: Path | None, limit: int | None = None
+) -> ExperimentPlan:
+    """The plan on DROW (pre-training) and JRDB (Tables I-IV, V-D) where they are given."""
+    update: dict[str, Any] = {}
+    if drow is not None:
+        update["pretrain_data"] = drow_pretrain_spec(drow, limit)
+    if jrdb is not None:
+        train, test = jrdb_split_specs(jrdb, limit)
+        update["jrdb"] = SplitData(train=train, test=test)
+    return plan.model_copy(update=update)
 
 
 # ---------------------------------------------------------------- rows
@@ -422,7 +445,7 @@ class CostModel(BaseModel):
         cutouts = batch_size * (cutouts_per_scan or beams)
         return self.step_fixed * batch_size / 8 + self.step_per_cutout * cutouts
 
-    def eval_s(self, spec: DataSpec) -> float:
+    def eval_s(self, spec: Data) -> float:
         return self.run_fixed + spec.frames() * (self.eval_per_beam * spec.beams())
 
 
@@ -447,7 +470,7 @@ def estimate_seconds(
     if pretrain:
         specs.add(plan.pretrain_data)
         add("pretraining", _train_s(plan, plan.pretrain_data, "drow3", cost, pretrain=True))
-    add("data", sum(s.frames() * cost.sim_per_frame for s in specs))
+    add("data", sum(s.frames() * _data_cost(s, cost) for s in specs))
     seen: set[str] = set()
     for row in rows:
         key = row.run.model_dump_json()
@@ -456,6 +479,11 @@ def estimate_seconds(
         seen.add(key)
         add(f"Table {row.table}", _row_s(plan, row, cost))
     return estimate
+
+
+def _data_cost(spec: Data, cost: CostModel) -> float:
+    """Seconds per frame to make a split's data: simulate it, or read it."""
+    return cost.sim_per_frame if isinstance(spec, DataSpec) else cost.load_per_frame
 
 
 def _split(plan: ExperimentPlan, split: Split) -> SplitData:
@@ -473,16 +501,20 @@ def _row_s(plan: ExperimentPlan, row: Row, cost: CostModel) -> float:
         data = _split(plan, run.split)
         factor = 2.0 if run.mixup else 1.0  # two updates per step
         return factor * _train_s(plan, data.train, run.arch, cost) + cost.eval_s(data.test)
-    online = plan.jrdb.test.model_copy(update={"sequences": plan.online_test_sequences})
+    test = plan.jrdb.test
+    if isinstance(test, DataSpec):
+        online_s = cost.eval_s(test.model_copy(update={"sequences": plan.online_test_sequences}))
+    else:  # a dataset's sequences differ in length: scale by their share
+        online_s = cost.eval_s(test) * min(1.0, plan.online_test_sequences / test.sequences)
     batch = TrainSchedule.online_finetune().batch_size
     steps = steps_per_run(1, plan.jrdb.train.frames(), batch, plan.online_updates)
     step = cost.step_s(plan.cutouts_per_scan, plan.jrdb.train.beams(), batch)
     prepare = plan.jrdb.train.frames() * (cost.labels_per_frame + cost.load_per_frame)
-    return prepare + steps * step + (1 + len(plan.online_eval_at)) * cost.eval_s(online)
+    return prepare + steps * step + (1 + len(plan.online_eval_at)) * online_s
 
 
 def _train_s(
-    plan: ExperimentPlan, spec: DataSpec, arch: ArchName, cost: CostModel, pretrain: bool = False
+    plan: ExperimentPlan, spec: Data, arch: ArchName, cost: CostModel, pretrain: bool = False
 ) -> float:
     recipe = TrainSchedule.drow3() if arch == "drow3" else TrainSchedule.dr_spaam()
     if pretrain:
@@ -555,7 +587,7 @@ class Experiment:
         self.progress = progress
         self._given = pretrained
         self._given_sha256 = None if pretrained is None else load_weights(pretrained)[1].sha256
-        self._recordings: dict[DataSpec, list[Recording]] = {}
+        self._recordings: dict[Data, list[Recording]] = {}
         self.stages: dict[str, float] = {}  # wall time of shared stages in this invocation
 
     # ------------------------------------------------------------ data and pre-training
@@ -571,15 +603,37 @@ class Experiment:
             self._add_stage("data", time.perf_counter() - started)
         return files
 
-    def data_stats(self, spec: DataSpec) -> dict[str, Any] | None:
-        """The simulator's statistics of a split, once simulated."""
+    def data_stats(self, spec: Data) -> dict[str, Any] | None:
+        """The simulator's statistics of a split, once simulated (None for real data)."""
+        if isinstance(spec, DatasetSpec):
+            return None
         path = spec.directory(self.out / "data") / DATA_STATS_FILE
         return json.loads(path.read_text()) if path.exists() else None
 
-    def recordings(self, spec: DataSpec) -> list[Recording]:
+    def recordings(self, spec: Data) -> list[Recording]:
         if spec not in self._recordings:
-            self._recordings[spec] = [load_recording(f) for f in self.data_files(spec)]
+            self._recordings[spec] = (
+                load_recordings(spec)
+                if isinstance(spec, DatasetSpec)
+                else [load_recording(f) for f in self.data_files(spec)]
+            )
         return self._recordings[spec]
+
+    def evaluate(
+        self, model: LoadedModel, spec: Data, *, sequences: int | None = None
+    ) -> dict[str, Any]:
+        """``evaluate_model`` on a test split's first ``sequences`` sequences (all: None)."""
+        if isinstance(spec, DataSpec):
+            return evaluate_model(model, self.data_files(spec)[:sequences])
+        streams = [r.frames for r in self.recordings(spec)[:sequences]]
+        curves, bands, frames = evaluate_streams(model, streams)
+        return {"frames": frames, **summary(curves, bands)}
+
+    def lidar(self, spec: Data) -> LidarSpec:
+        """The scanner of a split's recordings."""
+        if isinstance(spec, DataSpec):
+            return preset(spec.preset).rig.lidar
+        return self.recordings(spec)[0].rig.lidar
 
     @property
     def pretrains(self) -> bool:
@@ -710,8 +764,8 @@ class Experiment:
             return self._label_stats(run), {"total": time.perf_counter() - started}
         if isinstance(run, PretrainedRun):
             model = load_model(self.pretrained_model())
-            files = self.data_files(_split(self.plan, run.split).test)
-            return evaluate_model(model, files), {"eval": time.perf_counter() - started}
+            metrics = self.evaluate(model, _split(self.plan, run.split).test)
+            return metrics, {"eval": time.perf_counter() - started}
         if isinstance(run, TrainRun):
             return self._train_and_evaluate(run, directory)
         return self._online(run, directory)
@@ -729,7 +783,7 @@ class Experiment:
         """The training run of a row (the pre-trained model is made if it is needed)."""
         plan = self.plan
         drow3 = run.arch == "drow3"
-        lidar = preset(_split(plan, run.split).train.preset).rig.lidar
+        lidar = self.lidar(_split(plan, run.split).train)
         panoramic = StreamKey(lidar.beams, lidar.angle_min, lidar.angle_increment).is_full_circle
         return TrainConfig(
             arch=release_arch(run.arch, panoramic),
@@ -756,7 +810,7 @@ class Experiment:
         result = train(config, self.recordings(split.train), progress=self.progress)
         trained = time.perf_counter()
         model = load_model(result.model_dir)
-        metrics = evaluate_model(model, self.data_files(split.test))
+        metrics = self.evaluate(model, split.test)
         metrics["steps"] = result.manifest.training["steps"]
         wall = {"train": trained - started, "eval": time.perf_counter() - trained}
         return metrics, wall
@@ -766,18 +820,18 @@ class Experiment:
         plan = self.plan
         init = self.pretrained_model()
         manifest = load_weights(init)[1]
-        files = self.data_files(plan.jrdb.test)[: plan.online_test_sequences]
+        test, sequences = plan.jrdb.test, plan.online_test_sequences
         # The curve needs the whole pass in this process: never resume half of one.
         (directory / RESUME_FILE).unlink(missing_ok=True)
         started = time.perf_counter()
-        curve = [{"updates": 0, **evaluate_model(load_model(init), files)}]
+        curve = [{"updates": 0, **self.evaluate(load_model(init), test, sequences=sequences)}]
         eval_s = time.perf_counter() - started
 
         def on_step(updates: int, model: torch.nn.Module) -> None:
             nonlocal eval_s
             if updates in plan.online_eval_at:
                 t = time.perf_counter()
-                metrics = evaluate_model(snapshot_model(model, manifest), files)
+                metrics = self.evaluate(snapshot_model(model, manifest), test, sequences=sequences)
                 curve.append({"updates": updates, **metrics})
                 eval_s += time.perf_counter() - t
 

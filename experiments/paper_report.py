@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 
 from common.atomicfile import replace_file
 from common.perception.models.checkpoints import ArchName
+from experiments.datasets import DatasetSpec
 from experiments.paper import FIGURE_DISTANCES, ExperimentPlan, Row, RowResult, Table
 
 REPORT_FILE = "report.md"
@@ -256,14 +257,29 @@ def _steps(record: ExperimentRecord) -> int | None:
 # ---------------------------------------------------------------- markdown
 
 
-def render_markdown(record: ExperimentRecord, figures: Sequence[Figure]) -> str:
-    plan = record.plan
-    parts = [
+def _title_and_intro(plan: ExperimentPlan) -> list[str]:
+    if isinstance(plan.jrdb.train, DatasetSpec):
+        return [
+            f"# The paper's experiments on JRDB (scale `{plan.scale}`)",
+            "Jia et al., *Self-Supervised Person Detection in 2D Range Data using a Calibrated "
+            "Camera* (ICRA 2021), Tables I-IV and section V-D, on JRDB. Our numbers are "
+            "percent on the held-out JRDB sequences; the budget-robot rows are simulated.",
+        ]
+    return [
         f"# The paper's experiments on the simulator (scale `{plan.scale}`)",
         "Jia et al., *Self-Supervised Person Detection in 2D Range Data using a Calibrated "
         "Camera* (ICRA 2021), Tables I-IV and section V-D, on simulated data. Our numbers "
         "are percent on held-out jrdb-like sequences (other seeds than the training ones); "
         "the paper's are on JRDB.",
+    ]
+
+
+def render_markdown(record: ExperimentRecord, figures: Sequence[Figure]) -> str:
+    plan = record.plan
+    real = isinstance(plan.jrdb.train, DatasetSpec)
+    truth = "annotations" if real else "simulator's truth"
+    parts = [
+        *_title_and_intro(plan),
         f"```\n{record.command}\n```",
         _setup(record),
         _table_one(record),
@@ -272,12 +288,13 @@ def render_markdown(record: ExperimentRecord, figures: Sequence[Figure]) -> str:
             "II",
             "Table II: trained with different supervision",
             "Supervision",
-            "Every row but the pre-trained one trains on the jrdb-like training split.",
+            "Every row but the pre-trained one trains on the "
+            f"{'JRDB' if real else 'jrdb-like'} training split.",
         ),
         _ap_table(
             record,
             "III",
-            "Table III: pseudo-labels corrected with the simulator's truth",
+            f"Table III: pseudo-labels corrected with the {truth}",
             "Supervision",
             "From scratch like the paper's, bar the last row. FP: pseudo positive or "
             "regression-only points whose true class differs; FN: pseudo negatives that are "
@@ -308,7 +325,11 @@ def _setup(record: ExperimentRecord) -> str:
         [
             [
                 str(d["role"]),
-                f"{d['sequences']} x {d['seconds']:g} s ({d['name']})",
+                (
+                    f"{d['sequences']} x {d['seconds']:g} s ({d['name']})"
+                    if "seconds" in d
+                    else f"{d['sequences']} sequences of {d['dataset']} ({d['name']})"
+                ),
                 str(d["frames"]),
                 _fmt((d.get("stats") or {}).get("people_per_scan"), 1, scale=1.0),
                 _fmt((d.get("stats") or {}).get("lidar_visible"), scale=100.0),

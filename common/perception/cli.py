@@ -70,14 +70,21 @@ def evaluate_files(
     model: LoadedModel, files: Sequence[Path]
 ) -> tuple[dict[str, EvalResult], dict[str, EvalResult], int]:
     """Curves per radius ("AP0.3", "AP0.5"), per distance band at 0.5 m, and frame count."""
+    return evaluate_streams(model, (read_frames(path) for path in files))
+
+
+def evaluate_streams(
+    model: LoadedModel, streams: Iterable[Iterable[Frame]]
+) -> tuple[dict[str, EvalResult], dict[str, EvalResult], int]:
+    """``evaluate_files`` on streams of frames (each one sensor stream, a fresh detector)."""
     detections: list[tuple[np.ndarray, np.ndarray]] = []
     truths: list[GroundTruth] = []
-    for path in files:
-        d, t = detect_frames(model, read_frames(path))
+    for frames in streams:
+        d, t = detect_frames(model, frames)
         detections += d
         truths += t
     if not truths:
-        raise ValueError("no frame in these files has ground truth to evaluate against")
+        raise ValueError("no frame in these streams has ground truth to evaluate against")
     dets = stack_detections(detections)
     gts = filter_visible(*stack_truth(truths))
     curves = {f"AP{r:g}": evaluate(*dets, *gts, radius=r) for r in REPORT_RADII}

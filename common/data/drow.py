@@ -293,7 +293,7 @@ class DrowReader(Iterator[Frame]):
         for number, line in _lines(path):
             try:
                 seq, polar = parse_annotation_line(line)
-            except (ValueError, orjson.JSONDecodeError) as err:
+            except (ValueError, TypeError) as err:  # orjson's errors are ValueErrors
                 self._skip("annotation lines", f"{path.name} line {number}: {err}")
                 broken.add(_leading_int(line))
                 continue

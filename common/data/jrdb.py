@@ -235,7 +235,7 @@ class CloudFrame:
 
     stamp_ns: int
     file: str  # pcd basename, the key of the 3D labels
-    image: int  # index into FrameTable.images
+    image: int  # index into FrameTable.images, -1: the sequence has no image
     laser: int | None  # the prepared json's scan index; None: nearest by time
 
 
@@ -264,19 +264,22 @@ def _cloud_file(frame: Any, path: Path) -> tuple[int, str]:
 def read_frame_table(files: SequenceFiles) -> FrameTable:
     """The sequence's point-cloud and image frames, matched as the release matches them."""
     prepared = files.timestamps / "frames_pc_im_laser.json"
+    images = files.timestamps / "frames_img.json"
     try:
         if prepared.is_file():
-            return _prepared_table(prepared)
-        return _release_table(
-            files.timestamps / "frames_pc.json", files.timestamps / "frames_img.json"
-        )
+            # The prepared table lists matched images only: the rest serve the other scans.
+            return _prepared_table(prepared, images if images.is_file() else None)
+        return _release_table(files.timestamps / "frames_pc.json", images)
     except (KeyError, TypeError, ValueError) as err:
         raise JrdbError(files.timestamps, f"malformed frame table: {err}") from err
 
 
-def _prepared_table(path: Path) -> FrameTable:
+def _prepared_table(path: Path, images_path: Path | None) -> FrameTable:
     entries = _member(load_json(path), "data", list, path)
     images: dict[str, Image] = {}
+    if images_path is not None:
+        for image in _images(images_path):
+            images[image.file] = image
     raw: list[tuple[int, str, str, int]] = []
     for entry in entries:
         stamp, cloud = _cloud_file(_member(entry, "pc_frame", dict, path), path)
@@ -294,22 +297,21 @@ def _release_table(clouds_path: Path, images_path: Path) -> FrameTable:
     for path in (clouds_path, images_path):
         if not path.is_file():
             raise JrdbError(path, "missing (and no prepared frames_pc_im_laser.json)")
-    image_entries = _member(load_json(images_path), "data", list, images_path)
-    images = tuple(
-        sorted(
-            (
-                _stitched(_member(e, "cameras", list, images_path), images_path)
-                for e in image_entries
-            ),
-            key=lambda i: i.stamp_ns,
-        )
-    )
+    images = _images(images_path)
     stamps = np.array([i.stamp_ns for i in images], dtype=np.int64)  # (I,)
     clouds = []
     for entry in _member(load_json(clouds_path), "data", list, clouds_path):
         stamp, cloud = _cloud_file(entry, clouds_path)
-        clouds.append(CloudFrame(stamp, cloud, nearest(stamps, stamp), None))
+        image = nearest(stamps, stamp) if len(stamps) else -1
+        clouds.append(CloudFrame(stamp, cloud, image, None))
     return FrameTable(images, tuple(clouds))
+
+
+def _images(path: Path) -> tuple[Image, ...]:
+    """The stitched images of ``frames_img.json``, in time order."""
+    entries = _member(load_json(path), "data", list, path)
+    found = (_stitched(_member(e, "cameras", list, path), path) for e in entries)
+    return tuple(sorted(found, key=lambda i: i.stamp_ns))
 
 
 def nearest(stamps: np.ndarray, stamp_ns: int) -> int:
@@ -594,7 +596,7 @@ class JrdbReader(Iterator[Frame]):
             if truth is None and selection == "annotated":
                 continue
             if cloud is not None:
-                image: Image | None = table.images[cloud.image]
+                image: Image | None = table.images[cloud.image] if cloud.image >= 0 else None
             elif len(image_stamps):
                 image = table.images[nearest(image_stamps, laser.record_ns)]
             else:
@@ -615,7 +617,7 @@ class JrdbReader(Iterator[Frame]):
             return matched
         for cloud in table.clouds:
             index = cloud.laser if cloud.laser is not None else nearest(stamps, cloud.stamp_ns)
-            if index >= len(stamps):
+            if not 0 <= index < len(stamps):
                 self._skip("unmatched clouds", f"{cloud.file} names scan {index}")
             elif index in matched:
                 self._skip("shared scans", f"{cloud.file} and {matched[index].file} -> {index}")

@@ -145,6 +145,10 @@ def test_bad_json_and_nan_annotations_unannotate_their_scan(tmp_path: Path) -> N
     assert len(frames) == 4 and all(f.truth is None for f in frames)
     assert reader.skipped["annotation lines"] == 3  # a bad line never costs a crash
     assert reader.skipped["incomplete annotations"] == 2
+    (tmp_path / "seq.wp").write_text('0,[{"r": 1.0}]\n2,[[2.0, 0.2, 9.0]]\n')
+    (tmp_path / "seq.wc").write_text("0,[]\n2,[]\n")
+    reader = read_drow(csv)
+    assert all(f.truth is None for f in reader) and reader.skipped["annotation lines"] == 2
 
 
 def test_missing_annotation_file_names_it(tmp_path: Path) -> None:

@@ -185,3 +185,29 @@ def test_broken_bag_and_wrong_paths_are_clear_errors(dataset: Path, tmp_path: Pa
     (files.lasers / "000003.txt").write_text("1.0 2.0 nope")
     with pytest.raises(JrdbError, match=r"000003\.txt: not a scan"):
         list(read_jrdb(files.lasers))
+
+
+def test_scans_without_a_cloud_frame_keep_boxes_but_no_truth(dataset: Path, tmp_path: Path) -> None:
+    files = copy_of(dataset, tmp_path)
+
+    def drop_and_share(value: dict[str, list[dict[str, object]]]) -> None:
+        frames = value["data"]
+        frames[4] = frames[5]  # scan 4 loses its cloud frame, scan 5 gets two
+        del frames[7]  # and scan 7 none at all
+
+    _edit(files.timestamps / "frames_pc_im_laser.json", drop_and_share)
+    reader = read_jrdb(files.lasers)
+    frames = list(reader)
+    assert len(frames) == 30 and reader.skipped["shared scans"] == 1
+    assert [i for i, f in enumerate(frames) if f.truth is None] == [4, 7]
+    # The nearest image's detections, as for any scan.
+    assert len(frames[4].boxes) == 1 and frames[4].boxes[0].stamp_ns < frames[5].boxes[0].stamp_ns
+    assert len(list(read_jrdb(files.lasers, frames="annotated"))) == 28
+
+
+def test_a_sequence_without_images_has_frames_without_boxes(dataset: Path, tmp_path: Path) -> None:
+    files = copy_of(dataset, tmp_path)
+    (files.timestamps / "frames_pc_im_laser.json").unlink()
+    _edit(files.timestamps / "frames_img.json", lambda value: value["data"].clear())
+    frames = list(read_jrdb(files.bag))
+    assert len(frames) == 30 and all(f.boxes == () and f.truth is not None for f in frames)

@@ -23,7 +23,10 @@ frames matched to one scan: the first wins, the other is counted.
 
 Truth, as the release makes it: boxes with ``cz - h/2 < -0.69`` (on the ground) in the
 base frame, their centres rotated into the laser frame (the laser is turned pi/120 about z
-against the base, SPEC 9), ``num_points`` counted on the scan. Scan stamps: ``header.stamp``
+against the base, SPEC 9), ``num_points`` counted on the scan. The 3D labels are taken to
+be in the base frame, not the upper velodyne's: the release's ``jrdb_dataset`` applies only
+``base_to_laser`` to them, and its plots draw them untransformed beside velodyne points
+moved into the base (the velodyne-to-base step would shift them by 0.085 rad). Scan stamps: ``header.stamp``
 from a bag, the record time from the prepared layout (the only one it keeps).
 Malformed labels or detections of one frame are dropped and counted (a frame loses its
 truth or its boxes, never half of them); files that are not JSON are a ``JrdbError``

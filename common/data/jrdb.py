@@ -26,8 +26,9 @@ base frame, their centres rotated into the laser frame (the laser is turned pi/1
 against the base, SPEC 9), ``num_points`` counted on the scan. The 3D labels are taken to
 be in the base frame, not the upper velodyne's: the release's ``jrdb_dataset`` applies only
 ``base_to_laser`` to them, and its plots draw them untransformed beside velodyne points
-moved into the base (the velodyne-to-base step would shift them by 0.085 rad). Scan stamps: ``header.stamp``
-from a bag, the record time from the prepared layout (the only one it keeps).
+moved into the base (the velodyne-to-base step would turn them by 0.085 rad).
+Scan stamps: ``header.stamp`` from a bag, the record time from the prepared layout (the
+only one it keeps).
 Malformed labels or detections of one frame are dropped and counted (a frame loses its
 truth or its boxes, never half of them); files that are not JSON are a ``JrdbError``
 naming the file and line.

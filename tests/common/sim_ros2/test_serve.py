@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
 import threading
 from functools import partial
 from pathlib import Path
@@ -12,7 +15,7 @@ from common.config import load_config
 from common.data.ros.messages import LASER_SCAN, ODOMETRY, RosTypes, dds_type_name, stamp_ns
 from common.sim_ros2.cli import SimServeConfig, serve
 from common.wire import bus, keys
-from tests.hermetic import ZenohLink, wait_until
+from tests.hermetic import ZenohLink, endpoint, free_port, hermetic, wait_until
 
 DEPLOY = Path(__file__).resolve().parents[3] / "deploy"
 
@@ -57,3 +60,24 @@ def test_the_example_config_spells_out_every_setting() -> None:
     assert config.zenoh.listen == ("tcp/127.0.0.1:7447",)
     text = (DEPLOY / "sim-robot.yaml").read_text()
     assert all(f"\n{name}:" in text for name in SimServeConfig.model_fields)
+
+
+def test_rangeteach_sim_serve_is_a_process_that_a_sigterm_stops_cleanly(tmp_path: Path) -> None:
+    port = free_port()
+    command = [
+        sys.executable, "-m", "common.cli", "sim", "serve", "--preset", "budget-robot",
+        "--speed", "2", "--listen", endpoint(port),
+    ]  # fmt: skip
+    heard: list[bytes] = []
+    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT) as process:
+        try:
+            with bus.open_session(hermetic(connect=(endpoint(port),))) as session:
+                key = keys.ros2_topic(0, "/scan", dds_type_name(LASER_SCAN), "*")
+                session.declare_subscriber(key, partial(_keep, heard))
+                assert wait_until(lambda: len(heard) >= 3, 60), process.poll()
+            process.send_signal(signal.SIGTERM)
+            assert process.wait(30) == 0
+        finally:
+            process.kill()
+        output = process.stdout.read().decode() if process.stdout else ""
+    assert "resolved config" in output and "stopped after" in output

@@ -14,3 +14,4 @@ publish_tf: true
 zenoh:
   mode: peer
   listen: [tcp/127.0.0.1:7447]   # where the robot's router would be; the edge connects here
+  multicast_scouting: false      # as rmw_zenoh's sessions: it meets only whom it is told to

@@ -49,7 +49,10 @@ class SimServeConfig(BaseModel):
     domain_id: int = Field(default=0, ge=0, le=232, description="ROS_DOMAIN_ID")
     namespace: str = Field(default="", pattern=r"^(/?[A-Za-z0-9_]+)*/?$")
     publish_tf: bool = True
-    zenoh: ZenohSettings = ZenohSettings(mode="peer", listen=("tcp/127.0.0.1:7447",))
+    # As rmw_zenoh's sessions: a peer, multicast scouting off (it meets whom it is told to).
+    zenoh: ZenohSettings = ZenohSettings(
+        mode="peer", listen=("tcp/127.0.0.1:7447",), multicast_scouting=False
+    )
 
     def resolved_preset(self) -> Preset:
         return Preset.model_validate(

@@ -9,6 +9,7 @@ import threading
 from functools import partial
 from pathlib import Path
 
+import yaml
 import zenoh
 
 from common.config import load_config
@@ -64,9 +65,12 @@ def test_the_example_config_spells_out_every_setting() -> None:
 
 def test_rangeteach_sim_serve_is_a_process_that_a_sigterm_stops_cleanly(tmp_path: Path) -> None:
     port = free_port()
+    hermetic_settings = {"zenoh": hermetic(listen=(endpoint(port),)).model_dump(mode="json")}
+    config = tmp_path / "sim-robot.yaml"
+    config.write_text(yaml.safe_dump(hermetic_settings))
     command = [
-        sys.executable, "-m", "common.cli", "sim", "serve", "--preset", "budget-robot",
-        "--speed", "2", "--listen", endpoint(port),
+        sys.executable, "-m", "common.cli", "sim", "serve", "--config", str(config),
+        "--preset", "budget-robot", "--speed", "2",
     ]  # fmt: skip
     heard: list[bytes] = []
     with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT) as process:

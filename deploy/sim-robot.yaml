@@ -11,6 +11,7 @@ distro: jazzy             # humble | jazzy: the key format
 domain_id: 0              # ROS_DOMAIN_ID
 namespace: ""
 publish_tf: true
+truth_robot: null         # e.g. robot0: ground truth on rt/sim/robot0/truth for the trainer
 zenoh:
   mode: peer
   listen: [tcp/127.0.0.1:7447]   # where the robot's router would be; the edge connects here

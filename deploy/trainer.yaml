@@ -46,3 +46,4 @@ channel_rollout: {}                    # channel -> its own rollout settings, in
 announce_interval_s: 2.0
 progress_interval_s: 2.0               # RoundProgress on rt/models/{channel}/progress while training
 ack_interval_s: 0.2
+sim_truth: false                       # true only beside `rangeteach sim serve --truth-robot`: never on a real fleet

@@ -182,16 +182,18 @@ def test_keyframes_become_a_version_the_edges_follow_through_rollbacks(
 def test_a_ros2_robots_keyframes_become_a_version_its_edge_runs(
     tmp_path: Path, fleet: tuple[ExitStack, ZenohSettings, Path, Path]
 ) -> None:
-    """The same loop with the robot's sensors as ROS 2 topics (tests/edge/test_ros2.py)."""
+    """The same loop with the robot's sensors as ROS 2 topics (tests/edge/test_ros2.py) and
+    the simulator's ground truth reaching the trainer on its own key, not through the edge."""
     stack, client, private, public = fleet
     events = Events()
     operator = stack.enter_context(bus.open_session(client))
     operator.declare_subscriber(keys.ALL_EVENTS, events.on_sample)
-    service = stack.enter_context(TrainerService(trainer_config(tmp_path / "t", client, private)))
+    trainer = trainer_config(tmp_path / "t", client, private).model_copy(update={"sim_truth": True})
+    service = stack.enter_context(TrainerService(trainer))
     robot_side = stack.enter_context(robot_session(client))
-    robot = SimRos2Robot(robot_side, drow_like(), speed=3.0)
+    robot = SimRos2Robot(robot_side, drow_like(), speed=3.0, truth_robot="r1")
     stack.callback(robot.close)
-    robot.start(seed=1, seconds=120.0)
+    robot.start(seed=2, seconds=300.0, sequence_seconds=10.0)  # a new place every 10 s
     config = edge_config("r1", tmp_path, client, public).model_copy(
         update={
             "source": SourceConfig(kind="ros2"),
@@ -206,8 +208,12 @@ def test_a_ros2_robots_keyframes_become_a_version_its_edge_runs(
     assert wait_until(lambda: events.activated("r1", 2), 120.0), (service.stats(), edge.stats())
     window = service.registry.channel(CHANNEL).manifest(2).training["data_window"]
     assert isinstance(window, dict) and window["robots"] == ["r1"]
+    assert window["val_source"] == "ground_truth"  # the simulator's, joined by stamp
+    spooled = service.spool.frames()
+    assert all(f.frame.truth is not None for f in spooled)
+    assert service.stats()["sim_truth"]["attached"] == len(spooled)
     # The trainer labelled with the calibration the edge learnt from CameraInfo and TF.
-    (camera,) = service.spool.frames()[-1].rig.cameras
+    (camera,) = spooled[-1].rig.cameras
     true_camera = drow_like().rig.cameras[0]
     assert isinstance(camera, PinholeCamera) and isinstance(true_camera, PinholeCamera)
     assert (camera.fx, camera.cx, camera.dist) == (true_camera.fx, true_camera.cx, true_camera.dist)

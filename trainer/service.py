@@ -54,6 +54,7 @@ from common.wire.messages import (
     RegistryRequest,
     RigCache,
     RoundProgress,
+    SimTruthMsg,
     WeightsBundle,
 )
 from common.wire.signing import load_private_key, load_public_key
@@ -67,6 +68,7 @@ from trainer.rounds import (
     round_due,
 )
 from trainer.service_config import TrainerServiceConfig
+from trainer.sim_truth import SimTruthJoin
 from trainer.spool import Spool
 
 _log = logging.getLogger(__name__)
@@ -140,6 +142,8 @@ class TrainerService:
         )
         self._robot_events: BoundedQueue[tuple[str, bytes]] = BoundedQueue(config.inbox_events)
         self._liveliness: BoundedQueue[tuple[str, bool]] = BoundedQueue(config.inbox_events)
+        self._truths_in: BoundedQueue[tuple[str, bytes]] = BoundedQueue(config.inbox_frames)
+        self.sim_truth = SimTruthJoin()
         self._lock = threading.Lock()
         self._results: list[RoundResult] = []
         self._received: Counter[str] = Counter()
@@ -270,6 +274,9 @@ class TrainerService:
             session.declare_queryable(keys.ALL_REGISTRIES, enqueue_query("registry")),
             session.liveliness().declare_token(keys.alive_trainer(self.config.name)),
         ]
+        if self.config.sim_truth:
+            _log.warning("taking the simulator's ground truth from %s", keys.ALL_SIM_TRUTH)
+            self._declared.append(session.declare_subscriber(keys.ALL_SIM_TRUTH, self._on_truth))
 
     # ------------------------------------------------------------ what tests and the CLI see
 
@@ -302,7 +309,7 @@ class TrainerService:
         with self._lock:
             received = dict(self._received)
             other_lidar = {c: dict(r.other_lidar) for c, r in self._rounds.items()}
-        return {
+        stats: dict[str, Any] = {
             "received": received,
             "spooled": len(spool),
             "duplicates": spool.duplicates,
@@ -311,12 +318,20 @@ class TrainerService:
             # Keyframes that do not train a channel: their LiDAR is not the channel's.
             "other_lidar": other_lidar,
         }
+        if self.config.sim_truth:
+            join = self.sim_truth
+            stats["sim_truth"] = {"attached": join.attached, "missing": join.missing}
+        return stats
 
     # ------------------------------------------------------------ callbacks (never block)
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         if not self._frames_in.put((str(sample.key_expr), sample.payload.to_bytes())):
             self.drops.drop("inbox_full", "ingest is behind; the edge resends unacked frames")
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        if not self._truths_in.put((str(sample.key_expr), sample.payload.to_bytes())):
+            self.drops.drop("truth_inbox_full", "the simulator's truth arrives faster than read")
 
     def _on_robot_event(self, sample: zenoh.Sample) -> None:
         if not self._robot_events.put((str(sample.key_expr), sample.payload.to_bytes())):
@@ -358,6 +373,17 @@ class TrainerService:
             if stopping and item is None:
                 return
 
+    def _take_truths(self) -> None:
+        for key, payload in self._truths_in.drain():
+            try:
+                message = SimTruthMsg.decode(payload)
+                if message.robot != keys.robot_of_sim_truth(key):
+                    raise MessageError(f"carries the truth of {message.robot}")
+            except (ValueError, MessageError) as err:
+                self.drops.drop("truth_garbage", f"{key}: {err}")
+                continue
+            self.sim_truth.add(message)
+
     def _ingest(
         self, key: str, payload: bytes, rigs: RigCache, pending: dict[tuple[str, str], list[int]]
     ) -> None:
@@ -370,6 +396,9 @@ class TrainerService:
         if keyframe.robot != robot:
             self.drops.drop("wrong_robot", f"{key} carries a keyframe of {keyframe.robot}")
             return
+        if self.config.sim_truth:
+            self._take_truths()
+            keyframe = self.sim_truth.attach(keyframe)
         try:
             added = self.spool.add(keyframe)
         except (OSError, ValueError) as err:

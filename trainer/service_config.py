@@ -79,6 +79,11 @@ class TrainerServiceConfig(BaseModel):
         default=256, ge=1, description="robots' model events queued to be read; more drop"
     )
     stats_interval_s: float = Field(default=30.0, gt=0.0)
+    sim_truth: bool = Field(
+        default=False,
+        description="join rt/sim/{robot}/truth to keyframes (trainer.sim_truth): the "
+        "simulated ROS 2 robot's ground truth, for the demo; never on a real fleet",
+    )
 
     @model_validator(mode="after")
     def _settings_of_served_channels(self) -> Self:

@@ -27,6 +27,7 @@ from common.sim.scenarios import PRESET_NAMES, Preset, PresetName, preset
 from common.sim_ros2.robot import SimRos2Robot
 from common.wire import bus
 from common.wire.bus import ZenohSettings
+from common.wire.messages import RobotName
 
 log = logging.getLogger("rangeteach.sim.serve")
 
@@ -49,6 +50,10 @@ class SimServeConfig(BaseModel):
     domain_id: int = Field(default=0, ge=0, le=232, description="ROS_DOMAIN_ID")
     namespace: str = Field(default="", pattern=r"^(/?[A-Za-z0-9_]+)*/?$")
     publish_tf: bool = True
+    truth_robot: RobotName | None = Field(
+        default=None,
+        description="publish the ground truth on rt/sim/{this}/truth: the edge's robot name",
+    )
     # As rmw_zenoh's sessions: a peer, multicast scouting off (it meets whom it is told to).
     zenoh: ZenohSettings = ZenohSettings(
         mode="peer", listen=("tcp/127.0.0.1:7447",), multicast_scouting=False
@@ -74,6 +79,7 @@ def serve(config: SimServeConfig, stop: threading.Event) -> int:
             namespace=config.namespace,
             speed=config.speed,
             publish_tf=config.publish_tf,
+            truth_robot=config.truth_robot,
         )
         try:
             robot.start(
@@ -103,6 +109,9 @@ def register_serve(subparsers: Any) -> None:
     parser.add_argument("--ros-distro", choices=get_args(RosDistro), help="key format")
     parser.add_argument("--listen", nargs="+", metavar="ENDPOINT")
     parser.add_argument("--connect", nargs="+", metavar="ENDPOINT")
+    parser.add_argument(
+        "--truth-robot", metavar="ROBOT", help="publish ground truth for this robot's keyframes"
+    )
     parser.set_defaults(run=_run)
 
 
@@ -120,6 +129,7 @@ def resolve_serve_config(
         "distro": args.ros_distro,
         "zenoh.listen": args.listen,
         "zenoh.connect": args.connect,
+        "truth_robot": args.truth_robot,
     }
     return load_config(
         SimServeConfig, path=args.config, env_prefix=ENV_PREFIX, cli=cli, environ=environ

@@ -8,12 +8,16 @@ Topics (relative names inside the robot's namespace; ``/tf_static`` is absolute)
   (sensor_msgs/CameraInfo, latched) for pinhole and fisheye cameras (a cylindrical
   panorama has no CameraInfo: give the edge a calibration YAML);
 - ``/tf_static`` (latched): ``base_footprint -> <lidar frame> -> <camera>_optical``;
-- ``odom`` (nav_msgs/Odometry) with every scan.
+- ``odom`` (nav_msgs/Odometry) with every scan;
+- with ``truth_robot``, the simulator's ground truth of every scan as ``SimTruthMsg`` on
+  ``rt/sim/{truth_robot}/truth``: a rangeteach key, not a ROS topic, so nothing that
+  reads the robot's ROS topics (the edge) can carry it; the trainer takes it with
+  ``sim_truth`` (the demo).
 
 Every message carries rmw_zenoh's attachment and every endpoint its liveliness token
 (``common.wire.rmw_zenoh``), so the edge meets it as it meets a real robot. Stamps are the
 simulator's clock (sequence after sequence on one increasing clock), paced ``speed`` times
-faster than real time. The simulator's ground truth is not published here.
+faster than real time.
 """
 
 from __future__ import annotations
@@ -43,6 +47,8 @@ from common.data.ros.scans import detections_2d, laser_scan, odometry_msg
 from common.data.sensors import FisheyeCamera, PinholeCamera
 from common.sim.scenarios import Preset
 from common.sim.simulation import NS, Record, ScanRecord, SequenceSimulator, record_stamp
+from common.wire import bus, keys
+from common.wire.messages import SimTruthMsg
 from common.wire.rmw_zenoh import RosNode, RosPublisher
 
 GROUND_FRAME = "base_footprint"
@@ -116,6 +122,7 @@ class SimRos2Robot:
         namespace: str = "",
         speed: float = 1.0,
         publish_tf: bool = True,
+        truth_robot: str | None = None,
     ) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
@@ -130,6 +137,9 @@ class SimRos2Robot:
         self.recent_stamps: deque[int] = deque(maxlen=RECENT_STAMPS)  # of published scans
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._session = session
+        self._truth_key = None if truth_robot is None else keys.sim_truth(truth_robot)
+        self._truth_robot = truth_robot
         self._scan = self.node.publisher("scan", LASER_SCAN)
         self._odometry = self.node.publisher("odom", ODOMETRY)
         self._boxes: dict[str, RosPublisher] = {}
@@ -195,10 +205,18 @@ class SimRos2Robot:
                 )
                 self.scans_published += 1
                 self.recent_stamps.append(record.scan.stamp_ns)
+                self._publish_truth(record)
             else:
                 held.append(record)
         while held:
             self._publish_boxes(held.popleft())
+
+    def _publish_truth(self, record: ScanRecord) -> None:
+        if self._truth_key is None or self._truth_robot is None:
+            return
+        message = SimTruthMsg(self._truth_robot, record.truth)
+        # BLOCK: a lost truth would leave its keyframe out of the gate's ground truth.
+        bus.put(self._session, self._truth_key, message.encode(), message.ENCODING, bulk=True)
 
     def _publish_boxes(self, boxes: CameraBoxes) -> None:
         message = detections_2d(self.types, boxes, optical_frame(boxes.camera))

@@ -14,6 +14,7 @@ Tree (``{robot}``, ``{camera}``, ``{channel}``, ``{name}`` are checked names)::
     rt/models/{channel}/progress         RoundProgress, where a fine-tuning round is
     rt/alive/robots/{robot}              liveliness token of an edge
     rt/alive/trainers/{name}             liveliness token of a trainer
+    rt/sim/{robot}/truth                 SimTruthMsg, the simulated robot's ground truth
 
 A ROS 2 robot's topics over rmw_zenoh (``ros2_*`` below; ``../shared/notes/ros2.md``)::
 
@@ -35,6 +36,7 @@ ROOT = "rt"
 _ROBOTS = f"{ROOT}/robots"
 _MODELS = f"{ROOT}/models"
 _ALIVE = f"{ROOT}/alive"
+_SIM = f"{ROOT}/sim"
 
 ALL_FRAMES = f"{_ROBOTS}/*/frames"
 ALL_EVENTS = f"{_ROBOTS}/*/events"
@@ -45,6 +47,7 @@ ALL_PROGRESS = f"{_MODELS}/*/progress"
 ALL_ALIVE = f"{_ALIVE}/**"
 ALL_ALIVE_ROBOTS = f"{_ALIVE}/robots/*"
 ALL_ALIVE_TRAINERS = f"{_ALIVE}/trainers/*"
+ALL_SIM_TRUTH = f"{_SIM}/*/truth"
 
 
 def robot_scan(robot: str) -> str:
@@ -69,6 +72,15 @@ def robot_acks(robot: str) -> str:
 
 def robot_events(robot: str) -> str:
     return f"{_robot(robot)}/events"
+
+
+def sim_truth(robot: str) -> str:
+    """The simulated robot's ground truth: outside ``rt/robots``, so no edge carries it."""
+    return f"{_SIM}/{check_name(robot, 'robot')}/truth"
+
+
+def robot_of_sim_truth(key: str) -> str:
+    return _chunk_after(key, _SIM, "robot")
 
 
 def robot_of(key: str) -> str:

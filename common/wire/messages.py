@@ -58,7 +58,7 @@ from common.data.dataset import (
     encode_people_truth,
     encode_scan_raw,
 )
-from common.data.frame import CameraBoxes, Frame, Scan
+from common.data.frame import CameraBoxes, Frame, GroundTruth, Scan
 from common.data.sensors import Rig
 from common.names import check_name
 
@@ -288,6 +288,42 @@ class DetectionsMsg:
                 scores=np.array(obj["scores"], dtype=np.float32),
                 latency_ms=float(latency),
             )
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SimTruthMsg:
+    """The simulator's ground truth of one scan: who stood where (never from a real robot).
+
+    Published by the simulated ROS 2 robot beside its sensor topics and joined by the
+    trainer to the keyframe of the same robot and stamp (``sim_truth``): truth reaches the
+    trainer from the simulator, never through the edge's data path. Layout
+    ``{v, robot, truth}`` with ``truth`` the dataset's people-truth payload.
+    """
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "SimTruth")
+
+    robot: str
+    truth: GroundTruth
+
+    def __post_init__(self) -> None:
+        check_name(self.robot, "robot")
+
+    def encode(self) -> bytes:
+        with _decoding("SimTruthMsg"):
+            return orjson.dumps(
+                {
+                    "v": WIRE_VERSION,
+                    "robot": self.robot,
+                    "truth": orjson.Fragment(encode_people_truth(self.truth)),
+                }
+            )
+
+    @classmethod
+    def decode(cls, data: bytes) -> Self:
+        with _decoding("SimTruthMsg"):
+            obj = _load_object(data)
+            _exact_fields(obj, frozenset({"robot", "truth"}))
+            return cls(_require_str(obj, "robot"), _embedded(obj["truth"], decode_people_truth))
 
 
 # ---------------------------------------------------------------- uplink

@@ -16,7 +16,7 @@ import pytest
 import zenoh
 
 from common.data.dataset import encode_boxes, encode_scan_raw
-from common.data.frame import CameraBoxes, Frame, Scan
+from common.data.frame import CameraBoxes, Frame, GroundTruth, Scan
 from common.data.sensors import Rig
 from common.sim.scenarios import preset
 from common.sim.simulation import simulate_frames
@@ -37,6 +37,7 @@ from common.wire.messages import (
     RolloutSummary,
     RoundProgress,
     ScanMsg,
+    SimTruthMsg,
     StagedVersion,
     VersionSummary,
     WeightsBundle,
@@ -119,6 +120,24 @@ def test_boxes_message_is_the_dataset_payload(jrdb: tuple[Rig, list[Frame]]) -> 
     data = BoxesMsg(boxes).encode()
     assert data == encode_boxes(boxes)
     assert_boxes_equal(dataclasses.replace(boxes, truth=None), BoxesMsg.decode(data).boxes)
+
+
+def _truth_of(frame: Frame) -> GroundTruth:
+    assert frame.truth is not None
+    return frame.truth
+
+
+def test_sim_truth_round_trips_the_datasets_people_truth(jrdb: tuple[Rig, list[Frame]]) -> None:
+    truth = _truth_of(busiest(jrdb[1]))
+    data = SimTruthMsg("sim-1", truth).encode()
+    back = SimTruthMsg.decode(data)
+    assert back.robot == "sim-1" and back.truth.stamp_ns == truth.stamp_ns
+    np.testing.assert_array_equal(back.truth.ids, truth.ids)
+    np.testing.assert_array_equal(back.truth.xy, truth.xy)
+    np.testing.assert_array_equal(back.truth.num_points, truth.num_points)
+    assert SimTruthMsg.ENCODING == "application/json;rangeteach.SimTruth/1"
+    with pytest.raises(MessageError, match="robot"):
+        SimTruthMsg.decode(orjson.dumps({**orjson.loads(data), "robot": "a/b"}))
 
 
 def test_detections_round_trip() -> None:
@@ -496,6 +515,7 @@ def decoders(rig: Rig, frame: Frame) -> dict[str, tuple[Callable[[bytes], object
             Keyframe("r1", "b", 1, rig, frame).encode(),
         ),
         "WeightsBundle": (WeightsBundle.decode, WeightsBundle(b"{}", b"w" * 100).encode()),
+        "SimTruthMsg": (SimTruthMsg.decode, SimTruthMsg("r1", _truth_of(frame)).encode()),
     }
     for message in control_messages():
         cls = type(message)

@@ -119,7 +119,11 @@ class DemoPlan(BaseModel):
         return {prefix + k: str(v) for k, v in values.items()}
 
     def edge_args(self) -> list[str]:
-        return ["--speed", f"{self.sim_speed:g}", "--keyframe-hz", f"{self.keyframe_hz:g}"]
+        return ["--keyframe-hz", f"{self.keyframe_hz:g}"]
+
+    def sim_args(self) -> list[str]:
+        """The simulated robot's pace (``rangeteach sim serve``)."""
+        return ["--speed", f"{self.sim_speed:g}"]
 
     def summary(self) -> str:
         parts = ", ".join(f"{k} {v:.0f} s" for k, v in self.estimate_s.items())

@@ -1,8 +1,9 @@
 """``rangeteach demo``: the whole system on one machine, as a user would run it.
 
 First it measures this machine and sizes the rounds to the time budget (``demo.budget``).
-trainer-service and edge-agent then start as two processes talking Zenoh over loopback; the
-edge drives the simulated ``jrdb-like`` robot from the shipped ``drow-like`` checkpoint.
+trainer-service, the simulated ``jrdb-like`` robot (``rangeteach sim serve``: a ROS 2
+robot over rmw_zenoh) and edge-agent (``--source ros2``, from the shipped ``drow-like``
+checkpoint) then start as three processes talking Zenoh over loopback.
 This process plays the operator: it watches the registry, the edge's model events and the
 rounds' progress, waits for the fine-tuning rounds to end, rolls back one version and
 forward again through registry queries, and finally scores every version on held-out
@@ -45,6 +46,7 @@ from demo.budget import DemoPlan, Speeds, measure_speeds, plan_demo
 from demo.report import (
     HeldOut,
     VersionScore,
+    edge_coverage,
     heldout_frames,
     plot_versions,
     round_table,
@@ -70,6 +72,7 @@ class DemoConfig(BaseModel):
     init_model: Path = Path("models/drow3-drow-like/model")
     trainer_config: Path = Path("deploy/demo-trainer.yaml")
     edge_config: Path = Path("deploy/demo-edge.yaml")
+    sim_robot_config: Path = Path("deploy/demo-sim-robot.yaml")
     channel: str = "demo"
     robot: str = "sim-jrdb"
     rounds: int = Field(2, ge=1, description="fine-tuning rounds to wait for")
@@ -111,7 +114,7 @@ def fetch_bundle(session: zenoh.Session, config: DemoConfig, version: int) -> We
 
 
 class Services:
-    """The two service processes, their logs, and a clean stop (SIGINT, then SIGKILL)."""
+    """The service processes, their logs, and a clean stop (SIGINT, then SIGKILL)."""
 
     def __init__(self, out: Path) -> None:
         self.out = out
@@ -164,14 +167,17 @@ def prepare_out(out: Path) -> None:
 @dataclass(frozen=True)
 class Link:
     """Loopback endpoints. Peers do not relay for each other (a fleet puts a router in
-    between), so the edge connects to the trainer and to the operator, which is up first."""
+    between), so the edge connects to the trainer, to the operator, which is up first, and
+    to the simulated robot (where a robot's router would be); the robot's truth reaches the
+    trainer on a link of its own."""
 
     trainer: str
     operator: str
+    robot: str
 
     @classmethod
     def on_free_ports(cls) -> Link:
-        return cls(f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}")
+        return cls(*(f"tcp/127.0.0.1:{free_port()}" for _ in range(3)))
 
     def operator_settings(self) -> ZenohSettings:
         return ZenohSettings(
@@ -191,13 +197,23 @@ def trainer_args(config: DemoConfig, endpoint: str, key: Path) -> list[str]:
     ]  # fmt: skip
 
 
+def sim_robot_args(config: DemoConfig, link: Link) -> list[str]:
+    return [
+        "-m", "common.cli", "sim", "serve",
+        "--config", str(config.sim_robot_config),
+        "--listen", link.robot,
+        "--connect", link.trainer,
+        "--truth-robot", config.robot,
+    ]  # fmt: skip
+
+
 def edge_args(config: DemoConfig, link: Link, public_key: Path) -> list[str]:
     return [
         "-m", "edge.main",
         "--config", str(config.edge_config),
         "--robot", config.robot,
         "--channel", config.channel,
-        "--connect", link.trainer, link.operator,
+        "--connect", link.trainer, link.operator, link.robot,
         "--trusted-key", str(public_key),
         "--log-dir", str(config.out / "edge" / "logs"),
         "--cache-dir", str(config.out / "edge" / "models"),
@@ -357,11 +373,13 @@ class DemoRun:
     timings: dict[str, float]
 
 
-def drive(operator: Operator, edge: list[str]) -> DemoRun:
-    """Start the edge once the registry answers, wait for the rounds, roll back and forth."""
+def drive(operator: Operator, robot: list[str], edge: list[str]) -> DemoRun:
+    """Start the robot and the edge once the registry answers, wait for the rounds, roll
+    back and forth."""
     start = time.monotonic()
     timings: dict[str, float] = {}
     operator.wait_for("the trainer's registry", operator.listing)
+    operator.services.start("sim-robot", robot, operator.config.threads_per_service)
     operator.services.start("edge-agent", edge, operator.config.threads_per_service)
     operator.wait_for("the edge's first model", operator.events.running)
     timings["edge running"] = time.monotonic() - start
@@ -408,8 +426,9 @@ def run(config: DemoConfig) -> int:
             session.declare_subscriber(keys.robot_events(config.robot), events.on_sample)
             session.declare_subscriber(keys.model_progress(config.channel), watch.on_sample)
             operator = Operator(session, config, services, events, watch, sizing)
+            robot = sim_robot_args(config, link) + sizing.plan.sim_args()
             edge = edge_args(config, link, public_key) + sizing.plan.edge_args()
-            demo = drive(operator, edge)
+            demo = drive(operator, robot, edge)
     finally:
         services.stop()
         background.shutdown()
@@ -434,6 +453,7 @@ def run(config: DemoConfig) -> int:
 
 def report(config: DemoConfig, demo: DemoRun, scores: list[VersionScore], sizing: Sizing) -> int:
     versions, rounds = version_table(demo.listing, scores), round_table(demo.rounds)
+    coverage = edge_coverage(config.out / "edge" / "logs")
     print(versions + "\n\n" + rounds)
     (config.out / "versions.md").write_text(versions + "\n\n" + rounds + "\n")
     plot_versions(scores, config.out / "ap_per_version.png")
@@ -447,11 +467,14 @@ def report(config: DemoConfig, demo: DemoRun, scores: list[VersionScore], sizing
         "machine": sizing.speeds.model_dump(),
         "plan": sizing.plan.model_dump(),
         "held_out_frames": config.held_out.frames,
+        "edge": coverage.as_json(),
     }
     (config.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"\nAP0.5 on held-out ground truth: shipped {shipped:.1f} -> latest {final:.1f} "
           f"({final - shipped:+.1f} points)")  # fmt: skip
     print("timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
+    print(f"the edge detected {coverage.detected} of the robot's {coverage.scans} scans "
+          f"({coverage.rate:.1%})")  # fmt: skip
     print(sizing.summary())
     print(f"MCAP logs: {config.out}/edge/logs, {config.out}/trainer/logs; plot "
           f"{config.out}/ap_per_version.png")  # fmt: skip

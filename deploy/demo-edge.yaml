@@ -1,14 +1,17 @@
-# edge-agent for `make demo`: the simulated jrdb-like robot, a new place and crowd every
-# half second of sensor time, so that a round's two hundred keyframes come from a hundred
-# places and its validation frames from fifteen or more (a place's frames are alike, and
-# the gate's bootstrap resamples places). The demo passes --speed and --keyframe-hz as its
-# time budget allows (demo/budget.py). Defaults: edge/config.py.
+# edge-agent for `make demo`: the simulated jrdb-like robot is a process of its own
+# (`rangeteach sim serve`, deploy/demo-sim-robot.yaml), and the edge meets it as it meets a
+# real ROS 2 robot: its LaserScan and its panorama's Detection2DArray over rmw_zenoh, the
+# panorama's calibration from deploy/demo-calibration.yaml (no CameraInfo describes a
+# panorama), the LiDAR's height from /tf_static. The demo passes --keyframe-hz as its time
+# budget allows (demo/budget.py) and --connect to the trainer, the operator and the robot.
+# Defaults: edge/config.py.
 source:
-  kind: sim
-  preset: jrdb-like
-  seed: 7
-  speed: 3.0
-  sequence_seconds: 0.5
+  kind: ros2
+ros2:
+  cameras:
+    - name: pano
+      detections_topic: pano/detections
+  calibration: deploy/demo-calibration.yaml
 keyframe_hz: 4.0
 # On a robot the trainer has a GPU box of its own; here both share two cores, and a
 # detector that never idles takes one of them whole. Busy half the time, it leaves the

@@ -31,3 +31,6 @@ announce_interval_s: 1.0
 progress_interval_s: 2.0
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5   # the demo passes --listen on a free port
+# The simulated robot's ground truth, from `rangeteach sim serve --truth-robot` on its own
+# key (never through the edge): the gate validates on it (trainer/sim_truth.py).
+sim_truth: true

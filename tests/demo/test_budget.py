@@ -6,7 +6,10 @@ from pathlib import Path
 
 import pytest
 
+from common.cli import build_parser
 from common.config import load_config
+from common.data.ros.calibration import load_calibration
+from common.sim_ros2.cli import resolve_serve_config
 from common.wire.messages import RoundProgress
 from demo.budget import (
     GUARD_S,
@@ -91,7 +94,16 @@ def test_the_services_read_the_plan_as_their_own_settings() -> None:
         cli=cli_overrides(args),
         environ={},
     )
-    assert (edge.source.speed, edge.keyframe_hz) == (plan.sim_speed, plan.keyframe_hz)
+    assert (edge.source.kind, edge.keyframe_hz) == ("ros2", plan.keyframe_hz)
+    serve = build_parser().parse_args(
+        ["sim", "serve", "--config", str(ROOT / "deploy" / "demo-sim-robot.yaml"), *plan.sim_args()]
+    )
+    robot = resolve_serve_config(serve, environ={})
+    assert (robot.preset, robot.speed, robot.sequence_seconds) == ("jrdb-like", plan.sim_speed, 0.5)
+    # The edge's calibration is the simulated robot's panorama, as its rig has it.
+    assert edge.ros2.calibration is not None
+    (pano,) = load_calibration(ROOT / edge.ros2.calibration).cameras
+    assert pano == robot.resolved_preset().rig.cameras[0]
 
 
 def test_progress_lines_name_the_round_its_phase_and_step() -> None:

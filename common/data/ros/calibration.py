@@ -59,9 +59,9 @@ def intrinsics_from_camera_info(msg: Any) -> Intrinsics:
         width=int(msg.width),
         height=int(msg.height),
         distortion_model=str(msg.distortion_model),
-        k=tuple(float(v) for v in msg.k),
-        d=tuple(float(v) for v in msg.d),
-        p=tuple(float(v) for v in msg.p),
+        k=tuple(float(v) for v in _matrix_field(msg, "k")),
+        d=tuple(float(v) for v in _matrix_field(msg, "d")),
+        p=tuple(float(v) for v in _matrix_field(msg, "p")),
     )
     if intrinsics.width <= 0 or intrinsics.height <= 0:
         raise CalibrationError(f"CameraInfo of {intrinsics.frame_id!r} has no image size")
@@ -80,6 +80,11 @@ def intrinsics_from_camera_info(msg: Any) -> Intrinsics:
             f"CameraInfo of {intrinsics.frame_id!r}: {model} with {len(intrinsics.d)} coefficients"
         )
     return intrinsics
+
+
+def _matrix_field(msg: Any, name: str) -> Any:
+    # ROS 1's CameraInfo spells its matrices D, K, R, P; ROS 2's d, k, r, p.
+    return getattr(msg, name) if hasattr(msg, name) else getattr(msg, name.upper())
 
 
 def camera_model(

@@ -77,6 +77,11 @@ class RosTypes:
         for name, text in VISION_MSGS:
             self._store.register(get_types_from_msg(text, name))
 
+    @property
+    def store(self) -> Any:
+        """The rosbags typestore itself (bag readers and writers take it)."""
+        return self._store
+
     def cls(self, msgtype: str) -> Any:
         """The dataclass of ``msgtype`` (e.g. ``sensor_msgs/msg/LaserScan``)."""
         return self._store.types[msgtype]

@@ -82,13 +82,11 @@ def boxes_from_detections(
     corners: list[tuple[float, float, float, float]] = []
     scores: list[float] = []
     for detection in msg.detections:
-        person = [
-            float(r.hypothesis.score) for r in detection.results if r.hypothesis.class_id in classes
-        ]
+        person = [score for class_id, score in _hypotheses(detection) if class_id in classes]
         if not person:
             continue
         box = detection.bbox
-        cx, cy = float(box.center.position.x), float(box.center.position.y)
+        cx, cy = _centre(box.center)
         half_w, half_h = _axis_aligned_half_extent(box.size_x, box.size_y, box.center.theta)
         corners.append((cx - half_w, cy - half_h, cx + half_w, cy + half_h))
         scores.append(max(person))
@@ -104,6 +102,25 @@ def boxes_from_detections(
         boxes=boxes,
         scores=np.clip(score_array, 0.0, 1.0),
     )
+
+
+def _hypotheses(detection: Any) -> list[tuple[str, float]]:
+    """(class id, score) of each result: vision_msgs >= 3 nests them in ``hypothesis``; the
+    ROS 1 releases before it carry ``id`` (an integer in the oldest) and ``score`` directly."""
+    found = []
+    for result in detection.results:
+        hypothesis = getattr(result, "hypothesis", result)
+        class_id = getattr(hypothesis, "class_id", None)
+        if class_id is None:
+            class_id = getattr(hypothesis, "id", "")
+        found.append((str(class_id), float(hypothesis.score)))
+    return found
+
+
+def _centre(center: Any) -> tuple[float, float]:
+    # vision_msgs >= 3: a vision_msgs/Pose2D with a position; before: a geometry_msgs/Pose2D.
+    position = getattr(center, "position", center)
+    return float(position.x), float(position.y)
 
 
 def _axis_aligned_half_extent(size_x: float, size_y: float, theta: float) -> tuple[float, float]:

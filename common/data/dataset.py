@@ -5,7 +5,7 @@ Channels (every message's log time is its stamp):
 ===========================  ===========================  =====================  ==========
 topic                        schema                       message encoding       what
 ===========================  ===========================  =====================  ==========
-/scan                        foxglove.LaserScan           json (jsonschema)      for viewing
+/scan                        foxglove.LaserScan           protobuf               for viewing
 /scan/raw                    rangeteach.ScanRaw           rangeteach.binary      for training
 /camera/{name}/boxes         rangeteach.CameraBoxes       json (jsonschema)      detector boxes
 /camera/{name}/annotations   foxglove.ImageAnnotations    json (jsonschema)      optional view
@@ -17,11 +17,13 @@ topic                        schema                       message encoding      
 Metadata records: ``rangeteach.calibration`` {"rig": Rig as JSON} and
 ``rangeteach.dataset`` {"format_version": "1", plus the writer's free-form pairs}.
 
-``/scan`` shows usable returns only (the rest are JSON null: Foxglove has no range limits
-and JSON has no NaN). ``/scan/raw`` keeps the ranges exactly as the sensor reported them
-(NaN, inf and 0 included) in the custom message encoding ``rangeteach.binary``: a 48-byte
-little-endian header ``<HHIqdddd`` (version = 1, header size = 48, beams, stamp_ns,
-angle_min, angle_increment, range_min, range_max) followed by ``beams`` float32 ranges.
+``/scan`` shows usable returns only (the rest are NaN: Foxglove has no range limits), in
+Foxglove's protobuf ``foxglove.LaserScan`` (schema: its FileDescriptorSet), the encoding in
+which a beam without a return is still a valid message. ``/scan/raw`` keeps the ranges
+exactly as the sensor reported them (NaN, inf and 0 included) in the custom message
+encoding ``rangeteach.binary``: a 48-byte little-endian header ``<HHIqdddd`` (version = 1,
+header size = 48, beams, stamp_ns, angle_min, angle_increment, range_min, range_max)
+followed by ``beams`` float32 ranges.
 Its schema, encoding ``rangeteach.layout``, is a JSON document of that layout.
 
 Every JSON payload carries a version ``v`` (now 1); decoders reject any other.
@@ -44,10 +46,12 @@ from typing import Any, Self
 
 import numpy as np
 import orjson
+from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan as FoxgloveLaserScan
 
 from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
 from common.data.mcaplog import ChannelInfo, McapLog, McapWriter, SchemaSpec
 from common.data.mcaplog import DatasetError as DatasetError  # re-exported: readers catch it here
+from common.data.protobuf import PROTOBUF_ENCODING, protobuf_schema
 from common.data.sensors import Rig
 from common.data.sync import FrameAssembler
 
@@ -126,10 +130,6 @@ def _time(description: str) -> dict[str, Any]:
     return _obj("time", description, {"sec": sec, "nsec": nsec}, required=False)
 
 
-def _xyz(title: str, names: str) -> dict[str, Any]:
-    return _obj(title, title, {n: _num(f"{n} value") for n in names})
-
-
 def _color(description: str) -> dict[str, Any]:
     return _obj("foxglove.Color", description, {c: _num(f"{c} in [0, 1]") for c in "rgba"})
 
@@ -142,30 +142,6 @@ def _key_values() -> dict[str, Any]:
     text = {"type": "string"}
     pair = _obj("foxglove.KeyValuePair", "A key with its value", {"key": text, "value": text})
     return _arr(pair, "Additional user-provided metadata")
-
-
-def _laser_scan_schema() -> dict[str, Any]:
-    pose = _obj(
-        "foxglove.Pose",
-        "Origin of the scan in its frame; rays in the x-y plane, angles about +z",
-        {
-            "position": _xyz("foxglove.Vector3", "xyz"),
-            "orientation": _xyz("foxglove.Quaternion", "xyzw"),
-        },
-    )
-    return _obj(
-        "foxglove.LaserScan",
-        "A single scan from a planar laser range-finder",
-        {
-            "timestamp": _time("Timestamp of scan"),
-            "frame_id": {"type": "string", "description": "Frame of reference"},
-            "pose": pose,
-            "start_angle": _num("Bearing of first point, in radians"),
-            "end_angle": _num("Bearing of last point, in radians"),
-            "ranges": _arr({"type": ["number", "null"]}, "Distances at equally spaced angles"),
-            "intensities": _arr({"type": "number"}, "Intensity of detections"),
-        },
-    )
 
 
 def _image_annotations_schema() -> dict[str, Any]:
@@ -220,7 +196,9 @@ def _schema(name: str, body: dict[str, Any]) -> SchemaSpec:
     return SchemaSpec(name, "jsonschema", orjson.dumps(body, option=orjson.OPT_INDENT_2))
 
 
-LASER_SCAN_SCHEMA = _schema("foxglove.LaserScan", _laser_scan_schema())
+# Protobuf, not JSON: Foxglove's JSON schema has no place for a beam without a return (no
+# NaN in JSON, null is not a number); its protobuf LaserScan takes NaN.
+LASER_SCAN_SCHEMA = protobuf_schema(FoxgloveLaserScan)
 IMAGE_ANNOTATIONS_SCHEMA = _schema("foxglove.ImageAnnotations", _image_annotations_schema())
 BOXES_SCHEMA = _schema(
     "rangeteach.CameraBoxes",
@@ -387,24 +365,18 @@ def decode_scan_raw(data: bytes, frame_id: str) -> Scan:
 
 
 def encode_scan_view(scan: Scan) -> bytes:
-    """foxglove.LaserScan JSON: usable returns to the mm, other beams null."""
-    shown = np.where(scan.valid(), np.round(scan.ranges, 3), np.nan).astype(np.float32)  # (N,)
-    last = scan.angle_min + (len(scan.ranges) - 1) * scan.angle_increment
-    identity = {
-        "position": {"x": 0.0, "y": 0.0, "z": 0.0},
-        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-    }
-    return _dumps(
-        {
-            "timestamp": _foxglove_time(scan.stamp_ns),
-            "frame_id": scan.frame_id,
-            "pose": identity,
-            "start_angle": scan.angle_min,
-            "end_angle": last,
-            "ranges": shown,
-            "intensities": [],
-        }
+    """foxglove.LaserScan protobuf: usable returns to the mm, other beams NaN."""
+    # Rounding to the mm only helps zstd: the view is for looking at, /scan/raw is exact.
+    shown = np.where(scan.valid(), np.round(scan.ranges.astype(np.float64), 3), np.nan)  # (N,)
+    view = FoxgloveLaserScan(
+        frame_id=scan.frame_id,
+        start_angle=scan.angle_min,
+        end_angle=scan.angle_min + (len(scan.ranges) - 1) * scan.angle_increment,
+        ranges=shown.tolist(),
     )
+    view.timestamp.FromNanoseconds(scan.stamp_ns)
+    view.pose.orientation.w = 1.0  # identity: the scan's own frame
+    return view.SerializeToString()
 
 
 def encode_boxes(boxes: CameraBoxes) -> bytes:
@@ -573,7 +545,7 @@ class DatasetWriter:
         )
         self._mcap.add_metadata(CALIBRATION_METADATA, {"rig": rig.model_dump_json()})
         self._mcap.add_metadata(DATASET_METADATA, {"format_version": FORMAT_VERSION, **extra})
-        self._scan_view = self._mcap.channel(TOPIC_SCAN, JSON_ENCODING, LASER_SCAN_SCHEMA)
+        self._scan_view = self._mcap.channel(TOPIC_SCAN, PROTOBUF_ENCODING, LASER_SCAN_SCHEMA)
         self._scan_raw = self._mcap.channel(TOPIC_SCAN_RAW, RAW_ENCODING, SCAN_RAW_SCHEMA)
         self._odometry = self._mcap.channel(TOPIC_ODOM, JSON_ENCODING, ODOMETRY_SCHEMA)
         cameras = [c.name for c in rig.cameras]

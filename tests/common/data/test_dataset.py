@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
 import numpy as np
 import orjson
 import pytest
+from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
 
 from common.data.dataset import (
     BOXES_SCHEMA,
@@ -17,7 +17,6 @@ from common.data.dataset import (
     JSON_ENCODING,
     RAW_ENCODING,
     SCAN_RAW_SCHEMA,
-    TOPIC_SCAN,
     TOPIC_SCAN_RAW,
     DatasetError,
     DatasetWriter,
@@ -42,6 +41,7 @@ from common.data.mcaplog import (
     read_metadata,
 )
 from common.data.sensors import CylindricalCamera, LidarSpec, PinholeCamera, Rig, mount_camera
+from tests.foxglove_scan import check_scan_channel
 
 MS = 1_000_000
 BEAMS = 64
@@ -184,39 +184,16 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
         assert_same_frame(g, w)
 
 
-def test_scan_view_is_valid_foxglove_json(tmp_path: Path) -> None:
+def test_scan_view_is_a_valid_foxglove_laser_scan(tmp_path: Path) -> None:
     write_sequence(tmp_path / "seq", 2)
-    with McapLog(tmp_path / "seq.mcap") as log:
-        (channel,) = [c for c in log.channels() if c.topic == TOPIC_SCAN]
-        views = list(log.messages([TOPIC_SCAN]))
-    assert channel.message_encoding == "json"
-    assert channel.schema is not None and channel.schema.name == "foxglove.LaserScan"
-    assert channel.schema.encoding == "jsonschema"
+    assert check_scan_channel(tmp_path / "seq.mcap") == 2
+    # NaN, inf, 0, beyond range_max and -NaN are NaN; the rest are mm-rounded ranges.
     scan = make_scan(0, np.random.default_rng(7))
-    for view in views:
-        assert b"NaN" not in view.data and b"Infinity" not in view.data
-        msg = json.loads(view.data, parse_constant=lambda token: pytest.fail(token))
-        assert msg["timestamp"] == {
-            "sec": view.log_time_ns // 10**9,
-            "nsec": view.log_time_ns % 10**9,
-        }
-        assert msg["start_angle"] == LIDAR.angle_min
-        assert msg["end_angle"] == pytest.approx(LIDAR.angle_max, abs=1e-12)
-        assert msg["intensities"] == [] and len(msg["ranges"]) == BEAMS
-        assert set(msg) == {
-            "timestamp",
-            "frame_id",
-            "pose",
-            "start_angle",
-            "end_angle",
-            "ranges",
-            "intensities",
-        }
-    # NaN, inf, 0, beyond range_max and -NaN are null; the rest are mm-rounded ranges.
-    view = orjson.loads(encode_scan_view(scan))
-    invalid = [i for i, r in enumerate(view["ranges"]) if r is None]
+    view = LaserScan.FromString(encode_scan_view(scan))
+    invalid = [i for i, r in enumerate(view.ranges) if np.isnan(r)]
     assert invalid == [0, 5, 9, 13, 20]
-    assert view["ranges"][1] == pytest.approx(float(scan.ranges[1]), abs=5e-4)
+    assert view.ranges[1] == pytest.approx(float(scan.ranges[1]), abs=5e-4)
+    assert view.timestamp.ToNanoseconds() == scan.stamp_ns and view.frame_id == scan.frame_id
 
 
 def test_every_json_payload_has_exactly_its_schema_fields(tmp_path: Path) -> None:
@@ -228,7 +205,9 @@ def test_every_json_payload_has_exactly_its_schema_fields(tmp_path: Path) -> Non
             if c.message_encoding == JSON_ENCODING and c.schema is not None
         }
         messages = list(log.messages(schemas))
-    assert len(schemas) == 9 and len(messages) == 3 * 9
+    # /scan is protobuf (test_scan_view_is_a_valid_foxglove_laser_scan); 8 JSON channels.
+    assert "/scan" not in schemas
+    assert len(schemas) == 8 and len(messages) == 3 * 8
     for message in messages:
         schema, payload = schemas[message.topic], orjson.loads(message.data)
         assert schema["title"] == message.schema_name
@@ -340,7 +319,11 @@ def test_a_torn_region_stops_the_salvage_there(
         cut = list(iter_messages(tmp_path / "cut.mcap"))
         salvaged = list(iter_messages(tmp_path / "torn.mcap"))
     assert 0 < len(salvaged) < len(cut) <= len(full)
-    assert salvaged == full[: len(salvaged)]
+    # What comes back is the whole file's messages in the same order, less the torn chunk
+    # and all after it (chunks overlap in time, so it need not be a prefix).
+    rest = iter(full)
+    assert all(any(m == f for f in rest) for m in salvaged)
+    assert "stopping at damaged record" in caplog.text
 
 
 def test_salvage_returns_log_time_order_across_chunks(tmp_path: Path) -> None:

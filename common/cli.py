@@ -1,6 +1,7 @@
 """The ``rangeteach`` command: the one place its tree of sub-commands is built.
 
     rangeteach sim                                  common/sim/cli.py
+    rangeteach convert                              common/data/cli.py
     rangeteach eval                                 common/perception/cli.py
     rangeteach models import-reference              common/perception/cli.py
     rangeteach models list|show|rollback|pin|unpin  common/wire/cli.py
@@ -24,6 +25,7 @@ from collections.abc import Callable, Sequence
 from importlib.metadata import entry_points
 from typing import Any
 
+from common.data import cli as data_cli
 from common.data.mcaplog import DatasetError
 from common.perception import cli as perception_cli
 from common.sim import cli as sim_cli
@@ -56,6 +58,7 @@ def register_models(subparsers: Any) -> None:
 def commands() -> dict[str, Register]:
     """Every sub-command by name: common's own, then the entry points of the other packages."""
     found: dict[str, Register] = {
+        "convert": data_cli.register_convert,
         "eval": perception_cli.register_eval,
         "models": register_models,
         "sim": sim_cli.register,

@@ -12,6 +12,7 @@ from typing import Any, Literal, Self
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.config import deep_merge
+from common.data.ros.topics import TopicMapping
 from common.perception.detector import Precision
 from common.sim.scenarios import Preset, PresetName, preset
 from common.wire.bus import ZenohSettings
@@ -22,11 +23,12 @@ MIB = 1 << 20
 
 
 class SourceConfig(BaseModel):
-    """Where scans come from: the simulator as a live robot, or a replayed recording."""
+    """Where scans come from: the simulator as a live robot, or a replayed recording (any
+    that ``common.data.recording`` reads: ``rosbag`` names the bag case, ``topics`` maps it)."""
 
     model_config = _FROZEN
 
-    kind: Literal["sim", "replay"] = "sim"
+    kind: Literal["sim", "replay", "rosbag"] = "sim"
     speed: float = Field(default=1.0, gt=0.0, le=1000.0, description="x real time")
     # sim
     preset: PresetName = "jrdb-like"
@@ -36,13 +38,16 @@ class SourceConfig(BaseModel):
     sequence_seconds: float = Field(default=60.0, gt=0.0, description="sim: one place and crowd")
     # replay
     replay: tuple[Path, ...] = ()
+    topics: TopicMapping = TopicMapping()
     loop: bool = False
     tolerance_s: float = Field(default=0.05, ge=0.0, le=1.0, description="scan-box pairing")
 
     @model_validator(mode="after")
     def _replay_has_files(self) -> Self:
-        if self.kind == "replay" and not self.replay:
-            raise ValueError("source kind replay needs files (--replay FILES...)")
+        if self.kind in ("replay", "rosbag") and not self.replay:
+            raise ValueError(
+                f"source kind {self.kind} needs recordings (--source {self.kind} FILES)"
+            )
         return self
 
     def resolved_preset(self) -> Preset:

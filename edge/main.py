@@ -22,6 +22,7 @@ from pydantic import ValidationError
 
 from common.config import ConfigError, load_config
 from common.data.dataset import DatasetError
+from common.data.ros.topics import add_topic_arguments, topic_overrides
 from common.perception.detector import Precision
 from common.shutdown import stop_on_signals
 from common.sim.scenarios import PRESET_NAMES
@@ -49,12 +50,13 @@ def open_source(config: SourceConfig) -> Source:
                 sequence_seconds=config.sequence_seconds,
                 tolerance_s=config.tolerance_s,
             )
-        case "replay":
+        case "replay" | "rosbag":
             return ReplaySource(
                 config.replay,
                 speed=config.speed,
                 loop=config.loop,
                 tolerance_s=config.tolerance_s,
+                topics=config.topics,
             )
 
 
@@ -82,8 +84,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, help="YAML overrides (see deploy/edge.yaml)")
     p.add_argument("--robot", help="this robot's name (keys rt/robots/ROBOT/...)")
     p.add_argument("--channel", help="the model channel to follow")
-    p.add_argument("--source", choices=("sim", "replay"))
-    p.add_argument("--replay", type=Path, nargs="+", metavar="FILE", help="MCAP files to replay")
+    p.add_argument("--source", choices=get_args(SourceConfig.model_fields["kind"].annotation))
+    p.add_argument("recordings", type=Path, nargs="*", help="replay, rosbag: what to play")
+    p.add_argument("--replay", type=Path, nargs="+", metavar="FILE", help="recordings to replay")
     p.add_argument("--loop", action="store_true", default=None, help="replay: start over")
     p.add_argument("--preset", choices=PRESET_NAMES, help="sim: the simulated robot")
     p.add_argument("--seed", type=int, help="sim")
@@ -98,6 +101,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--initial-model", type=Path, help="weights directory if nothing is cached")
     p.add_argument("--trusted-key", type=Path, nargs="+", metavar="PUB", help="Ed25519 PEM")
     p.add_argument("--precision", choices=get_args(Precision))
+    add_topic_arguments(p)
     return p
 
 
@@ -107,7 +111,7 @@ def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "robot": args.robot,
         "channel": args.channel,
         "source.kind": args.source,
-        "source.replay": args.replay,
+        "source.replay": args.replay or args.recordings or None,
         "source.loop": args.loop,
         "source.preset": args.preset,
         "source.seed": args.seed,
@@ -122,6 +126,7 @@ def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "initial_model": args.initial_model,
         "trusted_keys": args.trusted_key,
         "precision": args.precision,
+        **topic_overrides(args, "source.topics."),
     }
     return given
 

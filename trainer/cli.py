@@ -25,8 +25,9 @@ from typing import Any, get_args
 import numpy as np
 
 from common.config import load_config
-from common.data.dataset import open_dataset
 from common.data.frame import Frame
+from common.data.recording import open_recording
+from common.data.ros.topics import add_topic_arguments, mapping_from_args
 from common.data.sensors import LidarSpec
 from common.perception.cutout import PADDING
 from common.perception.detector import StreamKey
@@ -74,7 +75,12 @@ def register_train(subparsers: Any) -> None:
     )
     parser.add_argument("--config", type=Path, help="YAML overrides of TrainConfig")
     parser.add_argument("--arch", choices=ARCH_NAMES, help="with the release's arguments")
-    parser.add_argument("--data", type=Path, nargs="+", help="MCAP datasets to train on")
+    parser.add_argument(
+        "--data",
+        type=Path,
+        nargs="+",
+        help="recordings to train on: rangeteach MCAP, rosbag2 (folder, .mcap, .db3), ROS 1 .bag",
+    )
     parser.add_argument("--labels", choices=get_args(LabelSource))
     parser.add_argument("--init", type=Path, help="weights directory to start from")
     parser.add_argument("--schedule", choices=sorted(SCHEDULES), help="recipe (default: arch's)")
@@ -89,6 +95,7 @@ def register_train(subparsers: Any) -> None:
     parser.add_argument("--device", help="cpu, cuda, cuda:1, ...")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--out", type=Path, help="resume file and model/ go here")
+    add_topic_arguments(parser)
     parser.set_defaults(run=_run_train)
 
 
@@ -113,12 +120,14 @@ def _run_train(args: argparse.Namespace) -> int:
     config = load_config(TrainConfig, path=args.config, env_prefix="RANGETEACH_TRAIN_", cli=cli)
     if not config.data:
         raise ValueError("no training data: give --data FILES")
+    topics = mapping_from_args(args)
     if args.arch is not None:
-        arch = release_arch(args.arch, _is_panoramic(open_dataset(config.data[0]).rig.lidar))
+        lidar = open_recording(config.data[0], topics).rig.lidar
+        arch = release_arch(args.arch, _is_panoramic(lidar))
         config = TrainConfig.model_validate({**config.model_dump(), "arch": arch})
     log.info("resolved config: %s", config.model_dump_json())
-    data = [load_recording(p) for p in config.data]
-    val = [load_recording(p) for p in config.val]
+    data = [load_recording(p, topics) for p in config.data]
+    val = [load_recording(p, topics) for p in config.val]
     result = train(config, data, val, command=shlex.join(sys.argv))
     summary = {
         "model": str(result.model_dir),

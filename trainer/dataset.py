@@ -30,8 +30,9 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from common.data.dataset import open_dataset, read_frames
 from common.data.frame import Frame
+from common.data.recording import read_recording
+from common.data.ros.topics import TopicMapping
 from common.data.sensors import Rig
 from common.perception.cutout import CutoutParams, scans_to_cutout
 from common.perception.detector import StreamKey, network_view
@@ -93,12 +94,12 @@ class Recording:
     source: Mapping[str, str] = field(default_factory=dict)  # the dataset's provenance
 
 
-def load_recording(path: str | os.PathLike[str]) -> Recording:
-    """All frames of a dataset file, in memory (a few MB per thousand frames)."""
-    info = open_dataset(path)
-    return Recording(
-        name=str(path), frames=list(read_frames(path)), rig=info.rig, source=dict(info.info)
-    )
+def load_recording(path: str | os.PathLike[str], topics: TopicMapping | None = None) -> Recording:
+    """All frames of a recording (rangeteach MCAP, rosbag2, ROS 1 bag), in memory (a few
+    MB per thousand frames); ``topics`` map a ROS recording's topics."""
+    reader = read_recording(path, topics)
+    frames = list(reader)
+    return Recording(name=str(path), frames=frames, rig=reader.info.rig, source=reader.info.info)
 
 
 class NetworkView(NamedTuple):

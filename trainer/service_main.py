@@ -27,6 +27,8 @@ import zenoh
 from pydantic import ValidationError
 
 from common.config import ConfigError, load_config
+from common.data.mcaplog import DatasetError
+from common.data.ros.topics import TopicMapping, add_topic_arguments, mapping_from_args
 from common.data.runlog import RunLog
 from common.shutdown import stop_on_signals
 from common.wire.signing import SigningKeyError, write_keypair
@@ -51,10 +53,13 @@ def run(config: TrainerServiceConfig, *, stop: threading.Event | None = None) ->
     return 0
 
 
-def replay(config: TrainerServiceConfig, files: Sequence[Path]) -> list[RoundResult]:
-    """Rounds over recorded frames, as if they had arrived live, into the registry."""
+def replay(
+    config: TrainerServiceConfig, files: Sequence[Path], topics: TopicMapping | None = None
+) -> list[RoundResult]:
+    """Rounds over recorded frames (any recording; ``topics`` map a ROS bag's), as if they
+    had arrived live, into the registry."""
     registry = open_registry(config)
-    frames = [f for path in files for f in load_frames(path)]
+    frames = [f for path in files for f in load_frames(path, topics)]
     _log.info("replaying %d frames of %d files", len(frames), len(files))
     results: list[RoundResult] = []
     with RunLog(config.log_dir, config.name, None) as events:
@@ -105,8 +110,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", nargs="+", metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447")
     p.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 (deploy/zenoh-*.json5)")
     p.add_argument("--device", help="auto, cpu, cuda, cuda:1, ...")
-    p.add_argument("--replay", type=Path, nargs="+", metavar="FILE", help="train offline")
+    p.add_argument(
+        "--replay",
+        type=Path,
+        nargs="+",
+        metavar="RECORDING",
+        help="train offline on rangeteach MCAP files, rosbag2 or ROS 1 bags",
+    )
     p.add_argument("--generate-key", type=Path, metavar="DIR", help="write a key pair, exit")
+    add_topic_arguments(p)
     return p
 
 
@@ -145,10 +157,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         if args.replay:
-            print(results_table(replay(config, args.replay)))
+            print(results_table(replay(config, args.replay, mapping_from_args(args))))
             return 0
         return run(config)
-    except (SigningKeyError, ValueError, OSError) as err:
+    except (SigningKeyError, ValueError, OSError, DatasetError) as err:
         print(f"trainer-service: {err}", file=sys.stderr)
         return 2
 

@@ -38,10 +38,11 @@ from common.data.dataset import (
     decode_people_truth,
     decode_scan_raw,
     open_dataset,
-    read_frames,
 )
 from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
 from common.data.mcaplog import iter_messages
+from common.data.recording import detect_format, read_recording
+from common.data.ros.topics import TopicMapping
 from common.data.runlog import EVENT_VERSION, TOPIC_EVENTS, RunLog
 from common.data.sensors import Rig
 from common.wire.messages import BootId, Keyframe, RobotName
@@ -305,18 +306,20 @@ def read_spool_file(path: Path) -> list[SpooledFrame]:
     return frames
 
 
-def load_frames(path: Path) -> list[SpooledFrame]:
-    """The frames of a spool file as received, or of any dataset file (an edge's run log, a
-    simulated sequence) as keyframes of robot ``producer`` (or the file name), numbered."""
-    spooled = read_spool_file(path)
-    if spooled:
-        return spooled
-    info = open_dataset(path)
-    robot = _as_name(info.info.get("producer", "replay"))
-    boot = _as_name(path.name.removesuffix(".part").removesuffix(".mcap"))
+def load_frames(path: Path, topics: TopicMapping | None = None) -> list[SpooledFrame]:
+    """The frames of a spool file as received, or of any other recording (an edge's run log,
+    a simulated sequence, a rosbag2 or ROS 1 bag mapped by ``topics``) as keyframes of robot
+    ``producer`` (or ``replay``) and boot the file name, numbered."""
+    format_, _ = detect_format(path)
+    if format_ == "rangeteach":
+        spooled = read_spool_file(path)
+        if spooled:
+            return spooled
+    reader = read_recording(path, topics)
+    robot = _as_name(reader.info.info.get("producer", "replay"))
+    boot = _as_name(path.name.removesuffix(".part").removesuffix(".mcap").removesuffix(".bag"))
     return [
-        SpooledFrame(robot, boot, seq, info.rig, frame)
-        for seq, frame in enumerate(read_frames(path))
+        SpooledFrame(robot, boot, seq, reader.info.rig, frame) for seq, frame in enumerate(reader)
     ]
 
 

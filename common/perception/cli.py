@@ -19,8 +19,9 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 
-from common.data.dataset import read_frames
 from common.data.frame import Frame, GroundTruth
+from common.data.recording import read_recording
+from common.data.ros.topics import TopicMapping, add_topic_arguments, mapping_from_args
 from common.perception.cutout import CutoutParams
 from common.perception.detector import Detector, LoadedModel, Precision, load_model
 from common.perception.evaluation import (
@@ -67,13 +68,16 @@ def detect_frames(
 
 
 def evaluate_files(
-    model: LoadedModel, files: Sequence[Path]
+    model: LoadedModel, files: Sequence[Path], topics: TopicMapping | None = None
 ) -> tuple[dict[str, EvalResult], dict[str, EvalResult], int]:
-    """Curves per radius ("AP0.3", "AP0.5"), per distance band at 0.5 m, and frame count."""
+    """Curves per radius ("AP0.3", "AP0.5"), per distance band at 0.5 m, and frame count.
+
+    ``files`` are any recordings (``common.data.recording``); ``topics`` map a ROS bag's.
+    """
     detections: list[tuple[np.ndarray, np.ndarray]] = []
     truths: list[GroundTruth] = []
     for path in files:
-        d, t = detect_frames(model, read_frames(path))
+        d, t = detect_frames(model, read_recording(path, topics))
         detections += d
         truths += t
     if not truths:
@@ -106,7 +110,13 @@ def register_eval(subparsers: Any) -> None:
         "eval", help="evaluate a model on datasets with ground truth", description=EVAL_DESCRIPTION
     )
     parser.add_argument("--model", type=Path, required=True, help="weights directory")
-    parser.add_argument("--data", type=Path, nargs="+", required=True, help="MCAP datasets")
+    parser.add_argument(
+        "--data",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="recordings with ground truth: rangeteach MCAP, rosbag2, ROS 1 .bag",
+    )
     parser.add_argument("--plot", type=Path, help="write the precision-recall curves here")
     parser.add_argument(
         "--precision",
@@ -114,13 +124,14 @@ def register_eval(subparsers: Any) -> None:
         default="auto",
         help="inference path: auto (bf16 where the CPU has it), fp32, bf16, eager (reference)",
     )
+    add_topic_arguments(parser)
     parser.set_defaults(run=_run_eval)
 
 
 def _run_eval(args: argparse.Namespace) -> int:
     model = load_model(args.model, precision=args.precision)
     started = time.perf_counter()
-    curves, bands, frames = evaluate_files(model, args.data)
+    curves, bands, frames = evaluate_files(model, args.data, mapping_from_args(args))
     log.info("evaluated %d frames in %.1f s", frames, time.perf_counter() - started)
     print(json.dumps({"model": model.version, "frames": frames, **summary(curves, bands)}))
     if args.plot is not None:

@@ -1,0 +1,288 @@
+"""One frame reader over every recording: rangeteach's MCAP, rosbag2 (MCAP, sqlite3) and
+ROS 1 bags, written here by rangeteach's exporter and by rosbags' writers directly.
+
+The round trip: simulator frames -> rangeteach MCAP -> ``export_bag`` -> ``read_recording``
+gives the same frames as reading the MCAP itself (scans, boxes, stamps, odometry), and the
+rig's cameras back within float precision from CameraInfo and ``/tf_static``.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Ros2Writer
+
+from common.data.dataset import read_frames
+from common.data.frame import Frame
+from common.data.mcaplog import DatasetError, McapLog
+from common.data.recording import detect_format, open_recording, read_recording
+from common.data.ros.calibration import camera_info, tf_message
+from common.data.ros.export import (
+    BagStorage,
+    export_bag,
+)
+from common.data.ros.messages import (
+    CAMERA_INFO,
+    DETECTION_2D_ARRAY,
+    LASER_SCAN,
+    ODOMETRY,
+    TF_MESSAGE,
+    RosTypes,
+)
+from common.data.ros.scans import detections_2d, laser_scan, odometry_msg
+from common.data.ros.topics import CameraTopics, TopicMapping, parse_camera
+from common.data.sensors import PinholeCamera, Rig
+from common.sim.cli import write_sequence
+from common.sim.scenarios import Preset, drow_like, jrdb_like
+from common.sim.simulation import SequenceSimulator, simulate_frames
+
+SECONDS = 2.0
+
+
+def simulated_mcap(tmp_path: Path, preset: Preset, seed: int = 3) -> Path:
+    path = tmp_path / f"{preset.name}.mcap"
+    records = list(SequenceSimulator(preset, seed, 0).run(SECONDS))
+    write_sequence(path, preset, records, {"preset": preset.name})
+    return path
+
+
+@pytest.fixture(scope="module")
+def drow(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return simulated_mcap(tmp_path_factory.mktemp("drow"), drow_like())
+
+
+@pytest.fixture(scope="module")
+def jrdb(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return simulated_mcap(tmp_path_factory.mktemp("jrdb"), jrdb_like())
+
+
+def assert_same_frames(got: list[Frame], want: list[Frame]) -> None:
+    """Scans, boxes, stamps and odometry equal; truth is not in a ROS bag."""
+    assert len(got) == len(want) > 0
+    for g, w in zip(got, want, strict=True):
+        assert g.scan.stamp_ns == w.scan.stamp_ns and g.scan.frame_id == w.scan.frame_id
+        np.testing.assert_array_equal(g.scan.ranges, w.scan.ranges)  # NaN, inf, 0 as recorded
+        # LaserScan's angles and limits are float32.
+        for name in ("angle_min", "angle_increment", "range_min", "range_max"):
+            assert getattr(g.scan, name) == pytest.approx(getattr(w.scan, name), rel=1e-6)
+        assert [(b.camera, b.stamp_ns) for b in g.boxes] == [
+            (b.camera, b.stamp_ns) for b in w.boxes
+        ]
+        for gb, wb in zip(g.boxes, w.boxes, strict=True):
+            assert gb.boxes.dtype == np.float32 and gb.boxes.shape == wb.boxes.shape
+            np.testing.assert_array_equal(gb.boxes, wb.boxes)
+            np.testing.assert_array_equal(gb.scores, wb.scores)
+        assert (g.odometry is None) == (w.odometry is None)
+        if g.odometry is not None and w.odometry is not None:
+            assert g.odometry.stamp_ns == w.odometry.stamp_ns
+            for name in ("x", "y", "yaw", "vx", "wz"):
+                assert getattr(g.odometry, name) == pytest.approx(
+                    getattr(w.odometry, name), abs=1e-12
+                )
+        assert g.truth is None
+
+
+def assert_same_rig(got: Rig, want: Rig) -> None:
+    for name, value in want.lidar.model_dump().items():
+        other = got.lidar.model_dump()[name]
+        assert other == (pytest.approx(value, rel=1e-6) if isinstance(value, float) else value)
+    assert [c.name for c in got.cameras] == [c.name for c in want.cameras]
+    for g, w in zip(got.cameras, want.cameras, strict=True):
+        gd, wd = g.model_dump(), w.model_dump()
+        assert set(gd) == set(wd) and gd["model"] == wd["model"]
+        for name in wd:
+            if name == "model" or name == "name":
+                assert gd[name] == wd[name]
+            else:
+                np.testing.assert_allclose(
+                    np.array(gd[name]), np.array(wd[name]), rtol=1e-6, atol=1e-12
+                )
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3", "ros1"])
+@pytest.mark.parametrize("causal", [True, False])
+def test_simulated_frames_come_back_through_every_bag_format(
+    tmp_path: Path, drow: Path, storage: BagStorage, causal: bool
+) -> None:
+    out = tmp_path / ("bag.bag" if storage == "ros1" else "bag")
+    summary = export_bag([drow], out, storage)
+    assert summary.written["/scan"] == summary.written["/odom"] > 0
+    assert (
+        summary.written["/camera/front/camera_info"] == summary.written["/camera/front/detections"]
+    )
+    assert summary.written["/tf_static"] == 1 and not summary.skipped
+
+    want = list(read_frames(drow, causal=causal))
+    reader = read_recording(out, causal=causal)
+    assert reader.info.format == ("ros1" if storage == "ros1" else "rosbag2")
+    assert reader.info.info["storage"] == storage and not reader.info.uncalibrated
+    got = list(reader)
+    assert not reader.skipped
+    assert_same_frames(got, want)
+    assert sum(len(f.boxes) for f in got) > 0
+    # CameraInfo + /tf_static + base_footprint give the rig back.
+    assert_same_rig(reader.info.rig, drow_like().rig)
+
+
+def test_a_rosbag2_mcap_is_laid_out_as_ros2_bag_record_writes_it(
+    tmp_path: Path, drow: Path
+) -> None:
+    export_bag([drow], tmp_path / "run")
+    metadata = yaml.safe_load((tmp_path / "run" / "metadata.yaml").read_text())
+    info = metadata["rosbag2_bagfile_information"]
+    assert info["relative_file_paths"] == ["run_0.mcap"] and info["storage_identifier"] == "mcap"
+    assert info["version"] == 9
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [
+        "calibration.yaml",
+        "metadata.yaml",
+        "run_0.mcap",
+    ]
+    with McapLog(tmp_path / "run" / "run_0.mcap") as log:
+        channels = {c.topic: c for c in log.channels()}
+    assert set(channels) == {
+        "/tf_static",
+        "/scan",
+        "/odom",
+        "/camera/front/detections",
+        "/camera/front/camera_info",
+    }
+    for channel in channels.values():
+        assert channel.message_encoding == "cdr"
+        assert channel.schema is not None and channel.schema.encoding == "ros2msg"
+    scan, detections = channels["/scan"].schema, channels["/camera/front/detections"].schema
+    assert scan is not None and scan.name == LASER_SCAN
+    assert detections is not None and detections.name == DETECTION_2D_ARRAY
+    assert b"vision_msgs/ObjectHypothesisWithPose" in detections.data  # the whole definition
+    # The simulator's own frames, frame for frame.
+    assert_same_frames(
+        list(read_recording(tmp_path / "run")), simulate_frames(drow_like(), 3, SECONDS)
+    )
+
+
+def test_a_bag_without_metadata_yaml_or_as_a_bare_file_reads_the_same(
+    tmp_path: Path, drow: Path
+) -> None:
+    export_bag([drow], tmp_path / "run")
+    want = list(read_recording(tmp_path / "run"))
+    (tmp_path / "run" / "metadata.yaml").unlink()
+    (tmp_path / "run" / "calibration.yaml").unlink()
+    assert detect_format(tmp_path / "run") == ("rosbag2", tmp_path / "run" / "run_0.mcap")
+    bare = tmp_path / "elsewhere.mcap"
+    shutil.copy(tmp_path / "run" / "run_0.mcap", bare)
+    for path in (tmp_path / "run", bare):
+        assert_same_frames(list(read_recording(path)), want)
+
+
+def test_the_panorama_needs_the_calibration_yaml_and_without_it_frames_have_no_boxes(
+    tmp_path: Path, jrdb: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    summary = export_bag([jrdb], tmp_path / "jrdb")
+    assert "/camera/pano/camera_info" not in summary.written  # no CameraInfo describes it
+    want = list(read_frames(jrdb))
+
+    with caplog.at_level(logging.WARNING):
+        reader = read_recording(tmp_path / "jrdb")
+        bare = list(reader)
+    assert list(reader.info.uncalibrated) == ["pano"] and reader.info.rig.cameras == ()
+    lines = [r.getMessage() for r in caplog.records if "camera pano left out" in r.getMessage()]
+    assert len(lines) == 1 and "/camera/pano/camera_info" in lines[0]
+    assert len(bare) == len(want) and all(f.boxes == () for f in bare)
+
+    mapping = TopicMapping(calibration=summary.calibration)
+    reader = read_recording(tmp_path / "jrdb", mapping)
+    assert reader.info.rig == jrdb_like().rig.model_copy(update={"lidar": reader.info.rig.lidar})
+    assert_same_frames(list(reader), want)
+
+
+def test_garbage_and_unusable_messages_are_counted_and_skipped(tmp_path: Path, drow: Path) -> None:
+    """A bag written with rosbags directly: garbage CDR on every topic, a scan of another
+    geometry, a box without area; the good messages still make frames."""
+    types = RosTypes("jazzy")
+    rig = drow_like().rig
+    camera = rig.cameras[0]
+    assert isinstance(camera, PinholeCamera)
+    frames = list(read_frames(drow))[:20]
+    writer = Ros2Writer(tmp_path / "bad", version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    connection = {
+        topic: writer.add_connection(topic, msgtype, typestore=types.store)
+        for topic, msgtype in (
+            ("/scan", LASER_SCAN),
+            ("/cam/dets", DETECTION_2D_ARRAY),
+            ("/cam/info", CAMERA_INFO),
+            ("/tf_static", TF_MESSAGE),
+            ("/odom", ODOMETRY),
+        )
+    }
+    t0 = frames[0].scan.stamp_ns
+    lidar = rig.lidar
+    edges = [("laser", "cam_optical", camera.transform.inverse())]
+    writer.write(
+        connection["/tf_static"], t0, types.encode(tf_message(types, t0, edges), TF_MESSAGE)
+    )
+    writer.write(connection["/tf_static"], t0, b"\x00\x01\x00\x00garbage")
+    written: set[int] = set()
+    for i, frame in enumerate(frames):
+        t = frame.scan.stamp_ns
+        writer.write(
+            connection["/scan"], t, types.encode(laser_scan(types, frame.scan), LASER_SCAN)
+        )
+        assert frame.odometry is not None and frame.odometry.stamp_ns == t
+        odometry = odometry_msg(types, frame.odometry)
+        writer.write(connection["/odom"], t, types.encode(odometry, ODOMETRY))
+        for boxes in (b for b in frame.boxes if b.stamp_ns not in written):
+            written.add(boxes.stamp_ns)
+            info = camera_info(types, camera, boxes.stamp_ns, "cam_optical")
+            writer.write(connection["/cam/info"], boxes.stamp_ns, types.encode(info, CAMERA_INFO))
+            dets = detections_2d(types, boxes, "cam_optical")
+            writer.write(
+                connection["/cam/dets"], boxes.stamp_ns, types.encode(dets, DETECTION_2D_ARRAY)
+            )
+        if i % 5 == 1:
+            writer.write(connection["/scan"], t + 1, b"\x00\x01\x00\x00" + bytes(7))
+            writer.write(connection["/cam/dets"], t + 1, b"not cdr at all")
+        if i == 3:
+            short = replace(frame.scan, stamp_ns=t + 2, ranges=frame.scan.ranges[:10])
+            writer.write(
+                connection["/scan"], t + 2, types.encode(laser_scan(types, short), LASER_SCAN)
+            )
+    writer.close()
+
+    mapping = TopicMapping(
+        cameras=(parse_camera("front=/cam/dets:/cam/info"),), mounting_height=lidar.mounting_height
+    )
+    reader = read_recording(tmp_path / "bad", mapping)
+    got = list(reader)
+    assert reader.skipped == {"/scan": 4 + 1, "/cam/dets": 4}
+    assert_same_frames(got, frames)
+    assert_same_rig(reader.info.rig, rig)
+
+
+def test_a_recording_of_another_kind_is_refused_naming_the_file(tmp_path: Path, drow: Path) -> None:
+    (tmp_path / "notes.txt").write_text("hello")
+    with pytest.raises(DatasetError, match=r"notes\.txt"):
+        open_recording(tmp_path / "notes.txt")
+    export_bag([drow], tmp_path / "old.bag", "ros1")
+    shutil.copy(tmp_path / "old.bag", tmp_path / "old.dat")
+    with pytest.raises(DatasetError, match=r"old\.dat is a ROS 1 bag: name it \*\.bag"):
+        open_recording(tmp_path / "old.dat")
+    with pytest.raises(DatasetError, match=r"no LaserScan topic /laser"):
+        open_recording(tmp_path / "old.bag", TopicMapping(scan_topic="/laser"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match=r"empty is a folder without metadata\.yaml"):
+        open_recording(tmp_path / "empty")
+
+
+def test_camera_flags_parse_and_bad_ones_say_what_is_wrong() -> None:
+    assert parse_camera("front=/a/dets") == CameraTopics(name="front", detections="/a/dets")
+    assert parse_camera("front=/a/dets:/a/info").info_topic() == "/a/info"
+    assert parse_camera("front=/a/dets").info_topic() == "/a/camera_info"
+    with pytest.raises(ValueError, match="NAME=DETECTIONS_TOPIC"):
+        parse_camera("/a/dets")

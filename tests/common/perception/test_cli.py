@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from common.cli import main
+from common.data.ros.export import export_bag
 from common.perception.models import DROW3, ArchConfig
 from common.perception.weights import ModelInfo, save_weights
 from common.sim.cli import SimConfig, run_config
@@ -33,3 +34,23 @@ def test_eval_without_ground_truth_is_a_clear_error(
 ) -> None:
     assert main(["eval", "--model", str(tmp_path / "none"), "--data", "x.mcap"]) == 2
     assert "rangeteach eval: error:" in capsys.readouterr().err
+
+
+def test_eval_reads_bags_beside_datasets_and_says_when_none_has_truth(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run_config(SimConfig(preset="drow-like", sequences=1, seconds=1.0, seed=2, out=tmp_path / "d"))
+    (dataset,) = (tmp_path / "d").glob("*.mcap")
+    export_bag([dataset], tmp_path / "bag")
+    torch.manual_seed(0)
+    save_weights(tmp_path / "m", DROW3(), ModelInfo(arch=ArchConfig.of("drow3"), beam_order="cw"))
+    model = ["eval", "--model", str(tmp_path / "m")]
+    assert (
+        main([*model, "--data", str(dataset), str(tmp_path / "bag"), "--scan-topic", "/scan"]) == 0
+    )
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["frames"] == 15  # a ROS bag carries no ground truth: only the dataset's count
+    assert main([*model, "--data", str(tmp_path / "bag")]) == 2
+    assert "no frame in these files has ground truth" in capsys.readouterr().err
+    assert main([*model, "--data", str(tmp_path / "bag"), "--scan-topic", "/laser"]) == 2
+    assert "no LaserScan topic /laser" in capsys.readouterr().err

@@ -286,3 +286,47 @@ def test_camera_flags_parse_and_bad_ones_say_what_is_wrong() -> None:
     assert parse_camera("front=/a/dets").info_topic() == "/a/camera_info"
     with pytest.raises(ValueError, match="NAME=DETECTIONS_TOPIC"):
         parse_camera("/a/dets")
+
+
+def test_boxes_recorded_after_their_scan_are_still_paired(tmp_path: Path, drow: Path) -> None:
+    """An image detector's boxes reach the recorder 300 ms after the image: within
+    ``max_latency_s`` they pair as if on time; with no latency allowed they come too late."""
+    types = RosTypes("jazzy")
+    rig = drow_like().rig
+    camera = rig.cameras[0]
+    assert isinstance(camera, PinholeCamera)
+    frames = list(read_frames(drow))
+    delay_ns = 300_000_000
+    writer = Ros2Writer(tmp_path / "late", version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    scans = writer.add_connection("/scan", LASER_SCAN, typestore=types.store)
+    dets = writer.add_connection("/cam/dets", DETECTION_2D_ARRAY, typestore=types.store)
+    odom = writer.add_connection("/odom", ODOMETRY, typestore=types.store)
+    info = writer.add_connection("/cam/camera_info", CAMERA_INFO, typestore=types.store)
+    tf = writer.add_connection("/tf_static", TF_MESSAGE, typestore=types.store)
+    t0 = frames[0].scan.stamp_ns
+    edges = [("laser", "cam", camera.transform.inverse())]
+    writer.write(tf, t0, types.encode(tf_message(types, t0, edges), TF_MESSAGE))
+    pending: dict[int, bytes] = {}
+    for frame in frames:
+        t = frame.scan.stamp_ns
+        for stamp in [s for s in sorted(pending) if s + delay_ns <= t]:
+            writer.write(dets, stamp + delay_ns, pending.pop(stamp))
+        writer.write(scans, t, types.encode(laser_scan(types, frame.scan), LASER_SCAN))
+        assert frame.odometry is not None
+        writer.write(odom, t, types.encode(odometry_msg(types, frame.odometry), ODOMETRY))
+        for boxes in frame.boxes:
+            if boxes.stamp_ns not in pending:
+                message = detections_2d(types, boxes, "cam")
+                pending[boxes.stamp_ns] = types.encode(message, DETECTION_2D_ARRAY)
+                cam_info = camera_info(types, camera, boxes.stamp_ns, "cam")
+                writer.write(info, boxes.stamp_ns, types.encode(cam_info, CAMERA_INFO))
+    for stamp, data in sorted(pending.items()):
+        writer.write(dets, stamp + delay_ns, data)
+    writer.close()
+
+    mapping = TopicMapping(cameras=(parse_camera("front=/cam/dets"),))
+    assert_same_frames(list(read_recording(tmp_path / "late", mapping)), frames)
+    impatient = mapping.model_copy(update={"max_latency_s": 0.0})
+    late = list(read_recording(tmp_path / "late", impatient))
+    assert sum(len(f.boxes) for f in late) < sum(len(f.boxes) for f in frames)

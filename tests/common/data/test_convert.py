@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -41,7 +42,7 @@ def test_an_edge_log_converts_with_its_detections_as_pose_arrays(
     with AnyReader([tmp_path / "bag"]) as reader:
         (connection,) = [c for c in reader.connections if c.topic == "/detections"]
         assert connection.msgtype == "geometry_msgs/msg/PoseArray"
-        poses = [
+        poses: list[Any] = [
             reader.deserialize(raw, connection.msgtype)
             for _, _, raw in reader.messages([connection])
         ]

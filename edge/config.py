@@ -45,9 +45,7 @@ class SourceConfig(BaseModel):
     @model_validator(mode="after")
     def _replay_has_files(self) -> Self:
         if self.kind in ("replay", "rosbag") and not self.replay:
-            raise ValueError(
-                f"source kind {self.kind} needs recordings (--source {self.kind} FILES)"
-            )
+            raise ValueError(f"source kind {self.kind} needs files (--source {self.kind} FILES...)")
         return self
 
     def resolved_preset(self) -> Preset:

@@ -55,5 +55,5 @@ def test_a_bag_replays_at_the_pace_of_its_stamps(bag: Path) -> None:
 
 
 def test_the_rosbag_source_needs_a_recording() -> None:
-    with pytest.raises(ValidationError, match="source kind rosbag needs recordings"):
+    with pytest.raises(ValidationError, match="source kind rosbag needs files"):
         resolve_config(["--source", "rosbag"], environ={})

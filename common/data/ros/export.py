@@ -43,6 +43,14 @@ from typing import Any, Literal
 import numpy as np
 import orjson
 import yaml
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
@@ -90,6 +98,20 @@ TOPIC_TF_STATIC = "/tf_static"
 TOPIC_DETECTIONS = "/detections"
 CALIBRATION_NAME = "calibration.yaml"
 _RUNLOG_DETECTIONS = "/detections"  # common.data.runlog's foxglove.SceneUpdate channel
+# What tf2's static broadcaster offers, so `ros2 bag play` republishes /tf_static latched:
+# a node that starts after the first message still gets the rig.
+_DEFAULT_TIME = QosTime(0, 0)
+LATCHED_QOS = Qos(
+    history=QosHistory.KEEP_LAST,
+    depth=1,
+    reliability=QosReliability.RELIABLE,
+    durability=QosDurability.TRANSIENT_LOCAL,
+    deadline=_DEFAULT_TIME,
+    lifespan=_DEFAULT_TIME,
+    liveliness=QosLiveliness.AUTOMATIC,
+    liveliness_lease_duration=_DEFAULT_TIME,
+    avoid_ros_namespace_conventions=False,
+)
 
 
 def detections_topic(camera: str) -> str:
@@ -132,7 +154,10 @@ class _Ros2Sink:
         self._writer.open()
 
     def connection(self, topic: str, msgtype: str) -> Any:
-        return self._writer.add_connection(topic, msgtype, typestore=self.types.store)
+        qos = [LATCHED_QOS] if topic == TOPIC_TF_STATIC else []
+        return self._writer.add_connection(
+            topic, msgtype, typestore=self.types.store, offered_qos_profiles=qos
+        )
 
     def write(self, connection: Any, log_time_ns: int, message: Any) -> None:
         self._writer.write(connection, log_time_ns, self.types.encode(message, connection.msgtype))

@@ -12,22 +12,23 @@ import logging
 import shutil
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import yaml
+from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from common.data.dataset import read_frames
-from common.data.frame import Frame
+from common.data.frame import CameraBoxes, Frame
+from common.data.geometry import Transform
 from common.data.mcaplog import DatasetError, McapLog
 from common.data.recording import detect_format, open_recording, read_recording
 from common.data.ros.calibration import camera_info, tf_message
-from common.data.ros.export import (
-    BagStorage,
-    export_bag,
-)
+from common.data.ros.export import BagStorage, as_ros1, export_bag
 from common.data.ros.messages import (
     CAMERA_INFO,
     DETECTION_2D_ARRAY,
@@ -139,6 +140,12 @@ def test_a_rosbag2_mcap_is_laid_out_as_ros2_bag_record_writes_it(
     info = metadata["rosbag2_bagfile_information"]
     assert info["relative_file_paths"] == ["run_0.mcap"] and info["storage_identifier"] == "mcap"
     assert info["version"] == 9
+    qos = {
+        t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+        for t in info["topics_with_message_count"]
+    }
+    # /tf_static latched, as tf2's static broadcaster offers it: late subscribers get the rig.
+    assert [(q["durability"], q["depth"]) for q in qos["/tf_static"]] == [("transient_local", 1)]
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [
         "calibration.yaml",
         "metadata.yaml",
@@ -330,3 +337,132 @@ def test_boxes_recorded_after_their_scan_are_still_paired(tmp_path: Path, drow: 
     impatient = mapping.model_copy(update={"max_latency_s": 0.0})
     late = list(read_recording(tmp_path / "late", impatient))
     assert sum(len(f.boxes) for f in late) < sum(len(f.boxes) for f in frames)
+
+
+# vision_msgs as ROS 1 Noetic's older releases define it: the class id (an int64) and score
+# directly in the hypothesis, the box centre a geometry_msgs/Pose2D.
+OLD_VISION_MSGS = (
+    (
+        "vision_msgs/msg/ObjectHypothesisWithPose",
+        "int64 id\nfloat64 score\ngeometry_msgs/PoseWithCovariance pose\n",
+    ),
+    (
+        "vision_msgs/msg/BoundingBox2D",
+        "geometry_msgs/Pose2D center\nfloat64 size_x\nfloat64 size_y\n",
+    ),
+    (
+        "vision_msgs/msg/Detection2D",
+        "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\n"
+        "vision_msgs/BoundingBox2D bbox\nsensor_msgs/Image source_img\n",
+    ),
+    (
+        "vision_msgs/msg/Detection2DArray",
+        "std_msgs/Header header\nvision_msgs/Detection2D[] detections\n",
+    ),
+)
+
+
+def old_detections(store: Any, boxes: CameraBoxes, frame_id: str) -> Any:
+    """CameraBoxes as an old-layout ROS 1 Detection2DArray; COCO's person is class 0."""
+    cls = store.types
+    header = cls["std_msgs/msg/Header"](
+        seq=0,
+        stamp=cls["builtin_interfaces/msg/Time"](
+            sec=boxes.stamp_ns // 10**9, nanosec=boxes.stamp_ns % 10**9
+        ),
+        frame_id=frame_id,
+    )
+    image = cls["sensor_msgs/msg/Image"](
+        header=header,
+        height=0,
+        width=0,
+        encoding="",
+        is_bigendian=0,
+        step=0,
+        data=np.zeros(0, np.uint8),
+    )
+    detections = []
+    for (x1, y1, x2, y2), score in zip(boxes.boxes.tolist(), boxes.scores.tolist(), strict=True):
+        pose = cls["geometry_msgs/msg/PoseWithCovariance"](
+            pose=cls["geometry_msgs/msg/Pose"](
+                position=cls["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
+                orientation=cls["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+            ),
+            covariance=np.zeros(36),
+        )
+        detections.append(
+            cls["vision_msgs/msg/Detection2D"](
+                header=header,
+                results=[
+                    cls["vision_msgs/msg/ObjectHypothesisWithPose"](id=0, score=score, pose=pose)
+                ],
+                bbox=cls["vision_msgs/msg/BoundingBox2D"](
+                    center=cls["geometry_msgs/msg/Pose2D"](
+                        x=(x1 + x2) / 2, y=(y1 + y2) / 2, theta=0.0
+                    ),
+                    size_x=x2 - x1,
+                    size_y=y2 - y1,
+                ),
+                source_img=image,
+            )
+        )
+    return cls["vision_msgs/msg/Detection2DArray"](header=header, detections=detections)
+
+
+def test_a_ros1_bag_with_the_older_vision_msgs_reads_the_same(tmp_path: Path, drow: Path) -> None:
+    store = get_typestore(Stores.ROS1_NOETIC)
+    for name, text in (
+        ("tf2_msgs/msg/TFMessage", "geometry_msgs/TransformStamped[] transforms\n"),
+        *OLD_VISION_MSGS,
+    ):
+        store.register(get_types_from_msg(text, name))
+    types = RosTypes("jazzy")
+    rig = drow_like().rig
+    camera = rig.cameras[0]
+    assert isinstance(camera, PinholeCamera)
+    frames = list(read_frames(drow))
+    writer = Ros1Writer(tmp_path / "old.bag")
+    writer.open()
+    topics = {
+        "/scan": LASER_SCAN,
+        "/odom": ODOMETRY,
+        "/tf_static": TF_MESSAGE,
+        "/front/detections": DETECTION_2D_ARRAY,
+        "/front/camera_info": CAMERA_INFO,
+    }
+    connection = {t: writer.add_connection(t, m, typestore=store) for t, m in topics.items()}
+
+    def write(topic: str, stamp: int, message: Any) -> None:
+        writer.write(connection[topic], stamp, bytes(store.serialize_ros1(message, topics[topic])))
+
+    t0 = frames[0].scan.stamp_ns
+    ground = Transform(np.eye(3), np.array([0.0, 0.0, rig.lidar.mounting_height]))
+    edges = [
+        ("base_footprint", "laser", ground),
+        ("laser", "front_optical", camera.transform.inverse()),
+    ]
+    write("/tf_static", t0, as_ros1(tf_message(types, t0, edges), store))
+    written: set[int] = set()
+    for frame in frames:
+        t = frame.scan.stamp_ns
+        write("/scan", t, as_ros1(laser_scan(types, frame.scan), store))
+        assert frame.odometry is not None
+        write("/odom", t, as_ros1(odometry_msg(types, frame.odometry), store))
+        for boxes in (b for b in frame.boxes if b.stamp_ns not in written):
+            written.add(boxes.stamp_ns)
+            write(
+                "/front/camera_info",
+                boxes.stamp_ns,
+                as_ros1(camera_info(types, camera, boxes.stamp_ns, "front_optical"), store),
+            )
+            write(
+                "/front/detections", boxes.stamp_ns, old_detections(store, boxes, "front_optical")
+            )
+    writer.close()
+
+    reader = read_recording(tmp_path / "old.bag")  # the camera found by its namespace
+    got = list(reader)
+    assert reader.info.format == "ros1" and not reader.skipped
+    assert_same_frames(got, frames)
+    assert sum(len(f.boxes) for f in got) > 0
+    assert_same_rig(reader.info.rig, rig)

@@ -117,15 +117,26 @@ def add_topic_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument("--odom-topic", help="nav_msgs/Odometry topic (default /odom)")
     group.add_argument("--calibration", type=Path, help="calibration YAML (wins over the bag's)")
-    group.add_argument("--mounting-height", type=float, help="scan plane above ground, m")
-    group.add_argument("--person-class", nargs="+", help="class ids that are people")
+    group.add_argument(
+        "--mounting-height",
+        type=float,
+        help="scan plane above ground, m (default: the scan frame above base_footprint in "
+        "/tf_static, else 0.5)",
+    )
+    group.add_argument(
+        "--person-class", nargs="+", help="class ids that are people (default person pedestrian 0)"
+    )
     group.add_argument(
         "--boxes-rectified",
         action="store_true",
         default=None,
         help="boxes are in the rectified image (CameraInfo P), not the raw one",
     )
-    group.add_argument("--max-latency", type=float, help="s a message may be logged late")
+    group.add_argument(
+        "--max-latency",
+        type=float,
+        help="s a message may be recorded after its stamp (default 1.0; boxes arrive late)",
+    )
 
 
 def topic_overrides(args: argparse.Namespace, prefix: str = "") -> dict[str, Any]:

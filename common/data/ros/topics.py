@@ -23,9 +23,9 @@ from __future__ import annotations
 import argparse
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.data.ros.scans import PERSON_CLASSES
 
@@ -67,6 +67,13 @@ class TopicMapping(BaseModel):
     person_classes: tuple[str, ...] = Field(default=PERSON_CLASSES, min_length=1)
     boxes_rectified: bool = False
     max_latency_s: float = Field(default=1.0, ge=0.0, le=60.0)
+
+    @model_validator(mode="after")
+    def _unique_cameras(self) -> Self:
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
+        return self
 
 
 def sibling_topic(topic: str, name: str) -> str:

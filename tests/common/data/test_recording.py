@@ -293,6 +293,9 @@ def test_camera_flags_parse_and_bad_ones_say_what_is_wrong() -> None:
     assert parse_camera("front=/a/dets").info_topic() == "/a/camera_info"
     with pytest.raises(ValueError, match="NAME=DETECTIONS_TOPIC"):
         parse_camera("/a/dets")
+    twice = (parse_camera("front=/a/dets"), parse_camera("front=/b/dets"))
+    with pytest.raises(ValueError, match="camera names must be unique"):
+        TopicMapping(cameras=twice)
 
 
 def test_boxes_recorded_after_their_scan_are_still_paired(tmp_path: Path, drow: Path) -> None:

@@ -1,6 +1,7 @@
 """The ``rangeteach`` command: the one place its tree of sub-commands is built.
 
-    rangeteach sim                                  common/sim/cli.py
+    rangeteach sim [export]                         common/sim/cli.py, common/sim/export.py
+    rangeteach sim serve                            common/sim_ros2/cli.py
     rangeteach convert                              common/data/cli.py
     rangeteach eval                                 common/perception/cli.py
     rangeteach models import-reference              common/perception/cli.py
@@ -22,6 +23,7 @@ import argparse
 import logging
 import sys
 from collections.abc import Callable, Sequence
+from functools import partial
 from importlib.metadata import entry_points
 from typing import Any
 
@@ -29,6 +31,7 @@ from common.data import cli as data_cli
 from common.data.mcaplog import DatasetError
 from common.perception import cli as perception_cli
 from common.sim import cli as sim_cli
+from common.sim_ros2 import cli as sim_ros2_cli
 from common.wire import cli as wire_cli
 
 Register = Callable[[Any], None]  # adds a command to argparse sub-parsers
@@ -61,7 +64,7 @@ def commands() -> dict[str, Register]:
         "convert": data_cli.register_convert,
         "eval": perception_cli.register_eval,
         "models": register_models,
-        "sim": sim_cli.register,
+        "sim": partial(sim_cli.register, actions=(sim_ros2_cli.register_serve,)),
     }
     for ep in entry_points(group="rangeteach.commands"):
         if ep.name in found:

@@ -74,14 +74,21 @@ def evaluate_files(
 
     ``files`` are any recordings (``common.data.recording``); ``topics`` map a ROS bag's.
     """
+    return evaluate_streams(model, (read_recording(path, topics) for path in files))
+
+
+def evaluate_streams(
+    model: LoadedModel, streams: Iterable[Iterable[Frame]]
+) -> tuple[dict[str, EvalResult], dict[str, EvalResult], int]:
+    """``evaluate_files`` on streams of frames (each one sensor stream, a fresh detector)."""
     detections: list[tuple[np.ndarray, np.ndarray]] = []
     truths: list[GroundTruth] = []
-    for path in files:
-        d, t = detect_frames(model, read_recording(path, topics))
+    for frames in streams:
+        d, t = detect_frames(model, frames)
         detections += d
         truths += t
     if not truths:
-        raise ValueError("no frame in these files has ground truth to evaluate against")
+        raise ValueError("no frame in these streams has ground truth to evaluate against")
     dets = stack_detections(detections)
     gts = filter_visible(*stack_truth(truths))
     curves = {f"AP{r:g}": evaluate(*dets, *gts, radius=r) for r in REPORT_RADII}

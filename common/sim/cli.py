@@ -1,4 +1,8 @@
-"""``rangeteach sim``: simulate sequences of a preset and write them as MCAP datasets."""
+"""``rangeteach sim``: simulate sequences of a preset and write them as MCAP datasets.
+
+``rangeteach sim export`` writes them in the public datasets' layouts instead
+(``common.sim.export``).
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import argparse
 import json
 import logging
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +20,7 @@ from common.config import deep_merge, load_config
 from common.data.dataset import DatasetWriter
 from common.data.frame import Frame
 from common.data.frame_plot import plot_frame
+from common.sim import export
 from common.sim.scenarios import PRESET_NAMES, Preset, PresetName, preset
 from common.sim.simulation import (
     Record,
@@ -116,7 +122,9 @@ def _plot_busiest(records: list[Record], resolved: Preset, path: Path) -> None:
     log.info("drew %s", path)
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: Any, actions: Sequence[Callable[[Any], None]] = ()) -> None:
+    """``rangeteach sim`` with its ``export`` action and ``actions`` of higher rooms (the
+    ``serve`` of ``common.sim_ros2``, which the simulator itself must not import)."""
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "sim", help="simulate a robot and write MCAP datasets", description=__doc__
     )
@@ -139,6 +147,11 @@ def register(subparsers: Any) -> None:
         help="fault: rotation of the true camera against its calibration",
     )
     parser.set_defaults(run=_run)
+    # Optional: plain `rangeteach sim ...` simulates to MCAP as it always did.
+    sub_actions = parser.add_subparsers(dest="sim_command", metavar="ACTION")
+    export.register(sub_actions)
+    for register_action in actions:
+        register_action(sub_actions)
 
 
 def _fault_overrides(args: argparse.Namespace) -> dict[str, Any]:

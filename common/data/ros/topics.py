@@ -25,13 +25,19 @@ import re
 from pathlib import Path
 from typing import Any, Self
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from common.data.ros.scans import PERSON_CLASSES
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 CAMERA_INFO_NAME = "camera_info"
 _UNNAMEABLE = re.compile(r"[^A-Za-z0-9_\-]")
+
+
+def absolute_topic(topic: str) -> str:
+    """A bag records fully qualified names: ``scan`` (as a ROS 2 node's setting says it) is
+    ``/scan`` there."""
+    return "/" + topic.strip().lstrip("/")
 
 
 class CameraTopics(BaseModel):
@@ -44,6 +50,11 @@ class CameraTopics(BaseModel):
     camera_info: str | None = Field(
         default=None, description="sensor_msgs/CameraInfo topic; None: camera_info beside it"
     )
+
+    @field_validator("detections", "camera_info")
+    @classmethod
+    def _absolute(cls, topic: str | None) -> str | None:
+        return None if topic is None else absolute_topic(topic)
 
     def info_topic(self) -> str:
         return self.camera_info or sibling_topic(self.detections, CAMERA_INFO_NAME)
@@ -67,6 +78,11 @@ class TopicMapping(BaseModel):
     person_classes: tuple[str, ...] = Field(default=PERSON_CLASSES, min_length=1)
     boxes_rectified: bool = False
     max_latency_s: float = Field(default=1.0, ge=0.0, le=60.0)
+
+    @field_validator("scan_topic", "odom_topic", "tf_static_topic")
+    @classmethod
+    def _absolute(cls, topic: str) -> str:
+        return absolute_topic(topic)
 
     @model_validator(mode="after")
     def _unique_cameras(self) -> Self:

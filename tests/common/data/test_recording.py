@@ -291,6 +291,9 @@ def test_camera_flags_parse_and_bad_ones_say_what_is_wrong() -> None:
     assert parse_camera("front=/a/dets") == CameraTopics(name="front", detections="/a/dets")
     assert parse_camera("front=/a/dets:/a/info").info_topic() == "/a/info"
     assert parse_camera("front=/a/dets").info_topic() == "/a/camera_info"
+    # Relative names, as a ROS 2 node's settings give them, are the bag's absolute ones.
+    assert parse_camera("front=a/dets:a/info").info_topic() == "/a/info"
+    assert TopicMapping(scan_topic="scan").scan_topic == "/scan"
     with pytest.raises(ValueError, match="NAME=DETECTIONS_TOPIC"):
         parse_camera("/a/dets")
     twice = (parse_camera("front=/a/dets"), parse_camera("front=/b/dets"))

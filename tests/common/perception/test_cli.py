@@ -51,6 +51,6 @@ def test_eval_reads_bags_beside_datasets_and_says_when_none_has_truth(
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["frames"] == 15  # a ROS bag carries no ground truth: only the dataset's count
     assert main([*model, "--data", str(tmp_path / "bag")]) == 2
-    assert "no frame in these files has ground truth" in capsys.readouterr().err
+    assert "has ground truth to evaluate against" in capsys.readouterr().err
     assert main([*model, "--data", str(tmp_path / "bag"), "--scan-topic", "/laser"]) == 2
     assert "no LaserScan topic /laser" in capsys.readouterr().err

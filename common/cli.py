@@ -2,6 +2,7 @@
 
     rangeteach sim [export]                         common/sim/cli.py, common/sim/export.py
     rangeteach sim serve                            common/sim_ros2/cli.py
+    rangeteach convert                              common/data/cli.py
     rangeteach eval                                 common/perception/cli.py
     rangeteach models import-reference              common/perception/cli.py
     rangeteach models list|show|rollback|pin|unpin  common/wire/cli.py
@@ -26,6 +27,7 @@ from functools import partial
 from importlib.metadata import entry_points
 from typing import Any
 
+from common.data import cli as data_cli
 from common.data.mcaplog import DatasetError
 from common.perception import cli as perception_cli
 from common.sim import cli as sim_cli
@@ -59,6 +61,7 @@ def register_models(subparsers: Any) -> None:
 def commands() -> dict[str, Register]:
     """Every sub-command by name: common's own, then the entry points of the other packages."""
     found: dict[str, Register] = {
+        "convert": data_cli.register_convert,
         "eval": perception_cli.register_eval,
         "models": register_models,
         "sim": partial(sim_cli.register, actions=(sim_ros2_cli.register_serve,)),

@@ -25,6 +25,7 @@ from common.config import ConfigError, load_config
 from common.data.dataset import DatasetError
 from common.data.ros.calibration import CalibrationError
 from common.data.ros.messages import RosDistro, RosTypes
+from common.data.ros.topics import parse_camera as bag_camera
 from common.perception.detector import Precision
 from common.shutdown import stop_on_signals
 from common.sim.scenarios import PRESET_NAMES
@@ -58,12 +59,13 @@ def open_source(
                 sequence_seconds=source.sequence_seconds,
                 tolerance_s=source.tolerance_s,
             )
-        case "replay":
+        case "replay" | "rosbag":
             return ReplaySource(
                 source.replay,
                 speed=source.speed,
                 loop=source.loop,
                 tolerance_s=source.tolerance_s,
+                topics=source.topics,
             )
         case "ros2":
             if ros_node is None or ros2 is None:
@@ -110,8 +112,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, help="YAML overrides (see deploy/edge.yaml)")
     p.add_argument("--robot", help="this robot's name (keys rt/robots/ROBOT/...)")
     p.add_argument("--channel", help="the model channel to follow")
-    p.add_argument("--source", choices=("sim", "replay", "ros2"))
-    p.add_argument("--replay", type=Path, nargs="+", metavar="FILE", help="MCAP files to replay")
+    p.add_argument("--source", choices=("sim", "replay", "ros2", "rosbag"))
+    p.add_argument("recordings", type=Path, nargs="*", help="replay, rosbag: what to play")
+    p.add_argument("--replay", type=Path, nargs="+", metavar="FILE", help="recordings to replay")
     p.add_argument("--loop", action="store_true", default=None, help="replay: start over")
     p.add_argument("--preset", choices=PRESET_NAMES, help="sim: the simulated robot")
     p.add_argument("--seed", type=int, help="sim")
@@ -126,7 +129,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--initial-model", type=Path, help="weights directory if nothing is cached")
     p.add_argument("--trusted-key", type=Path, nargs="+", metavar="PUB", help="Ed25519 PEM")
     p.add_argument("--precision", choices=get_args(Precision))
-    ros = p.add_argument_group("ROS 2 (--source ros2, and the ROS 2 outputs)")
+    # --scan-topic, --camera, --calibration and --mounting-height map a bag too (rosbag).
+    ros = p.add_argument_group("ROS 2 (--source ros2 or rosbag, and the ROS 2 outputs)")
     ros.add_argument("--ros-domain", type=int, metavar="ID", help="ROS_DOMAIN_ID")
     ros.add_argument("--ros-namespace", metavar="NS")
     ros.add_argument("--ros-distro", choices=get_args(RosDistro), help="key format published")
@@ -149,7 +153,7 @@ def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "robot": args.robot,
         "channel": args.channel,
         "source.kind": args.source,
-        "source.replay": args.replay,
+        "source.replay": args.replay or args.recordings or None,
         "source.loop": args.loop,
         "source.preset": args.preset,
         "source.seed": args.seed,
@@ -172,6 +176,12 @@ def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "ros2.calibration": args.calibration,
         "ros2.mounting_height": args.mounting_height,
         "ros2.outputs.enabled": args.ros_outputs,
+        "source.topics.scan_topic": args.scan_topic,
+        "source.topics.cameras": (
+            None if args.camera is None else [bag_camera(c).model_dump() for c in args.camera]
+        ),
+        "source.topics.calibration": args.calibration,
+        "source.topics.mounting_height": args.mounting_height,
     }
     return given
 

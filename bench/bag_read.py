@@ -21,7 +21,7 @@ from common.data.recording import read_recording
 from common.data.ros.export import BagStorage, export_bag
 from common.data.ros.topics import TopicMapping
 from common.machine import cpu_features
-from common.sim.cli import write_sequence
+from common.sim.export import write_sequence
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import SequenceSimulator
 

@@ -9,6 +9,10 @@ format         what the path is                                         read by
                a bare ``.mcap`` (CDR channels) or ``.db3`` file, or a
                folder holding one of those without ``metadata.yaml``
 ``ros1``       a ROS 1 ``.bag`` file                                    ``common.data.ros.bag``
+``drow``       a DROW v2 sequence's ``.csv`` (with its ``.wp/.wc/.wa``)  ``common.data.drow``
+``jrdb``       a JRDB sequence: ``<split>_dataset/rosbags/<seq>.bag`` or  ``common.data.jrdb``
+               ``<split>_dataset/lasers/<seq>/`` (labels and detections
+               read from the dataset's own folders)
 =============  ======================================================  =====================
 
 The format comes from the path and the file's first bytes, never from a flag.
@@ -28,18 +32,21 @@ from pathlib import Path
 from typing import Literal, Self
 
 from common.data.dataset import TOPIC_SCAN_RAW, FrameReader, open_dataset
+from common.data.drow import DrowReader, open_drow, read_drow
 from common.data.frame import Frame
+from common.data.jrdb import JrdbReader, open_jrdb, read_jrdb
 from common.data.mcaplog import MAGIC, DatasetError, McapLog
 from common.data.ros.bag import BagFrames, BagInfo, open_bag
 from common.data.ros.topics import TopicMapping
 from common.data.sensors import Rig
 
-RecordingFormat = Literal["rangeteach", "rosbag2", "ros1"]
+RecordingFormat = Literal["rangeteach", "rosbag2", "ros1", "drow", "jrdb"]
 
 SQLITE_MAGIC = b"SQLite format 3\x00"
 ROS1_MAGIC = b"#ROSBAG V2.0"
 CDR_ENCODING = "cdr"
 _ROSBAG2_SUFFIXES = (".mcap", ".db3")
+DROW_SUFFIX = ".csv"
 
 
 @dataclass(frozen=True)
@@ -58,6 +65,10 @@ class RecordingInfo:
 def detect_format(path: str | os.PathLike[str]) -> tuple[RecordingFormat, Path]:
     """The format of ``path`` and the path its reader opens; DatasetError naming it if none."""
     path = Path(path)
+    if _is_jrdb_sequence(path):
+        return "jrdb", path
+    if path.suffix == DROW_SUFFIX:
+        return "drow", path
     if path.is_dir():
         return "rosbag2", _bag_in_folder(path)
     try:
@@ -75,6 +86,15 @@ def detect_format(path: str | os.PathLike[str]) -> tuple[RecordingFormat, Path]:
         f"{path} is no recording rangeteach reads: neither rangeteach's MCAP, a rosbag2 "
         "(folder, .mcap, .db3) nor a ROS 1 .bag"
     )
+
+
+def _is_jrdb_sequence(path: Path) -> bool:
+    """A bag or a prepared lasers folder inside a JRDB ``<split>_dataset`` layout."""
+    in_layout = (
+        path.parent.name in ("rosbags", "lasers")
+        and (path.parent.parent / "labels" / "labels_3d").is_dir()
+    )
+    return in_layout and (path.suffix == ".bag" or path.is_dir())
 
 
 def _bag_in_folder(path: Path) -> Path:
@@ -119,6 +139,9 @@ def open_recording(
     if format_ == "rangeteach":
         dataset = open_dataset(target)
         return RecordingInfo(path, format_, dataset.rig, dataset.info, dataset.salvaged)
+    if format_ in ("drow", "jrdb"):
+        public = open_drow(target) if format_ == "drow" else open_jrdb(target)
+        return RecordingInfo(path, format_, public.rig, public.info)
     bag = open_bag(target, topics)
     storage = "ros1" if bag.format == "ros1" else _storage_of(target)
     return RecordingInfo(
@@ -150,8 +173,12 @@ class RecordingReader(Iterator[Frame]):
         causal: bool = True,
     ) -> None:
         self.info = open_recording(path, topics)
-        self._reader: FrameReader | BagFrames
-        if self.info.bag is None:
+        self._reader: FrameReader | BagFrames | DrowReader | JrdbReader
+        if self.info.format == "drow":
+            self._reader = read_drow(path)
+        elif self.info.format == "jrdb":
+            self._reader = read_jrdb(path)
+        elif self.info.bag is None:
             self._reader = FrameReader(path, tolerance_s=tolerance_s, causal=causal)
         else:
             self._reader = BagFrames(

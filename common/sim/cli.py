@@ -1,7 +1,8 @@
 """``rangeteach sim``: simulate sequences of a preset and write them as MCAP datasets.
 
-``rangeteach sim export`` writes them in the public datasets' layouts instead
-(``common.sim.export``).
+``rangeteach sim export`` writes them in the public datasets' layouts or as a rosbag2
+instead (``common.sim.export``); ``rangeteach sim serve`` runs the simulated robot as a ROS 2
+robot (``common.sim_ros2``).
 """
 
 from __future__ import annotations
@@ -17,17 +18,15 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import deep_merge, load_config
-from common.data.dataset import DatasetWriter
 from common.data.frame import Frame
 from common.data.frame_plot import plot_frame
 from common.sim import export
+from common.sim.export import write_sequence
 from common.sim.scenarios import PRESET_NAMES, Preset, PresetName, preset
 from common.sim.simulation import (
     Record,
-    ScanRecord,
     SequenceSimulator,
     frames_from_records,
-    record_stamp,
 )
 from common.sim.stats import DatasetStats
 
@@ -56,18 +55,6 @@ def resolve_preset(config: SimConfig) -> Preset:
 
 def sequence_path(out: Path, config: SimConfig, sequence: int) -> Path:
     return out / f"{config.preset}-seed{config.seed}-seq{sequence:03d}.mcap"
-
-
-def write_sequence(path: Path, preset: Preset, records: list[Record], info: dict[str, str]) -> None:
-    # Simulated data is reproducible from its seed: rerunning replaces it.
-    with DatasetWriter(path, preset.rig, info, overwrite=True) as writer:
-        for record in sorted(records, key=record_stamp):
-            if isinstance(record, ScanRecord):
-                writer.write_scan(record.scan)
-                writer.write_odometry(record.odometry)
-                writer.write_truth(record.truth)
-            else:
-                writer.write_boxes(record)
 
 
 def run_config(config: SimConfig) -> DatasetStats:

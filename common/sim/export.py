@@ -6,8 +6,11 @@ degrees, 224.5 degrees from first to last beam, 37 cm). ``--format jrdb`` writes
 ``OUT/<split>_dataset/`` (OUT plays the JRDB root: ROS 1 bags, the prepared lasers and
 every json file, ``common.data.jrdb``) from the ``jrdb-like`` robot, its merged scan put
 on the release's bearings ``linspace(-pi, pi, 1091)`` (the preset's 1091 beams are
-2 pi / 1091 apart, which the prepared layout could not say). Each format's writer lives
-beside its reader in ``common.data``; the tests read these files back frame for frame.
+2 pi / 1091 apart, which the prepared layout could not say). ``--format rosbag2
+[--preset P]`` writes ``OUT/<name>/`` as ``rangeteach convert`` does (a rosbag2 MCAP folder
+of standard ROS 2 messages, ``common.data.ros.export``; its ``calibration.yaml`` beside).
+Each format's writer lives beside its reader in ``common.data``; the tests read these
+files back frame for frame.
 """
 
 from __future__ import annotations
@@ -16,21 +19,25 @@ import argparse
 import json
 import logging
 import math
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from common.data.dataset import DatasetWriter
 from common.data.drow import DROW_SPLITS, write_drow_sequence
 from common.data.frame import CameraBoxes, Frame
 from common.data.jrdb import write_jrdb_sequence
-from common.sim.scenarios import Preset, PresetName, drow_like, jrdb_like
-from common.sim.simulation import Record, ScanRecord, SequenceSimulator
+from common.data.ros.export import export_bag
+from common.sim.scenarios import PRESET_NAMES, Preset, PresetName, drow_like, jrdb_like, preset
+from common.sim.simulation import Record, ScanRecord, SequenceSimulator, record_stamp
 
 log = logging.getLogger("rangeteach.sim")
 
-ExportFormat = Literal["drow", "jrdb"]
-EXPORT_FORMATS: tuple[ExportFormat, ...] = ("drow", "jrdb")
+ExportFormat = Literal["drow", "jrdb", "rosbag2"]
+EXPORT_FORMATS: tuple[ExportFormat, ...] = ("drow", "jrdb", "rosbag2")
 JRDB_SPLITS = ("train", "test")
 
 
@@ -49,15 +56,18 @@ class ExportConfig(BaseModel):
     annotate_every: int = Field(
         default=1, ge=1, description="DROW: annotate every k-th scan (DROW itself: about 4)"
     )
+    preset: PresetName = Field(default="jrdb-like", description="rosbag2: the robot")
 
 
-def export_preset(fmt: ExportFormat) -> Preset:
-    """The simulated robot a format's data come from."""
+def export_preset(fmt: ExportFormat, rosbag_preset: PresetName = "jrdb-like") -> Preset:
+    """The simulated robot a format's data come from (a rosbag2 is of any preset)."""
     match fmt:
         case "drow":
             return drow_like()
         case "jrdb":
             return jrdb_on_release_bearings(jrdb_like())
+        case "rosbag2":
+            return preset(rosbag_preset)
 
 
 def jrdb_on_release_bearings(preset: Preset) -> Preset:
@@ -83,28 +93,32 @@ def split_directory(config: ExportConfig) -> Path:
             return config.out / config.split
         case "jrdb":
             return config.out / f"{config.split}_dataset"
+        case "rosbag2":
+            return config.out
 
 
 def export(config: ExportConfig) -> list[Path]:
     """Simulate and write every sequence; the paths a reader opens, one per sequence."""
     _check_split(config)
-    preset = export_preset(config.format)
+    robot = export_preset(config.format, config.preset)
     written = []
     for seq in range(config.first_sequence, config.first_sequence + config.sequences):
-        records = list(SequenceSimulator(preset, config.seed, seq).run(config.seconds))
-        name = sequence_name(preset.name, config.seed, seq)
-        written.append(_write(config, name, records))
+        records = list(SequenceSimulator(robot, config.seed, seq).run(config.seconds))
+        name = sequence_name(robot.name, config.seed, seq)
+        written.append(_write(config, robot, name, records))
         log.info("wrote %s (%s, %d records)", written[-1], config.format, len(records))
     return written
 
 
 def _check_split(config: ExportConfig) -> None:
+    if config.format == "rosbag2":
+        return  # a bag has no splits
     splits = DROW_SPLITS if config.format == "drow" else JRDB_SPLITS
     if config.split not in splits:
         raise ValueError(f"{config.format} splits are {splits}, got {config.split!r}")
 
 
-def _write(config: ExportConfig, name: str, records: list[Record]) -> Path:
+def _write(config: ExportConfig, robot: Preset, name: str, records: list[Record]) -> Path:
     scans = [r for r in records if isinstance(r, ScanRecord)]
     directory = split_directory(config)
     match config.format:
@@ -119,6 +133,30 @@ def _write(config: ExportConfig, name: str, records: list[Record]) -> Path:
                 directory, name, [r.scan for r in scans], [r.truth for r in scans], images
             )
             return files.bag
+        case "rosbag2":
+            # Through rangeteach's own file, as `rangeteach convert` makes a bag of any log.
+            directory.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=directory) as scratch:
+                own = Path(scratch) / f"{name}.mcap"
+                write_sequence(own, robot, records, {"preset": robot.name})
+                bag = directory / name
+                if bag.exists():
+                    shutil.rmtree(bag)  # simulated data is reproducible from its seed
+                export_bag([own], bag)
+            return bag
+
+
+def write_sequence(path: Path, preset: Preset, records: list[Record], info: dict[str, str]) -> None:
+    """Records as rangeteach's own dataset file (what ``rangeteach sim`` writes)."""
+    # Simulated data is reproducible from its seed: rerunning replaces it.
+    with DatasetWriter(path, preset.rig, info, overwrite=True) as writer:
+        for record in sorted(records, key=record_stamp):
+            if isinstance(record, ScanRecord):
+                writer.write_scan(record.scan)
+                writer.write_odometry(record.odometry)
+                writer.write_truth(record.truth)
+            else:
+                writer.write_boxes(record)
 
 
 def register(subparsers: Any) -> None:
@@ -130,6 +168,7 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument("out", type=Path, help="DROW: the DROW-data directory; JRDB: its root")
     parser.add_argument("--format", choices=EXPORT_FORMATS, required=True)
+    parser.add_argument("--preset", choices=PRESET_NAMES, default="jrdb-like", help="rosbag2")
     parser.add_argument("--sequences", type=int, default=2)
     parser.add_argument("--first-sequence", type=int, default=0)
     parser.add_argument("--seconds", type=float, default=30.0)
@@ -151,6 +190,7 @@ def _run(args: argparse.Namespace) -> int:
         seed=args.seed,
         split=args.split,
         annotate_every=args.annotate_every,
+        preset=args.preset,
     )
     paths = export(config)
     print(json.dumps({"format": config.format, "sequences": [str(p) for p in paths]}, indent=2))

@@ -11,7 +11,7 @@ from pydantic import ValidationError
 from common.data.recording import read_recording
 from common.data.ros.export import export_bag
 from common.data.ros.topics import TopicMapping
-from common.sim.cli import write_sequence
+from common.sim.export import write_sequence
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import SequenceSimulator
 from edge.main import open_source, resolve_config

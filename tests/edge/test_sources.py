@@ -12,7 +12,7 @@ import pytest
 
 from common.data.dataset import DatasetError, read_frames
 from common.data.frame import Frame
-from common.sim.cli import write_sequence
+from common.sim.export import write_sequence
 from common.sim.scenarios import Faults, Preset, budget_robot, drow_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
 from edge.sources import ReplaySource, SimSource, Source, SourceFrame

@@ -13,7 +13,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from common.cli import main
 from common.data.frame import VISIBLE_MIN_POINTS
 from common.perception.comparison import FrameDetections, PairedComparison
-from common.sim.cli import write_sequence
+from common.sim.export import write_sequence
 from common.sim.scenarios import budget_robot
 from common.sim.simulation import SequenceSimulator
 from common.wire.messages import RoundProgress

@@ -15,7 +15,7 @@ from common.data.ros.export import export_bag
 from common.data.ros.topics import TopicMapping
 from common.data.runlog import TOPIC_EVENTS
 from common.perception.weights import load_weights
-from common.sim.cli import write_sequence
+from common.sim.export import write_sequence
 from common.sim.scenarios import drow_like, jrdb_like
 from common.sim.simulation import SequenceSimulator
 from common.wire.signing import write_keypair

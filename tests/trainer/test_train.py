@@ -19,7 +19,7 @@ from common.perception.detector import to_scan_frame
 from common.perception.models import ArchConfig
 from common.perception.pseudo_labels import pseudo_labels_for_frame
 from common.perception.weights import BeamOrder, ModelInfo, ScanGeometry, load_weights
-from common.sim.cli import write_sequence
+from common.sim.export import write_sequence
 from common.sim.scenarios import Preset, budget_robot, jrdb_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
 from trainer import cli

@@ -40,7 +40,7 @@ from common.data.ros.messages import (
 from common.data.ros.scans import detections_2d, laser_scan, odometry_msg
 from common.data.ros.topics import CameraTopics, TopicMapping, parse_camera
 from common.data.sensors import PinholeCamera, Rig
-from common.sim.cli import write_sequence
+from common.sim.export import write_sequence
 from common.sim.scenarios import Preset, drow_like, jrdb_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
 

@@ -32,6 +32,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import load_config
+from common.data.runlog import coverage
 from common.wire import keys
 from common.wire.bus import ZenohSettings, open_session
 from common.wire.messages import (
@@ -46,7 +47,6 @@ from demo.budget import DemoPlan, Speeds, measure_speeds, plan_demo
 from demo.report import (
     HeldOut,
     VersionScore,
-    edge_coverage,
     heldout_frames,
     plot_versions,
     round_table,
@@ -453,7 +453,7 @@ def run(config: DemoConfig) -> int:
 
 def report(config: DemoConfig, demo: DemoRun, scores: list[VersionScore], sizing: Sizing) -> int:
     versions, rounds = version_table(demo.listing, scores), round_table(demo.rounds)
-    coverage = edge_coverage(config.out / "edge" / "logs")
+    detected = coverage(config.out / "edge" / "logs")
     print(versions + "\n\n" + rounds)
     (config.out / "versions.md").write_text(versions + "\n\n" + rounds + "\n")
     plot_versions(scores, config.out / "ap_per_version.png")
@@ -467,14 +467,14 @@ def report(config: DemoConfig, demo: DemoRun, scores: list[VersionScore], sizing
         "machine": sizing.speeds.model_dump(),
         "plan": sizing.plan.model_dump(),
         "held_out_frames": config.held_out.frames,
-        "edge": coverage.as_json(),
+        "edge": detected.as_json(),
     }
     (config.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"\nAP0.5 on held-out ground truth: shipped {shipped:.1f} -> latest {final:.1f} "
           f"({final - shipped:+.1f} points)")  # fmt: skip
     print("timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
-    print(f"the edge detected {coverage.detected} of the robot's {coverage.scans} scans "
-          f"({coverage.rate:.1%})")  # fmt: skip
+    print(f"the edge detected {detected.detected} of the robot's {detected.scans} scans "
+          f"({detected.rate:.1%})")  # fmt: skip
     print(sizing.summary())
     print(f"MCAP logs: {config.out}/edge/logs, {config.out}/trainer/logs; plot "
           f"{config.out}/ap_per_version.png")  # fmt: skip

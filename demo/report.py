@@ -13,10 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from common.data.dataset import TOPIC_SCAN_RAW
 from common.data.frame import Frame, GroundTruth
-from common.data.mcaplog import McapLog
-from common.data.runlog import TOPIC_DETECTIONS
 from common.figures import save_figure
 from common.perception.cli import detect_frames
 from common.perception.detector import LoadedModel, prepare_model
@@ -171,32 +168,3 @@ def plot_versions(scores: Sequence[VersionScore], path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     save_figure(fig, path)
-
-
-@dataclass(frozen=True)
-class EdgeCoverage:
-    """How many of the robot's scans the edge detected on, from its own MCAP run log."""
-
-    scans: int
-    detected: int
-
-    @property
-    def rate(self) -> float:
-        return self.detected / self.scans if self.scans else 0.0
-
-    def as_json(self) -> dict[str, float | int]:
-        return {"scans": self.scans, "detected": self.detected, "rate": round(self.rate, 4)}
-
-
-def edge_coverage(log_dir: Path) -> EdgeCoverage:
-    """Scans logged (every scan the edge received) and detections logged (one per detected
-    scan) over every segment of the edge's run log."""
-    scans = detected = 0
-    for path in sorted(log_dir.glob("*.mcap")):
-        with McapLog(path) as log:
-            for message in log.messages((TOPIC_SCAN_RAW, TOPIC_DETECTIONS)):
-                if message.topic == TOPIC_SCAN_RAW:
-                    scans += 1
-                else:
-                    detected += 1
-    return EdgeCoverage(scans, detected)

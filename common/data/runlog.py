@@ -35,9 +35,9 @@ from typing import Any, Self
 import numpy as np
 import orjson
 
-from common.data.dataset import JSON_ENCODING, DatasetWriter
+from common.data.dataset import JSON_ENCODING, TOPIC_SCAN_RAW, DatasetWriter
 from common.data.frame import Frame
-from common.data.mcaplog import McapWriter, SchemaSpec
+from common.data.mcaplog import McapLog, McapWriter, SchemaSpec
 from common.data.sensors import Rig
 from common.names import check_name
 
@@ -456,3 +456,29 @@ def _size(path: Path) -> int:
         return os.stat(path).st_size
     except FileNotFoundError:
         return 0
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """How many of the robot's scans a run log's edge detected on."""
+
+    scans: int  # every scan the edge received (``/scan/raw``)
+    detected: int  # one ``/detections`` message per detected scan
+
+    @property
+    def rate(self) -> float:
+        return self.detected / self.scans if self.scans else 0.0
+
+    def as_json(self) -> dict[str, float | int]:
+        return {"scans": self.scans, "detected": self.detected, "rate": round(self.rate, 4)}
+
+
+def coverage(log_dir: Path) -> Coverage:
+    """Scans and detections logged over every finished segment of a run log's directory."""
+    scans = detected = 0
+    for path in sorted(log_dir.glob("*.mcap")):
+        with McapLog(path) as log:
+            for message in log.messages((TOPIC_SCAN_RAW, TOPIC_DETECTIONS)):
+                scans += message.topic == TOPIC_SCAN_RAW
+                detected += message.topic == TOPIC_DETECTIONS
+    return Coverage(scans, detected)

@@ -17,7 +17,7 @@ import pytest
 from common.data.dataset import open_dataset, read_frames
 from common.data.frame import Frame
 from common.data.mcaplog import McapLog
-from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS, RunLog
+from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS, RunLog, coverage
 from common.data.sensors import Rig
 from common.sim.scenarios import preset
 from common.sim.simulation import simulate_frames
@@ -221,3 +221,17 @@ def test_a_crash_mid_segment_is_salvaged(tmp_path: Path) -> None:
     salvaged = list(read_frames(part))
     assert len(salvaged) == int(done.stdout)
     assert open_dataset(part).salvaged
+
+
+def test_coverage_counts_the_scans_received_and_the_scans_detected(
+    recording: tuple[Rig, list[Frame]], tmp_path: Path
+) -> None:
+    rig, frames = recording
+    with RunLog(tmp_path, "edge", rig, max_bytes=1 << 20) as log:
+        for i, frame in enumerate(frames[:9]):
+            log.write_frame(frame)
+            if i % 3 == 0:  # the detector took every third scan
+                log.write_detections(frame.scan.stamp_ns, np.zeros((0, 2)), np.zeros(0), 1)
+    counted = coverage(tmp_path)
+    assert (counted.scans, counted.detected) == (9, 3) and counted.rate == pytest.approx(1 / 3)
+    assert coverage(tmp_path / "nothing").rate == 0.0

@@ -35,7 +35,6 @@ import logging
 import math
 import os
 import struct
-from collections import Counter
 from collections.abc import Callable, Generator, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -53,6 +52,7 @@ from common.data.mcaplog import ChannelInfo, McapLog, McapWriter, SchemaSpec
 from common.data.mcaplog import DatasetError as DatasetError  # re-exported: readers catch it here
 from common.data.protobuf import PROTOBUF_ENCODING, protobuf_schema
 from common.data.sensors import Rig
+from common.data.stream import FrameStream
 from common.data.sync import FrameAssembler
 
 _log = logging.getLogger(__name__)
@@ -673,7 +673,7 @@ def _describe(log: McapLog) -> DatasetInfo:
     return DatasetInfo(log.path, rig, dataset, channels, log.message_counts(), log.salvaged)
 
 
-class FrameReader(Iterator[Frame]):
+class FrameReader(FrameStream):
     """Time-ordered Frames of one dataset file, streamed with bounded buffers.
 
     Each scan gets, per camera, the boxes paired by ``common.data.sync`` (with their truth
@@ -687,17 +687,7 @@ class FrameReader(Iterator[Frame]):
         if not tolerance_s >= 0:
             raise ValueError(f"tolerance_s must be >= 0, got {tolerance_s}")
         self.info = open_dataset(path)
-        self.skipped: Counter[str] = Counter()
-        self._frames = self._stream(round(tolerance_s * 1e9), causal)
-
-    def __iter__(self) -> Self:
-        return self
-
-    def __next__(self) -> Frame:
-        return next(self._frames)
-
-    def close(self) -> None:
-        self._frames.close()
+        super().__init__(self._stream(round(tolerance_s * 1e9), causal))
 
     def _stream(self, tolerance_ns: int, causal: bool) -> Generator[Frame, None, None]:
         cameras = [c.name for c in self.info.rig.cameras]

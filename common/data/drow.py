@@ -30,11 +30,10 @@ import bisect
 import logging
 import math
 import os
-from collections import Counter
 from collections.abc import Generator, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Self
+from typing import Literal
 
 import numpy as np
 import orjson
@@ -42,6 +41,7 @@ import orjson
 from common.data.frame import Frame, GroundTruth, Odometry, Scan, count_points_near
 from common.data.mcaplog import DatasetError
 from common.data.sensors import LidarSpec, Rig, scan_points_3d
+from common.data.stream import FrameStream
 from common.data.textfields import ns_to_seconds, seconds_to_ns
 
 _log = logging.getLogger(__name__)
@@ -206,7 +206,7 @@ def annotation_files(csv: Path) -> tuple[Path, ...]:
     return tuple(csv.with_suffix(s) for s in ANNOTATION_SUFFIXES)
 
 
-class DrowReader(Iterator[Frame]):
+class DrowReader(FrameStream):
     """Frames of one DROW sequence in file order; drops are counted in ``skipped``.
 
     ``skipped`` keys: ``scan lines``, ``annotation lines``, ``odometry lines``,
@@ -224,17 +224,7 @@ class DrowReader(Iterator[Frame]):
         if limit is not None and limit < 1:
             raise ValueError(f"limit must be >= 1, got {limit}")
         self.info = open_drow(path)
-        self.skipped: Counter[str] = Counter()
-        self._frames = self._stream(frames, limit)
-
-    def __iter__(self) -> Self:
-        return self
-
-    def __next__(self) -> Frame:
-        return next(self._frames)
-
-    def close(self) -> None:
-        self._frames.close()
+        super().__init__(self._stream(frames, limit))
 
     def _stream(self, selection: FrameSelection, limit: int | None) -> Generator[Frame, None, None]:
         people = self._annotations()

@@ -39,11 +39,10 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections import Counter
 from collections.abc import Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Self
+from typing import Any, Literal
 
 import numpy as np
 import orjson
@@ -52,6 +51,7 @@ from common.data.drow import person_truth
 from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Scan
 from common.data.mcaplog import DatasetError
 from common.data.sensors import CylindricalCamera, LidarSpec, Rig, mount_camera
+from common.data.stream import FrameStream
 from common.data.textfields import NS, ns_to_seconds, seconds_to_ns, seconds_value_to_ns
 
 _log = logging.getLogger(__name__)
@@ -545,7 +545,7 @@ def open_jrdb(path: str | os.PathLike[str]) -> JrdbInfo:
     return JrdbInfo(Path(path), jrdb_rig(lidar), info, files, source)
 
 
-class JrdbReader(Iterator[Frame]):
+class JrdbReader(FrameStream):
     """Frames of one JRDB sequence in time order (module doc); drops counted in ``skipped``.
 
     ``skipped`` keys: ``labels`` (a cloud's malformed labels: its scan has no truth),
@@ -564,17 +564,7 @@ class JrdbReader(Iterator[Frame]):
         if limit is not None and limit < 1:
             raise ValueError(f"limit must be >= 1, got {limit}")
         self.info = open_jrdb(path)
-        self.skipped: Counter[str] = Counter()
-        self._frames = self._stream(frames, limit)
-
-    def __iter__(self) -> Self:
-        return self
-
-    def __next__(self) -> Frame:
-        return next(self._frames)
-
-    def close(self) -> None:
-        self._frames.close()
+        super().__init__(self._stream(frames, limit))
 
     def _scans(self) -> list[LaserScan]:
         files = self.info.files

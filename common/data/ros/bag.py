@@ -23,7 +23,7 @@ from collections.abc import Callable, Generator, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Self
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import ValidationError
@@ -53,6 +53,7 @@ from common.data.ros.messages import (
 from common.data.ros.scans import boxes_from_detections, odometry_from_msg, scan_from_laser_scan
 from common.data.ros.topics import CameraTopics, TopicMapping, camera_name_of, topic_as_name
 from common.data.sensors import CameraModel, LidarSpec, Rig
+from common.data.stream import FrameStream
 from common.data.sync import FrameAssembler
 
 _log = logging.getLogger(__name__)
@@ -374,7 +375,7 @@ def _camera(
 # ---------------------------------------------------------------- reading
 
 
-class BagFrames(Iterator[Frame]):
+class BagFrames(FrameStream):
     """Time-ordered Frames of a ROS recording (see the module doc); ``skipped`` per topic."""
 
     def __init__(
@@ -389,17 +390,7 @@ class BagFrames(Iterator[Frame]):
         if not tolerance_s >= 0:
             raise ValueError(f"tolerance_s must be >= 0, got {tolerance_s}")
         self.info = info or open_bag(path, mapping)
-        self.skipped: Counter[str] = Counter()
-        self._frames = self._stream(round(tolerance_s * NS), causal)
-
-    def __iter__(self) -> Self:
-        return self
-
-    def __next__(self) -> Frame:
-        return next(self._frames)
-
-    def close(self) -> None:
-        self._frames.close()
+        super().__init__(self._stream(round(tolerance_s * NS), causal))
 
     def _stream(self, tolerance_ns: int, causal: bool) -> Generator[Frame, None, None]:
         info, mapping = self.info, self.info.mapping

@@ -3,7 +3,8 @@
 Zenoh callbacks only queue the raw samples (bounded: the oldest is dropped and counted);
 ``read`` decodes them on the agent's source thread. A scan waits for the boxes of its time
 (each camera's boxes arrive in stamp order, so once a camera delivered a box stamped at or
-after the scan, nothing closer can come), at most ``box_wait_s``; then every camera's
+after the scan, nothing closer can come), at most ``box_wait_s``, and not for a camera
+silent for a second; then every camera's
 nearest box within the tolerance is paired with it, the offline pairing rule
 (``common.data.sync.pair_by_time``, non-causal), and the frame leaves.
 
@@ -59,6 +60,7 @@ _log = logging.getLogger("rangeteach.edge.ros2")
 NS = 1_000_000_000
 BOX_HISTORY_S = 2.0  # camera boxes kept for pairing, behind the newest scan
 MAX_PENDING_SCANS = 32  # scans waiting for boxes; more means the cameras stopped
+CAMERA_SILENT_S = 1.0  # a camera without boxes this long is not waited for
 PROBLEM_GRACE_S = 2.0  # a calibration problem lasting this long is logged (once)
 
 
@@ -84,6 +86,7 @@ class Ros2Source(Source):
         self.drops = DropCounter("ros2 source")
         self._pending: deque[tuple[Scan, float]] = deque()  # (scan, monotonic s when heard)
         self._boxes: dict[str, deque[CameraBoxes]] = {c.name: deque() for c in config.cameras}
+        self._boxes_heard: dict[str, float] = {}  # camera -> monotonic s of its last message
         self._intrinsics: dict[str, Intrinsics] = {}
         self._tf = TfTree()
         self._odometry: Odometry | None = None
@@ -224,6 +227,7 @@ class Ros2Source(Source):
         self._pending.append((scan, time.monotonic()))
 
     def _take_boxes(self, boxes: CameraBoxes) -> None:
+        self._boxes_heard[boxes.camera] = time.monotonic()
         buffer = self._boxes[boxes.camera]
         if buffer and boxes.stamp_ns < buffer[-1].stamp_ns:
             self.drops.drop("boxes_out_of_order", f"camera {boxes.camera!r}")
@@ -236,9 +240,8 @@ class Ros2Source(Source):
         if not self._pending:
             return None
         scan, heard = self._pending[0]
-        waiting = any(
-            not buffer or buffer[-1].stamp_ns < scan.stamp_ns for buffer in self._boxes.values()
-        )
+        newest = {name: buffer[-1].stamp_ns for name, buffer in self._boxes.items() if buffer}
+        waiting = boxes_may_come(scan.stamp_ns, newest, self._boxes_heard, now)
         if waiting and now - heard < self._wait_s:
             return None
         self._pending.popleft()
@@ -364,3 +367,19 @@ class Ros2Source(Source):
 def intrinsics_key(intrinsics: Intrinsics) -> Intrinsics:
     """The intrinsics without the stamp: a CameraInfo repeated at 15 Hz changes nothing."""
     return replace(intrinsics, stamp_ns=0)
+
+
+def boxes_may_come(
+    scan_stamp_ns: int, newest: dict[str, int], heard: dict[str, float], now: float
+) -> bool:
+    """Whether a camera may still send boxes closer to the scan than those it sent.
+
+    Each camera's boxes come in stamp order: once its newest box is stamped at or after the
+    scan, nothing closer can follow. A camera silent for ``CAMERA_SILENT_S`` (its detector
+    down) is not waited for, so its silence costs the scans no latency.
+    """
+    return any(
+        newest.get(camera, -1) < scan_stamp_ns
+        for camera, last in heard.items()
+        if now - last < CAMERA_SILENT_S
+    )

@@ -45,6 +45,7 @@ from edge.agent import EdgeAgent, EdgeStats
 from edge.config import EdgeConfig, Ros2Config, Ros2Outputs, SourceConfig
 from edge.main import open_source, resolve_config, ros_node
 from edge.sources.base import SourceError
+from edge.sources.ros2 import CAMERA_SILENT_S, boxes_may_come
 from tests.edge.ros2_robot import robot_session, ros2_cameras
 from tests.edge.stub_trainer import Keys, StubTrainer, edge_config
 from tests.edge.tiny_models import tiny_model
@@ -323,3 +324,13 @@ def test_the_calibration_yaml_wins_over_tf_and_gives_a_panorama_no_camera_info_d
         front, pano_camera = keyframe.rig.cameras
         assert front.T_camera_lidar == turned  # the YAML's, not /tf_static's
         assert pano_camera == panorama.rig.cameras[0]
+
+
+def test_a_scan_waits_only_for_cameras_that_are_alive_and_behind_it() -> None:
+    heard = {"front": 100.0, "rear": 100.0}
+    assert boxes_may_come(50, {"front": 60, "rear": 40}, heard, now=100.2)  # rear is behind
+    assert not boxes_may_come(50, {"front": 60, "rear": 50}, heard, now=100.2)  # both past it
+    assert boxes_may_come(50, {"front": 60}, heard, now=100.2)  # rear sent nothing yet
+    silent = 100.0 + CAMERA_SILENT_S
+    assert not boxes_may_come(50, {"front": 60, "rear": 40}, {**heard, "rear": 0.0}, now=silent)
+    assert not boxes_may_come(50, {}, {}, now=0.0)  # no camera ever heard: no wait

@@ -28,6 +28,7 @@ from common.data.ros.messages import (
     HUMBLE_TYPE_HASH,
     LASER_SCAN,
     MARKER_ARRAY,
+    ODOMETRY,
     POSE_ARRAY,
     TF_MESSAGE,
     RosDistro,
@@ -218,7 +219,7 @@ def _uncalibrated_and_detected(stats: EdgeStats) -> bool:
 def test_garbage_on_every_ros2_topic_is_counted_and_the_edge_keeps_detecting(
     tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys
 ) -> None:
-    config = ros2_edge_config(tmp_path, zenoh_link, signing_keys)
+    config = ros2_edge_config(tmp_path, zenoh_link, signing_keys, odometry_topic="odom")
     types = RosTypes()
     nan_scan = Scan(1, "laser", 0.0, 0.0157, 0.1, 10.0, np.full(400, np.nan, dtype=np.float32))
     empty_scan = Scan(2, "laser", 0.0, 0.0157, 0.1, 10.0, np.zeros(0, dtype=np.float32))
@@ -236,6 +237,7 @@ def test_garbage_on_every_ros2_topic_is_counted_and_the_edge_keeps_detecting(
             ("front/detections", DETECTION_2D_ARRAY),
             ("front/camera_info", CAMERA_INFO),
             ("/tf_static", TF_MESSAGE),
+            ("odom", ODOMETRY),
         ):
             robot.put_raw(topic, msgtype, b"\x00\x01\x00\x00garbage")
             robot.put_raw(topic, msgtype, b"not even cdr")
@@ -245,7 +247,7 @@ def test_garbage_on_every_ros2_topic_is_counted_and_the_edge_keeps_detecting(
         robot.put_raw(
             "front/detections", DETECTION_2D_ARRAY, types.encode(wrong, DETECTION_2D_ARRAY)
         )
-        assert wait_until(lambda: sum(_invalid(agent.stats()).values()) >= 10, 10)
+        assert wait_until(lambda: sum(_invalid(agent.stats()).values()) >= 12, 10)
         detected = agent.stats().scans_detected
         assert wait_until(lambda: agent.stats().scans_detected >= detected + 3, 20)
         stats = agent.stats()
@@ -254,6 +256,8 @@ def test_garbage_on_every_ros2_topic_is_counted_and_the_edge_keeps_detecting(
     assert invalid["source_scan_invalid"] >= 3  # two garbage payloads, the empty scan
     assert invalid["source_boxes_invalid"] >= 3  # ... and the box without area
     assert invalid["source_info_invalid"] >= 2 and invalid["source_tf_invalid"] >= 2
+    assert invalid["source_odom_invalid"] >= 2
+    assert stats.drops.get("source_odom_invalid", 0) < 10  # the robot's own odometry decodes
     assert stats.drops.get("source_scan_out_of_order", 0) >= 1  # the NaN scan's old stamp
 
 

@@ -53,6 +53,7 @@ def register_models(subparsers: Any) -> None:
     )
     actions = parser.add_subparsers(dest="models_command", required=True, metavar="ACTION")
     perception_cli.register_import_reference(actions)
+    perception_cli.register_export_onnx(actions)
     wire_cli.register_registry_actions(actions)
 
 

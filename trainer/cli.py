@@ -74,6 +74,7 @@ def register_train(subparsers: Any) -> None:
     )
     parser.add_argument("--config", type=Path, help="YAML overrides of TrainConfig")
     parser.add_argument("--arch", choices=ARCH_NAMES, help="with the release's arguments")
+    parser.add_argument("--width", type=int, help="the student's width (default 16)")
     parser.add_argument("--data", type=Path, nargs="+", help="MCAP datasets to train on")
     parser.add_argument("--labels", choices=get_args(LabelSource))
     parser.add_argument("--init", type=Path, help="weights directory to start from")
@@ -116,6 +117,11 @@ def _run_train(args: argparse.Namespace) -> int:
     if args.arch is not None:
         arch = release_arch(args.arch, _is_panoramic(open_dataset(config.data[0]).rig.lidar))
         config = TrainConfig.model_validate({**config.model_dump(), "arch": arch})
+    if args.width is not None:
+        if config.arch.name != "student":
+            raise ValueError(f"--width sets the student's width, not {config.arch.name}'s")
+        arch_args = {**config.arch.model_dump(), "width": args.width}
+        config = TrainConfig.model_validate({**config.model_dump(), "arch": arch_args})
     log.info("resolved config: %s", config.model_dump_json())
     data = [load_recording(p) for p in config.data]
     val = [load_recording(p) for p in config.val]

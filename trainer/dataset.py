@@ -16,6 +16,11 @@ ten-scan sequences and lets augmentation act on the scans.
 keeps a balanced sample of K points per scan (up to half positives) so that DROW3 trains
 on a CPU in minutes. Positives are then over-represented, which shifts scores but not
 their order, and so not the AP.
+
+A network over the whole scan (the student, ``network_input="ranges"``) takes the padded
+ranges (N,) of the newest scan instead of cutouts, and every beam's target: there
+``cutouts_per_scan`` keeps the same balanced K points in the loss and marks the others
+IGNORED, since the network still needs the whole scan around them.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from common.data.frame import Frame
 from common.data.sensors import Rig
 from common.perception.cutout import CutoutParams, scans_to_cutout
 from common.perception.detector import StreamKey, network_view
+from common.perception.models.checkpoints import NetworkInput
 from common.perception.pseudo_labels import PseudoLabelParams, PseudoLabels, pseudo_labels_for_frame
 from common.perception.weights import BeamOrder
 from trainer.corrections import LabelCorrections, correct_targets
@@ -69,6 +75,9 @@ class SampleConfig(BaseModel):
         None, gt=0, description="balanced sample of K points per scan (not the paper's: all)"
     )
     flip: bool = Field(False, description="mirror half of the samples left-right")
+    network_input: NetworkInput = Field(
+        "cutouts", description="what the network takes: cutouts, or the ranges (the student)"
+    )
     cutout: CutoutParams = CutoutParams()
     targets: TargetParams = TargetParams()
     pseudo_labels: PseudoLabelParams = PseudoLabelParams()
@@ -80,6 +89,8 @@ class SampleConfig(BaseModel):
     def _corrections_need_pseudo_labels(self) -> SampleConfig:
         if self.corrections.any and self.labels != "pseudo":
             raise ValueError("label corrections apply to pseudo-labels only")
+        if self.network_input == "ranges" and self.num_scans != 1:
+            raise ValueError("a network over the ranges takes one scan (num_scans 1)")
         return self
 
 
@@ -207,7 +218,7 @@ def _frame_targets(frame: Frame, view: NetworkView, rig: Rig, config: SampleConf
 
 
 class Sample(NamedTuple):
-    cutouts: np.ndarray  # (K, T, L) float32
+    cutouts: np.ndarray  # (K, T, L) float32; network_input "ranges": the ranges (K,)
     cls: np.ndarray  # (K,) int8
     reg: np.ndarray  # (K, 2) float32
 
@@ -267,7 +278,7 @@ class TrainingSet:
 
     @staticmethod
     def _points_per_sample(beams: int, config: SampleConfig) -> int:
-        if config.cutouts_per_scan is not None:
+        if config.cutouts_per_scan is not None and config.network_input == "cutouts":
             return config.cutouts_per_scan
         return min(beams, config.crop_points or beams)
 
@@ -288,9 +299,27 @@ class TrainingSet:
         scans, cls, reg = stream.ranges[history], stream.cls[frame], stream.reg[frame]
         if p.flip and rng.random() < FLIP_PROBABILITY:
             scans, cls, reg = mirror(scans, cls, reg)
+        if p.network_input == "ranges":
+            return self._ranges_sample(scans[-1], cls, reg, rng)
         cutouts = scans_to_cutout(scans, stream.phi, **p.cutout.model_dump())  # (N, T, L)
         points = self._choose_points(cls, rng)
         return Sample(cutouts[points], cls[points], reg[points])
+
+    def _ranges_sample(
+        self, ranges: np.ndarray, cls: np.ndarray, reg: np.ndarray, rng: np.random.Generator
+    ) -> Sample:
+        """The newest scan's ranges (K,) (a crop of K consecutive beams, or all), with the
+        loss on a balanced sample of its points when cutouts_per_scan is set."""
+        n, p = len(cls), self.config
+        if p.crop_points is not None and p.crop_points < n:
+            start = int(rng.integers(0, n - p.crop_points + 1))
+            ranges, cls, reg = (a[start : start + p.crop_points] for a in (ranges, cls, reg))
+        if p.cutouts_per_scan is not None:
+            chosen = balanced_points(cls, min(p.cutouts_per_scan, len(cls)), rng)
+            kept = np.full(len(cls), IGNORED, dtype=cls.dtype)
+            kept[chosen] = cls[chosen]
+            cls = kept
+        return Sample(np.ascontiguousarray(ranges), cls, np.ascontiguousarray(reg))
 
     def _choose_points(self, cls: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         n, p = len(cls), self.config

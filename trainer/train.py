@@ -123,9 +123,9 @@ class TrainConfig(BaseModel):
 
 def release_arch(name: ArchName, panoramic: bool) -> ArchConfig:
     """The release's arguments for data like these (SPEC 3: attention window 17 on
-    360-degree scans, wrapping at the seam; 11 otherwise)."""
-    if name == "drow3":
-        return ArchConfig.of("drow3")
+    360-degree scans, wrapping at the seam; 11 otherwise); the student's defaults."""
+    if name in ("drow3", "student"):
+        return ArchConfig.of(name)
     return ArchConfig.of("dr_spaam", window_size=17 if panoramic else 11, panoramic_scan=panoramic)
 
 
@@ -148,6 +148,7 @@ def resolve_schedule(config: TrainConfig) -> TrainSchedule:
 
 def sample_config(config: TrainConfig, schedule: TrainSchedule) -> SampleConfig:
     return SampleConfig(
+        network_input=config.arch.network_input,
         labels=config.labels,
         beam_order=config.beam_order,
         num_scans=schedule.num_scans,

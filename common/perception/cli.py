@@ -34,12 +34,13 @@ from common.perception.evaluation import (
 )
 from common.perception.evaluation_plot import plot_pr
 from common.perception.models.checkpoints import (
-    ARCH_NAMES,
+    RELEASE_ARCH_NAMES,
     ArchConfig,
     DRSPAAMParams,
     load_state,
     read_reference_checkpoint,
 )
+from common.perception.onnx_backend import BEAMS_AXIS, ONNX_FILE, ONNX_INFO_FILE, OPSET, write_onnx
 from common.perception.weights import BeamOrder, Manifest, ModelInfo, ScanGeometry, save_weights
 
 EVAL_DESCRIPTION = """\
@@ -119,7 +120,8 @@ def register_eval(subparsers: Any) -> None:
         "--precision",
         choices=get_args(Precision),
         default="auto",
-        help="inference path: auto (bf16 where the CPU has it), fp32, bf16, eager (reference)",
+        help="inference path: auto (bf16 where the CPU has it), fp32, bf16, eager (reference), "
+        "onnx (ONNX Runtime)",
     )
     parser.set_defaults(run=_run_eval)
 
@@ -208,7 +210,7 @@ def register_import_reference(actions: Any) -> None:
         description="Convert a release checkpoint (DROW3 or DR-SPAAM) to a weights directory.",
     )
     imp.add_argument("checkpoint", type=Path, metavar="CKPT", help="release .pth file")
-    imp.add_argument("--arch", choices=ARCH_NAMES, required=True)
+    imp.add_argument("--arch", choices=RELEASE_ARCH_NAMES, required=True)
     imp.add_argument("--out", type=Path, required=True, help="weights directory to write")
     arch = imp.add_argument_group("architecture (the release config's model.kwargs)")
     arch.add_argument("--dropout", type=float)
@@ -231,6 +233,28 @@ def register_import_reference(actions: Any) -> None:
     )
     imp.add_argument("--overwrite", action="store_true", help="replace a model in --out")
     imp.set_defaults(run=_run_import)
+
+
+def register_export_onnx(actions: Any) -> None:
+    """Add ``export-onnx`` to ``rangeteach models``' actions."""
+    exp: argparse.ArgumentParser = actions.add_parser(
+        "export-onnx",
+        help="write DIR/model.onnx for ONNX Runtime, TensorRT or OpenVINO",
+        description=(
+            f"Export a weights directory's network (DROW3 or the student) to DIR/{ONNX_FILE} "
+            f"and DIR/{ONNX_INFO_FILE}: opset {OPSET}, the beam count a dynamic axis "
+            f"'{BEAMS_AXIS}' (any LiDAR), the sigmoid included, cutouts and NMS left to the "
+            "caller. The edge's precision: onnx then runs that file."
+        ),
+    )
+    exp.add_argument("model", type=Path, metavar="DIR", help="weights directory")
+    exp.set_defaults(run=_run_export_onnx)
+
+
+def _run_export_onnx(args: argparse.Namespace) -> int:
+    info = write_onnx(args.model)
+    print(json.dumps({"out": str(args.model / ONNX_FILE), **info.model_dump(mode="json")}))
+    return 0
 
 
 def _arch_from_args(args: argparse.Namespace) -> ArchConfig:

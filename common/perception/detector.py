@@ -5,6 +5,9 @@ fed in the order the model was trained with, any ``angle_min`` works (the scan i
 re-centred on 0, which cutouts and the network cannot see: they are rotation
 invariant). DR-SPAAM's memory is kept across calls and reset when the scan geometry or
 the model changes. ``swap`` installs new weights between two calls without a pause.
+
+Networks take either a cutout per beam (DROW3, DR-SPAAM) or the scan's ranges (the
+student, ``LoadedModel.network_input``); post-processing is the same for all.
 """
 
 from __future__ import annotations
@@ -21,9 +24,11 @@ from common.data.frame import Scan
 from common.machine import CpuFeatures, cpu_features
 from common.perception.cutout import CutoutParams, sanitize_ranges, scans_to_cutout_torch
 from common.perception.detection import postprocess
-from common.perception.models import DROW3, DRSPAAM
-from common.perception.models.checkpoints import DRSPAAMParams
+from common.perception.models import DROW3, DRSPAAM, Network, Student
+from common.perception.models.checkpoints import DRSPAAMParams, NetworkInput
 from common.perception.models.fast import compile_for_inference
+from common.perception.models.student_fast import FastStudent
+from common.perception.onnx_backend import export_onnx, has_onnx, onnx_step, read_onnx
 from common.perception.weights import (
     ANGLE_TOLERANCE,
     BeamOrder,
@@ -47,12 +52,13 @@ class ScanDetections:
 
 
 class Runner(Protocol):
-    """Runs a network on one scan's cutouts; DR-SPAAM runners carry an explicit state."""
+    """Runs a network on one scan's input; DR-SPAAM runners carry an explicit state."""
 
     def __call__(
-        self, cutouts: torch.Tensor, state: torch.Tensor | None
+        self, x: torch.Tensor, state: torch.Tensor | None, /
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """cutouts (N, L) -> cls_prob (N,), reg (N, 2), new state (None when stateless)."""
+        """cutouts (N, L) or ranges (N,) -> cls_prob (N,), reg (N, 2), new state (None when
+        stateless)."""
         ...
 
 
@@ -65,6 +71,7 @@ class LoadedModel:
     beam_order: BeamOrder
     version: str
     panoramic_only: bool = False  # DR-SPAAM with wrapped attention needs a 360-degree scan
+    network_input: NetworkInput = "cutouts"  # the student takes the padded ranges (N,)
 
 
 class StreamKey(NamedTuple):
@@ -188,12 +195,15 @@ class Detector:
             )
         p = model.cutout
         ranges, phi, offset = network_view(scan, model.beam_order, p.padding_val)
-        r_t = torch.from_numpy(ranges).to(self._device)
-        phi_t = torch.from_numpy(phi).to(self._device)
-        cutouts = scans_to_cutout_torch(r_t.unsqueeze(0), phi_t, **p.model_dump())[:, 0]  # (N, L)
+        r_t = torch.from_numpy(ranges).to(self._device)  # (N,)
+        if model.network_input == "ranges":
+            x = r_t
+        else:
+            phi_t = torch.from_numpy(phi).to(self._device)
+            x = scans_to_cutout_torch(r_t.unsqueeze(0), phi_t, **p.model_dump())[:, 0]  # (N, L)
         state = self._carried_state(model, key)
         with torch.inference_mode():
-            prob, reg, new_state = model.runner(cutouts, state)
+            prob, reg, new_state = model.runner(x, state)
         self._state = None if new_state is None else (model, key, new_state)
         xy_net, scores, mask = postprocess(
             ranges, phi, prob.float().cpu().numpy(), reg.float().cpu().numpy(), self._min_dist
@@ -218,16 +228,17 @@ class Detector:
 
 
 def eager_runner(network: torch.nn.Module) -> Runner:
-    """The plain fp32 path: DROW3 on (1, N, 1, L); DR-SPAAM stepping its memory."""
+    """The plain fp32 path: DROW3 on (1, N, 1, L); DR-SPAAM stepping its memory; the
+    student on the ranges (1, N)."""
     network.eval()
 
     def run(
-        cutouts: torch.Tensor, state: torch.Tensor | None
+        x: torch.Tensor, state: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         if isinstance(network, DRSPAAM):
-            out = network.step(cutouts.unsqueeze(0), state)
+            out = network.step(x.unsqueeze(0), state)
             return out.cls_logits[0, :, 0].sigmoid(), out.reg[0], out.memory
-        res = network(cutouts[None, :, None, :])
+        res = network(x.unsqueeze(0) if isinstance(network, Student) else x[None, :, None, :])
         return res.cls_logits[0, :, 0].sigmoid(), res.reg[0], None
 
     return run
@@ -244,21 +255,23 @@ def loaded_model(
         beam_order=manifest.beam_order,
         version=version,
         panoramic_only=isinstance(arch, DRSPAAMParams) and arch.panoramic_scan,
+        network_input=manifest.arch.network_input,
     )
 
 
-Precision = Literal["auto", "fp32", "bf16", "eager"]
+# "onnx": the network under ONNX Runtime on the CPU (common/perception/onnx_backend.py).
+Precision = Literal["auto", "fp32", "bf16", "eager", "onnx"]
 
 
 def inference_dtype(
     precision: Precision, device: torch.device, cpu: CpuFeatures | None = None
 ) -> torch.dtype | None:
-    """The fast path's dtype; None means the plain eager fp32 network.
+    """The fast path's dtype; None means the plain eager fp32 network (or ONNX Runtime's).
 
     ``auto`` is bf16 on CUDA and on a CPU with native bf16 (``cpu``, detected when not
     given), fp32 elsewhere: emulated bf16 is several times slower than fp32.
     """
-    if precision == "eager":
+    if precision in ("eager", "onnx"):
         return None
     if precision == "fp32":
         return torch.float32
@@ -271,7 +284,17 @@ def inference_dtype(
 
 
 def fast_runner(network: torch.nn.Module, dtype: torch.dtype) -> Runner:
-    """The fast path (common/perception/models/fast.py) as a Runner."""
+    """The fast path (common/perception/models/fast.py; student_fast.py) as a Runner."""
+    if isinstance(network, Student):
+        student = FastStudent(network.eval(), dtype)
+
+        def run_student(
+            ranges: torch.Tensor, state: torch.Tensor | None
+        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+            out = student.step(ranges)
+            return out.cls_prob, out.reg, None
+
+        return run_student
     if not isinstance(network, DROW3 | DRSPAAM):
         raise TypeError(f"no fast path for {type(network).__name__}")
     fast = compile_for_inference(network.eval(), dtype)
@@ -297,10 +320,21 @@ def load_model(
 
     ``auto`` takes the fast bf16 path where the CPU has native bf16 (``common.machine``) or
     on CUDA, the fast fp32 path otherwise; ``eager`` is the plain network, the reference
-    for correctness.
+    for correctness; ``onnx`` runs the directory's ``model.onnx`` (checked against these
+    weights, ``common.perception.onnx_backend``) or, without one, these weights exported.
     """
     network, manifest = load_weights(directory, expected_sha256=expected_sha256)
-    return prepare_model(network, manifest, version=version, precision=precision, device=device)
+    onnx_model = (
+        read_onnx(directory, manifest) if precision == "onnx" and has_onnx(directory) else None
+    )
+    return prepare_model(
+        network,
+        manifest,
+        version=version,
+        precision=precision,
+        device=device,
+        onnx_model=onnx_model,
+    )
 
 
 def prepare_model(
@@ -310,11 +344,28 @@ def prepare_model(
     version: str | None = None,
     precision: Precision = "auto",
     device: str | torch.device = "cpu",
+    onnx_model: bytes | None = None,
 ) -> LoadedModel:
     """A verified network (``common.perception.weights``) on ``device``, on the path
-    ``precision`` picks."""
+    ``precision`` picks; ``onnx`` runs ``onnx_model``, or the network exported when None."""
     dev = torch.device(device)
     network = network.to(dev).eval()
-    dtype = inference_dtype(precision, dev)
-    runner = None if dtype is None else fast_runner(network, dtype)
+    runner: Runner | None
+    if precision == "onnx":
+        runner = onnx_runner(network, dev, onnx_model, manifest.cutout.num_cutout_pts)
+    else:
+        dtype = inference_dtype(precision, dev)
+        runner = None if dtype is None else fast_runner(network, dtype)
     return loaded_model(network, manifest, version=version or manifest.sha256[:12], runner=runner)
+
+
+def onnx_runner(
+    network: torch.nn.Module, device: torch.device, model: bytes | None, cutout_points: int
+) -> Runner:
+    """ONNX Runtime's CPU session of ``model`` (or of ``network`` exported) as a Runner."""
+    if device.type != "cpu":
+        raise ValueError(f"precision onnx runs on the CPU, not {device}")
+    if not isinstance(network, DROW3 | DRSPAAM | Student):
+        raise TypeError(f"no ONNX path for {type(network).__name__}")
+    net: Network = network
+    return onnx_step(model if model is not None else export_onnx(net, cutout_points))

@@ -1,4 +1,5 @@
-"""Person detectors for 2D range data: DROW3 and DR-SPAAM (SPEC section 3).
+"""Person detectors for 2D range data: DROW3 and DR-SPAAM (SPEC section 3), and the
+light student (``student.py``) that runs over the whole scan.
 
 Networks only: no loss, optimiser or device logic. Parameter names are the release's,
 so its state_dicts load unchanged.
@@ -14,6 +15,7 @@ from common.perception.models.checkpoints import (
 )
 from common.perception.models.dr_spaam import DRSPAAM, SpatialAttentionMemory, StreamOutput
 from common.perception.models.drow3 import DROW3
+from common.perception.models.student import Student
 
 __all__ = [
     "DROW3",
@@ -24,6 +26,7 @@ __all__ = [
     "Network",
     "SpatialAttentionMemory",
     "StreamOutput",
+    "Student",
     "build_model",
     "from_reference_checkpoint",
 ]

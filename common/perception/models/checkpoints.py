@@ -21,13 +21,19 @@ from pydantic import BaseModel, ConfigDict, Field, RootModel, field_validator
 
 from common.perception.models.dr_spaam import DRSPAAM
 from common.perception.models.drow3 import DROW3
+from common.perception.models.student import MAX_STAGES, Student
 
-ArchName = Literal["drow3", "dr_spaam"]
+ArchName = Literal["drow3", "dr_spaam", "student"]
 ARCH_NAMES: tuple[ArchName, ...] = get_args(ArchName)
-Network = DROW3 | DRSPAAM
+RELEASE_ARCH_NAMES: tuple[ArchName, ...] = ("drow3", "dr_spaam")  # the paper released these
+Network = DROW3 | DRSPAAM | Student
+# What a network takes per scan: DROW3 and DR-SPAAM a cutout per beam, the student the
+# scan's ranges themselves.
+NetworkInput = Literal["cutouts", "ranges"]
 
-# Keys only DR-SPAAM has: they tell the two architectures apart in a state_dict.
+# Keys only DR-SPAAM (the student) has: they tell the architectures apart in a state_dict.
 DR_SPAAM_MARKER = "gate.conv.0.weight"
+STUDENT_MARKER = "stem.0.0.weight"
 
 
 class CheckpointError(ValueError):
@@ -66,7 +72,23 @@ class DRSPAAMParams(BaseModel):
         return value
 
 
-class ArchConfig(RootModel[Annotated[DROW3Params | DRSPAAMParams, Field(discriminator="arch")]]):
+class StudentParams(BaseModel):
+    """The student's arguments (``common.perception.models.student``); width is the family's
+    knob: channels at full resolution, the multiply-adds grow about as its square."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    arch: Literal["student"] = "student"
+    width: int = Field(default=16, ge=4, le=256)
+    context: int = Field(default=8, ge=1, le=64, description="neighbours each side, beams")
+    stages: int = Field(default=4, ge=1, le=MAX_STAGES, description="stride-2 levels")
+    depth_clip: float = Field(default=1.0, gt=0.0, description="m, relative depths clip here")
+
+
+ArchParams = DROW3Params | DRSPAAMParams | StudentParams
+
+
+class ArchConfig(RootModel[Annotated[ArchParams, Field(discriminator="arch")]]):
     """An architecture and its arguments, e.g. ``{"arch": "dr_spaam", "window_size": 17}``.
 
     Unknown arguments are rejected; missing ones take the release's defaults.
@@ -87,11 +109,19 @@ class ArchConfig(RootModel[Annotated[DROW3Params | DRSPAAMParams, Field(discrimi
         """The constructor arguments, defaults filled in."""
         return self.root.model_dump(exclude={"arch"})
 
+    @property
+    def network_input(self) -> NetworkInput:
+        return "ranges" if isinstance(self.root, StudentParams) else "cutouts"
+
     def build(self) -> Network:
         """A freshly initialised network (training mode, as torch builds it)."""
         p = self.root
         if isinstance(p, DROW3Params):
             return DROW3(dropout=p.dropout)
+        if isinstance(p, StudentParams):
+            return Student(
+                width=p.width, context=p.context, stages=p.stages, depth_clip=p.depth_clip
+            )
         return DRSPAAM(
             dropout=p.dropout,
             num_pts=p.num_pts,
@@ -204,6 +234,8 @@ def state_dict_mismatch(
 
 
 def guess_arch(state: Mapping[str, object]) -> ArchName:
+    if STUDENT_MARKER in state:
+        return "student"
     return "dr_spaam" if DR_SPAAM_MARKER in state else "drow3"
 
 

@@ -1,0 +1,195 @@
+"""A network's per-scan step as ONNX, and running it under ONNX Runtime.
+
+What is exported is the network alone, as the facade calls it for one scan: DROW3 takes
+the scan's cutouts ``cutouts`` (beams, L), the student its ranges ``ranges`` (beams,),
+both return ``cls_prob`` (beams,) (the sigmoid included) and ``reg`` (beams, 2). The beam
+count is a dynamic axis named ``beams``, so one file serves any LiDAR the model is fed;
+cutouts, beam order and NMS stay in ``common.perception.detector`` as for the other
+backends. DR-SPAAM is not exported: its step carries a memory whose shape the facade
+resets with the scan layout, which an ONNX graph would have to take as a second input.
+
+Opset ``OPSET`` (17: onnxruntime 1.16 and later, TensorRT 8.6 and OpenVINO 2023 read it).
+The export uses torch's TorchScript-based exporter (``dynamo=False``): the torch.export
+one needs the onnxscript package and gives the same graph for these plain convolutions.
+
+``rangeteach models export-onnx DIR`` writes ``DIR/model.onnx`` and ``DIR/onnx.json``
+(``OnnxInfo``: the sha256 of the weights it was exported from and of the ONNX file). A
+directory's ONNX file is used only when both match, so stale or damaged files are an
+``OnnxError``, never a silently different model. ``precision: onnx`` without the file
+exports the verified weights in memory at load time (under a second for the student).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, ValidationError
+from torch import nn
+
+from common.atomicfile import replace_file
+from common.perception.models import DRSPAAM, Network, Student
+from common.perception.weights import Manifest, Sha256, load_weights
+
+OPSET = 17
+ONNX_FILE = "model.onnx"
+ONNX_INFO_FILE = "onnx.json"
+BEAMS_AXIS = "beams"
+OUTPUT_NAMES = ("cls_prob", "reg")
+# The example's beam count in the trace: unlike any other dimension (56 cutout points,
+# 3 head channels), so that no dimension of the graph is mistaken for the dynamic one.
+EXAMPLE_BEAMS = 101
+
+OnnxStep = Callable[
+    [torch.Tensor, torch.Tensor | None], tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]
+]
+
+
+class OnnxError(ValueError):
+    """An ONNX file or network that cannot be used: missing, corrupt, stale or unexportable."""
+
+
+class OnnxInfo(BaseModel):
+    """``onnx.json``: what the ONNX file next to a model's weights is."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    format_version: Literal[1] = 1
+    weights_sha256: Sha256  # model.safetensors it was exported from
+    onnx_sha256: Sha256
+    opset: int
+    input: Literal["cutouts", "ranges"]
+    outputs: tuple[str, ...] = OUTPUT_NAMES
+    dynamic_axis: str = BEAMS_AXIS
+
+
+class ScanStep(nn.Module):
+    """The network on one scan as the facade feeds it: (beams, L) cutouts or (beams,)
+    ranges -> cls_prob (beams,), reg (beams, 2)."""
+
+    def __init__(self, network: Network) -> None:
+        super().__init__()
+        self.network = network
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if isinstance(self.network, Student):
+            out = self.network(x.unsqueeze(0))  # ranges (1, N)
+        else:
+            out = self.network(x[None, :, None, :])  # cutouts (1, N, 1, L)
+        return out.cls_logits[0, :, 0].sigmoid(), out.reg[0]
+
+
+def input_name(network: Network) -> Literal["cutouts", "ranges"]:
+    return "ranges" if isinstance(network, Student) else "cutouts"
+
+
+def export_onnx(network: Network, cutout_points: int = 56) -> bytes:
+    """The ONNX model (bytes) of ``network``'s per-scan step, beams dynamic."""
+    if isinstance(network, DRSPAAM):
+        raise OnnxError(
+            "DR-SPAAM has no ONNX path: its step carries a memory across scans; "
+            "run it with precision auto/fp32/bf16"
+        )
+    name = input_name(network)
+    shape = (EXAMPLE_BEAMS,) if name == "ranges" else (EXAMPLE_BEAMS, cutout_points)
+    example = torch.rand(shape) * 10.0
+    step = ScanStep(network).eval()
+    buffer = io.BytesIO()
+    axes = {key: {0: BEAMS_AXIS} for key in (name, *OUTPUT_NAMES)}
+    with warnings.catch_warnings():
+        # The TorchScript exporter announces its deprecation on every call (see above), and
+        # that it cannot constant-fold strided slices (the features' are not constants).
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", UserWarning)
+        torch.onnx.export(
+            step,
+            (example,),
+            buffer,  # type: ignore[arg-type]  # the TorchScript exporter takes a file object
+            dynamo=False,
+            opset_version=OPSET,
+            input_names=[name],
+            output_names=list(OUTPUT_NAMES),
+            dynamic_axes=axes,
+        )
+    return buffer.getvalue()
+
+
+def write_onnx(directory: Path | str) -> OnnxInfo:
+    """Export the verified weights in ``directory`` to ``model.onnx`` + ``onnx.json``."""
+    directory = Path(directory)
+    network, manifest = load_weights(directory)
+    data = export_onnx(network, manifest.cutout.num_cutout_pts)
+    info = OnnxInfo(
+        weights_sha256=manifest.sha256,
+        onnx_sha256=hashlib.sha256(data).hexdigest(),
+        opset=OPSET,
+        input=input_name(network),
+    )
+    replace_file(directory / ONNX_FILE, data)
+    replace_file(directory / ONNX_INFO_FILE, info.model_dump_json(indent=2).encode())
+    return info
+
+
+def has_onnx(directory: Path | str) -> bool:
+    return (Path(directory) / ONNX_FILE).exists()
+
+
+def read_onnx(directory: Path | str, manifest: Manifest) -> bytes:
+    """``directory``'s ONNX file, checked against its ``onnx.json`` and the weights."""
+    directory = Path(directory)
+    path, info_path = directory / ONNX_FILE, directory / ONNX_INFO_FILE
+    if not path.exists():
+        raise OnnxError(f"no {ONNX_FILE} in {directory}: run rangeteach models export-onnx")
+    if not info_path.exists():
+        raise OnnxError(f"{path} has no {ONNX_INFO_FILE} beside it: export it again")
+    try:
+        info = OnnxInfo.model_validate_json(info_path.read_bytes())
+    except ValidationError as exc:
+        raise OnnxError(f"{info_path} is not valid: {exc.error_count()} errors") from exc
+    if info.weights_sha256 != manifest.sha256:
+        raise OnnxError(f"{path} was exported from other weights: export it again")
+    data = path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != info.onnx_sha256:
+        raise OnnxError(f"{path} differs from what was exported (sha256): corrupt or replaced")
+    return data
+
+
+def onnx_session(model: bytes, threads: int | None = None) -> Any:
+    """An onnxruntime CPU session of ``model``; OnnxError if it is not a usable model."""
+    try:
+        import onnxruntime as ort  # the optional `onnx` extra: imported only when used
+    except ImportError as exc:
+        raise OnnxError("precision onnx needs onnxruntime: pip install 'rangeteach[onnx]'") from exc
+    options = ort.SessionOptions()
+    # As many threads as torch was given, so both backends obey the one knob.
+    options.intra_op_num_threads = threads or torch.get_num_threads()
+    options.inter_op_num_threads = 1
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    try:
+        return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own classes for bad protobufs/graphs
+        raise OnnxError(f"not a usable ONNX model: {str(exc).splitlines()[0][:200]}") from exc
+
+
+def onnx_step(model: bytes, threads: int | None = None) -> OnnxStep:
+    """A facade runner (``common.perception.detector.Runner``) over an ONNX model."""
+    session = onnx_session(model, threads)
+    inputs = [i.name for i in session.get_inputs()]
+    if len(inputs) != 1 or inputs[0] not in ("cutouts", "ranges"):
+        raise OnnxError(f"expected one input 'cutouts' or 'ranges', the model has {inputs}")
+    name = inputs[0]
+
+    def run(
+        x: torch.Tensor, state: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        feed = {name: np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)}
+        prob, reg = session.run(list(OUTPUT_NAMES), feed)
+        return torch.from_numpy(prob), torch.from_numpy(reg), None
+
+    return run

@@ -1,0 +1,128 @@
+"""ONNX export and ONNX Runtime: equal to eager within ONNX_TOLERANCE for any beam count,
+clear errors for files that must not be used."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.cli import main
+from common.perception.detector import Detector, load_model
+from common.perception.models import DROW3, DRSPAAM, ArchConfig
+from common.perception.onnx_backend import (
+    ONNX_FILE,
+    ONNX_INFO_FILE,
+    OnnxError,
+    export_onnx,
+    onnx_step,
+    read_onnx,
+    write_onnx,
+)
+from common.perception.weights import ModelInfo, read_manifest, save_weights
+from tests.common.perception.test_student import TINY, room_scan, trained_like
+
+# Probabilities and offsets (m): float32 kernels of two libraries summing in other orders.
+ONNX_TOLERANCE = 1e-4
+
+
+def test_student_onnx_equals_eager_for_two_beam_counts() -> None:
+    network = trained_like()
+    step = onnx_step(export_onnx(network))
+    for beams in (1091, 450):  # the beam axis is dynamic: neither is the trace's 101
+        ranges = torch.rand(beams) * 15 + 0.3
+        prob, reg, state = step(ranges, None)
+        with torch.no_grad():
+            eager = network(ranges[None])
+        assert prob.shape == (beams,) and reg.shape == (beams, 2) and state is None
+        torch.testing.assert_close(
+            prob, eager.cls_logits[0, :, 0].sigmoid(), rtol=0, atol=ONNX_TOLERANCE
+        )
+        torch.testing.assert_close(reg, eager.reg[0], rtol=0, atol=ONNX_TOLERANCE)
+
+
+def test_drow3_onnx_equals_eager_for_two_beam_counts() -> None:
+    torch.manual_seed(0)
+    network = DROW3().eval()
+    step = onnx_step(export_onnx(network))
+    for beams in (40, 23):
+        cutouts = torch.rand(beams, 56) * 2 - 1
+        prob, reg, _ = step(cutouts, None)
+        with torch.no_grad():
+            eager = network(cutouts[None, :, None, :])
+        torch.testing.assert_close(
+            prob, eager.cls_logits[0, :, 0].sigmoid(), rtol=0, atol=ONNX_TOLERANCE
+        )
+        torch.testing.assert_close(reg, eager.reg[0], rtol=0, atol=ONNX_TOLERANCE)
+
+
+def test_dr_spaam_is_refused_with_the_reason() -> None:
+    with pytest.raises(OnnxError, match="memory"):
+        export_onnx(DRSPAAM())
+
+
+def test_the_cli_exports_and_the_facade_runs_the_file(tmp_path: Path) -> None:
+    directory = tmp_path / "m"
+    save_weights(directory, trained_like(), ModelInfo(arch=TINY, beam_order="cw"))
+    assert main(["models", "export-onnx", str(directory)]) == 0
+    info = json.loads((directory / ONNX_INFO_FILE).read_text())
+    assert info["opset"] == 17 and info["dynamic_axis"] == "beams" and info["input"] == "ranges"
+    assert info["weights_sha256"] == read_manifest(directory).sha256
+
+    scan = room_scan(540)
+    found = Detector(load_model(directory, precision="onnx"))(scan)
+    reference = Detector(load_model(directory, precision="eager"))(scan)
+    np.testing.assert_allclose(found.scores, reference.scores, atol=ONNX_TOLERANCE)
+    np.testing.assert_allclose(found.xy, reference.xy, atol=1e-3)
+    np.testing.assert_array_equal(found.instance_mask, reference.instance_mask)
+
+
+def test_without_a_file_precision_onnx_exports_in_memory(tmp_path: Path) -> None:
+    directory = tmp_path / "m"
+    save_weights(directory, trained_like(), ModelInfo(arch=TINY, beam_order="cw"))
+    scan = room_scan(300)
+    found = Detector(load_model(directory, precision="onnx"))(scan)
+    reference = Detector(load_model(directory, precision="eager"))(scan)
+    np.testing.assert_allclose(found.scores, reference.scores, atol=ONNX_TOLERANCE)
+    assert not (directory / ONNX_FILE).exists()
+
+
+@pytest.fixture
+def exported(tmp_path: Path) -> Path:
+    directory = tmp_path / "m"
+    save_weights(directory, trained_like(), ModelInfo(arch=TINY, beam_order="cw"))
+    write_onnx(directory)
+    return directory
+
+
+def test_a_corrupt_onnx_file_is_a_clear_error(exported: Path) -> None:
+    path = exported / ONNX_FILE
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(OnnxError, match="corrupt or replaced"):
+        load_model(exported, precision="onnx")
+    with pytest.raises(OnnxError, match="not a usable ONNX model"):
+        onnx_step(b"not an onnx model")
+
+
+def test_a_missing_or_stale_onnx_file_is_a_clear_error(exported: Path) -> None:
+    manifest = read_manifest(exported)
+    (exported / ONNX_INFO_FILE).unlink()
+    with pytest.raises(OnnxError, match=f"no {ONNX_INFO_FILE}"):
+        read_onnx(exported, manifest)
+    (exported / ONNX_FILE).unlink()
+    with pytest.raises(OnnxError, match=f"no {ONNX_FILE}"):
+        read_onnx(exported, manifest)
+
+    # Exported, then the weights were replaced: the file describes another network.
+    write_onnx(exported)
+    other = ArchConfig.of("student", width=4, context=4, stages=2)
+    save_weights(
+        exported, trained_like(other, seed=5), ModelInfo(arch=other, beam_order="cw"), overwrite=True
+    )
+    with pytest.raises(OnnxError, match="other weights"):
+        load_model(exported, precision="onnx")

@@ -57,7 +57,8 @@ from common.perception.evaluation import (
     stack_detections,
     stack_truth,
 )
-from common.perception.models import DRSPAAM, Network, build_model, from_reference_checkpoint
+from common.perception.models import DROW3, DRSPAAM, Network, build_model, from_reference_checkpoint
+from common.perception.models.checkpoints import CutoutNetwork
 from common.perception.models.fast import compile_for_inference
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
@@ -135,7 +136,7 @@ def autocast_runner(runner: Runner, device: torch.device) -> Runner:
     return run
 
 
-def compiled_runner(model: Network, device: torch.device) -> Runner:
+def compiled_runner(model: CutoutNetwork, device: torch.device) -> Runner:
     """torch.compile (inductor, weights frozen) of the plain network under bf16 autocast."""
     import torch._inductor.config as inductor_config
 
@@ -147,7 +148,7 @@ def compiled_runner(model: Network, device: torch.device) -> Runner:
     return autocast_runner(eager_runner(compiled), device)
 
 
-def fast_runner(model: Network, dtype: torch.dtype) -> Runner:
+def fast_runner(model: CutoutNetwork, dtype: torch.dtype) -> Runner:
     fast = compile_for_inference(model, dtype)
 
     def run(
@@ -158,7 +159,7 @@ def fast_runner(model: Network, dtype: torch.dtype) -> Runner:
     return run
 
 
-def count_macs(model: Network, cutouts: torch.Tensor) -> int:
+def count_macs(model: CutoutNetwork, cutouts: torch.Tensor) -> int:
     """Multiply-adds of one scan's step, counted on the plain network.
 
     DR-SPAAM is counted with a memory (every scan after the first); its attention counts
@@ -189,7 +190,7 @@ def count_macs(model: Network, cutouts: torch.Tensor) -> int:
     return macs
 
 
-def calibrate_batchnorm(model: Network, cutouts: Sequence[torch.Tensor]) -> None:
+def calibrate_batchnorm(model: CutoutNetwork, cutouts: Sequence[torch.Tensor]) -> None:
     """BatchNorm statistics from simulated cutouts (cumulative), the weights stay random."""
     bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm1d)]
     for bn in bns:
@@ -206,15 +207,22 @@ def calibrate_batchnorm(model: Network, cutouts: Sequence[torch.Tensor]) -> None
     model.eval()
 
 
-def build_models(args: argparse.Namespace, cutouts: Sequence[torch.Tensor]) -> list[Network]:
+def release_network(network: Network) -> CutoutNetwork:
+    """The network as DROW3 or DR-SPAAM, which this bench (cutouts, MAC hooks) is about."""
+    if not isinstance(network, DROW3 | DRSPAAM):
+        raise TypeError(f"expected DROW3 or DR-SPAAM, got {type(network).__name__}")
+    return network
+
+
+def build_models(args: argparse.Namespace, cutouts: Sequence[torch.Tensor]) -> list[CutoutNetwork]:
     torch.manual_seed(args.seed)
-    models: list[Network] = []
+    models: list[CutoutNetwork] = []
     for name, path in (("drow3", args.drow3), ("dr_spaam", args.dr_spaam)):
         kwargs = JRDB_DR_SPAAM if name == "dr_spaam" else {}
         if path is not None:
-            models.append(from_reference_checkpoint(path, name, **kwargs))
+            models.append(release_network(from_reference_checkpoint(path, name, **kwargs)))
             continue
-        model = build_model(name, dropout=0.0, **kwargs)
+        model = release_network(build_model(name, dropout=0.0, **kwargs))
         calibrate_batchnorm(model, cutouts)
         models.append(model)
     return models
@@ -230,7 +238,7 @@ def load_scans(seconds: float, seed: int) -> list[ScanInput]:
     return scans
 
 
-def variants_for(model: Network, device: torch.device, with_compile: bool) -> list[Variant]:
+def variants_for(model: CutoutNetwork, device: torch.device, with_compile: bool) -> list[Variant]:
     model = model.to(device).eval()
     variants = [
         Variant("baseline fp32", "fp32", numpy_cutouts, eager_runner(model), device),

@@ -16,7 +16,7 @@ from common.data.frame import Frame
 from common.data.geometry import polar_to_xy
 from common.perception.detection import vote_positions
 from common.perception.detector import to_scan_frame
-from common.perception.models import ArchConfig
+from common.perception.models import DRSPAAM, ArchConfig
 from common.perception.pseudo_labels import pseudo_labels_for_frame
 from common.perception.weights import BeamOrder, ModelInfo, ScanGeometry, load_weights
 from common.sim.cli import write_sequence
@@ -184,6 +184,7 @@ def test_frames_without_ground_truth_are_refused_for_gt_labels(jrdb_train: Recor
 def test_dr_spaam_steps_on_a_sequence_batch() -> None:
     torch.manual_seed(0)
     model = ArchConfig.of("dr_spaam", window_size=5).build().train()
+    assert isinstance(model, DRSPAAM)
     gen = torch.Generator().manual_seed(0)
     batch = TrainBatch(
         torch.rand(2, 24, 3, 56, generator=gen) - 0.5,

@@ -70,9 +70,7 @@ def test_the_loss_goes_down_on_a_fixed_batch(jrdb: Recording) -> None:
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:3])
 
 
-def test_train_with_mixup_writes_a_student_the_facade_runs(
-    jrdb: Recording, tmp_path: Path
-) -> None:
+def test_train_with_mixup_writes_a_student_the_facade_runs(jrdb: Recording, tmp_path: Path) -> None:
     config = TrainConfig(
         arch=TINY,
         schedule=TrainSchedule(batch_size=2, epochs=2, decay_start_epoch=0),

@@ -27,6 +27,7 @@ ArchName = Literal["drow3", "dr_spaam", "student"]
 ARCH_NAMES: tuple[ArchName, ...] = get_args(ArchName)
 RELEASE_ARCH_NAMES: tuple[ArchName, ...] = ("drow3", "dr_spaam")  # the paper released these
 Network = DROW3 | DRSPAAM | Student
+CutoutNetwork = DROW3 | DRSPAAM  # the release's networks, fed a cutout per beam
 # What a network takes per scan: DROW3 and DR-SPAAM a cutout per beam, the student the
 # scan's ranges themselves.
 NetworkInput = Literal["cutouts", "ranges"]

@@ -122,7 +122,10 @@ def test_a_missing_or_stale_onnx_file_is_a_clear_error(exported: Path) -> None:
     write_onnx(exported)
     other = ArchConfig.of("student", width=4, context=4, stages=2)
     save_weights(
-        exported, trained_like(other, seed=5), ModelInfo(arch=other, beam_order="cw"), overwrite=True
+        exported,
+        trained_like(other, seed=5),
+        ModelInfo(arch=other, beam_order="cw"),
+        overwrite=True,
     )
     with pytest.raises(OnnxError, match="other weights"):
         load_model(exported, precision="onnx")

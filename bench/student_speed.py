@@ -1,0 +1,129 @@
+"""The student's speed against DROW3 fast fp32 on ONE core, the whole pipeline (issue 14).
+
+    .venv/bin/python -m bench.student_speed [--scans 40] [--widths 8 16 32] [--student DIR]
+
+Every variant is a ``common.perception.detector.Detector`` fed the same simulated
+jrdb-like 1091-beam 360-degree scans (padding, beam order, cutouts where the network takes
+them, the network, NMS: what the edge runs per scan); the variants take turns scan by scan
+in this one process, so load from other processes hits them alike, and the ratios are
+against DROW3 fast fp32 (``precision: fp32``, the AVX2 machines' ``auto``) timed in the
+same run. Students run on their GEMM path (``precision: fp32``) and under ONNX Runtime
+(``precision: onnx``). One torch thread and one ONNX Runtime thread throughout.
+
+Two clocks: wall time per scan (what a robot waits), and the process's CPU time per scan
+(``time.process_time``), which on a shared machine excludes the time other processes held
+the core. scans/s is 1 / the mean; x DROW3 compares medians. Speed does not depend on the
+weights: the students are random unless --student gives a trained one (its width joins
+the list), DROW3 is the shipped ``models/drow3-drow-like/model`` (or random without it).
+
+For the AVX2-only restriction run it under ``ONEDNN_MAX_CPU_ISA=AVX2
+MKL_ENABLE_INSTRUCTIONS=AVX2 ATEN_CPU_CAPABILITY=avx2``; the first line says what torch runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common.data.frame import Scan
+from common.machine import cpu_features
+from common.perception.detector import Detector, Precision, load_model, prepare_model
+from common.perception.models import ArchConfig
+from common.perception.weights import ModelInfo, parse_manifest, weights_to_bytes
+from common.sim.scenarios import jrdb_like
+from common.sim.simulation import simulate_frames
+
+WARMUP_SCANS = 3
+SHIPPED_DROW3 = Path("models/drow3-drow-like/model")
+
+
+@dataclass
+class Variant:
+    name: str
+    detector: Detector
+    wall: list[float] = field(default_factory=list)  # s per scan
+    cpu: list[float] = field(default_factory=list)
+
+    def run(self, scan: Scan, record: bool) -> None:
+        t0, c0 = time.perf_counter(), time.process_time()
+        self.detector(scan)
+        t1, c1 = time.perf_counter(), time.process_time()
+        if record:
+            self.wall.append(t1 - t0)
+            self.cpu.append(c1 - c0)
+
+
+def random_model(arch: ArchConfig, precision: Precision) -> Detector:
+    torch.manual_seed(0)
+    network = arch.build().eval()
+    info = ModelInfo(arch=arch, beam_order="cw")
+    manifest = parse_manifest(weights_to_bytes(network, info).manifest)
+    return Detector(prepare_model(network, manifest, precision=precision))
+
+
+def variants(args: argparse.Namespace) -> list[Variant]:
+    if SHIPPED_DROW3.exists():
+        drow3 = Detector(load_model(SHIPPED_DROW3, precision="fp32"))
+    else:
+        drow3 = random_model(ArchConfig.of("drow3"), "fp32")
+    found = [Variant("DROW3 fast fp32", drow3)]
+    for width in args.widths:
+        arch = ArchConfig.of("student", width=width)
+        for precision in ("fp32", "onnx"):
+            found.append(Variant(f"student w{width} {precision}", random_model(arch, precision)))
+    if args.student is not None:
+        for precision in ("fp32", "onnx"):
+            model = load_model(args.student, precision=precision)  # type: ignore[arg-type]
+            found.append(Variant(f"student {args.student} {precision}", Detector(model)))
+    return found
+
+
+def run_interleaved(found: Sequence[Variant], scans: Sequence[Scan]) -> None:
+    for i, scan in enumerate(scans):
+        for variant in found:
+            variant.run(scan, record=i >= WARMUP_SCANS)
+
+
+def print_table(found: Sequence[Variant]) -> None:
+    base_wall = float(np.median(found[0].wall))
+    base_cpu = float(np.median(found[0].cpu))
+    print(
+        "| variant | scans/s (wall) | p50 ms | p99 ms | scans/s (CPU time) | x DROW3 (wall) "
+        "| x DROW3 (CPU) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for v in found:
+        wall, cpu = np.array(v.wall), np.array(v.cpu)
+        print(
+            f"| {v.name} | {1 / wall.mean():.1f} | {1e3 * np.median(wall):.2f} "
+            f"| {1e3 * np.percentile(wall, 99):.2f} | {1 / cpu.mean():.1f} "
+            f"| {base_wall / np.median(wall):.1f} | {base_cpu / np.median(cpu):.1f} |"
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scans", type=int, default=40, help="timed scans per variant")
+    parser.add_argument("--widths", type=int, nargs="*", default=[8, 16, 32])
+    parser.add_argument("--student", type=Path, help="a trained student's weights directory")
+    parser.add_argument("--seed", type=int, default=1, help="simulated sequence (seed 0: empty)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(cpu_features().describe(threads=1))
+    rate = jrdb_like().rig.lidar.rate_hz
+    frames = simulate_frames(jrdb_like(), args.seed, (args.scans + WARMUP_SCANS + 1) / rate)
+    scans = [f.scan for f in frames][: args.scans + WARMUP_SCANS]
+    found = variants(args)
+    run_interleaved(found, scans)
+    print(f"{len(scans) - WARMUP_SCANS} scans of {len(scans[0].ranges)} beams per variant")
+    print_table(found)
+
+
+if __name__ == "__main__":
+    main()

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint imports typecheck pytest bench-sim bench-inference bench-ros2 bench-round-recipe experiment-small clean
+.PHONY: demo test lint imports typecheck pytest bench-sim bench-inference bench-student bench-ros2 bench-round-recipe experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,9 @@ bench-ros2: $(STAMP)
 
 bench-inference: $(STAMP)
 	$(BIN)/python -m bench.inference_speed --scans 30
+
+bench-student: $(STAMP)
+	$(BIN)/python -m bench.student_speed --scans 40
 
 bench-round-recipe: $(STAMP)
 	$(BIN)/python -m bench.round_recipe

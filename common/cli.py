@@ -3,6 +3,7 @@
     rangeteach sim [export]                         common/sim/cli.py, common/sim/export.py
     rangeteach sim serve                            common/sim_ros2/cli.py
     rangeteach eval                                 common/perception/cli.py
+    rangeteach eval-tracks                          common/perception/tracking/cli.py
     rangeteach models import-reference              common/perception/cli.py
     rangeteach models list|show|rollback|pin|unpin  common/wire/cli.py
     rangeteach train, rangeteach pseudo-labels      trainer/cli.py
@@ -28,6 +29,7 @@ from typing import Any
 
 from common.data.mcaplog import DatasetError
 from common.perception import cli as perception_cli
+from common.perception.tracking import cli as tracking_cli
 from common.sim import cli as sim_cli
 from common.sim_ros2 import cli as sim_ros2_cli
 from common.wire import cli as wire_cli
@@ -60,6 +62,7 @@ def commands() -> dict[str, Register]:
     """Every sub-command by name: common's own, then the entry points of the other packages."""
     found: dict[str, Register] = {
         "eval": perception_cli.register_eval,
+        "eval-tracks": tracking_cli.register,
         "models": register_models,
         "sim": partial(sim_cli.register, actions=(sim_ros2_cli.register_serve,)),
     }

@@ -10,7 +10,10 @@ Threads, and why each exists:
   installs a model handed over by the follower between two scans, runs the detector,
   publishes and logs the detections. A bad scan, a failing model or a garbage message is
   counted and logged; nothing stops this loop. Then, only after the detections are out,
-  a version on probation runs in shadow on the same scan when it is due and within its
+  the tracker takes them (``edge.tracking``: well under a millisecond for a crowd; it
+  sees the time since the last detected scan, so the newest-scan slot's drops only
+  lengthen one prediction) and the tracks are published and logged; then a version on
+  probation runs in shadow on the same scan when it is due and within its
   share of this thread's time (``edge.probation``): the shadow never delays the running
   version's detections of a scan; what it costs the loop, the newest-scan slot turns into
   a lower detection rate, never into latency. The watch of a version that just took over
@@ -45,6 +48,7 @@ from common.data.runlog import RunLog
 from common.data.sensors import LidarSpec, Rig
 from common.perception.detector import Detector, ScanDetections, ScanError, check_scan
 from common.perception.pseudo_labels import ConvergenceError, pseudo_truth
+from common.perception.tracking.tracker import TrackingError
 from common.perception.weights import ScanGeometry
 from common.wire import bus, keys
 from common.wire.inbox import BoundedQueue, DropCounter, LatestSlot
@@ -56,6 +60,7 @@ from common.wire.messages import (
     MessageError,
     ModelEvent,
     ScanMsg,
+    TracksMsg,
 )
 from common.wire.rmw_zenoh import RosNode
 from common.wire.signing import load_public_key
@@ -76,6 +81,7 @@ from edge.probation import (
 from edge.recorder import Recorder
 from edge.ros_outputs import RosOutputs
 from edge.sources.base import Source, SourceFrame
+from edge.tracking import EdgeTracks, reported
 from edge.uplink import KeyframeDecimator, Outbox
 
 _log = logging.getLogger("rangeteach.edge")
@@ -151,6 +157,8 @@ class EdgeStats:
     loop_overhead_ms_p50: float | None  # per scan, everything but the detector call
     loop_overhead_ms_p99: float | None
     detector_ms_p50: float | None  # cutouts + network + NMS
+    scans_tracked: int
+    tracking_ms_p50: float | None  # tracker + static flag + message, per tracked scan
     rested_s: float  # the detector loop's rests (``detector_duty``)
     drops: dict[str, int] = field(default_factory=dict)  # garbage and other drops by reason
 
@@ -190,6 +198,9 @@ class EdgeAgent:
         self._recorder: Recorder | None = None
         self._ros_node = ros_node if config.ros2_outputs_on() else None
         self._ros_outputs: RosOutputs | None = None
+        self._tracks = (
+            EdgeTracks(config.robot, config.tracking) if config.tracking.enabled else None
+        )
         self._cache = ModelCache(config.cache_dir, keep=config.keep_versions)
         trusted = load_trusted_keys(config.trusted_keys)
         if not trusted:
@@ -226,6 +237,7 @@ class EdgeAgent:
         self._rested_s = 0.0
         self._shadow_total_s = 0.0  # every version in shadow, for the duty cycle's rest
         self._scans_detected = 0
+        self._scans_tracked = 0
         self._scans_without_model = 0
         self._scan_errors = 0
         self._detector_errors = 0
@@ -238,6 +250,7 @@ class EdgeAgent:
         self._last_activation_ms: float | None = None
         self._overhead_ms: deque[float] = deque(maxlen=TIMING_WINDOW)
         self._detector_ms: deque[float] = deque(maxlen=TIMING_WINDOW)
+        self._tracking_ms: deque[float] = deque(maxlen=TIMING_WINDOW)
 
     # ------------------------------------------------------------ lifecycle
 
@@ -263,7 +276,9 @@ class EdgeAgent:
         _log.info("edge %s (boot %s) on channel %r", config.robot, self.boot, config.channel)
         self._recorder = self._open_recorder()
         if self._ros_node is not None:
-            self._ros_outputs = RosOutputs(self._ros_node, config.ros2.outputs)
+            self._ros_outputs = RosOutputs(
+                self._ros_node, config.ros2.outputs, tracks=self._tracks is not None
+            )
         self._install(self._follower.startup_model())
         model = self._running
         if model is None:
@@ -326,6 +341,8 @@ class EdgeAgent:
             loop_overhead_ms_p50=_percentile(self._overhead_ms, 50),
             loop_overhead_ms_p99=_percentile(self._overhead_ms, 99),
             detector_ms_p50=_percentile(self._detector_ms, 50),
+            scans_tracked=self._scans_tracked,
+            tracking_ms_p50=_percentile(self._tracking_ms, 50),
             rested_s=self._rested_s,
             drops=self._drops.counts()
             | {f"source_{reason}": n for reason, n in self._source.counts().items()},
@@ -447,6 +464,7 @@ class EdgeAgent:
         if result == "rolled_back":
             result = self._run_model(taken, started)  # the restored model takes the scan
         if isinstance(result, ScanDetections):  # out: now what may wait on the next scan
+            self._track_step(taken, result)
             self._watch_step()
             self._shadow_step(taken, result, started)
 
@@ -511,6 +529,50 @@ class EdgeAgent:
             self._recorder.detections(
                 detections.stamp_ns, message.xy, message.scores, model.version
             )
+
+    def _track_step(self, taken: _TakenScan, detections: ScanDetections) -> None:
+        """The scan's tracks, after its detections are out: on Zenoh, ROS 2 and the log."""
+        tracks, model = self._tracks, self._running
+        if tracks is None:
+            return
+        began = time.perf_counter()
+        item = taken.item
+        try:
+            message = tracks.step(
+                item.frame,
+                item.rig,
+                detections.xy,
+                detections.scores,
+                None if model is None else model.version,
+            )
+        except (TrackingError, MessageError) as err:
+            self._drops.drop("tracks_invalid", str(err))
+            return
+        self._scans_tracked += 1
+        self._publish(keys.robot_tracks(self.config.robot), message, "tracks")
+        suppress = self.config.tracking.suppress_static
+        if self._ros_outputs is not None:
+            try:
+                self._ros_outputs.publish_tracks(message, suppress_static=suppress)
+            except (zenoh.ZError, ValueError, TypeError) as err:
+                self._drops.drop("ros2_output_failed", f"{type(err).__name__}: {err}")
+        if self._recorder is not None:
+            shown = reported(message, suppress_static=suppress)  # (T,)
+            labels = tuple(
+                _track_label(int(i), state, bool(flag))
+                for i, state, flag, keep in zip(
+                    message.ids, message.states, message.static, shown, strict=True
+                )
+                if keep
+            )
+            self._recorder.tracks(
+                message.stamp_ns,
+                message.ids[shown],
+                message.xy[shown],
+                message.velocity[shown],
+                labels,
+            )
+        self._tracking_ms.append(1e3 * (time.perf_counter() - began))
 
     def _expected_geometry(self, lidar: LidarSpec) -> ScanGeometry:
         """What every scan must look like: the rig's LiDAR (a driver glitch is a ScanError)."""
@@ -718,7 +780,10 @@ class EdgeAgent:
     # ------------------------------------------------------------ shared
 
     def _publish(
-        self, key: str, message: ScanMsg | BoxesMsg | DetectionsMsg | ModelEvent, what: str
+        self,
+        key: str,
+        message: ScanMsg | BoxesMsg | DetectionsMsg | TracksMsg | ModelEvent,
+        what: str,
     ) -> None:
         try:
             bus.put(self._session, key, message.encode(), message.ENCODING)
@@ -741,6 +806,12 @@ class EdgeAgent:
                 "figures": dict(event.figures),
             }
             self._recorder.event(self._last_sensor_ns, event.kind, payload)
+
+
+def _track_label(track_id: int, state: str, static: bool) -> str:
+    """What the log shows beside a track: its id, and its state unless confirmed."""
+    notes = ([] if state == "confirmed" else [state]) + (["static"] if static else [])
+    return " ".join([str(track_id), *notes])
 
 
 def _percentile(values: deque[float], q: float) -> float | None:

@@ -15,6 +15,8 @@ from common.config import deep_merge
 from common.data.ros.messages import RosDistro
 from common.data.ros.scans import PERSON_CLASSES
 from common.perception.detector import Precision
+from common.perception.tracking.static import StaticParams
+from common.perception.tracking.tracker import TrackerParams
 from common.sim.scenarios import Preset, PresetName, preset
 from common.wire.bus import ZenohSettings
 from common.wire.messages import ChannelName, RobotName
@@ -86,6 +88,13 @@ class Ros2Outputs(BaseModel):
     )
     min_score: float = Field(
         default=0.5, ge=0.0, le=1.0, description="people scored below: left out"
+    )
+    people_topic: str = Field(
+        default="people", description="people_msgs/People, the tracks (tracking.enabled)"
+    )
+    track_markers_topic: str = Field(
+        default="people/track_markers",
+        description="visualization_msgs/MarkerArray: tracks with ids and velocity arrows",
     )
 
 
@@ -230,6 +239,22 @@ class ProbationConfig(BaseModel):
         return self
 
 
+class TrackingConfig(BaseModel):
+    """People tracks on every detected scan, after its detections are out: on Zenoh
+    (``rt/robots/{robot}/tracks``), on ROS 2 (``ros2.outputs``) and in the run log."""
+
+    model_config = _FROZEN
+
+    enabled: bool = True
+    tracker: TrackerParams = TrackerParams()
+    static: StaticParams = StaticParams()
+    suppress_static: bool = Field(
+        default=False,
+        description="leave tracks flagged static (still, in a camera's view, never boxed) "
+        "out of the ROS 2 people and markers and the log; the Zenoh message flags them",
+    )
+
+
 class EdgeConfig(BaseModel):
     """The edge agent: one robot following one model channel."""
 
@@ -264,6 +289,7 @@ class EdgeConfig(BaseModel):
     ack_timeout_s: float = Field(default=5.0, gt=0.0, description="resend unacked keyframes")
     fetch: FetchConfig = FetchConfig()
     probation: ProbationConfig = ProbationConfig()
+    tracking: TrackingConfig = TrackingConfig()
     stats_interval_s: float = Field(default=30.0, gt=0.0)
 
     def ros2_outputs_on(self) -> bool:

@@ -37,13 +37,22 @@ class _Detections:
 
 
 @dataclass(frozen=True)
+class _Tracks:
+    stamp_ns: int
+    ids: np.ndarray  # (T,) int64
+    xy: np.ndarray  # (T, 2) float32, scan frame
+    velocity: np.ndarray  # (T, 2) float32
+    labels: tuple[str, ...]  # (T,)
+
+
+@dataclass(frozen=True)
 class _Event:
     stamp_ns: int
     kind: str
     payload: Mapping[str, Any]
 
 
-_Entry = SourceFrame | _Detections | _Event
+_Entry = SourceFrame | _Detections | _Tracks | _Event
 
 
 class Recorder:
@@ -70,6 +79,16 @@ class Recorder:
         self, stamp_ns: int, xy: np.ndarray, scores: np.ndarray, model_version: int | None
     ) -> None:
         self._enqueue(_Detections(stamp_ns, xy, scores, model_version))
+
+    def tracks(
+        self,
+        stamp_ns: int,
+        ids: np.ndarray,
+        xy: np.ndarray,
+        velocity: np.ndarray,
+        labels: tuple[str, ...],
+    ) -> None:
+        self._enqueue(_Tracks(stamp_ns, ids, xy, velocity, labels))
 
     def event(self, stamp_ns: int, kind: str, payload: Mapping[str, Any]) -> None:
         self._enqueue(_Event(stamp_ns, kind, payload))
@@ -102,6 +121,8 @@ class Recorder:
                     self._log.write_frame(frame)
                 case _Detections(stamp_ns, xy, scores, version):
                     self._log.write_detections(stamp_ns, xy, scores, version)
+                case _Tracks(stamp_ns, ids, xy, velocity, labels):
+                    self._log.write_tracks(stamp_ns, ids, xy, velocity, labels)
                 case _Event(stamp_ns, kind, payload):
                     self._log.write_event(stamp_ns, kind, payload)
         except (OSError, ValueError) as err:  # a full disk must not stop the robot

@@ -9,6 +9,7 @@ trainer's ``--replay``. Beside the dataset channels each segment may carry
 topic        schema                 encoding  what
 ===========  =====================  ========  ==============================================
 /detections  foxglove.SceneUpdate   json      one cylinder entity per detection (Foxglove 3D)
+/tracks      foxglove.SceneUpdate   json      per track: cylinder, velocity arrow, id text
 /events      rangeteach.Event       json      {v, stamp_ns, kind, payload}: model events etc.
 ===========  =====================  ========  ==============================================
 
@@ -25,7 +26,7 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -45,12 +46,14 @@ _log = logging.getLogger(__name__)
 
 TOPIC_DETECTIONS = "/detections"
 TOPIC_EVENTS = "/events"
+TOPIC_TRACKS = "/tracks"
 EVENT_VERSION = 1
 MiB = 1 << 20
 
 PERSON_DIAMETER_M = 0.5
 PERSON_HEIGHT_M = 1.7
 _ALL = 1  # foxglove.SceneEntityDeletionType.ALL
+_IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 _SEEN_PER_TOPIC = 256  # recent stamps remembered to skip boxes/odometry shared by frames
 
 
@@ -95,6 +98,17 @@ _TEXT = _obj(
         "text": _STRING,
     },
 )
+_ARROW = _obj(
+    "foxglove.ArrowPrimitive",
+    {
+        "pose": _POSE,
+        "shaft_length": _NUMBER,
+        "shaft_diameter": _NUMBER,
+        "head_length": _NUMBER,
+        "head_diameter": _NUMBER,
+        "color": _COLOR,
+    },
+)
 _UNUSED = _array({"type": "object"})  # primitives never written
 _SCENE_ENTITY = _obj(
     "foxglove.SceneEntity",
@@ -105,7 +119,7 @@ _SCENE_ENTITY = _obj(
         "lifetime": _DURATION,
         "frame_locked": {"type": "boolean"},
         "metadata": _array(_KEY_VALUE),
-        "arrows": _UNUSED,
+        "arrows": _array(_ARROW),
         "cubes": _UNUSED,
         "spheres": _UNUSED,
         "cylinders": _array(_CYLINDER),
@@ -225,6 +239,92 @@ def encode_scene_update(
                         "scale_invariant": True,
                         "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
                         "text": f"{score:.2f}",
+                    }
+                ],
+                "models": [],
+            }
+        )
+    deletion = {"timestamp": stamp, "type": _ALL, "id": ""}
+    return orjson.dumps({"deletions": [deletion], "entities": entities})
+
+
+def encode_tracks_scene_update(
+    stamp_ns: int,
+    frame_id: str,
+    ids: np.ndarray,
+    xy: np.ndarray,
+    velocity: np.ndarray,
+    labels: Sequence[str],
+    *,
+    ground_z: float = 0.0,
+) -> bytes:
+    """foxglove.SceneUpdate of tracks: clear the previous scan's, then per track ids (T,)
+    at xy (T, 2) moving at velocity (T, 2) (m/s, in ``frame_id``'s axes) an entity
+    ``track-{id}`` with a cylinder, an arrow of one second's motion and ``labels`` (T,)
+    as text (its id and state)."""
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)  # (T,)
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)  # (T, 2)
+    velocity = np.asarray(velocity, dtype=np.float64).reshape(-1, 2)  # (T, 2)
+    if not len(ids) == len(xy) == len(velocity) == len(labels):
+        raise ValueError(f"{len(ids)} ids, {len(xy)} positions, {len(velocity)} velocities")
+    if not (np.isfinite(xy).all() and np.isfinite(velocity).all()):
+        raise ValueError("tracks must be finite")
+    stamp = _stamp(stamp_ns)
+    mid = ground_z + PERSON_HEIGHT_M / 2
+    entities = []
+    for track_id, (x, y), (vx, vy), label in zip(
+        ids.tolist(), xy.tolist(), velocity.tolist(), labels, strict=True
+    ):
+        hue = (track_id * 0.618033988749895) % 1.0
+        color = {"r": hue, "g": 1.0 - hue, "b": 0.5, "a": 0.8}
+        speed, heading = float(np.hypot(vx, vy)), float(np.arctan2(vy, vx))
+        turned = {"x": 0.0, "y": 0.0, "z": np.sin(heading / 2), "w": np.cos(heading / 2)}
+        entities.append(
+            {
+                "timestamp": stamp,
+                "frame_id": frame_id,
+                "id": f"track-{track_id}",
+                "lifetime": {"sec": 0, "nsec": 0},
+                "frame_locked": True,
+                "metadata": [{"key": "track", "value": label}],
+                "arrows": [
+                    {
+                        "pose": {"position": {"x": x, "y": y, "z": mid}, "orientation": turned},
+                        "shaft_length": speed,
+                        "shaft_diameter": 0.05,
+                        "head_length": 0.1,
+                        "head_diameter": 0.1,
+                        "color": color,
+                    }
+                ],
+                "cubes": [],
+                "spheres": [],
+                "cylinders": [
+                    {
+                        "pose": {"position": {"x": x, "y": y, "z": mid}, "orientation": _IDENTITY},
+                        "size": {
+                            "x": PERSON_DIAMETER_M,
+                            "y": PERSON_DIAMETER_M,
+                            "z": PERSON_HEIGHT_M,
+                        },
+                        "bottom_scale": 1.0,
+                        "top_scale": 1.0,
+                        "color": color,
+                    }
+                ],
+                "lines": [],
+                "triangles": [],
+                "texts": [
+                    {
+                        "pose": {
+                            "position": {"x": x, "y": y, "z": ground_z + PERSON_HEIGHT_M + 0.1},
+                            "orientation": _IDENTITY,
+                        },
+                        "billboard": True,
+                        "font_size": 14.0,
+                        "scale_invariant": True,
+                        "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+                        "text": label,
                     }
                 ],
                 "models": [],
@@ -364,6 +464,23 @@ class RunLog:
         ground = 0.0 if rig is None else -rig.lidar.mounting_height
         data = encode_scene_update(stamp_ns, frame_id, xy, scores, model_version, ground_z=ground)
         self._write(TOPIC_DETECTIONS, SCENE_UPDATE_SCHEMA, stamp_ns, data)
+
+    def write_tracks(
+        self,
+        stamp_ns: int,
+        ids: np.ndarray,
+        xy: np.ndarray,
+        velocity: np.ndarray,
+        labels: Sequence[str],
+    ) -> None:
+        """Tracks ids (T,) at xy (T, 2) with velocity (T, 2) in the LiDAR frame on /tracks."""
+        rig = self._rig
+        frame_id = "laser" if rig is None else rig.lidar.frame_id
+        ground = 0.0 if rig is None else -rig.lidar.mounting_height
+        data = encode_tracks_scene_update(
+            stamp_ns, frame_id, ids, xy, velocity, labels, ground_z=ground
+        )
+        self._write(TOPIC_TRACKS, SCENE_UPDATE_SCHEMA, stamp_ns, data)
 
     def write_event(self, stamp_ns: int, kind: str, payload: Mapping[str, Any]) -> None:
         self._write(TOPIC_EVENTS, EVENT_SCHEMA, stamp_ns, encode_event(stamp_ns, kind, payload))

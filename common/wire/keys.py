@@ -5,6 +5,7 @@ Tree (``{robot}``, ``{camera}``, ``{channel}``, ``{name}`` are checked names)::
     rt/robots/{robot}/scan               ScanMsg, every scan (edge -> anyone)
     rt/robots/{robot}/boxes/{camera}     BoxesMsg
     rt/robots/{robot}/detections         DetectionsMsg
+    rt/robots/{robot}/tracks             TracksMsg, people tracks after each detected scan
     rt/robots/{robot}/frames             Keyframe, uplink to the trainer
     rt/robots/{robot}/acks               FrameAck, trainer -> edge
     rt/robots/{robot}/events             ModelEvent, what the edge runs and refuses
@@ -57,6 +58,10 @@ def robot_boxes(robot: str, camera: str) -> str:
 
 def robot_detections(robot: str) -> str:
     return f"{_robot(robot)}/detections"
+
+
+def robot_tracks(robot: str) -> str:
+    return f"{_robot(robot)}/tracks"
 
 
 def robot_frames(robot: str) -> str:

@@ -290,6 +290,147 @@ class DetectionsMsg:
             )
 
 
+_TRACK_FIELDS = frozenset(
+    {
+        "robot",
+        "stamp_ns",
+        "frame_id",
+        "model_version",
+        "odom_pose",
+        "ids",
+        "states",
+        "scores",
+        "static",
+        "xy",
+        "velocity",
+        "covariance",
+    }
+)
+TRACK_STATES = frozenset({"tentative", "confirmed", "lost"})
+_FRAME_ID = re.compile(r"[A-Za-z0-9_/.\-]{1,128}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TracksMsg:
+    """The people tracks after one detected scan, in that scan's frame and stamp.
+
+    Positions, ground velocities (the robot's own motion taken out, in the scan frame's
+    axes) and the state covariances of ``[x, y, vx, vy]`` in that frame; ``odom_pose`` is
+    the LiDAR's pose ``[x, y, yaw]`` in the odometry frame the tracker works in (None: no
+    odometry, the LiDAR frame stood in for it). ``static``: flagged as a static false
+    positive (still for long, in a camera's view, never boxed). Every track is here,
+    tentative ones included: consumers pick by ``states``.
+    """
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "Tracks")
+
+    robot: str
+    stamp_ns: int
+    frame_id: str
+    model_version: int | None
+    odom_pose: tuple[float, float, float] | None
+    ids: np.ndarray  # (T,) int64, > 0, unique
+    states: tuple[str, ...]  # (T,) tentative | confirmed | lost
+    scores: np.ndarray  # (T,) float32, [0, 1]
+    static: np.ndarray  # (T,) bool
+    xy: np.ndarray  # (T, 2) float32, m
+    velocity: np.ndarray  # (T, 2) float32, m/s
+    covariance: np.ndarray  # (T, 4, 4) float32
+
+    def __post_init__(self) -> None:
+        check_name(self.robot, "robot")
+        if not isinstance(self.frame_id, str) or not _FRAME_ID.fullmatch(self.frame_id):
+            raise MessageError(f"frame_id {self.frame_id!r} is not a TF frame name")
+        ids = np.ascontiguousarray(self.ids, dtype=np.int64).reshape(-1)  # (T,)
+        n = len(ids)
+        arrays = {
+            "scores": np.ascontiguousarray(self.scores, dtype=np.float32).reshape(-1),
+            "xy": np.ascontiguousarray(self.xy, dtype=np.float32).reshape(-1, 2),
+            "velocity": np.ascontiguousarray(self.velocity, dtype=np.float32).reshape(-1, 2),
+            "covariance": np.ascontiguousarray(self.covariance, dtype=np.float32).reshape(-1, 4, 4),
+        }
+        static = np.asarray(self.static)
+        if static.dtype != np.bool_:
+            raise MessageError(f"static must be booleans, got {static.dtype}")
+        static = static.reshape(-1)
+        lengths = {name: len(a) for name, a in arrays.items()} | {
+            "states": len(self.states),
+            "static": len(static),
+        }
+        if any(length != n for length in lengths.values()):
+            raise MessageError(f"{n} ids but {lengths}")
+        if not all(np.isfinite(a).all() for a in arrays.values()):
+            raise MessageError("tracks must be finite")
+        if n and (ids.min() <= 0 or len(np.unique(ids)) != n):
+            raise MessageError("track ids must be unique and > 0")
+        unknown = set(self.states) - TRACK_STATES
+        if unknown:
+            raise MessageError(f"unknown track states {sorted(unknown)}")
+        pose = self.odom_pose
+        if pose is not None and (len(pose) != 3 or not all(math.isfinite(v) for v in pose)):
+            raise MessageError(f"odom_pose must be 3 finite numbers, got {pose!r}")
+        if self.stamp_ns < 0 or (self.model_version is not None and self.model_version < 0):
+            raise MessageError("stamp_ns and model_version must be >= 0")
+        object.__setattr__(self, "ids", ids)
+        object.__setattr__(self, "static", static)
+        object.__setattr__(self, "states", tuple(self.states))
+        if pose is not None:
+            object.__setattr__(self, "odom_pose", tuple(float(v) for v in pose))
+        for name, array in arrays.items():
+            object.__setattr__(self, name, array)
+
+    def encode(self) -> bytes:
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return orjson.dumps({"v": WIRE_VERSION, **fields}, option=_JSON_OPTIONS)
+
+    @classmethod
+    def decode(cls, data: bytes) -> Self:
+        with _decoding("TracksMsg"):
+            obj = _load_object(data)
+            _exact_fields(obj, _TRACK_FIELDS)
+            version, pose = obj["model_version"], obj["odom_pose"]
+            states = obj["states"]
+            if not isinstance(states, list) or not all(isinstance(s, str) for s in states):
+                raise MessageError("states must be a list of strings")
+            if pose is not None and not (
+                isinstance(pose, list)
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pose)
+            ):
+                raise MessageError(f"odom_pose must be null or numbers, got {pose!r}")
+            ids = obj["ids"]
+            if not isinstance(ids, list) or not all(
+                isinstance(i, int) and not isinstance(i, bool) for i in ids
+            ):
+                raise MessageError("ids must be a list of integers")
+            static = obj["static"]
+            if not isinstance(static, list) or not all(isinstance(b, bool) for b in static):
+                raise MessageError("static must be a list of booleans")
+            return cls(
+                robot=_require_str(obj, "robot"),
+                stamp_ns=_require_int(obj, "stamp_ns"),
+                frame_id=_require_str(obj, "frame_id"),
+                model_version=None if version is None else _require_int(obj, "model_version"),
+                odom_pose=None if pose is None else tuple(pose),
+                ids=np.array(ids, dtype=np.int64),
+                states=tuple(states),
+                scores=_numbers(obj["scores"], (-1,)),
+                static=np.array(static, dtype=bool),
+                xy=_numbers(obj["xy"], (-1, 2)),
+                velocity=_numbers(obj["velocity"], (-1, 2)),
+                covariance=_numbers(obj["covariance"], (-1, 4, 4)),
+            )
+
+
+def _numbers(value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """A JSON list of numbers (nested to ``shape``, -1 any length) as float32."""
+    if not isinstance(value, list):
+        raise MessageError(f"expected a list, got {type(value).__name__}")
+    array = np.array(value if value else np.empty((0, *shape[1:])), dtype=np.float32)
+    if array.ndim != len(shape) or array.shape[1:] != shape[1:]:
+        raise MessageError(f"shape {array.shape}, expected {shape}")
+    return array
+
+
 # ---------------------------------------------------------------- uplink
 
 

@@ -12,11 +12,11 @@ All in the scan's ``frame_id`` and stamp, on the ground at the scan plane's heig
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from common.data.ros.markers import ADD, CYLINDER, DELETEALL, marker
 from common.data.ros.messages import (
     DETECTION_3D_ARRAY,
     MARKER_ARRAY,
@@ -29,7 +29,6 @@ from common.data.ros.scans import identity_pose
 PERSON_RADIUS_M = 0.25  # the marker's and the 3D box's footprint
 PERSON_HEIGHT_M = 1.7
 MARKER_NAMESPACE = "rangeteach_people"
-_CYLINDER, _ADD, _DELETEALL = 3, 0, 3  # visualization_msgs/Marker constants
 
 
 def pose_array(types: RosTypes, stamp_ns: int, frame_id: str, xy: np.ndarray) -> Any:
@@ -44,49 +43,25 @@ def marker_array(
     """People (D, 2) with scores (D,) as cylinders; the first marker clears the previous scan's."""
     cls = types.cls
     hdr = header(types, stamp_ns, frame_id)
-    markers = [_marker(types, hdr, 0, _DELETEALL, identity_pose(types), 0.0)]
+    markers = [_marker(types, hdr, 0, DELETEALL, identity_pose(types), 0.0)]
     for i, ((x, y), score) in enumerate(zip(np.reshape(xy, (-1, 2)), scores, strict=True)):
         pose = identity_pose(types, float(x), float(y), PERSON_HEIGHT_M / 2.0)
-        markers.append(_marker(types, hdr, i + 1, _ADD, pose, float(score)))
+        markers.append(_marker(types, hdr, i + 1, ADD, pose, float(score)))
     return cls(MARKER_ARRAY)(markers=markers)
 
 
 def _marker(types: RosTypes, hdr: Any, marker_id: int, action: int, pose: Any, alpha: float) -> Any:
-    cls = types.cls
-    fields: dict[str, Any] = {
-        "header": hdr,
-        "ns": MARKER_NAMESPACE,
-        "id": marker_id,
-        "type": _CYLINDER,
-        "action": action,
-        "pose": pose,
-        "scale": cls("geometry_msgs/msg/Vector3")(
-            x=2 * PERSON_RADIUS_M, y=2 * PERSON_RADIUS_M, z=PERSON_HEIGHT_M
-        ),
-        "color": cls("std_msgs/msg/ColorRGBA")(r=1.0, g=0.4, b=0.0, a=max(alpha, 0.1)),
-        "lifetime": cls("builtin_interfaces/msg/Duration")(sec=0, nanosec=0),
-        "frame_locked": False,
-        "points": [],
-        "colors": [],
-        "text": "",
-        "mesh_resource": "",
-        "mesh_use_embedded_materials": False,
-    }
-    # Jazzy's Marker grew texture and mesh-file fields: fill those this distro's Marker has.
-    newer_fields: dict[str, Callable[[], Any]] = {
-        "texture_resource": str,
-        "texture": lambda: cls("sensor_msgs/msg/CompressedImage")(
-            header=hdr, format="", data=np.zeros(0, dtype=np.uint8)
-        ),
-        "uv_coordinates": list,
-        "mesh_file": lambda: cls("visualization_msgs/msg/MeshFile")(
-            filename="", data=np.zeros(0, dtype=np.uint8)
-        ),
-    }
-    marker_cls = cls("visualization_msgs/msg/Marker")
-    wanted = set(marker_cls.__dataclass_fields__)
-    fields.update({name: make() for name, make in newer_fields.items() if name in wanted})
-    return marker_cls(**fields)
+    return marker(
+        types,
+        hdr,
+        namespace=MARKER_NAMESPACE,
+        marker_id=marker_id,
+        kind=CYLINDER,
+        action=action,
+        pose=pose,
+        scale=(2 * PERSON_RADIUS_M, 2 * PERSON_RADIUS_M, PERSON_HEIGHT_M),
+        color=(1.0, 0.4, 0.0, max(alpha, 0.1)),
+    )
 
 
 def detection_3d_array(

@@ -1,8 +1,9 @@
 """The ROS 2 message definitions of one distribution, and CDR bytes in and out.
 
 rosbags carries the standard interfaces of Humble and Jazzy; vision_msgs (4.1, the same on
-both) is not among them and is registered here from its ``.msg`` text, so its RIHS01 type
-hashes are computed from the same definitions a ROS build hashes.
+both) and people_msgs (the ROS 2 port of wg-perception/people, what social navigation
+layers read) are not among them and are registered here from their ``.msg`` text, so their
+RIHS01 type hashes are computed from the same definitions a ROS build hashes.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 DETECTION_2D_ARRAY = "vision_msgs/msg/Detection2DArray"
 DETECTION_3D_ARRAY = "vision_msgs/msg/Detection3DArray"
+PEOPLE = "people_msgs/msg/People"
 
 _STORES: dict[RosDistro, Stores] = {"humble": Stores.ROS2_HUMBLE, "jazzy": Stores.ROS2_JAZZY}
 
@@ -60,6 +62,17 @@ VISION_MSGS: tuple[tuple[str, str], ...] = (
 )
 
 
+# people_msgs (wg-perception/people, ros2 branch; the same on Humble and Jazzy).
+PEOPLE_MSGS: tuple[tuple[str, str], ...] = (
+    (
+        "people_msgs/msg/Person",
+        "string name\ngeometry_msgs/Point position\ngeometry_msgs/Point velocity\n"
+        "float64 reliability\nstring[] tagnames\nstring[] tags\n",
+    ),
+    ("people_msgs/msg/People", "std_msgs/Header header\npeople_msgs/Person[] people\n"),
+)
+
+
 class RosMessageError(ValueError):
     """Bytes that are not a valid CDR message of the expected type."""
 
@@ -74,8 +87,9 @@ class RosTypes:
     def __init__(self, distro: RosDistro = "jazzy") -> None:
         self.distro = distro
         self._store = get_typestore(_STORES[distro])
-        for name, text in VISION_MSGS:
-            self._store.register(get_types_from_msg(text, name))
+        for name, text in (*VISION_MSGS, *PEOPLE_MSGS):
+            if name not in self._store.types:  # a newer rosbags may ship it
+                self._store.register(get_types_from_msg(text, name))
 
     def cls(self, msgtype: str) -> Any:
         """The dataclass of ``msgtype`` (e.g. ``sensor_msgs/msg/LaserScan``)."""

@@ -11,6 +11,7 @@ def test_robot_keys() -> None:
     assert keys.robot_scan("r1") == "rt/robots/r1/scan"
     assert keys.robot_boxes("r1", "pano") == "rt/robots/r1/boxes/pano"
     assert keys.robot_detections("r1") == "rt/robots/r1/detections"
+    assert keys.robot_tracks("r1") == "rt/robots/r1/tracks"
     assert keys.robot_frames("r1") == "rt/robots/r1/frames"
     assert keys.robot_acks("r1") == "rt/robots/r1/acks"
     assert keys.robot_events("r1") == "rt/robots/r1/events"

@@ -38,6 +38,7 @@ from common.wire.messages import (
     RoundProgress,
     ScanMsg,
     StagedVersion,
+    TracksMsg,
     VersionSummary,
     WeightsBundle,
 )
@@ -155,6 +156,90 @@ def test_detections_refuse_bad_values(changes: dict[str, object]) -> None:
     }
     with pytest.raises(ValueError):
         DetectionsMsg(**{**fields, **changes})  # type: ignore[arg-type]
+
+
+def some_tracks(**changes: object) -> TracksMsg:
+    fields: dict[str, object] = {
+        "robot": "r1",
+        "stamp_ns": 123,
+        "frame_id": "laser",
+        "model_version": 4,
+        "odom_pose": (1.0, -2.0, 0.5),
+        "ids": np.array([3, 7]),
+        "states": ("confirmed", "lost"),
+        "scores": np.array([0.9, 0.4]),
+        "static": np.array([False, True]),
+        "xy": np.array([[1.5, -2.25], [0.0, 3.0]]),
+        "velocity": np.array([[0.5, 0.0], [0.0, -1.25]]),
+        "covariance": np.stack([np.eye(4) * 0.01, np.eye(4) * 0.25]),
+    }
+    return TracksMsg(**{**fields, **changes})  # type: ignore[arg-type]
+
+
+def test_tracks_round_trip() -> None:
+    message = some_tracks()
+    back = TracksMsg.decode(message.encode())
+    assert (back.robot, back.stamp_ns, back.frame_id, back.model_version) == (
+        "r1",
+        123,
+        "laser",
+        4,
+    )
+    assert back.odom_pose == (1.0, -2.0, 0.5) and back.states == ("confirmed", "lost")
+    np.testing.assert_array_equal(back.ids, [3, 7])
+    np.testing.assert_array_equal(back.static, [False, True])
+    for name in ("scores", "xy", "velocity", "covariance"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(message, name))
+    assert back.covariance.shape == (2, 4, 4)
+    nothing = some_tracks(
+        odom_pose=None,
+        model_version=None,
+        ids=np.zeros(0),
+        states=(),
+        scores=np.zeros(0),
+        static=np.zeros(0, dtype=bool),
+        xy=np.zeros((0, 2)),
+        velocity=np.zeros((0, 2)),
+        covariance=np.zeros((0, 4, 4)),
+    )
+    empty = TracksMsg.decode(nothing.encode())
+    assert empty.xy.shape == (0, 2) and empty.covariance.shape == (0, 4, 4)
+    assert empty.odom_pose is None and empty.model_version is None and empty.states == ()
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"xy": np.array([[np.nan, 0.0], [0.0, 0.0]])},
+        {"covariance": np.full((2, 4, 4), np.inf)},
+        {"ids": np.array([3, 3])},
+        {"ids": np.array([0, 1])},
+        {"states": ("confirmed", "walking")},
+        {"states": ("confirmed",)},
+        {"static": np.array([0, 1])},
+        {"odom_pose": (1.0, float("nan"), 0.0)},
+        {"frame_id": "a b"},
+        {"robot": "a/b"},
+        {"stamp_ns": -5},
+    ],
+)
+def test_tracks_refuse_bad_values(changes: dict[str, object]) -> None:
+    with pytest.raises(ValueError):
+        some_tracks(**changes)
+
+
+def test_tracks_fields_of_the_wrong_kind_are_message_errors() -> None:
+    valid = orjson.loads(some_tracks().encode())
+    for field in valid:
+        wrongs: tuple[object, ...] = (None, "x", -1, 1.5, [], {}, True, 10**30, [[1, 2, 3]])
+        for wrong in wrongs:
+            only_message_errors(TracksMsg.decode, json.dumps({**valid, field: wrong}).encode())
+    with pytest.raises(MessageError, match="unknown"):
+        TracksMsg.decode(orjson.dumps({**valid, "extra": 1}))
+    with pytest.raises(MessageError, match="version"):
+        TracksMsg.decode(orjson.dumps({**valid, "v": 2}))
+    with pytest.raises(MessageError, match="TracksMsg"):
+        TracksMsg.decode(orjson.dumps({**valid, "xy": [[0.0, 1.0]]}))  # 1 position, 2 ids
 
 
 @pytest.mark.parametrize("which", ["jrdb", "budget"])
@@ -487,6 +572,7 @@ def decoders(rig: Rig, frame: Frame) -> dict[str, tuple[Callable[[bytes], object
     valid: dict[str, tuple[Callable[[bytes], object], bytes]] = {
         "ScanMsg": (ScanMsg.decode, ScanMsg(frame.scan).encode()),
         "BoxesMsg": (BoxesMsg.decode, BoxesMsg(frame.boxes[0]).encode()),
+        "TracksMsg": (TracksMsg.decode, some_tracks().encode()),
         "DetectionsMsg": (
             DetectionsMsg.decode,
             DetectionsMsg("r1", 1, 2, np.ones((3, 2)), np.ones(3) / 2, 3.0).encode(),

@@ -22,6 +22,7 @@ most that much and leaves a ``.part`` that ``read_frames`` salvages.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import threading
 import time
@@ -277,8 +278,8 @@ def encode_tracks_scene_update(
     ):
         hue = (track_id * 0.618033988749895) % 1.0
         color = {"r": hue, "g": 1.0 - hue, "b": 0.5, "a": 0.8}
-        speed, heading = float(np.hypot(vx, vy)), float(np.arctan2(vy, vx))
-        turned = {"x": 0.0, "y": 0.0, "z": np.sin(heading / 2), "w": np.cos(heading / 2)}
+        speed, heading = math.hypot(vx, vy), math.atan2(vy, vx)
+        turned = {"x": 0.0, "y": 0.0, "z": math.sin(heading / 2), "w": math.cos(heading / 2)}
         entities.append(
             {
                 "timestamp": stamp,

@@ -22,14 +22,16 @@ from pydantic import ValidationError
 
 from common.data.dataset import read_frames
 from common.data.mcaplog import McapLog
-from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS
+from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS, TOPIC_TRACKS
 from common.data.sensors import Rig
+from common.perception.tracking.tracker import TrackerParams
 from common.perception.weights import ScanGeometry
 from common.sim.scenarios import budget_robot, drow_like
 from common.wire import bus, keys
+from common.wire.messages import TracksMsg
 from edge.agent import EdgeAgent
 from edge.cache import ModelCache
-from edge.config import SourceConfig
+from edge.config import SourceConfig, TrackingConfig
 from edge.main import open_source, resolve_config, run
 from edge.sources import SimSource, Source, SourceFrame
 from edge.uplink import KeyframeDecimator, Outbox
@@ -113,6 +115,71 @@ def test_swaps_to_a_new_signed_version_without_missing_a_scan_then_restarts_from
     ):
         assert restarted.stats().model_version == 1
         assert wait_until(lambda: restarted.stats().scans_detected >= 2, 10)
+
+
+def test_tracks_of_every_detected_scan_are_published_and_logged_in_the_scans_frame(
+    tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys
+) -> None:
+    initial = tiny_model(0, None).write(tmp_path / "initial")
+    # Every detection a track at once: the tiny model's scores say nothing about people.
+    tracking = TrackingConfig(tracker=TrackerParams(min_score=0.0, confirm_hits=1))
+    source = SourceConfig(preset="budget-robot", seed=1, seconds=3.0)
+    config = edge_config(
+        tmp_path, zenoh_link, signing_keys, initial_model=initial, source=source, tracking=tracking
+    )
+    heard: list[bytes] = []
+    with zenoh.open(bus.zenoh_config(zenoh_link.listener)) as trainer_session:
+        trainer = StubTrainer(trainer_session)
+        tracks_sub = trainer_session.declare_subscriber(
+            keys.robot_tracks(ROBOT), lambda sample: heard.append(sample.payload.to_bytes())
+        )
+        with (
+            open_source(config.source) as sensors,
+            bus.open_session(config.zenoh) as session,
+            EdgeAgent(config, session, sensors) as agent,
+        ):
+            assert agent.wait(60)
+            stats = agent.stats()
+            assert wait_until(
+                lambda: len(heard) == len(trainer.detections) == stats.scans_tracked, 5
+            )
+        tracks_sub.undeclare()  # type: ignore[no-untyped-call]
+        trainer.close()
+
+    assert stats.scans_tracked == stats.scans_detected >= 2
+    assert stats.tracking_ms_p50 is not None
+    messages = [TracksMsg.decode(data) for data in heard]
+    # One message per detected scan, at the scan's stamp, whatever scans the slot dropped.
+    assert [m.stamp_ns for m in messages] == [d.stamp_ns for d in trainer.detections]
+    assert all(m.frame_id == "laser" and m.odom_pose is not None for m in messages)
+    assert all(m.robot == ROBOT and m.model_version is None for m in messages)
+    # Each detection went to a track of its own, assigned or born.
+    pairs = list(zip(messages, trainer.detections, strict=True))
+    assert all(len(m.ids) >= len(d.scores) for m, d in pairs)
+    assert sum(len(m.ids) for m in messages) > 0
+    assert logged_topics(agent.log_segments)[TOPIC_TRACKS] == stats.scans_tracked
+
+
+def test_tracking_off_publishes_no_tracks(
+    tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys
+) -> None:
+    initial = tiny_model(0, None).write(tmp_path / "initial")
+    config = edge_config(
+        tmp_path,
+        zenoh_link,
+        signing_keys,
+        initial_model=initial,
+        tracking=TrackingConfig(enabled=False),
+    )
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source) as agent,
+    ):
+        assert wait_until(lambda: agent.stats().scans_detected >= 3, 20)
+        stats = agent.stats()
+    assert stats.scans_tracked == 0 and stats.tracking_ms_p50 is None
+    assert logged_topics(agent.log_segments)[TOPIC_TRACKS] == 0
 
 
 def test_a_detector_on_a_duty_cycle_rests_as_long_as_it_worked(

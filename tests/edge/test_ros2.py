@@ -28,6 +28,7 @@ from common.data.ros.messages import (
     HUMBLE_TYPE_HASH,
     LASER_SCAN,
     MARKER_ARRAY,
+    PEOPLE,
     POSE_ARRAY,
     TF_MESSAGE,
     RosDistro,
@@ -109,7 +110,7 @@ def test_the_edge_detects_a_ros2_robot_uplinks_calibrated_keyframes_and_publishe
     tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys, distro: RosDistro
 ) -> None:
     config = ros2_edge_config(tmp_path, zenoh_link, signing_keys, distro=distro)
-    poses, markers, scored = Heard(), Heard(), Heard()
+    poses, markers, scored, people, track_markers = Heard(), Heard(), Heard(), Heard(), Heard()
     with ExitStack() as stack:
         robot_side = stack.enter_context(robot_session(zenoh_link.listener))
         trainer = StubTrainer(robot_side)
@@ -118,6 +119,8 @@ def test_the_edge_detects_a_ros2_robot_uplinks_calibrated_keyframes_and_publishe
             ("/people/poses", POSE_ARRAY, poses),
             ("/people/markers", MARKER_ARRAY, markers),
             ("/people/detections", DETECTION_3D_ARRAY, scored),
+            ("/people", PEOPLE, people),
+            ("/people/track_markers", MARKER_ARRAY, track_markers),
         ):
             stack.enter_context(subscribe(robot_side, topic, msgtype, heard))
         robot = SimRos2Robot(robot_side, PRESET, distro=distro)
@@ -125,7 +128,14 @@ def test_the_edge_detects_a_ros2_robot_uplinks_calibrated_keyframes_and_publishe
         robot.start(seed=1, seconds=30.0)
         session = stack.enter_context(bus.open_session(config.zenoh))
         agent = stack.enter_context(running_edge(config, session))
-        assert wait_until(lambda: len(trainer.keyframes) >= 3 and len(poses.payloads) >= 5, 30)
+        assert wait_until(
+            lambda: (
+                len(trainer.keyframes) >= 3
+                and len(poses.payloads) >= 5
+                and len(people.payloads) >= 5
+            ),
+            30,
+        )
         tokens = [
             str(r.ok.key_expr)
             for r in robot_side.liveliness().get(keys.ros2_liveliness_all(0))
@@ -169,9 +179,30 @@ def test_the_edge_detects_a_ros2_robot_uplinks_calibrated_keyframes_and_publishe
     detection3d = types.decode(scored.payloads[-1], DETECTION_3D_ARRAY)
     assert all(d.results[0].hypothesis.class_id == "person" for d in detection3d.detections)
 
+    # Tracks on ROS 2: people_msgs/People and track markers, in the scan's frame and stamp.
+    assert {keys.ros2_type_hash_of(k) for k in people.keys} == {
+        HUMBLE_TYPE_HASH if distro == "humble" else types.type_hash(PEOPLE)
+    }
+    for payload in people.payloads:
+        crowd = types.decode(payload, PEOPLE)
+        assert crowd.header.frame_id == "laser" and stamp_ns(crowd.header.stamp) in published
+        assert all(
+            dict(zip(p.tagnames, p.tags, strict=True))["state"] != "tentative" for p in crowd.people
+        )
+    for payload in track_markers.payloads:
+        shown = types.decode(payload, MARKER_ARRAY)
+        assert shown.markers[0].action == 3  # DELETEALL first: ended tracks disappear
+        assert {stamp_ns(m.header.stamp) for m in shown.markers} <= published
+    assert [parse_attachment(a)[0] for a in people.attachments] == list(
+        range(1, len(people.attachments) + 1)
+    )
+
     # The graph sees the edge's node, its publishers and its subscriptions.
     assert any(t.endswith("/NN/%/%/rangeteach_edge") for t in tokens)
     assert any("/MP/%/%/rangeteach_edge/%people%poses/" in t for t in tokens)
+    assert any(
+        "/MP/%/%/rangeteach_edge/%people/people_msgs::msg::dds_::People_/" in t for t in tokens
+    )
     assert any("/MS/%/%/rangeteach_edge/%scan/" in t for t in tokens)
 
 

@@ -21,12 +21,14 @@ from common.data.ros.calibration import (
     tf_message,
 )
 from common.data.ros.detections import detection_3d_array, marker_array, pose_array
+from common.data.ros.tracks import people, track_markers
 from common.data.ros.messages import (
     CAMERA_INFO,
     DETECTION_2D_ARRAY,
     DETECTION_3D_ARRAY,
     LASER_SCAN,
     MARKER_ARRAY,
+    PEOPLE,
     ODOMETRY,
     POSE_ARRAY,
     TF_MESSAGE,
@@ -238,6 +240,37 @@ def test_people_messages_round_trip_in_the_scans_frame_and_stamp(distro: str) ->
     scored = types.decode(types.encode(scored, DETECTION_3D_ARRAY), DETECTION_3D_ARRAY)
     assert [d.id for d in scored.detections] == ["v12", "v12"]
     assert [d.results[0].hypothesis.score for d in scored.detections] == pytest.approx(scores)
+
+
+@pytest.mark.parametrize("distro", ["humble", "jazzy"])
+def test_tracks_as_people_and_markers_decode_in_the_scans_frame_and_stamp(distro: str) -> None:
+    types = RosTypes(distro)  # type: ignore[arg-type]
+    ids, xy = np.array([4, 11]), np.array([[1.0, 2.0], [3.0, -1.0]])
+    velocity, scores = np.array([[0.5, 0.0], [0.0, -1.0]]), np.array([0.9, 0.6])
+    states, static = ["confirmed", "lost"], np.array([False, True])
+    message = people(types, STAMP, "laser", ids, xy, velocity, scores, states, static)
+    back = types.decode(types.encode(message, PEOPLE), PEOPLE)
+    assert stamp_ns(back.header.stamp) == STAMP and back.header.frame_id == "laser"
+    assert [p.name for p in back.people] == ["4", "11"]
+    assert [(p.position.x, p.position.y) for p in back.people] == [(1.0, 2.0), (3.0, -1.0)]
+    assert [(p.velocity.x, p.velocity.y) for p in back.people] == [(0.5, 0.0), (0.0, -1.0)]
+    assert [p.reliability for p in back.people] == pytest.approx(scores)
+    assert [dict(zip(p.tagnames, p.tags, strict=True)) for p in back.people] == [
+        {"state": "confirmed", "static": "false"},
+        {"state": "lost", "static": "true"},
+    ]
+    markers = track_markers(types, STAMP, "laser", ids, xy, velocity, states, static)
+    markers = types.decode(types.encode(markers, MARKER_ARRAY), MARKER_ARRAY)
+    assert markers.markers[0].action == 3  # DELETEALL: tracks that ended disappear
+    assert [m.id for m in markers.markers[1:]] == [12, 13, 14, 33, 34, 35]  # 3 per track id
+    assert all(m.header.frame_id == "laser" for m in markers.markers)
+    assert all(stamp_ns(m.header.stamp) == STAMP for m in markers.markers)
+    arrow = markers.markers[2]
+    assert arrow.type == 0  # ARROW from the person to where it is in one second
+    assert [(p.x, p.y) for p in arrow.points] == [(1.0, 2.0), (1.5, 2.0)]
+    assert markers.markers[3].text == "4"
+    with pytest.raises(RosMessageError):
+        types.decode(b"\x00\x01\x00\x00garbage", PEOPLE)
 
 
 def test_type_hashes_are_ros_jazzys_and_humble_has_none() -> None:

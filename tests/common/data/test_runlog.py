@@ -17,7 +17,7 @@ import pytest
 from common.data.dataset import open_dataset, read_frames
 from common.data.frame import Frame
 from common.data.mcaplog import McapLog
-from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS, RunLog
+from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS, TOPIC_TRACKS, RunLog
 from common.data.sensors import Rig
 from common.sim.scenarios import preset
 from common.sim.simulation import simulate_frames
@@ -155,6 +155,44 @@ def test_detections_and_events_channels(recording: tuple[Rig, list[Frame]], tmp_
         "kind": "activated",
         "payload": {"version": 3, "sha256": "ab" * 32},
     }
+
+
+def test_tracks_channel_shows_ids_and_velocity_arrows(
+    recording: tuple[Rig, list[Frame]], tmp_path: Path
+) -> None:
+    rig, frames = recording
+    stamp = frames[0].scan.stamp_ns
+    with RunLog(tmp_path, "edge", rig) as log:
+        log.write_tracks(
+            stamp,
+            np.array([5, 9]),
+            np.array([[1.0, 2.0], [0.0, -1.0]]),
+            np.array([[0.0, 1.0], [0.0, 0.0]]),
+            ["5", "9 lost"],
+        )
+        log.write_tracks(stamp + 1, np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), [])
+        with pytest.raises(ValueError, match="finite"):
+            log.write_tracks(
+                stamp, np.array([1]), np.array([[np.nan, 0.0]]), np.zeros((1, 2)), ["1"]
+            )
+    (path,) = log.segments
+    with McapLog(path) as mcap:
+        channel = {c.topic: c for c in mcap.channels()}[TOPIC_TRACKS]
+        scenes = [orjson.loads(m.data) for m in mcap.messages([TOPIC_TRACKS])]
+    assert channel.schema is not None and channel.schema.name == "foxglove.SceneUpdate"
+    schema = orjson.loads(channel.schema.data)
+    arrow_schema = schema["properties"]["entities"]["items"]["properties"]["arrows"]["items"]
+    assert arrow_schema["title"] == "foxglove.ArrowPrimitive"
+    assert [len(s["entities"]) for s in scenes] == [2, 0]
+    first, second = scenes[0]["entities"]
+    assert set(first) == SCENE_ENTITY_FIELDS and first["id"] == "track-5"
+    assert first["texts"][0]["text"] == "5" and second["texts"][0]["text"] == "9 lost"
+    (arrow,) = first["arrows"]
+    assert set(arrow) == set(arrow_schema["properties"])
+    assert arrow["shaft_length"] == pytest.approx(1.0)  # 1 m/s: one second of motion
+    quaternion = arrow["pose"]["orientation"]
+    assert 2 * np.arctan2(quaternion["z"], quaternion["w"]) == pytest.approx(np.pi / 2)  # +y
+    assert second["arrows"][0]["shaft_length"] == 0.0
 
 
 def test_a_log_without_a_rig_holds_events_until_it_gets_one(

@@ -33,6 +33,8 @@ ros2:
     markers_topic: people/markers        # visualization_msgs/MarkerArray
     detections_topic: people/detections  # vision_msgs/Detection3DArray
     min_score: 0.5
+    people_topic: people                 # people_msgs/People: the tracks (tracking.enabled)
+    track_markers_topic: people/track_markers  # visualization_msgs/MarkerArray: ids, velocity arrows
 zenoh:
   mode: peer
   connect: [tcp/localhost:7447, tcp/GPU_BOX:7447]   # the robot's router (rmw_zenohd), the trainer

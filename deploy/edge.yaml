@@ -48,3 +48,27 @@ probation:
   collapse_score: 0.5      # detections scoring >= 0.5 per scan...
   collapse_rate_ratio: 0.2     # ...below 0.2 x the replaced version's, or
   collapse_top_score_ratio: 0.3  # the mean top score below 0.3 x its: rolled back
+# People tracks on every detected scan, after its detections are out (README, "Tracks"):
+# on rt/robots/{robot}/tracks, as ROS 2 people_msgs/People + track markers when the ROS 2
+# outputs are on, and on /tracks in the log. These are the defaults.
+tracking:
+  enabled: true
+  tracker:
+    min_score: 0.5           # detections scored below are not tracked
+    measurement_std_m: 0.12  # a detection's position error, per axis
+    acceleration_psd: 2.0    # m^2/s^3, white acceleration: how fast people turn
+    birth_velocity_std: 1.5  # m/s, a new track's velocity spread
+    gate_chi2: 9.21          # Mahalanobis gate (99 % of chi-square with 2 dof)...
+    max_distance_m: 1.0      # ...and never farther than this
+    confirm_hits: 3          # born after 3 hits...
+    confirm_window: 5        # ...in its first 5 scans
+    max_miss_s: 1.0          # deleted 1 s of sensor time after its last detection
+    score_smoothing: 0.5
+    max_tracks: 256
+  static:                    # a static false positive: a track that stayed...
+    still_radius_m: 0.3      # ...within 0.3 m of one spot...
+    min_still_s: 8.0         # ...for 8 s...
+    min_views: 15            # ...lay in 15 scans in a camera's view (with its boxes)...
+    box_min_score: 0.5       # ...and no box scored >= 0.5...
+    box_margin_px: 10.0      # ...widened by 10 px ever held it
+  suppress_static: false     # true: flagged tracks left out of ROS 2 and the log

@@ -364,6 +364,7 @@ def test_config_layers_over_the_deploy_example() -> None:
     assert (config.source.speed, config.zenoh.connect) == (3.0, ("tcp/10.0.0.2:7447",))
     assert config.zenoh.config_file == Path("deploy/zenoh-peer-loopback.json5")  # the file
     assert config.keyframe_hz == 2.0 and config.keep_versions == 3
+    assert config.tracking == TrackingConfig()  # the example spells out the defaults
     with pytest.raises(ValidationError, match="replay needs files"):
         resolve_config(["--source", "replay"], {})
     with pytest.raises(ValidationError, match="robot"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import time
@@ -29,14 +30,20 @@ log = logging.getLogger("rangeteach.eval_tracks")
 
 
 def evaluate_track_files(
-    files: list[Path], model_dir: Path, precision: Precision, params: TrackerParams, radius: float
+    files: list[Path],
+    model_dir: Path,
+    precision: Precision,
+    params: TrackerParams,
+    radius: float,
+    max_frames: int | None = None,
 ) -> dict[str, Any]:
-    """The metrics over all files' frames with truth, and the frame count."""
+    """The metrics over all files' frames with truth (the first ``max_frames`` of each)."""
     model = load_model(model_dir, precision=precision)
     frames: list[FrameTracks] = []
     for path in files:
         reader = read_frames(path)
-        for scan in track_stream(model, reader, reader.info.rig, params):
+        first = itertools.islice(reader, max_frames)
+        for scan in track_stream(model, first, reader.info.rig, params):
             scored = frame_tracks(scan)
             if scored is not None:
                 frames.append(scored)
@@ -61,13 +68,16 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--precision", choices=get_args(Precision), default="auto", help="inference path"
     )
+    parser.add_argument(
+        "--max-frames", type=int, default=None, help="only the first N frames of each file"
+    )
     parser.set_defaults(run=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     result = evaluate_track_files(
-        list(args.data), args.model, args.precision, TrackerParams(), args.radius
+        list(args.data), args.model, args.precision, TrackerParams(), args.radius, args.max_frames
     )
     log.info("tracked %d frames in %.1f s", result["frames"], time.perf_counter() - started)
     print(json.dumps(result))

@@ -38,14 +38,41 @@ class StaticParams(BaseModel):
     box_margin_px: float = Field(default=10.0, ge=0.0, description="boxes widened by this")
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class _History:
-    """What one track has shown so far."""
+    """What each track seen at the last scan has shown so far, by ascending id."""
 
-    anchor: np.ndarray  # (2,) odometry frame, where its stillness began
-    still_since_ns: int
-    views: int = 0  # scans in a camera's view (with boxes), never boxed
-    boxed: bool = False
+    ids: np.ndarray  # (K,) int64, ascending
+    anchor: np.ndarray  # (K, 2) odometry frame, where its stillness began
+    still_since_ns: np.ndarray  # (K,) int64
+    views: np.ndarray  # (K,) int64, scans in a camera's view (with boxes), never boxed
+    boxed: np.ndarray  # (K,) bool, a box ever held it
+
+    @classmethod
+    def empty(cls) -> _History:
+        return cls(
+            np.zeros(0, np.int64),
+            np.zeros((0, 2)),
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int64),
+            np.zeros(0, bool),
+        )
+
+    def of(self, ids: np.ndarray, xy: np.ndarray, stamp_ns: int) -> _History:
+        """The histories of tracks ids (T,) (ascending) at xy (T, 2); new tracks start now,
+        where they are."""
+        if not len(self.ids):
+            none = np.zeros(len(ids), np.int64)
+            return _History(ids, xy.copy(), none + stamp_ns, none, none.astype(bool))
+        at = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)  # (T,)
+        known = self.ids[at] == ids  # (T,)
+        return _History(
+            ids=ids,
+            anchor=np.where(known[:, None], self.anchor[at], xy),
+            still_since_ns=np.where(known, self.still_since_ns[at], stamp_ns),
+            views=np.where(known, self.views[at], 0),
+            boxed=known & self.boxed[at],
+        )
 
 
 class StaticFlagger:
@@ -54,34 +81,33 @@ class StaticFlagger:
 
     def __init__(self, params: StaticParams | None = None) -> None:
         self.params = StaticParams() if params is None else params
-        self._history: dict[int, _History] = {}
+        self._history = _History.empty()
 
     def reset(self) -> None:
         """Forget every track's history (a new sensor stream)."""
-        self._history = {}
+        self._history = _History.empty()
 
     def step(self, tracks: Tracks, frame: Frame, rig: Rig) -> np.ndarray:
         """(T,) bool: which of ``tracks`` look like static false positives."""
         params = self.params
-        xy_scan = tracks.in_scan_frame()[0]  # (T, 2)
-        in_view, boxed = camera_evidence(xy_scan, frame.boxes, rig, params)  # (T,), (T,)
+        xy = tracks.x[:, :2]  # (T, 2) odometry frame
+        in_view, boxed = camera_evidence(tracks.in_scan_frame()[0], frame.boxes, rig, params)
+        order = np.argsort(tracks.ids, kind="stable")  # (T,) ids ascending, for the lookup
+        history = self._history.of(tracks.ids[order], xy[order], tracks.stamp_ns)
+        moved = np.hypot(*(xy[order] - history.anchor).T) > params.still_radius_m  # (T,)
+        self._history = history = _History(
+            ids=history.ids,
+            anchor=np.where(moved[:, None], xy[order], history.anchor),
+            still_since_ns=np.where(moved, tracks.stamp_ns, history.still_since_ns),
+            views=history.views + (in_view[order] & ~boxed[order]),
+            boxed=history.boxed | boxed[order],
+        )
+        still_s = (tracks.stamp_ns - history.still_since_ns) / NS  # (T,)
+        flagged = (
+            ~history.boxed & (history.views >= params.min_views) & (still_s >= params.min_still_s)
+        )
         flags = np.zeros(len(tracks), dtype=bool)
-        seen: dict[int, _History] = {}
-        for i, track_id in enumerate(tracks.ids.tolist()):
-            position = tracks.x[i, :2]
-            history = self._history.get(track_id) or _History(position.copy(), tracks.stamp_ns)
-            if np.hypot(*(position - history.anchor)) > params.still_radius_m:
-                history.anchor, history.still_since_ns = position.copy(), tracks.stamp_ns
-            history.boxed |= bool(boxed[i])
-            history.views += int(in_view[i] and not boxed[i])
-            still_s = (tracks.stamp_ns - history.still_since_ns) / NS
-            flags[i] = (
-                not history.boxed
-                and history.views >= params.min_views
-                and still_s >= params.min_still_s
-            )
-            seen[track_id] = history
-        self._history = seen
+        flags[order] = flagged
         return flags
 
 

@@ -52,9 +52,13 @@ def main() -> None:
             truths.append(truth)
             people = truth.xy[truth.visible]  # (G, 2)
             xy = scan.tracks.in_scan_frame()[0][scan.static]  # (F, 2)
-            near = (distances(xy, people) <= ON_PERSON_M).any(axis=1) if len(people) else None
-            for i, track_id in enumerate(scan.tracks.ids[scan.static].tolist()):
-                flagged_scans[(stream, track_id)].append(bool(near is not None and near[i]))
+            near = np.zeros(len(xy), dtype=bool)  # (F,)
+            if len(people):
+                near = np.asarray((distances(xy, people) <= ON_PERSON_M).any(axis=1))
+            for track_id, on_person in zip(
+                scan.tracks.ids[scan.static].tolist(), near.tolist(), strict=True
+            ):
+                flagged_scans[(stream, track_id)].append(on_person)
     before, after = ap_report(plain, truths), ap_report(kept, truths)
     on_people = sum(np.mean(v) > 0.5 for v in flagged_scans.values())
     result = {

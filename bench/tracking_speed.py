@@ -92,7 +92,7 @@ def main() -> None:
             stamp,
             "laser",
             1,
-            tuple(pose),
+            (pose.x, pose.y, pose.yaw),
             tracks.ids,
             tuple(tracks.state_names()),
             tracks.scores,

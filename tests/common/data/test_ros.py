@@ -21,15 +21,14 @@ from common.data.ros.calibration import (
     tf_message,
 )
 from common.data.ros.detections import detection_3d_array, marker_array, pose_array
-from common.data.ros.tracks import people, track_markers
 from common.data.ros.messages import (
     CAMERA_INFO,
     DETECTION_2D_ARRAY,
     DETECTION_3D_ARRAY,
     LASER_SCAN,
     MARKER_ARRAY,
-    PEOPLE,
     ODOMETRY,
+    PEOPLE,
     POSE_ARRAY,
     TF_MESSAGE,
     RosMessageError,
@@ -44,6 +43,7 @@ from common.data.ros.scans import (
     odometry_msg,
     scan_from_laser_scan,
 )
+from common.data.ros.tracks import people, track_markers
 from common.data.sensors import FisheyeCamera, PinholeCamera, mount_camera
 from common.sim.scenarios import budget_robot, drow_like
 

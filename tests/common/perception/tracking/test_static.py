@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Collection
+
 import numpy as np
 
 from common.data.frame import CameraBoxes, Frame, Scan
@@ -35,7 +37,7 @@ def frame(stamp_ns: int, boxes: np.ndarray | None) -> Frame:
 
 
 def run(
-    points: list[np.ndarray], boxed: set[int], seconds: float, moving: frozenset[int] = frozenset()
+    points: list[np.ndarray], boxed: Collection[int], seconds: float, moving: Collection[int] = ()
 ) -> np.ndarray:
     """Flags after ``seconds`` of tracking ``points`` (each (2,)); those in ``boxed`` get a
     camera box every scan; those in ``moving`` walk sideways at 1 m/s."""

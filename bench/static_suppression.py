@@ -15,6 +15,7 @@ in most of their flagged scans: what suppression wrongly hides).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -35,6 +36,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, required=True)
     parser.add_argument("--data", type=Path, nargs="+", required=True)
+    parser.add_argument("--max-frames", type=int, default=None, help="per file, the first N")
     args = parser.parse_args()
     model = load_model(args.model)
     plain: list[tuple[np.ndarray, np.ndarray]] = []
@@ -43,7 +45,8 @@ def main() -> None:
     flagged_scans: dict[tuple[int, int], list[bool]] = defaultdict(list)  # on a person?
     for stream, path in enumerate(args.data):
         reader = read_frames(path)
-        for scan in track_stream(model, reader, reader.info.rig):
+        first = itertools.islice(reader, args.max_frames)
+        for scan in track_stream(model, first, reader.info.rig):
             truth = scan.frame.truth
             if truth is None:
                 continue
@@ -63,6 +66,7 @@ def main() -> None:
     on_people = sum(np.mean(v) > 0.5 for v in flagged_scans.values())
     result = {
         "files": [p.name for p in args.data],
+        "max_frames": args.max_frames,
         "frames": len(truths),
         "detections": int(sum(len(s) for _, s in plain)),
         "suppressed_detections": int(sum(len(s) for _, s in plain) - sum(len(s) for _, s in kept)),

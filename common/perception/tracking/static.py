@@ -6,8 +6,12 @@ still too, but a camera that looks at them boxes them. So a track is flagged whe
 stayed within ``still_radius_m`` of one spot for ``min_still_s`` of sensor time, and in
 ``min_views`` scans it lay inside the view of a camera whose boxes came with the scan,
 yet no box (of score ``box_min_score`` or more, widened by ``box_margin_px``) ever held
-it. Once a box held it the track is a person for good; once it moves, its stillness
-starts again. Out of every camera's view nothing is known and nothing is flagged.
+it. A box holds a track only when the track projects inside it and the box is about as
+tall as a person standing there (within ``box_height_ratio``): a box covers its whole
+frustum, and without the depth check a person walking past in front of a chair leg would
+confirm the leg. Once a box held it the track is a person for good; once it moves, its
+stillness starts again. Out of every camera's view nothing is known and nothing is
+flagged.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.data.frame import CameraBoxes, Frame
 from common.data.sensors import CameraModel, Rig
 from common.perception.tracking.tracker import NS, Tracks
+
+PERSON_HEIGHT_M = 1.7  # how tall a box should be: the simulator's people are 1.5-1.9 m
 
 
 class StaticParams(BaseModel):
@@ -36,6 +42,12 @@ class StaticParams(BaseModel):
     )
     box_min_score: float = Field(default=0.5, ge=0.0, le=1.0, description="boxes that count")
     box_margin_px: float = Field(default=10.0, ge=0.0, description="boxes widened by this")
+    box_height_ratio: float = Field(
+        default=2.0,
+        ge=1.0,
+        description="a box holds a track only if its height is within this factor of a "
+        "person's there: a box covers its whole frustum, a chair leg behind a person too",
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,19 +128,25 @@ def camera_evidence(
 ) -> tuple[np.ndarray, np.ndarray]:
     """For scan-plane points (T, 2): (T,) in the view of a camera whose boxes came with the
     scan, and (T,) inside one of its boxes. Boxes of a camera the rig lacks are ignored."""
-    points = np.concatenate([np.reshape(xy, (-1, 2)), np.zeros((len(xy), 1))], axis=1)
-    in_view = np.zeros(len(points), dtype=bool)
-    boxed = np.zeros(len(points), dtype=bool)
-    if not len(points):
+    xy = np.reshape(xy, (-1, 2))
+    n = len(xy)
+    in_view, boxed = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    if not n:
         return in_view, boxed
+    floor = -rig.lidar.mounting_height  # z of the ground in the LiDAR frame
+    plane, feet, heads = (
+        np.concatenate([xy, np.full((n, 1), z)], axis=1)
+        for z in (0.0, floor, floor + PERSON_HEIGHT_M)
+    )  # (T, 3) each
     for camera_boxes in boxes:
         camera = _camera(rig, camera_boxes.camera)
         if camera is None:
             continue
-        uv, seen = camera.project(points)  # (T, 2), (T,)
+        uv, seen = camera.project(plane)  # (T, 2), (T,)
+        person_px = np.abs(camera.project(feet)[0][:, 1] - camera.project(heads)[0][:, 1])  # (T,)
         in_view |= seen
         strong = camera_boxes.boxes[camera_boxes.scores >= params.box_min_score]  # (M, 4)
-        boxed |= seen & _inside_any(uv, strong, params.box_margin_px)
+        boxed |= seen & _held_by_any(uv, person_px, strong, params)
     return in_view, boxed
 
 
@@ -139,11 +157,17 @@ def _camera(rig: Rig, name: str) -> CameraModel | None:
         return None
 
 
-def _inside_any(uv: np.ndarray, boxes: np.ndarray, margin: float) -> np.ndarray:
-    """(T,) whether pixels (T, 2) fall in any box (M, 4) x1 y1 x2 y2 widened by ``margin``."""
+def _held_by_any(
+    uv: np.ndarray, person_px: np.ndarray, boxes: np.ndarray, params: StaticParams
+) -> np.ndarray:
+    """(T,) whether pixels (T, 2), of people person_px (T,) tall in the image, fall in any
+    box (M, 4) x1 y1 x2 y2 widened by the margin and about as tall as such a person."""
     if not len(boxes):
         return np.zeros(len(uv), dtype=bool)
-    u, v = uv[:, :1], uv[:, 1:]  # (T, 1)
+    margin, ratio = params.box_margin_px, params.box_height_ratio
+    u, v, tall = uv[:, :1], uv[:, 1:], person_px[:, None]  # (T, 1)
     x1, y1, x2, y2 = (boxes[None, :, k] for k in range(4))  # (1, M)
     inside = (u >= x1 - margin) & (u <= x2 + margin) & (v >= y1 - margin) & (v <= y2 + margin)
-    return np.asarray(inside.any(axis=1), dtype=bool)
+    height = y2 - y1  # (1, M)
+    sized = (height * ratio >= tall) & (height <= ratio * tall)  # (T, M)
+    return np.asarray((inside & sized).any(axis=1), dtype=bool)

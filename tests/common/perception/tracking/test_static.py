@@ -24,9 +24,11 @@ def scan(stamp_ns: int) -> Scan:
 
 
 def box_around(xy: np.ndarray) -> np.ndarray:
-    """(1, 4) a person-sized box around where the camera sees scan-plane point (2,)."""
-    ((u, v),) = CAMERA.project(np.array([[xy[0], xy[1], 0.0]]))[0]
-    return np.array([[u - 30, v - 150, u + 30, v + 100]], dtype=np.float32)
+    """(1, 4) the box of a person standing at scan-plane point (2,), feet to head."""
+    floor = -RIG.lidar.mounting_height
+    corners = np.array([[xy[0], xy[1], floor], [xy[0], xy[1], floor + 1.7]])
+    (u, v_feet), (_, v_head) = CAMERA.project(corners)[0]
+    return np.array([[u - 30, v_head, u + 30, v_feet]], dtype=np.float32)
 
 
 def frame(stamp_ns: int, boxes: np.ndarray | None) -> Frame:
@@ -80,6 +82,13 @@ def test_a_track_boxed_once_is_a_person_for_good() -> None:
         tracks = tracker.step(k * PERIOD_NS, xy, np.array([0.9]), IDENTITY)
         flags = flagger.step(tracks, frame(k * PERIOD_NS, boxes), RIG)
     assert not flags.any()
+
+
+def test_a_box_of_a_person_in_front_does_not_confirm_a_leg_behind_them() -> None:
+    person, leg = np.array([2.0, 0.0]), np.array([8.0, 0.0])  # same bearing, 6 m apart
+    box = box_around(person)  # person-sized at 2 m: far too tall for someone at 8 m
+    in_view, boxed = camera_evidence(np.stack([person, leg]), frame(0, box).boxes, RIG, PARAMS)
+    assert in_view.tolist() == [True, True] and boxed.tolist() == [True, False]
 
 
 def test_scans_without_camera_boxes_are_no_evidence() -> None:

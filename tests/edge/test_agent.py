@@ -97,7 +97,7 @@ def test_swaps_to_a_new_signed_version_without_missing_a_scan_then_restarts_from
     stamps = [d.stamp_ns for d in trainer.detections]
     assert stamps == sorted(stamps)
     assert stats.swaps == 1 and stats.last_activation_ms is not None
-    assert stats.loop_overhead_ms_p50 is not None and stats.loop_overhead_ms_p50 < 5.0
+    assert stats.loop_overhead_ms_p50 is not None  # its size is bench.ros2_latency's
     committed = ModelCache(config.cache_dir).committed()
     assert committed is not None and (committed.version, committed.sha256) == (1, v1.sha256)
     logged = logged_topics(agent.log_segments)

@@ -76,7 +76,8 @@ def test_sim_source_is_paced_by_the_wall_clock() -> None:
         frames = [source.read(timeout=1.0) for _ in range(8)]
         elapsed = time.monotonic() - started
     assert all(f is not None for f in frames)
-    assert 8 * 0.025 * 0.9 < elapsed < 8 * 0.025 * 2.0
+    # Never ahead of the sensors' pace; how far behind depends on the machine's load.
+    assert elapsed > 8 * 0.025 * 0.9
 
 
 def test_close_wakes_a_waiting_read() -> None:

@@ -4,7 +4,7 @@
 robot: robot0
 channel: jrdb-like
 source:
-  kind: sim            # sim | replay (then: replay: [files...])
+  kind: sim            # sim | replay (then: replay: [files...]) | rosbag | ros2 (deploy/edge-ros2.yaml)
   preset: jrdb-like
   seed: 0
   speed: 1.0

@@ -194,12 +194,10 @@ def encode_scene_update(
     if not (np.isfinite(xy).all() and np.isfinite(scores).all()):
         raise ValueError("detections must be finite")
     stamp = _stamp(stamp_ns)
-    identity = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
     version = "none" if model_version is None else str(model_version)
     entities = []
     for i, ((x, y), score) in enumerate(zip(xy.tolist(), scores.tolist(), strict=True)):
         color = {"r": 0.1, "g": 0.8, "b": 0.2, "a": 0.25 + 0.75 * min(max(score, 0.0), 1.0)}
-        centre = {"x": x, "y": y, "z": ground_z + PERSON_HEIGHT_M / 2}
         entities.append(
             {
                 "timestamp": stamp,
@@ -214,34 +212,10 @@ def encode_scene_update(
                 "arrows": [],
                 "cubes": [],
                 "spheres": [],
-                "cylinders": [
-                    {
-                        "pose": {"position": centre, "orientation": identity},
-                        "size": {
-                            "x": PERSON_DIAMETER_M,
-                            "y": PERSON_DIAMETER_M,
-                            "z": PERSON_HEIGHT_M,
-                        },
-                        "bottom_scale": 1.0,
-                        "top_scale": 1.0,
-                        "color": color,
-                    }
-                ],
+                "cylinders": [_person_cylinder(x, y, ground_z, color)],
                 "lines": [],
                 "triangles": [],
-                "texts": [
-                    {
-                        "pose": {
-                            "position": {**centre, "z": ground_z + PERSON_HEIGHT_M + 0.1},
-                            "orientation": identity,
-                        },
-                        "billboard": True,
-                        "font_size": 14.0,
-                        "scale_invariant": True,
-                        "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
-                        "text": f"{score:.2f}",
-                    }
-                ],
+                "texts": [_person_label(x, y, ground_z, f"{score:.2f}")],
                 "models": [],
             }
         )
@@ -300,39 +274,46 @@ def encode_tracks_scene_update(
                 ],
                 "cubes": [],
                 "spheres": [],
-                "cylinders": [
-                    {
-                        "pose": {"position": {"x": x, "y": y, "z": mid}, "orientation": _IDENTITY},
-                        "size": {
-                            "x": PERSON_DIAMETER_M,
-                            "y": PERSON_DIAMETER_M,
-                            "z": PERSON_HEIGHT_M,
-                        },
-                        "bottom_scale": 1.0,
-                        "top_scale": 1.0,
-                        "color": color,
-                    }
-                ],
+                "cylinders": [_person_cylinder(x, y, ground_z, color)],
                 "lines": [],
                 "triangles": [],
-                "texts": [
-                    {
-                        "pose": {
-                            "position": {"x": x, "y": y, "z": ground_z + PERSON_HEIGHT_M + 0.1},
-                            "orientation": _IDENTITY,
-                        },
-                        "billboard": True,
-                        "font_size": 14.0,
-                        "scale_invariant": True,
-                        "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
-                        "text": label,
-                    }
-                ],
+                "texts": [_person_label(x, y, ground_z, label)],
                 "models": [],
             }
         )
     deletion = {"timestamp": stamp, "type": _ALL, "id": ""}
     return orjson.dumps({"deletions": [deletion], "entities": entities})
+
+
+def _person_cylinder(
+    x: float, y: float, ground_z: float, color: dict[str, float]
+) -> dict[str, Any]:
+    """A person-sized cylinder standing on the floor at (x, y)."""
+    return {
+        "pose": {
+            "position": {"x": x, "y": y, "z": ground_z + PERSON_HEIGHT_M / 2},
+            "orientation": _IDENTITY,
+        },
+        "size": {"x": PERSON_DIAMETER_M, "y": PERSON_DIAMETER_M, "z": PERSON_HEIGHT_M},
+        "bottom_scale": 1.0,
+        "top_scale": 1.0,
+        "color": color,
+    }
+
+
+def _person_label(x: float, y: float, ground_z: float, text: str) -> dict[str, Any]:
+    """White text floating just above a person's head at (x, y)."""
+    return {
+        "pose": {
+            "position": {"x": x, "y": y, "z": ground_z + PERSON_HEIGHT_M + 0.1},
+            "orientation": _IDENTITY,
+        },
+        "billboard": True,
+        "font_size": 14.0,
+        "scale_invariant": True,
+        "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+        "text": text,
+    }
 
 
 def encode_event(stamp_ns: int, kind: str, payload: Mapping[str, Any]) -> bytes:

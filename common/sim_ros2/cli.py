@@ -28,6 +28,7 @@ from common.sim_ros2.robot import SimRos2Robot
 from common.wire import bus
 from common.wire.bus import ZenohSettings
 from common.wire.messages import RobotName
+from common.wire.rmw_zenoh import with_timestamping
 
 log = logging.getLogger("rangeteach.sim.serve")
 
@@ -68,9 +69,7 @@ class SimServeConfig(BaseModel):
 def serve(config: SimServeConfig, stop: threading.Event) -> int:
     """Publish until ``stop`` is set or a finite run has played out."""
     log.info("resolved config: %s", config.model_dump_json())
-    settings = bus.zenoh_config(config.zenoh)
-    settings.insert_json5("timestamping/enabled", "true")  # latched publishers need it
-    with zenoh.open(settings) as session:
+    with zenoh.open(with_timestamping(bus.zenoh_config(config.zenoh))) as session:
         robot = SimRos2Robot(
             session,
             config.resolved_preset(),

@@ -109,7 +109,7 @@ class SimRos2Robot:
 
     Latched CameraInfo and ``/tf_static`` are published at construction; ``start`` plays the
     sensors in a thread (``seconds=None``: until ``close``). The session's config needs
-    timestamping enabled (rmw_zenoh's has it): latched publishers cache with timestamps.
+    timestamping enabled (rmw_zenoh's has it; ``rmw_zenoh.with_timestamping``).
     """
 
     def __init__(

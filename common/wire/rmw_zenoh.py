@@ -50,6 +50,13 @@ def parse_attachment(data: bytes) -> tuple[int, int, bytes]:
     return seq, stamp, data[ATTACHMENT.size :]
 
 
+def with_timestamping(config: zenoh.Config) -> zenoh.Config:
+    """``config`` with timestamping on, as rmw_zenoh's own configs have it: latched
+    publishers cache their last message with its timestamp and cannot be declared without."""
+    config.insert_json5("timestamping/enabled", "true")
+    return config
+
+
 class RosPublisher:
     """Puts one topic's messages (CDR, attachment, sequence from 1), newest-wins (DROP).
 

@@ -9,6 +9,7 @@ from common.sim.scenarios import Preset
 from common.sim_ros2.robot import camera_info_topic, detections_topic
 from common.wire import bus
 from common.wire.bus import ZenohSettings
+from common.wire.rmw_zenoh import with_timestamping
 from edge.config import Ros2Camera
 
 
@@ -29,6 +30,4 @@ def ros2_cameras(preset: Preset, *, with_info: bool = True) -> tuple[Ros2Camera,
 def robot_session(settings: ZenohSettings) -> zenoh.Session:
     """A session like a ROS 2 robot's: rmw_zenoh's config enables timestamping, which
     latched publishers need."""
-    config = bus.zenoh_config(settings)
-    config.insert_json5("timestamping/enabled", "true")
-    return zenoh.open(config)
+    return zenoh.open(with_timestamping(bus.zenoh_config(settings)))

@@ -8,6 +8,7 @@ at the scan's instant.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
@@ -216,3 +217,15 @@ def simulate_frames(
     records = list(SequenceSimulator(preset, seed, sequence).run(seconds))
     names = tuple(c.name for c in preset.rig.cameras)
     return frames_from_records(records, names, tolerance_s=tolerance_s)
+
+
+def sequence_durations(sequence_seconds: float, seconds: float | None) -> Iterator[float]:
+    """How long each of a run's sequences lasts: ``sequence_seconds`` until ``seconds`` are
+    used up (``None``: forever)."""
+    if seconds is None:
+        yield from itertools.repeat(sequence_seconds)
+        return
+    left = seconds
+    while left > 0:
+        yield min(sequence_seconds, left)
+        left -= sequence_seconds

@@ -22,7 +22,6 @@ faster than real time.
 
 from __future__ import annotations
 
-import itertools
 import threading
 import time
 from collections import deque
@@ -46,7 +45,14 @@ from common.data.ros.messages import (
 from common.data.ros.scans import detections_2d, laser_scan, odometry_msg
 from common.data.sensors import FisheyeCamera, PinholeCamera
 from common.sim.scenarios import Preset
-from common.sim.simulation import NS, Record, ScanRecord, SequenceSimulator, record_stamp
+from common.sim.simulation import (
+    NS,
+    Record,
+    ScanRecord,
+    SequenceSimulator,
+    record_stamp,
+    sequence_durations,
+)
 from common.wire import bus, keys
 from common.wire.messages import SimTruthMsg
 from common.wire.rmw_zenoh import RosNode, RosPublisher
@@ -84,10 +90,7 @@ def records_forever(
 ) -> Iterator[Record]:
     """Records of one simulated sequence (place and crowd) after another on one clock."""
     played = 0.0
-    for sequence in itertools.count():
-        duration = sequence_seconds if seconds is None else min(sequence_seconds, seconds - played)
-        if duration <= 0:
-            return
+    for sequence, duration in enumerate(sequence_durations(sequence_seconds, seconds)):
         shift = round(played * NS)
         for record in SequenceSimulator(preset, seed, sequence).run(duration):
             yield _shifted(record, shift)

@@ -9,7 +9,6 @@ and crowd) after another on one increasing clock.
 from __future__ import annotations
 
 import heapq
-import itertools
 from collections.abc import Generator, Iterable, Iterator
 
 from common.data.frame import Frame
@@ -20,6 +19,7 @@ from common.sim.simulation import (
     SequenceSimulator,
     assemble_frames,
     record_stamp,
+    sequence_durations,
 )
 from edge.sources.base import PacedSource, SourceFrame
 from edge.sources.timeline import Timeline
@@ -75,22 +75,12 @@ class SimSource(PacedSource):
     def _frames(self) -> Generator[SourceFrame, None, None]:
         timeline = Timeline()
         gap_ns = round(self._preset.rig.lidar.period_s * NS)
-        sequences = itertools.count(self._first_sequence)
-        for sequence, duration in zip(sequences, self._durations(), strict=False):
+        durations = sequence_durations(self._sequence_seconds, self._seconds)
+        for sequence, duration in enumerate(durations, start=self._first_sequence):
             for i, frame in enumerate(self._sequence_frames(sequence, duration)):
                 if i == 0:
                     timeline.start_segment(frame.scan.stamp_ns, gap_ns)
                 yield SourceFrame(timeline.place(frame), self._preset.rig)
-
-    def _durations(self) -> Iterator[float]:
-        """How long each sequence runs: ``sequence_seconds`` until ``seconds`` are used up."""
-        if self._seconds is None:
-            yield from itertools.repeat(self._sequence_seconds)
-            return
-        left = self._seconds
-        while left > 0:
-            yield min(self._sequence_seconds, left)
-            left -= self._sequence_seconds
 
     def _sequence_frames(self, sequence: int, seconds: float) -> Iterator[Frame]:
         simulator = SequenceSimulator(self._preset, self._seed, sequence)

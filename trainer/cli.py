@@ -84,6 +84,11 @@ def register_train(subparsers: Any) -> None:
     )
     parser.add_argument("--labels", choices=get_args(LabelSource))
     parser.add_argument("--init", type=Path, help="weights directory to start from")
+    parser.add_argument(
+        "--teacher",
+        type=Path,
+        help="weights directory of a teacher (DROW3, DR-SPAAM) to distil into this model",
+    )
     parser.add_argument("--schedule", choices=sorted(SCHEDULES), help="recipe (default: arch's)")
     parser.add_argument("--loss", choices=get_args(ClsLossKind), help="cls loss")
     parser.add_argument("--mixup", action=argparse.BooleanOptionalAction, default=None)
@@ -104,6 +109,7 @@ def _run_train(args: argparse.Namespace) -> int:
     cli = {
         "labels": args.labels,
         "init": args.init,
+        "teacher": args.teacher,
         "schedule": SCHEDULES[args.schedule]().model_dump() if args.schedule else None,
         "loss": args.loss,
         "mixup": args.mixup,

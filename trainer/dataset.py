@@ -21,6 +21,11 @@ A network over the whole scan (the student, ``network_input="ranges"``) takes th
 ranges (N,) of the newest scan instead of cutouts, and every beam's target: there
 ``cutouts_per_scan`` keeps the same balanced K points in the loss and marks the others
 IGNORED, since the network still needs the whole scan around them.
+
+With a teacher (``trainer.distillation``), a stream also holds a soft cls target for every
+beam of every frame (``Stream.soft``): the teacher's probabilities joined with the labels.
+The cls loss then takes the soft targets, the regression the codes, which mark where
+offsets (the labels', or the confident teacher's) supervise.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from common.perception.models.checkpoints import NetworkInput
 from common.perception.pseudo_labels import PseudoLabelParams, PseudoLabels, pseudo_labels_for_frame
 from common.perception.weights import BeamOrder
 from trainer.corrections import LabelCorrections, correct_targets
+from trainer.distillation import NO_SOFT_TARGET, DistillConfig, TeacherOutputs, distilled_targets
 from trainer.mixup import TrainBatch
 from trainer.targets import (
     IGNORED,
@@ -172,6 +178,7 @@ class Stream:
     phi: np.ndarray  # (N,) float64, ascending, centred on 0
     cls: np.ndarray  # (F, N) int8 target codes
     reg: np.ndarray  # (F, N, 2) float32 canonical offsets
+    soft: np.ndarray | None = None  # (F, N) float32 cls targets, distilled from a teacher
 
     @property
     def beams(self) -> int:
@@ -179,11 +186,19 @@ class Stream:
 
     def trainable(self) -> np.ndarray:
         """(F,) True for frames with at least one point some loss applies to."""
+        if self.soft is not None:
+            return np.any(self.soft >= 0, axis=1)
         return np.any(self.cls != IGNORED, axis=1)
 
 
-def prepare_stream(recording: Recording, config: SampleConfig) -> Stream:
-    """Network view and targets of every frame; one scan geometry per recording."""
+def prepare_stream(
+    recording: Recording,
+    config: SampleConfig,
+    teacher: TeacherOutputs | None = None,
+    distill: DistillConfig | None = None,
+) -> Stream:
+    """Network view and targets of every frame; one scan geometry per recording.
+    ``teacher``: its outputs for every frame, joined with the labels as ``distill`` says."""
     frames = recording.frames
     if not frames:
         raise ValueError(f"{recording.name} holds no frames")
@@ -197,13 +212,30 @@ def prepare_stream(recording: Recording, config: SampleConfig) -> Stream:
     targets = [
         _frame_targets(f, v, recording.rig, config) for f, v in zip(frames, views, strict=True)
     ]
+    cls = np.stack([t.cls for t in targets])  # (F, N)
+    reg = np.stack([t.reg for t in targets])  # (F, N, 2)
+    soft = None
+    if teacher is not None:
+        if teacher.prob.shape != cls.shape:
+            raise ValueError(
+                f"{recording.name}: the teacher's outputs {teacher.prob.shape} do not fit its "
+                f"{cls.shape[0]} frames of {cls.shape[1]} beams"
+            )
+        joined = [
+            distilled_targets(c, r, p, q, distill or DistillConfig())
+            for c, r, p, q in zip(cls, reg, teacher.prob, teacher.reg, strict=True)
+        ]
+        cls = np.stack([j.cls for j in joined])
+        reg = np.stack([j.reg for j in joined])
+        soft = np.stack([j.soft for j in joined])
     return Stream(
         name=recording.name,
         source=recording.source,
         ranges=np.stack([v.ranges for v in views]),
         phi=views[0].phi,
-        cls=np.stack([t.cls for t in targets]),
-        reg=np.stack([t.reg for t in targets]),
+        cls=cls,
+        reg=reg,
+        soft=soft,
     )
 
 
@@ -222,17 +254,18 @@ class Sample(NamedTuple):
     cutouts: np.ndarray  # (K, T, L) float32; network_input "ranges": the ranges (K,)
     cls: np.ndarray  # (K,) int8
     reg: np.ndarray  # (K, 2) float32
+    soft: np.ndarray | None = None  # (K,) float32 distilled cls targets
 
 
 def mirror(
-    scans: np.ndarray, cls: np.ndarray, reg: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    scans: np.ndarray, cls: np.ndarray, reg: np.ndarray, soft: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Left-right mirror of scans (T, N) on bearings symmetric about 0, with their targets.
 
     Reversing the beams mirrors the scene; offsets across the ray (dx) change sign.
     """
     flipped_reg = reg[::-1] * np.array([-1.0, 1.0], dtype=np.float32)  # (N, 2)
-    return scans[:, ::-1], cls[::-1], flipped_reg
+    return scans[:, ::-1], cls[::-1], flipped_reg, None if soft is None else soft[::-1]
 
 
 def balanced_points(cls: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
@@ -298,29 +331,48 @@ class TrainingSet:
         # Oldest first; at the start of a stream the first scan repeats, as the release does.
         history = np.maximum(np.arange(frame - p.num_scans + 1, frame + 1), 0)  # (T,)
         scans, cls, reg = stream.ranges[history], stream.cls[frame], stream.reg[frame]
+        soft = None if stream.soft is None else stream.soft[frame]
         if p.flip and rng.random() < FLIP_PROBABILITY:
-            scans, cls, reg = mirror(scans, cls, reg)
+            scans, cls, reg, soft = mirror(scans, cls, reg, soft)
         if p.network_input == "ranges":
-            return self._ranges_sample(scans[-1], cls, reg, rng)
+            return self._ranges_sample(scans[-1], cls, reg, soft, rng)
         cutouts = scans_to_cutout(scans, stream.phi, **p.cutout.model_dump())  # (N, T, L)
         points = self._choose_points(cls, rng)
-        return Sample(cutouts[points], cls[points], reg[points])
+        return Sample(
+            cutouts[points], cls[points], reg[points], None if soft is None else soft[points]
+        )
 
     def _ranges_sample(
-        self, ranges: np.ndarray, cls: np.ndarray, reg: np.ndarray, rng: np.random.Generator
+        self,
+        ranges: np.ndarray,
+        cls: np.ndarray,
+        reg: np.ndarray,
+        soft: np.ndarray | None,
+        rng: np.random.Generator,
     ) -> Sample:
         """The newest scan's ranges (K,) (a crop of K consecutive beams, or all), with the
         loss on a balanced sample of its points when cutouts_per_scan is set."""
         n, p = len(cls), self.config
         if p.crop_points is not None and p.crop_points < n:
             start = int(rng.integers(0, n - p.crop_points + 1))
-            ranges, cls, reg = (a[start : start + p.crop_points] for a in (ranges, cls, reg))
+            crop = slice(start, start + p.crop_points)
+            ranges, cls, reg = ranges[crop], cls[crop], reg[crop]
+            soft = None if soft is None else soft[crop]
         if p.cutouts_per_scan is not None:
             chosen = balanced_points(cls, min(p.cutouts_per_scan, len(cls)), rng)
             kept = np.full(len(cls), IGNORED, dtype=cls.dtype)
             kept[chosen] = cls[chosen]
             cls = kept
-        return Sample(np.ascontiguousarray(ranges), cls, np.ascontiguousarray(reg))
+            if soft is not None:
+                kept_soft = np.full(len(soft), NO_SOFT_TARGET, dtype=np.float32)
+                kept_soft[chosen] = soft[chosen]
+                soft = kept_soft
+        return Sample(
+            np.ascontiguousarray(ranges),
+            cls,
+            np.ascontiguousarray(reg),
+            None if soft is None else np.ascontiguousarray(soft),
+        )
 
     def _choose_points(self, cls: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         n, p = len(cls), self.config
@@ -334,14 +386,19 @@ class TrainingSet:
     def batch(
         self, indices: np.ndarray, rng: np.random.Generator, device: torch.device
     ) -> TrainBatch:
-        """Samples indices (B,) stacked: cutouts (B, K, T, L), cls (B, K) int64, reg (B, K, 2)."""
+        """Samples indices (B,) stacked: cutouts (B, K, T, L), cls (B, K) int64, reg (B, K, 2),
+        and the distilled soft cls targets (B, K) when the streams have them."""
         samples = [self.sample(int(i), rng) for i in indices]
+        soft = [s.soft for s in samples if s.soft is not None]
+        if soft and len(soft) != len(samples):
+            raise ValueError("a batch mixes streams with and without a teacher's targets")
         return TrainBatch(
             cutouts=torch.from_numpy(np.stack([s.cutouts for s in samples])).to(device),
             cls_target=torch.from_numpy(np.stack([s.cls for s in samples]).astype(np.int64)).to(
                 device
             ),
             reg_target=torch.from_numpy(np.stack([s.reg for s in samples])).to(device),
+            soft_target=torch.from_numpy(np.stack(soft)).to(device) if soft else None,
         )
 
     def summary(self) -> list[dict[str, Any]]:

@@ -88,13 +88,16 @@ def detection_loss(
     kind: ClsLossKind = "bce",
     tau: float = 5.0,
     cls_weight: float = 1.0,
+    soft_target: torch.Tensor | None = None,
 ) -> DetectionLoss:
     """SPEC 6 total loss: reg + cls_weight * cls (cls_weight 1 - w for mixup's clean step).
 
     cls_logits (B, N, 1) as the networks return them, reg (B, N, 2), cls_target (B, N),
-    reg_target (B, N, 2).
+    reg_target (B, N, 2); soft_target (B, N), a teacher's distilled cls targets, replaces
+    cls_target in the cls loss (whose codes still decide the regression).
     """
-    cls = cls_loss(cls_logits.squeeze(-1), cls_target, kind, tau)
+    target = cls_target if soft_target is None else soft_target
+    cls = cls_loss(cls_logits.squeeze(-1), target, kind, tau)
     regression = reg_loss(reg, reg_target, cls_target)
     return DetectionLoss(total=regression + cls_weight * cls, cls=cls, reg=regression)
 

@@ -37,6 +37,13 @@ class TrainBatch(NamedTuple):
     cutouts: torch.Tensor  # (B, N, T, L); a network over the ranges (the student): (B, N)
     cls_target: torch.Tensor  # (B, N) codes 1, 0, -1, -2
     reg_target: torch.Tensor  # (B, N, 2)
+    # (B, N) soft cls targets in [0, 1] or IGNORED, distilled from a teacher: the cls loss
+    # takes them instead of cls_target, whose codes still decide the regression.
+    soft_target: torch.Tensor | None = None
+
+    @property
+    def cls_loss_target(self) -> torch.Tensor:
+        return self.cls_target if self.soft_target is None else self.soft_target
 
 
 class MixedBatch(NamedTuple):
@@ -110,11 +117,11 @@ def mixup_step(
     """
     config = config or MixupConfig()
     logits, reg = model(batch.cutouts)  # (B, N, 1), (B, N, 2)
-    cls = cls_loss_fn(logits.squeeze(-1), batch.cls_target)
+    cls = cls_loss_fn(logits.squeeze(-1), batch.cls_loss_target)
     regression = reg_loss(reg, batch.reg_target, batch.cls_target)
     _descend(optimizer, regression + (1.0 - config.w) * cls)
 
-    mixed = mix_batch(batch.cutouts, batch.cls_target, rng, config.alpha)
+    mixed = mix_batch(batch.cutouts, batch.cls_loss_target, rng, config.alpha)
     mixed_logits, mixed_reg = model(mixed.cutouts)
     mixed_cls = cls_loss_fn(mixed_logits.squeeze(-1), mixed.cls_target)
     # The zero term keeps the reg head in the graph: DDP requires every parameter to get a

@@ -42,7 +42,7 @@ from tqdm import tqdm
 from common.atomicfile import replace_file
 from common.data.frame import GroundTruth
 from common.perception.cutout import CutoutParams
-from common.perception.detector import Detector, prepare_model
+from common.perception.detector import Detector, Precision, load_model, prepare_model
 from common.perception.evaluation import ap_report
 from common.perception.models import ArchConfig
 from common.perception.models.checkpoints import ArchName, DRSPAAMParams
@@ -58,7 +58,15 @@ from common.perception.weights import (
     weights_to_bytes,
 )
 from trainer.corrections import LabelCorrections
-from trainer.dataset import LabelSource, Recording, SampleConfig, TrainingSet, prepare_stream
+from trainer.dataset import (
+    LabelSource,
+    Recording,
+    SampleConfig,
+    Stream,
+    TrainingSet,
+    prepare_stream,
+)
+from trainer.distillation import DistillConfig, teacher_outputs
 from trainer.losses import ClsLossKind, cls_loss, detection_loss
 from trainer.mixup import MixupConfig, TrainBatch, mixup_step
 from trainer.schedule import TrainSchedule, fractional_epoch, make_optimizer, set_learning_rate
@@ -72,7 +80,8 @@ RESUME_FORMAT = 1
 SHUFFLE_STREAM = 0
 STEP_STREAM = 1
 # Config fields that do not change what a step computes: a resume may differ in them.
-RESUMABLE_CHANGES = {"out", "max_steps", "checkpoint_every", "device", "data", "val"}
+# The teacher enters by its weights' sha256, not its path.
+RESUMABLE_CHANGES = {"out", "max_steps", "checkpoint_every", "device", "data", "val", "teacher"}
 
 SampleOrder = Literal["shuffle", "sequence"]
 # Called after every update with the number of updates done and the model (training mode).
@@ -92,6 +101,11 @@ class TrainConfig(BaseModel):
     mixup: bool | None = Field(None, description="overrides the schedule's mixup")
     schedule: TrainSchedule | None = None
     init: Path | None = Field(None, description="weights directory to start from")
+    teacher: Path | None = Field(
+        None, description="weights directory of a teacher to distil (trainer.distillation)"
+    )
+    distill: DistillConfig = DistillConfig()
+    teacher_precision: Precision = Field("auto", description="how the teacher runs")
     seed: int = Field(0, ge=0)
     device: str = "cpu"
     epochs: int | None = Field(None, gt=0, description="stretches the schedule to this")
@@ -186,6 +200,48 @@ def initial_model(config: TrainConfig) -> tuple[torch.nn.Module, str | None]:
     return network, manifest.sha256
 
 
+def teacher_of(config: TrainConfig) -> Manifest | None:
+    """The teacher's manifest (None without one); ValueError for a teacher of another
+    LiDAR than the run's."""
+    if config.teacher is None:
+        return None
+    _, manifest = load_weights(config.teacher)
+    trained_for, run_for = manifest.scan_geometry, config.scan_geometry
+    if trained_for is not None and run_for is not None and not trained_for.fits(run_for):
+        raise ValueError(
+            f"teacher {config.teacher} is for another LiDAR ({trained_for.describe()}) than "
+            f"this run ({run_for.describe()})"
+        )
+    return manifest
+
+
+def training_streams(
+    config: TrainConfig,
+    samples: SampleConfig,
+    data: Sequence[Recording],
+    teacher: Manifest | None,
+) -> list[Stream]:
+    """Every recording's targets; with a teacher, its outputs on every frame joined in."""
+    if config.teacher is None or teacher is None:
+        return [prepare_stream(r, samples) for r in data]
+    model = load_model(
+        config.teacher,
+        expected_sha256=teacher.sha256,
+        precision=config.teacher_precision,
+        device=config.device,
+    )
+    log.info("distilling %s (sha256 %s)", config.teacher, teacher.sha256[:12])
+    return [
+        prepare_stream(
+            r,
+            samples,
+            teacher_outputs(model, r.frames, config.beam_order, device=config.device),
+            config.distill,
+        )
+        for r in data
+    ]
+
+
 def check_lidar(data: Sequence[Recording], geometry: ScanGeometry | None) -> None:
     """ValueError naming the recordings of another LiDAR than ``geometry`` (None: any)."""
     if geometry is None:
@@ -255,6 +311,7 @@ def train_step(
         batch.reg_target,
         schedule.cls_loss,
         schedule.huber_tau,
+        soft_target=batch.soft_target,
     )
     optimizer.zero_grad(set_to_none=True)
     torch.autograd.backward(loss.total)
@@ -296,7 +353,8 @@ def train(
     check_lidar(data, config.scan_geometry)
     schedule = resolve_schedule(config)
     samples = sample_config(config, schedule)
-    dataset = TrainingSet([prepare_stream(r, samples) for r in data], samples)
+    teacher = teacher_of(config)
+    dataset = TrainingSet(training_streams(config, samples, data, teacher), samples)
     device = torch.device(config.device)
     log.info("training on %d samples: %s", len(dataset), json.dumps(dataset.summary()))
 
@@ -312,7 +370,7 @@ def train(
     total_steps = schedule.epochs * batches_per_epoch
     last_step = min(total_steps, config.max_steps or total_steps)
     resume_path = config.out / RESUME_FILE
-    fingerprint = run_fingerprint(config, dataset)
+    fingerprint = run_fingerprint(config, dataset, teacher.sha256 if teacher else None)
     first_step = 0
     if resume_path.exists():
         first_step = load_resume(resume_path, model, optimizer, fingerprint)
@@ -343,7 +401,7 @@ def train(
             on_progress(step + 1, last_step)
     bar.close()
 
-    info = model_info(config, schedule, dataset, parent, last_step, command, val)
+    info = model_info(config, schedule, dataset, parent, last_step, command, val, teacher)
     if val:
         info = info.model_copy(update={"metrics": validation_metrics(model, info, val, device)})
     model_dir = config.out / MODEL_DIR
@@ -363,8 +421,10 @@ def model_info(
     steps: int,
     command: str,
     val: Sequence[Recording],
+    teacher: Manifest | None = None,
 ) -> ModelInfo:
-    """What the manifest says about the run: enough to repeat it."""
+    """What the manifest says about the run: enough to repeat it (the teacher by its
+    weights' sha256, architecture and own parent)."""
     training = {
         "data": dataset.summary(),
         "labels": config.labels,
@@ -380,6 +440,15 @@ def model_info(
         "val": [r.name for r in val],
         "command": command,
     }
+    if teacher is not None:
+        training["teacher"] = {
+            "path": str(config.teacher),
+            "sha256": teacher.sha256,
+            "arch": teacher.arch.model_dump(mode="json"),
+            "parent": teacher.parent,
+            "distill": config.distill.model_dump(mode="json"),
+            "precision": config.teacher_precision,
+        }
     return ModelInfo(
         arch=config.arch,
         cutout=dataset.config.cutout,
@@ -420,11 +489,15 @@ def validation_metrics(
 # ---------------------------------------------------------------- resume files
 
 
-def run_fingerprint(config: TrainConfig, dataset: TrainingSet) -> str:
-    """sha256 of what decides every step: the config (bar RESUMABLE_CHANGES) and the data."""
+def run_fingerprint(
+    config: TrainConfig, dataset: TrainingSet, teacher_sha256: str | None = None
+) -> str:
+    """sha256 of what decides every step: the config (bar RESUMABLE_CHANGES), the data and
+    the teacher's weights."""
     identity = {
         "config": config.model_dump(mode="json", exclude=RESUMABLE_CHANGES),
         "data": dataset.summary(),
+        "teacher": teacher_sha256,
     }
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
 

@@ -51,6 +51,18 @@ class ScanDetections:
     model_version: str
 
 
+class BeamOutputs(NamedTuple):
+    """A network's outputs for one scan, per beam in the network's view (its beam order)."""
+
+    ranges: np.ndarray  # (N,) float32, padded, network beam order
+    phi: np.ndarray  # (N,) float64, ascending, centred on 0
+    offset: float  # rad, rotates network-frame positions back (``to_scan_frame``)
+    prob: np.ndarray  # (N,) float32 person probability
+    reg: np.ndarray  # (N, 2) float32 canonical offsets
+    beam_order: BeamOrder
+    version: str
+
+
 class Runner(Protocol):
     """Runs a network on one scan's input; DR-SPAAM runners carry an explicit state."""
 
@@ -184,6 +196,21 @@ class Detector:
         self._state = None
 
     def __call__(self, scan: Scan) -> ScanDetections:
+        out = self.outputs(scan)
+        xy_net, scores, mask = postprocess(out.ranges, out.phi, out.prob, out.reg, self._min_dist)
+        if out.beam_order == "cw":
+            mask = mask[::-1].copy()
+        return ScanDetections(
+            stamp_ns=scan.stamp_ns,
+            xy=to_scan_frame(np.asarray(xy_net), out.beam_order, out.offset),
+            scores=np.asarray(scores, dtype=np.float32),
+            instance_mask=mask,
+            model_version=out.version,
+        )
+
+    def outputs(self, scan: Scan) -> BeamOutputs:
+        """The network's per-beam outputs for ``scan``, before NMS (what a teacher gives a
+        student to learn from); advances DR-SPAAM's memory as a detection does."""
         model = self._model  # read once: a concurrent swap takes effect at the next scan
         check_scan(scan, self._expected)
         key = StreamKey.of(scan)
@@ -205,17 +232,14 @@ class Detector:
         with torch.inference_mode():
             prob, reg, new_state = model.runner(x, state)
         self._state = None if new_state is None else (model, key, new_state)
-        xy_net, scores, mask = postprocess(
-            ranges, phi, prob.float().cpu().numpy(), reg.float().cpu().numpy(), self._min_dist
-        )
-        if model.beam_order == "cw":
-            mask = mask[::-1].copy()
-        return ScanDetections(
-            stamp_ns=scan.stamp_ns,
-            xy=to_scan_frame(np.asarray(xy_net), model.beam_order, offset),
-            scores=np.asarray(scores, dtype=np.float32),
-            instance_mask=mask,
-            model_version=model.version,
+        return BeamOutputs(
+            ranges=ranges,
+            phi=phi,
+            offset=offset,
+            prob=prob.float().cpu().numpy(),
+            reg=reg.float().cpu().numpy(),
+            beam_order=model.beam_order,
+            version=model.version,
         )
 
     def _carried_state(self, model: LoadedModel, key: StreamKey) -> torch.Tensor | None:

@@ -118,7 +118,9 @@ def test_clockwise_targets_are_the_mirrored_counter_clockwise_ones(jrdb_train: R
         (truth_targets(frame, views[o], o, params) for o in ORDERS),
         (pseudo_targets(labels, views[o], o, params) for o in ORDERS),
     ):
-        flipped_scans, flipped_cls, flipped_reg = mirror(views["cw"].ranges[None], cw.cls, cw.reg)
+        flipped_scans, flipped_cls, flipped_reg, _ = mirror(
+            views["cw"].ranges[None], cw.cls, cw.reg
+        )
         np.testing.assert_array_equal(flipped_scans[0], views["ccw"].ranges)
         np.testing.assert_array_equal(flipped_cls, ccw.cls)
         np.testing.assert_allclose(flipped_reg, ccw.reg, atol=1e-4)

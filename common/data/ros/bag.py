@@ -226,7 +226,7 @@ def _first_scans(
 def _median_rate(stamps: Sequence[int]) -> float | None:
     periods = np.diff(np.asarray(stamps, dtype=np.int64))  # (K - 1,)
     periods = periods[periods > 0]
-    return None if len(periods) == 0 else NS / float(np.median(periods))
+    return None if len(periods) == 0 else NS / float(np.median(periods.astype(np.float64)))
 
 
 def _lidar_spec(

@@ -12,7 +12,7 @@ import torch
 
 from common.perception.detection import vote_positions
 from common.perception.detector import Detector, load_model, to_scan_frame
-from common.perception.models import ArchConfig
+from common.perception.models import ArchConfig, Student
 from common.perception.weights import ModelInfo, load_weights, save_weights
 from common.sim.export import write_sequence
 from common.sim.scenarios import jrdb_like
@@ -40,6 +40,7 @@ def teacher_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     near beams, so its probabilities vary along the scan."""
     torch.manual_seed(7)
     network = ArchConfig.of("student", width=4, context=4, stages=2).build()
+    assert isinstance(network, Student)
     with torch.no_grad():
         network.head.weight[0].mul_(3.0)
     directory = tmp_path_factory.mktemp("teacher") / "model"
@@ -147,6 +148,7 @@ def test_a_resume_file_of_another_teacher_is_refused(
     train(config, [jrdb], progress=False)
     other = tmp_path / "other-teacher"
     network, manifest = load_weights(teacher_dir)
+    assert isinstance(network, Student)
     with torch.no_grad():
         network.head.bias.add_(1.0)
     save_weights(other, network, ModelInfo(arch=manifest.arch, beam_order=manifest.beam_order))

@@ -150,7 +150,7 @@ def test_a_resume_file_of_another_teacher_is_refused(
     network, manifest = load_weights(teacher_dir)
     assert isinstance(network, Student)
     with torch.no_grad():
-        network.head.bias.add_(1.0)
+        network.head.weight.add_(1.0)
     save_weights(other, network, ModelInfo(arch=manifest.arch, beam_order=manifest.beam_order))
     again = config.model_copy(update={"teacher": other, "max_steps": 2})
     with pytest.raises(ValueError, match="another run"):

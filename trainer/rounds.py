@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -36,6 +36,7 @@ from common.wire.messages import AuditEntry, RoundPhase, RoundProgress
 from trainer.canary import load_canary
 from trainer.carry import Carried, CarryStore, next_carry
 from trainer.dataset import Recording
+from trainer.distillation import DistillConfig
 from trainer.gate import (
     GATE_METRIC,
     EvidenceSet,
@@ -104,7 +105,12 @@ class RoundConfig(BaseModel):
         description="an unsure candidate starts the next round, at most this many "
         "rounds in a row (trainer.carry); 0: every round starts from the active version",
     )
-    precision: Precision = Field("auto", description="validation runs as the edge does")
+    precision: Precision = Field(
+        "auto", description="validation runs as the edge does; so does a teacher's inference"
+    )
+    distill: DistillConfig = Field(
+        DistillConfig(), description="how a student channel's teacher teaches (channel_teacher)"
+    )
     seed: int = Field(0, ge=0)
 
 
@@ -267,6 +273,17 @@ class RoundReporter:
             _log.exception("could not report %s progress", self.channel)
 
 
+class TeacherVersion(NamedTuple):
+    """The version a student channel's round distils: its teacher channel's active one."""
+
+    channel: str
+    version: int
+    directory: Path
+
+    def describe(self) -> str:
+        return f"{self.channel} v{self.version}"
+
+
 class RoundAbandonedError(Exception):
     """The service is stopping: the round ends at a step boundary, nothing is published."""
 
@@ -287,9 +304,11 @@ class ChannelTrainer:
         progress_interval_s: float = 2.0,
         rollout: RolloutConfig | None = None,
         fleet: Callable[[], Collection[str]] = frozenset,
+        teacher: Callable[[], TeacherVersion | None] = lambda: None,
     ) -> None:
         """``rollout``: stage published versions on canaries (off: activate them);
-        ``fleet``: the channel's robots the trainer knows besides those it trained on."""
+        ``fleet``: the channel's robots the trainer knows besides those it trained on;
+        ``teacher``: the version each round distils (a student channel's teacher)."""
         self.registry = registry
         self.config = config
         self.workdir = Path(workdir)
@@ -300,6 +319,7 @@ class ChannelTrainer:
         self._progress_interval_s = progress_interval_s
         self.rollout = rollout or RolloutConfig()
         self._fleet = fleet
+        self._teacher = teacher
         self.rounds_started = 0
 
     def run(
@@ -322,12 +342,14 @@ class ChannelTrainer:
         )
         carry = CarryStore(self.workdir / channel / "carried")
         carried = carry.load(parent) if self.config.carry_rounds else None
+        teacher = self._teacher()
         self._events(
             "round_started",
             {
                 "channel": channel,
                 "parent": parent,
                 "carried_rounds": carried.state.rounds if carried else 0,
+                "teacher": None if teacher is None else teacher.describe(),
                 "data_window": plan.window.model_dump(mode="json"),
             },
         )
@@ -335,7 +357,7 @@ class ChannelTrainer:
         shutil.rmtree(out, ignore_errors=True)  # a crashed round's files: never resumed
         try:
             history, candidate_dir, candidate_manifest = self._train(
-                plan, parent, carried, out, should_stop, report
+                plan, parent, carried, teacher, out, should_stop, report
             )
         except ValueError as err:  # data it cannot train on (no pseudo-labels, mixed beams)
             result = RoundResult(channel, "failed", parent, None, plan.window, reason=str(err))
@@ -446,6 +468,7 @@ class ChannelTrainer:
         plan: RoundPlan,
         parent: int,
         carried: Carried | None,
+        teacher: TeacherVersion | None,
         out: Path,
         should_stop: Callable[[], bool],
         report: RoundReporter,
@@ -460,23 +483,44 @@ class ChannelTrainer:
         # The candidate is for the LiDAR of its frames (train() refuses others).
         lidar = ScanGeometry.of_lidar(plan.train[0].rig.lidar)
         rounds_before = carried.state.rounds if carried else 0
-        config = self._train_config(self.registry.manifest(parent), init, out, lidar, rounds_before)
+        config = self._train_config(
+            self.registry.manifest(parent), init, out, lidar, rounds_before, teacher
+        )
         carrying = f", carrying {rounds_before} refused round(s)" if carried else ""
+        distilling = f", distilling {teacher.describe()}" if teacher else ""
         result = train(
             config,
             plan.train,
             command=f"trainer-service {self.trainer}: round on {self.registry.channel} "
-            f"from version {parent}{carrying}",
+            f"from version {parent}{carrying}{distilling}",
             progress=False,
             on_step=check_stop,
             on_progress=report.training,
         )
-        return result.history, result.model_dir, result.manifest
+        manifest = result.manifest
+        if teacher is not None:
+            training = dict(manifest.training)
+            described = training.get("teacher")
+            if isinstance(described, dict):
+                training["teacher"] = {
+                    **described,
+                    "channel": teacher.channel,
+                    "version": teacher.version,
+                }
+            manifest = manifest.model_copy(update={"training": training})
+        return result.history, result.model_dir, manifest
 
     def _train_config(
-        self, active: Manifest, init: Path, out: Path, lidar: ScanGeometry, rounds_before: int
+        self,
+        active: Manifest,
+        init: Path,
+        out: Path,
+        lidar: ScanGeometry,
+        rounds_before: int,
+        teacher: TeacherVersion | None = None,
     ) -> TrainConfig:
-        """``init``: the active version's weights, or the carried candidate's."""
+        """``init``: the active version's weights, or the carried candidate's; ``teacher``:
+        the version to distil, whose outputs teach every beam (so no cutout sample)."""
         c = self.config
         base = TrainSchedule.online_finetune()
         updates: dict[str, Any] = {"num_scans": active.num_scans}
@@ -492,6 +536,8 @@ class ChannelTrainer:
         cutouts = c.cutouts_per_scan
         if cutouts == "auto":
             cutouts = CPU_CUTOUTS_PER_SCAN if self.device == "cpu" else None
+        if teacher is not None and active.arch.network_input == "ranges":
+            cutouts = None  # a whole-scan network costs the same for every beam it learns
         return TrainConfig(
             arch=active.arch,
             labels="pseudo",
@@ -508,6 +554,9 @@ class ChannelTrainer:
             scan_geometry=lidar,
             checkpoint_every=10**9,  # a round is never resumed
             out=out,
+            teacher=None if teacher is None else teacher.directory,
+            distill=c.distill,
+            teacher_precision=c.precision,
         )
 
     def _store(

@@ -65,6 +65,7 @@ from trainer.rounds import (
     InsufficientDataError,
     RoundAbandonedError,
     RoundResult,
+    TeacherVersion,
     round_due,
 )
 from trainer.service_config import TrainerServiceConfig
@@ -96,11 +97,12 @@ def open_registry(
     for channel in config.channels:
         registry = ChannelRegistry(config.registry_dir, channel, key, trusted=trusted)
         if registry.state.active is None:
-            if config.init_model is None:
+            init_model = config.init_model_of(channel)
+            if init_model is None:
                 raise RegistryOpError(
                     f"channel {channel} has no version yet: give --init-model WEIGHTS_DIR"
                 )
-            registry.seed(config.init_model, by=config.name)
+            registry.seed(init_model, by=config.name)
         channels[channel] = registry
     rollouts = {channel: config.rollout_of(channel) for channel in config.channels}
     return ModelRegistry(channels, config.name, rollouts=rollouts, clock=clock)
@@ -255,6 +257,7 @@ class TrainerService:
             progress_interval_s=config.progress_interval_s,
             rollout=config.rollout_of(channel),
             fleet=lambda: self._fleet(channel),
+            teacher=lambda: self._teacher_of(channel),
         )
         new_frames = self._unused_frames(channel, lidar)
         return _ChannelRounds(trainer, new_frames, time.monotonic(), lidar=lidar)
@@ -476,7 +479,7 @@ class TrainerService:
         while not self._stop.is_set():
             self._wake_rounds.wait(timeout=1.0)
             self._wake_rounds.clear()
-            for channel in self.config.channels:
+            for channel in self.config.round_order():
                 if self._stop.is_set():
                     return
                 if self._due(channel):
@@ -486,6 +489,15 @@ class TrainerService:
                         _log.info("round abandoned: %s", err)
                         self._event("round_abandoned", {"channel": channel, "reason": str(err)})
                         return
+
+    def _teacher_of(self, channel: str) -> TeacherVersion | None:
+        """The active version of the channel that teaches ``channel`` (None: none does)."""
+        teacher = self.config.channel_teacher.get(channel)
+        if teacher is None:
+            return None
+        registry = self.registry.channel(teacher)
+        version = registry.active()
+        return TeacherVersion(teacher, version, registry.version_dir(version))
 
     def _due(self, channel: str) -> bool:
         with self._lock:

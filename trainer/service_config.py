@@ -54,6 +54,14 @@ class TrainerServiceConfig(BaseModel):
     init_model: Path | None = Field(
         default=None, description="weights directory that seeds a channel without versions"
     )
+    channel_init_model: dict[ChannelName, Path] = Field(
+        default_factory=dict, description="a channel's own seed, in place of `init_model`"
+    )
+    channel_teacher: dict[ChannelName, ChannelName] = Field(
+        default_factory=dict,
+        description="student channel -> the channel whose active version it distils "
+        "(trainer.distillation) in each of its rounds",
+    )
     zenoh: ZenohSettings = ZenohSettings()
     rounds: RoundConfig = RoundConfig()
     rollout: RolloutConfig = Field(
@@ -90,6 +98,8 @@ class TrainerServiceConfig(BaseModel):
         per_channel: dict[str, Iterable[str]] = {
             "channel_robots": self.channel_robots,
             "channel_rollout": self.channel_rollout,
+            "channel_init_model": self.channel_init_model,
+            "channel_teacher": [*self.channel_teacher, *self.channel_teacher.values()],
         }
         for field, named in per_channel.items():
             unknown = set(named) - set(self.channels)
@@ -97,7 +107,22 @@ class TrainerServiceConfig(BaseModel):
                 raise ValueError(f"{field} names channels not served: {sorted(unknown)}")
         if len(set(self.channels)) != len(self.channels):
             raise ValueError(f"channels repeat: {list(self.channels)}")
+        for student, teacher in self.channel_teacher.items():
+            if teacher == student or teacher in self.channel_teacher:
+                raise ValueError(
+                    f"channel_teacher: {student}'s teacher {teacher} must be a channel that "
+                    "has no teacher itself"
+                )
         return self
+
+    def init_model_of(self, channel: str) -> Path | None:
+        """The weights that seed ``channel``: its own if ``channel_init_model`` has one."""
+        return self.channel_init_model.get(channel, self.init_model)
+
+    def round_order(self) -> list[str]:
+        """The channels in the order a due round runs: every teacher before its students, so
+        that a student distils the version its teacher's round just published."""
+        return sorted(self.channels, key=lambda channel: channel in self.channel_teacher)
 
     @property
     def key_path(self) -> Path:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from common.perception.detection import vote_positions
 from common.perception.detector import Detector, load_model, to_scan_frame
@@ -20,7 +21,12 @@ from common.sim.simulation import SequenceSimulator, simulate_frames
 from trainer import cli
 from trainer.dataset import Recording, SampleConfig, TrainingSet, prepare_stream
 from trainer.distillation import DistillConfig, distilled_targets, teacher_outputs, to_beam_order
+from trainer.gate import GateConfig
+from trainer.registry import ChannelRegistry
+from trainer.rounds import ChannelTrainer, RoundConfig, TeacherVersion
 from trainer.schedule import TrainSchedule
+from trainer.service_config import TrainerServiceConfig
+from trainer.spool import SpooledFrame
 from trainer.targets import IGNORED, NEGATIVE, POSITIVE, REGRESSION_ONLY
 from trainer.train import TrainConfig, train
 
@@ -172,3 +178,46 @@ def test_cli_distils_a_teacher(teacher_dir: Path, tmp_path: Path) -> None:
     _, manifest = load_weights(out / "model")
     teacher = manifest.training["teacher"]
     assert isinstance(teacher, dict) and teacher["path"] == str(teacher_dir)
+
+
+INIT_MODEL = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"
+ACCEPT_ALL = GateConfig(
+    guard_s=0.0, min_frames=10, min_people=20, block_s=0.5, max_frames=10, tolerance=1.0, margin=1.0
+)
+
+
+def test_a_student_channels_round_distils_its_teachers_active_version(
+    tmp_path: Path, two_places: list[SpooledFrame]
+) -> None:
+    key = Ed25519PrivateKey.generate()
+    teachers = ChannelRegistry(tmp_path / "registry", "ward", key)
+    teachers.seed(INIT_MODEL, by="test")
+    torch.manual_seed(0)
+    seed = tmp_path / "student"
+    save_weights(seed, TINY.build(), ModelInfo(arch=TINY, beam_order="cw"))
+    students = ChannelRegistry(tmp_path / "registry", "ward-student", key)
+    students.seed(seed, by="test")
+    taught_by = TeacherVersion("ward", 1, teachers.version_dir(1))
+    rounds = RoundConfig(max_steps=2, batch_size=4, gate=ACCEPT_ALL, carry_rounds=0)
+    result = ChannelTrainer(
+        students, rounds, workdir=tmp_path / "rounds", trainer="t", teacher=lambda: taught_by
+    ).run(two_places)
+    assert result.outcome == "published" and result.version == 2
+    manifest = students.manifest(2)
+    assert manifest.arch == TINY and manifest.parent == "1"
+    teacher = manifest.training["teacher"]
+    assert isinstance(teacher, dict)
+    assert (teacher["channel"], teacher["version"]) == ("ward", 1)
+    assert teacher["sha256"] == teachers.manifest(1).sha256
+    assert "distilling ward v1" in str(manifest.training["command"])
+
+
+def test_teachers_round_before_their_students_and_teach_no_one_themselves() -> None:
+    config = TrainerServiceConfig(
+        channels=("ward-student", "ward", "lobby"), channel_teacher={"ward-student": "ward"}
+    )
+    assert config.round_order() == ["ward", "lobby", "ward-student"]
+    with pytest.raises(ValueError, match="not served"):
+        TrainerServiceConfig(channels=("ward-student",), channel_teacher={"ward-student": "ward"})
+    with pytest.raises(ValueError, match="has no teacher itself"):
+        TrainerServiceConfig(channels=("a", "b", "c"), channel_teacher={"a": "b", "b": "c"})

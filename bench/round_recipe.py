@@ -3,7 +3,9 @@
     .venv/bin/python -m bench.round_recipe --lr 3e-4 --loss bce --mixup --steps 85 --rounds 2
 
 Rounds as `make demo` runs them, without the services: each round fine-tunes the previous
-round's model (the first: the shipped drow-like DROW3) on pseudo-labels of its own fresh
+round's model (the first: ``--init``, by default the shipped drow-like DROW3; the demo's
+student: ``--init models/student-drow-like/model --cutouts-per-scan 0``, optionally
+distilling a ``--teacher``) on pseudo-labels of its own fresh
 jrdb-like places (``--seed`` 7, the demo robot's; ``--places`` places of
 ``--place-seconds`` 10 per round, every ``--every``-th scan kept from the second on, the
 first having no camera boxes yet), and every model is scored (AP0.5, SPEC 7) on the demo's
@@ -79,7 +81,8 @@ def round_config(args: argparse.Namespace, init: Path, frames: int, index: int) 
         init=init,
         seed=args.seed + index + 1,
         max_steps=args.steps,
-        cutouts_per_scan=16,
+        cutouts_per_scan=args.cutouts_per_scan or None,
+        teacher=args.teacher,
         checkpoint_every=10**9,
         out=args.out / f"round{index + 1}",
     )
@@ -98,13 +101,18 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=TRAIN_SEED, help="places and sampling")
     parser.add_argument("--every", type=int, default=4, help="keep every n-th scan")
     parser.add_argument("--score-shipped", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--init", type=Path, default=SHIPPED, help="the model of round 0")
+    parser.add_argument(
+        "--cutouts-per-scan", type=int, default=16, help="beams in the loss per scan; 0: all"
+    )
+    parser.add_argument("--teacher", type=Path, help="distil this model in every round")
     parser.add_argument("--out", type=Path, default=Path("out/bench-round-recipe"))
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"machine: {cpu_features().describe()}")
-    model = SHIPPED
+    model = args.init
     if args.score_shipped:
-        print(f"shipped: held-out AP0.5 {held_out_ap05(model):.1f}")
+        print(f"{model}: held-out AP0.5 {held_out_ap05(model):.1f}")
     for index in range(args.rounds):
         data = places(index * args.places, args.places, args.place_seconds, args.every, args.seed)
         frames = sum(len(r.frames) for r in data)

@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.machine import cpu_features
 from common.perception.detector import Detector, load_model
+from common.perception.models import Student
 from common.perception.weights import load_weights
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
@@ -40,6 +41,7 @@ STOP_S = 5.0
 PROBATION_S = 75.0
 BATCH = 8  # the rounds' batch (the online schedule's)
 CUTOUTS_PER_SCAN = 16  # the rounds' DROW3 sample per scan on a CPU
+SCAN_BEAMS = 1091  # the demo robot's LiDAR (jrdb-like)
 # The gate of deploy/demo-trainer.yaml: the newest fifth of a window validates (thinned to
 # the plan's validation frames), the two places before it (1 s of sensor time) train nothing.
 HOLDOUT_FRACTION = 0.2
@@ -157,11 +159,15 @@ def measure_speeds(init_model: Path, repeats: int = 3) -> Speeds:
 
 def _training_update(network: torch.nn.Module) -> Callable[[], object]:
     """A round's update: forward, backward and Adam twice (mixup's two steps) on a batch of
-    8 scans x 16 cutouts; random inputs cost what real ones do."""
+    8 scans x 16 cutouts, or of 8 whole 1091-beam scans for a network over the ranges (the
+    student); random inputs cost what real ones do."""
     network.train()
     optimizer = torch.optim.Adam(network.parameters(), lr=1e-5, amsgrad=True)
-    num_pts = int(getattr(network, "num_pts", 56))
-    cutouts = torch.randn(BATCH, CUTOUTS_PER_SCAN, 1, num_pts)  # (B, N, T, L)
+    if isinstance(network, Student):
+        cutouts = 1.0 + 10.0 * torch.rand(BATCH, SCAN_BEAMS)  # (B, N) ranges
+    else:
+        num_pts = int(getattr(network, "num_pts", 56))
+        cutouts = torch.randn(BATCH, CUTOUTS_PER_SCAN, 1, num_pts)  # (B, N, T, L)
 
     def update() -> None:
         for _ in range(2):

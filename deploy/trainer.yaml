@@ -8,6 +8,8 @@ channel_robots: {}                     # channel -> [robots]; a channel not list
 data_dir: var/trainer                  # registry/, spool/, logs/, rounds/
 signing_key: var/keys/trainer.key      # create with: trainer-service --generate-key var/keys
 init_model: models/drow3-drow-like/model   # version 1 of a channel that has none
+channel_init_model: {}                 # channel -> its own version 1, e.g. {site-a-student: models/student-drow-like/model}
+channel_teacher: {}                    # student channel -> the channel it distils, e.g. {site-a-student: site-a}
 device: auto                           # CUDA when present
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5   # listens on tcp/127.0.0.1:7447
@@ -37,6 +39,9 @@ rounds:
     # or curated boxes, kept with `rangeteach canary add|list|remove --data-dir var/trainer
     # --channel jrdb-like FILE.mcap` in var/trainer/registry/{channel}/canary/.
   carry_rounds: 2                      # a candidate refused as unsure starts the next round (trainer/carry.py)
+  distill:                             # a student channel's round (channel_teacher; trainer/distillation.py)
+    label_weight: 0.5                  # a labelled beam's target: half the label, half the teacher
+    reg_threshold: 0.5                 # the teacher's offsets teach where it is this sure and no label is
 rollout:                               # staged rollout (trainer/rollout.py): off while both of the next two are empty
   canary_robots: []                    # robots that run a new version first ...
   canary_fraction: 0.0                 # ... and this share of the channel's robots (at least one, by a hash of the name)

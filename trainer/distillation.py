@@ -19,7 +19,7 @@ the label, not the teacher, decides where people are not.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable
 from typing import NamedTuple
 
 import numpy as np
@@ -69,7 +69,7 @@ def to_beam_order(out: BeamOutputs, order: BeamOrder) -> tuple[np.ndarray, np.nd
 
 def teacher_outputs(
     teacher: LoadedModel,
-    frames: Sequence[Frame],
+    frames: Iterable[Frame],
     order: BeamOrder,
     *,
     device: str = "cpu",

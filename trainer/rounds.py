@@ -51,7 +51,7 @@ from trainer.gate import (
     split_window,
 )
 from trainer.losses import ClsLossKind
-from trainer.registry import ActiveChangedError, ChannelRegistry, DataWindow
+from trainer.registry import ActiveChangedError, ChannelRegistry, DataWindow, ModelRegistry
 from trainer.rollout import RolloutConfig, choose_canaries
 from trainer.schedule import TrainSchedule
 from trainer.spool import SpooledFrame
@@ -282,6 +282,16 @@ class TeacherVersion(NamedTuple):
 
     def describe(self) -> str:
         return f"{self.channel} v{self.version}"
+
+
+def active_teacher(registry: ModelRegistry, channel: str | None) -> TeacherVersion | None:
+    """The active version of the teacher channel ``channel`` as it stands now (None: no
+    teacher)."""
+    if channel is None:
+        return None
+    teacher = registry.channel(channel)
+    version = teacher.active()
+    return TeacherVersion(channel, version, teacher.version_dir(version))
 
 
 class RoundAbandonedError(Exception):

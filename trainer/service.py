@@ -66,6 +66,7 @@ from trainer.rounds import (
     RoundAbandonedError,
     RoundResult,
     TeacherVersion,
+    active_teacher,
     round_due,
 )
 from trainer.service_config import TrainerServiceConfig
@@ -492,12 +493,7 @@ class TrainerService:
 
     def _teacher_of(self, channel: str) -> TeacherVersion | None:
         """The active version of the channel that teaches ``channel`` (None: none does)."""
-        teacher = self.config.channel_teacher.get(channel)
-        if teacher is None:
-            return None
-        registry = self.registry.channel(teacher)
-        version = registry.active()
-        return TeacherVersion(teacher, version, registry.version_dir(version))
+        return active_teacher(self.registry, self.config.channel_teacher.get(channel))
 
     def _due(self, channel: str) -> bool:
         with self._lock:

@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,7 @@ from common.data.runlog import RunLog
 from common.shutdown import stop_on_signals
 from common.wire.signing import SigningKeyError, write_keypair
 from trainer.lidars import report_selection, select_lidar
-from trainer.rounds import ChannelTrainer, RoundResult, replay_rounds
+from trainer.rounds import ChannelTrainer, RoundResult, active_teacher, replay_rounds
 from trainer.service import TrainerService, open_registry
 from trainer.service_config import TrainerServiceConfig
 from trainer.spool import load_frames
@@ -67,8 +68,11 @@ def replay(
         def event(kind: str, payload: Mapping[str, Any]) -> None:
             events.write_event(time.time_ns(), kind, payload)
 
-        for channel in config.channels:
+        # A student channel's rounds come after all of its teacher's and distil the
+        # version those left active.
+        for channel in config.round_order():
             channel_registry = registry.channel(channel)
+            teacher = config.channel_teacher.get(channel)
             trainer = ChannelTrainer(
                 channel_registry,
                 config.rounds,
@@ -77,6 +81,7 @@ def replay(
                 device=config.device,
                 events=event,
                 rollout=config.rollout_of(channel),
+                teacher=partial(active_teacher, registry, teacher),
             )
             ours = [f for f in frames if config.trains_on(channel, f.robot)]
             active = channel_registry.manifest(channel_registry.active())

@@ -220,8 +220,11 @@ def training_streams(
     samples: SampleConfig,
     data: Sequence[Recording],
     teacher: Manifest | None,
+    *,
+    progress: bool = False,
 ) -> list[Stream]:
-    """Every recording's targets; with a teacher, its outputs on every frame joined in."""
+    """Every recording's targets; with a teacher, its outputs on every frame joined in
+    (``progress``: a bar over the teacher's frames)."""
     if config.teacher is None or teacher is None:
         return [prepare_stream(r, samples) for r in data]
     model = load_model(
@@ -235,7 +238,12 @@ def training_streams(
         prepare_stream(
             r,
             samples,
-            teacher_outputs(model, r.frames, config.beam_order, device=config.device),
+            teacher_outputs(
+                model,
+                tqdm(r.frames, desc=f"teacher on {r.name}", disable=not progress, leave=False),
+                config.beam_order,
+                device=config.device,
+            ),
             config.distill,
         )
         for r in data
@@ -354,7 +362,8 @@ def train(
     schedule = resolve_schedule(config)
     samples = sample_config(config, schedule)
     teacher = teacher_of(config)
-    dataset = TrainingSet(training_streams(config, samples, data, teacher), samples)
+    prepared = training_streams(config, samples, data, teacher, progress=progress)
+    dataset = TrainingSet(prepared, samples)
     device = torch.device(config.device)
     log.info("training on %d samples: %s", len(dataset), json.dumps(dataset.summary()))
 

@@ -16,15 +16,17 @@ from common.perception.detector import Detector, load_model, to_scan_frame
 from common.perception.models import ArchConfig, Student
 from common.perception.weights import ModelInfo, load_weights, save_weights
 from common.sim.export import write_sequence
-from common.sim.scenarios import jrdb_like
+from common.sim.scenarios import drow_like, jrdb_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
-from trainer import cli
+from common.wire.signing import write_keypair
+from trainer import cli, service_main
 from trainer.dataset import Recording, SampleConfig, TrainingSet, prepare_stream
 from trainer.distillation import DistillConfig, distilled_targets, teacher_outputs, to_beam_order
 from trainer.gate import GateConfig
 from trainer.registry import ChannelRegistry
 from trainer.rounds import ChannelTrainer, RoundConfig, TeacherVersion
 from trainer.schedule import TrainSchedule
+from trainer.service import open_registry
 from trainer.service_config import TrainerServiceConfig
 from trainer.spool import SpooledFrame
 from trainer.targets import IGNORED, NEGATIVE, POSITIVE, REGRESSION_ONLY
@@ -221,3 +223,47 @@ def test_teachers_round_before_their_students_and_teach_no_one_themselves() -> N
         TrainerServiceConfig(channels=("ward-student",), channel_teacher={"ward-student": "ward"})
     with pytest.raises(ValueError, match="has no teacher itself"):
         TrainerServiceConfig(channels=("a", "b", "c"), channel_teacher={"a": "b", "b": "c"})
+
+
+def test_a_replay_distils_the_teacher_channels_newest_version(tmp_path: Path) -> None:
+    preset = drow_like()
+    data = tmp_path / "seq.mcap"
+    write_sequence(data, preset, list(SequenceSimulator(preset, 6, 0).run(4.0)), {})
+    torch.manual_seed(0)
+    seed = tmp_path / "student"
+    save_weights(seed, TINY.build(), ModelInfo(arch=TINY, beam_order="cw"))
+    write_keypair(tmp_path / "keys", "trainer")
+    config = TrainerServiceConfig(
+        channels=("lab-student", "lab"),
+        channel_teacher={"lab-student": "lab"},
+        channel_init_model={"lab-student": seed},
+        init_model=INIT_MODEL,
+        data_dir=tmp_path / "trainer",
+        signing_key=tmp_path / "keys" / "trainer.key",
+        device="cpu",
+        rounds=RoundConfig(
+            min_new_frames=60,
+            min_frames=30,
+            max_steps=1,
+            batch_size=4,
+            carry_rounds=0,
+            gate=GateConfig(
+                guard_s=0,
+                min_frames=2,
+                min_people=1,
+                min_blocks=2,
+                block_s=0.2,
+                tolerance=1.0,
+                margin=1.0,
+            ),
+        ),
+    )
+    results = service_main.replay(config, [data])
+    assert [r.channel for r in results][:1] == ["lab"]  # the teacher's rounds first
+    newest_teacher = max(r.version or 1 for r in results if r.channel == "lab")
+    student = next(r for r in results if r.channel == "lab-student")
+    assert student.outcome == "published" and student.version is not None
+    registry = open_registry(config)
+    manifest = registry.channel("lab-student").manifest(student.version)
+    assert isinstance(manifest.training["teacher"], dict)
+    assert manifest.training["teacher"]["version"] == newest_teacher > 1

@@ -15,13 +15,17 @@ one needs the onnxscript package and gives the same graph for these plain convol
 ``rangeteach models export-onnx DIR`` writes ``DIR/model.onnx`` and ``DIR/onnx.json``
 (``OnnxInfo``: the sha256 of the weights it was exported from and of the ONNX file). A
 directory's ONNX file is used only when both match, so stale or damaged files are an
-``OnnxError``, never a silently different model. ``precision: onnx`` without the file
+``OnnxError``, never a silently different model; where the manifest names an ONNX file
+(``Manifest.onnx``, signed: a registry version's), the file must be that one too. The
+trainer's registry exports each version it stores and its bundle carries the file, which
+an edge writes beside the weights (``onnx_files``). ``precision: onnx`` without the file
 exports the verified weights in memory at load time (under a second for the student).
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import io
 import warnings
 from collections.abc import Callable
@@ -35,7 +39,7 @@ from torch import nn
 
 from common.atomicfile import replace_file
 from common.perception.models import DRSPAAM, Network, Student
-from common.perception.weights import Manifest, Sha256, load_weights
+from common.perception.weights import Manifest, Sha256, load_weights, verify_onnx
 
 OPSET = 17
 ONNX_FILE = "model.onnx"
@@ -157,7 +161,28 @@ def read_onnx(directory: Path | str, manifest: Manifest) -> bytes:
     data = path.read_bytes()
     if hashlib.sha256(data).hexdigest() != info.onnx_sha256:
         raise OnnxError(f"{path} differs from what was exported (sha256): corrupt or replaced")
+    if manifest.onnx is not None and info.onnx_sha256 != manifest.onnx.sha256:
+        raise OnnxError(f"{path} is not the ONNX file the manifest names (sha256): replaced")
     return data
+
+
+def onnx_files(manifest: Manifest, data: bytes) -> dict[str, bytes]:
+    """``model.onnx`` and its ``onnx.json`` by file name, for the ONNX file ``manifest``
+    names (``data``); WeightsError if ``data`` is not that file."""
+    verify_onnx(manifest, data)
+    assert manifest.onnx is not None  # verify_onnx refuses a manifest that names none
+    info = OnnxInfo(
+        weights_sha256=manifest.sha256,
+        onnx_sha256=manifest.onnx.sha256,
+        opset=manifest.onnx.opset,
+        input=manifest.arch.network_input,
+    )
+    return {ONNX_FILE: data, ONNX_INFO_FILE: info.model_dump_json(indent=2).encode()}
+
+
+def exporter_available() -> bool:
+    """Whether torch can export here: its exporter needs the ``onnx`` package (the extra)."""
+    return importlib.util.find_spec("onnx") is not None
 
 
 def onnx_session(model: bytes, threads: int | None = None) -> Any:

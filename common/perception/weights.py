@@ -5,8 +5,11 @@ int64 BatchNorm counters) and ``manifest.json`` (``Manifest``: what the network 
 to feed it, plus the sha256 of the weights file). Nothing is ever unpickled. The same two
 byte strings travel over the network (``weights_to_bytes`` / ``load_weights_bytes``).
 
-Signatures (Ed25519) come later: ``Manifest.signature`` is reserved for them and is not
-checked yet.
+A directory may also hold the network as ONNX (``model.onnx`` + ``onnx.json``,
+``common.perception.onnx_backend``). A registry version's manifest names that file
+(``Manifest.onnx``: its sha256 and opset), so the manifest's Ed25519 signature
+(``common.wire.signing``; ``signature`` is checked there, not here) covers the ONNX file as
+it covers the weights.
 """
 
 from __future__ import annotations
@@ -133,14 +136,28 @@ class ModelInfo(BaseModel):
         return self
 
 
+class OnnxFile(BaseModel):
+    """The ONNX file of the network beside the weights, as a manifest names it."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    sha256: Sha256
+    opset: int = Field(ge=1)
+
+
 class Manifest(ModelInfo):
-    """``manifest.json``: a model's description and the sha256 of its weights file."""
+    """``manifest.json``: a model's description and the sha256 of its weights file (and of
+    its ONNX file, where it has one)."""
 
     format_version: Literal[1] = FORMAT_VERSION
     created_at: AwareDatetime
     sha256: Sha256
-    # Reserved for an Ed25519 signature of this manifest without the field; not checked yet.
+    # The Ed25519 signature of this manifest without the field (common.wire.signing).
     signature: str | None = None
+    # Added after signatures: left out of the JSON when None, so that a manifest signed
+    # before the field existed has the same signed bytes, and readers of before it still
+    # read manifests without an ONNX file.
+    onnx: OnnxFile | None = Field(default=None, exclude_if=lambda value: value is None)
 
 
 class WeightsPayload(NamedTuple):
@@ -225,6 +242,18 @@ def load_weights_bytes(
     except SafetensorError as exc:
         raise WeightsError(f"unreadable safetensors data: {exc}") from exc
     return _network(manifest.arch, state), manifest
+
+
+def verify_onnx(manifest: Manifest, data: bytes) -> None:
+    """Return if ``data`` is the ONNX file ``manifest`` names; WeightsError otherwise."""
+    if manifest.onnx is None:
+        raise WeightsError("an ONNX file the manifest does not name: its bytes are not signed")
+    actual = hashlib.sha256(data).hexdigest()
+    if actual != manifest.onnx.sha256:
+        raise WeightsError(
+            f"ONNX sha256 {actual} differs from the manifest's {manifest.onnx.sha256}: "
+            "corrupt or replaced file"
+        )
 
 
 def parse_manifest(data: bytes) -> Manifest:

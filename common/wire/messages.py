@@ -6,7 +6,9 @@ the reason on any bad input, never another exception: a garbage payload is a cou
 for the receiver, not a crash.
 
 Binary messages (``Keyframe``, ``WeightsBundle``) start with a 4-byte magic, a u16 version
-and a u32 length of the part after it (little-endian). ``ScanMsg`` is the dataset's
+and a u32 length of the part after it (little-endian); a later part of more than one is
+preceded by its own u32 length, and a decoder reads every version up to its own, as the
+JSON ones do. ``ScanMsg`` is the dataset's
 ``/scan/raw`` payload byte for byte (it carries its own u16 version), so a received scan
 can be logged without re-encoding. JSON messages are objects with ``"v"``, the message's
 version (1 unless its class says otherwise, and its ``ENCODING`` names it too); decoders
@@ -68,6 +70,7 @@ _BINARY = "application/octet-stream"
 _JSON = "application/json"
 # magic, version, length of the first part (header or manifest) that follows
 _FRAMING = struct.Struct("<4sHI")
+_LENGTH = struct.Struct("<I")  # of a later part, where a message has more than two
 _KEYFRAME_MAGIC = b"RTKF"
 _BUNDLE_MAGIC = b"RTWB"
 _KEYFRAME_FIELDS = frozenset({"robot", "boot", "seq", "rig", "boxes", "odometry", "truth"})
@@ -134,24 +137,52 @@ def _load_versioned(data: object, newest: int) -> tuple[dict[str, Any], int]:
     return obj, version
 
 
-def _frame_binary(magic: bytes, first: bytes, rest: bytes) -> bytes:
-    return _FRAMING.pack(magic, WIRE_VERSION, len(first)) + first + rest
+def _frame_binary(magic: bytes, first: bytes, rest: bytes, version: int = WIRE_VERSION) -> bytes:
+    return _FRAMING.pack(magic, version, len(first)) + first + rest
 
 
 def _unframe_binary(data: object, magic: bytes) -> tuple[bytes, bytes]:
-    """(first part, rest) of a framed binary message."""
+    """(first part, rest) of a framed binary message of this wire version."""
+    _, first, rest = _unframe_versioned(data, magic, WIRE_VERSION)
+    return first, rest
+
+
+def _unframe_versioned(data: object, magic: bytes, newest: int) -> tuple[int, bytes, bytes]:
+    """(version, first part, rest) of a framed binary message of a version 1 to ``newest``."""
     raw = _as_bytes(data)
     if len(raw) < _FRAMING.size:
         raise MessageError(f"{len(raw)} bytes is shorter than the {_FRAMING.size}-byte framing")
     found, version, first_len = _FRAMING.unpack_from(raw)
     if found != magic:
         raise MessageError(f"magic {found!r} is not {magic!r}")
-    if version != WIRE_VERSION:
-        raise MessageError(f"unsupported version {version} (this reader knows {WIRE_VERSION})")
+    if not 1 <= version <= newest:
+        known = WIRE_VERSION if newest == WIRE_VERSION else f"1 to {newest}"
+        raise MessageError(f"unsupported version {version} (this reader knows {known})")
     end = _FRAMING.size + first_len
     if end > len(raw):
         raise MessageError(f"truncated: header of {first_len} bytes, {len(raw)} bytes in all")
-    return raw[_FRAMING.size : end], raw[end:]
+    return version, raw[_FRAMING.size : end], raw[end:]
+
+
+def _length_prefixed(part: bytes) -> bytes:
+    return _LENGTH.pack(len(part)) + part
+
+
+def _split_length_prefixed(data: bytes, what: str, limit: int) -> tuple[bytes, bytes]:
+    """(part, rest) of ``data`` that starts with a u32 length and that many bytes."""
+    if len(data) < _LENGTH.size:
+        raise MessageError(f"truncated: no length of the {what}")
+    (length,) = _LENGTH.unpack_from(data)
+    _check_size(what, length, limit)
+    end = _LENGTH.size + length
+    if end > len(data):
+        raise MessageError(f"truncated: {what} of {length} bytes, {len(data) - _LENGTH.size} left")
+    return data[_LENGTH.size : end], data[end:]
+
+
+def _check_size(what: str, size: int, limit: int) -> None:
+    if size > limit:
+        raise MessageError(f"{what} of {size} bytes exceeds the limit of {limit}")
 
 
 def _require_int(obj: Mapping[str, Any], key: str, *, minimum: int = 0) -> int:
@@ -845,31 +876,62 @@ class RoundProgress(_JsonMessage):
 # ---------------------------------------------------------------- weights
 
 
+MIB = 1 << 20
+# A manifest is a few kB; DROW3's weights and its ONNX file are about 6 MB each. The three
+# together stay under zenoh's default rx/max_message_size (1 GiB), beyond which a message
+# is dropped silently.
+MAX_MANIFEST_BYTES = 1 * MIB
+MAX_WEIGHTS_BYTES = 256 * MIB
+MAX_ONNX_BYTES = 256 * MIB
+
+
 @dataclasses.dataclass(frozen=True)
 class WeightsBundle:
-    """A model as it travels: manifest.json bytes (signed) and model.safetensors bytes.
+    """A model as it travels: manifest.json bytes (signed), model.safetensors bytes and,
+    where the version has one, its model.onnx bytes (the manifest names their sha256).
 
-    Decoding checks only the framing; ``common.wire.signing`` and ``common.perception.weights``
-    verify.
+    Layout: b"RTWB", u16 version, u32 manifest length, the manifest, then in version 1 the
+    weights (the rest); version 2 added the ONNX file: u32 weights length, the weights,
+    then the ONNX file (the rest, empty when there is none). Version 1 reads as a bundle
+    without an ONNX file. Decoding checks only the framing and the sizes
+    (``MAX_*_BYTES``); ``common.wire.signing`` and ``common.perception.weights`` verify.
     """
 
-    ENCODING: ClassVar[str] = _encoding(_BINARY, "WeightsBundle")
+    VERSION: ClassVar[int] = 2
+    ENCODING: ClassVar[str] = _encoding(_BINARY, "WeightsBundle", VERSION)
 
     manifest: bytes
     weights: bytes
+    onnx: bytes | None = None
 
     def encode(self) -> bytes:
-        if not self.manifest or not self.weights:
-            raise MessageError("WeightsBundle: manifest and weights must be non-empty")
-        return _frame_binary(_BUNDLE_MAGIC, self.manifest, self.weights)
+        with _decoding("WeightsBundle"):
+            if not self.manifest or not self.weights or self.onnx == b"":
+                raise MessageError("manifest, weights and an ONNX file must be non-empty")
+            self._check_sizes()
+            rest = _length_prefixed(self.weights) + (self.onnx or b"")
+            return _frame_binary(_BUNDLE_MAGIC, self.manifest, rest, self.VERSION)
 
     @classmethod
     def decode(cls, data: bytes) -> Self:
         with _decoding("WeightsBundle"):
-            manifest, weights = _unframe_binary(data, _BUNDLE_MAGIC)
+            version, manifest, rest = _unframe_versioned(data, _BUNDLE_MAGIC, cls.VERSION)
+            onnx = None
+            if version == 1:
+                weights = rest
+            else:
+                weights, rest = _split_length_prefixed(rest, "weights", MAX_WEIGHTS_BYTES)
+                onnx = rest or None
             if not manifest or not weights:
                 raise MessageError("manifest and weights must be non-empty")
-            return cls(manifest, weights)
+            bundle = cls(manifest, weights, onnx)
+            bundle._check_sizes()
+            return bundle
+
+    def _check_sizes(self) -> None:
+        _check_size("manifest", len(self.manifest), MAX_MANIFEST_BYTES)
+        _check_size("weights", len(self.weights), MAX_WEIGHTS_BYTES)
+        _check_size("ONNX file", len(self.onnx or b""), MAX_ONNX_BYTES)
 
 
 # ---------------------------------------------------------------- registry queries

@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import json
 import random
+import struct
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -21,6 +22,8 @@ from common.data.sensors import Rig
 from common.sim.scenarios import preset
 from common.sim.simulation import simulate_frames
 from common.wire.messages import (
+    MAX_MANIFEST_BYTES,
+    MAX_WEIGHTS_BYTES,
     Announce,
     AuditEntry,
     BoxesMsg,
@@ -527,12 +530,54 @@ def test_a_registry_reply_of_version_2_still_reads_and_rollouts_need_version_3()
 
 
 def test_weights_bundle_round_trip() -> None:
-    bundle = WeightsBundle(b'{"format_version": 1}', bytes(range(256)) * 40)
-    data = bundle.encode()
-    assert data[:4] == b"RTWB"
-    assert WeightsBundle.decode(data) == bundle
-    with pytest.raises(MessageError):
-        WeightsBundle(b"", b"x").encode()
+    weights = bytes(range(256)) * 40
+    for onnx in (None, b"\x08\x07onnx" * 30):
+        bundle = WeightsBundle(b'{"format_version": 1}', weights, onnx)
+        data = bundle.encode()
+        assert data[:6] == b"RTWB\x02\x00"
+        assert WeightsBundle.decode(data) == bundle
+    assert WeightsBundle.ENCODING.endswith("WeightsBundle/2")
+    for empty in (
+        WeightsBundle(b"", b"x"),
+        WeightsBundle(b"{}", b""),
+        WeightsBundle(b"{}", b"x", b""),
+    ):
+        with pytest.raises(MessageError, match="non-empty"):
+            empty.encode()
+
+
+def version_1_bundle(manifest: bytes, weights: bytes) -> bytes:
+    """A bundle as a trainer of before ONNX files sent it: the weights are the rest."""
+    return struct.pack("<4sHI", b"RTWB", 1, len(manifest)) + manifest + weights
+
+
+def test_a_version_1_bundle_still_reads_as_one_without_an_onnx_file() -> None:
+    old = version_1_bundle(b'{"format_version": 1}', b"w" * 100)
+    assert WeightsBundle.decode(old) == WeightsBundle(b'{"format_version": 1}', b"w" * 100)
+    assert WeightsBundle.decode(old).onnx is None
+    rng = random.Random(7)
+    for cut in range(len(old)):
+        only_message_errors(WeightsBundle.decode, old[:cut])
+    for _ in range(100):
+        flip = bytearray(old)
+        flip[rng.randrange(len(flip))] ^= 1 << rng.randrange(8)
+        only_message_errors(WeightsBundle.decode, bytes(flip))
+    with pytest.raises(MessageError, match="version 3"):
+        WeightsBundle.decode(old[:4] + b"\x03\x00" + old[6:])
+
+
+def test_bundle_parts_over_their_limits_are_refused_before_they_are_read() -> None:
+    manifest = b"{}"
+    # A header claiming more weights than allowed: refused by the length, not read.
+    claim = struct.pack("<I", MAX_WEIGHTS_BYTES + 1)
+    data = struct.pack("<4sHI", b"RTWB", 2, len(manifest)) + manifest + claim + b"w" * 10
+    with pytest.raises(MessageError, match=r"weights of \d+ bytes exceeds the limit"):
+        WeightsBundle.decode(data)
+    big = b" " * MAX_MANIFEST_BYTES + b"{}"
+    with pytest.raises(MessageError, match=r"manifest of \d+ bytes exceeds the limit"):
+        WeightsBundle(big, b"w").encode()
+    with pytest.raises(MessageError, match=r"manifest of \d+ bytes exceeds the limit"):
+        WeightsBundle.decode(version_1_bundle(big, b"w"))
 
 
 # ---------------------------------------------------------------- registry requests
@@ -600,7 +645,10 @@ def decoders(rig: Rig, frame: Frame) -> dict[str, tuple[Callable[[bytes], object
             lambda d: Keyframe.decode(d, rigs=cache),
             Keyframe("r1", "b", 1, rig, frame).encode(),
         ),
-        "WeightsBundle": (WeightsBundle.decode, WeightsBundle(b"{}", b"w" * 100).encode()),
+        "WeightsBundle": (
+            WeightsBundle.decode,
+            WeightsBundle(b"{}", b"w" * 100, b"o" * 50).encode(),
+        ),
         "SimTruthMsg": (SimTruthMsg.decode, SimTruthMsg("r1", _truth_of(frame)).encode()),
     }
     for message in control_messages():

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import stat
 from pathlib import Path
 
+import orjson
 import pytest
 import torch
 
@@ -13,9 +15,11 @@ from common.perception.models.checkpoints import ArchConfig
 from common.perception.weights import (
     Manifest,
     ModelInfo,
+    OnnxFile,
     WeightsError,
     load_weights_bytes,
     parse_manifest,
+    verify_onnx,
     weights_to_bytes,
 )
 from common.wire.messages import WeightsBundle
@@ -94,6 +98,43 @@ def test_replaced_weights_are_refused(
     resha = signed.model_copy(update={"sha256": hashlib.sha256(other).hexdigest()})
     with pytest.raises(WeightsError, match="bad signature"):
         verify_manifest(resha, [public])
+
+
+def test_a_manifest_signed_before_onnx_files_existed_still_verifies(
+    payload: tuple[Manifest, bytes], keys: tuple[Path, Path]
+) -> None:
+    manifest, _ = payload
+    private = load_private_key(keys[0])
+    # What a trainer of before Manifest.onnx signed and stored: no "onnx" key at all.
+    fields = manifest.model_dump(mode="json")
+    assert "onnx" not in fields
+    old_payload = orjson.dumps({**fields, "signature": None}, option=orjson.OPT_SORT_KEYS)
+    signature = base64.b64encode(private.sign(old_payload)).decode()
+    stored = {**fields, "signature": f"ed25519:{key_id(private.public_key())}:{signature}"}
+    verify_manifest(parse_manifest(orjson.dumps(stored)), [load_public_key(keys[1])])
+
+
+def test_the_signature_covers_the_onnx_file(
+    payload: tuple[Manifest, bytes], keys: tuple[Path, Path]
+) -> None:
+    manifest, _ = payload
+    onnx = b"an onnx file's bytes"
+    record = OnnxFile(sha256=hashlib.sha256(onnx).hexdigest(), opset=17)
+    signed = sign_manifest(manifest.model_copy(update={"onnx": record}), load_private_key(keys[0]))
+    received = parse_manifest(signed.model_dump_json().encode())
+    public = load_public_key(keys[1])
+    verify_manifest(received, [public])
+    verify_onnx(received, onnx)
+    with pytest.raises(WeightsError, match="ONNX sha256"):
+        verify_onnx(received, onnx + b"!")
+    with pytest.raises(WeightsError, match="does not name"):
+        verify_onnx(manifest, onnx)
+    # Pointing the manifest at other ONNX bytes breaks the signature instead.
+    other = OnnxFile(sha256=hashlib.sha256(b"other").hexdigest(), opset=17)
+    with pytest.raises(WeightsError, match="bad signature"):
+        verify_manifest(received.model_copy(update={"onnx": other}), [public])
+    with pytest.raises(WeightsError, match="bad signature"):
+        verify_manifest(received.model_copy(update={"onnx": None}), [public])
 
 
 def test_unknown_keys_and_unsigned_manifests_are_refused(

@@ -3,6 +3,8 @@
 Layout, per channel, under ``ROOT/CHANNEL/``::
 
     versions/000001/{model.safetensors, manifest.json}   signed; written as .tmp-000001, renamed
+                    {model.onnx, onnx.json}           DROW3's and the student's, where the
+                                                      onnx extra is installed
     state.json     {active, pins, next_version, activation, active_by_operator, staged,
                    recalled}, replaced atomically
     audit.jsonl    one AuditEntry per line: every activation, rollback, pin and unpin, every
@@ -23,7 +25,10 @@ a pin still wins for its robot.
 
 Each manifest names its channel and version (``training.registry``) and carries the data
 window, the validation metrics, the parent version and the trainer's Ed25519 signature, so
-a bundle cannot be replayed under another version or channel.
+a bundle cannot be replayed under another version or channel. Storing a version exports
+its network to ONNX (``common.perception.onnx_backend``) and the manifest names that file's
+sha256 (``Manifest.onnx``), so the signature covers it too; DR-SPAAM has no ONNX path, and
+without the ``onnx`` extra (torch's exporter needs it) versions carry no ONNX file (logged).
 """
 
 from __future__ import annotations
@@ -37,20 +42,31 @@ import threading
 import time
 from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from common.atomicfile import replace_file
 from common.names import check_name
+from common.perception.onnx_backend import (
+    ONNX_FILE,
+    OPSET,
+    OnnxError,
+    export_onnx,
+    exporter_available,
+    onnx_files,
+)
 from common.perception.weights import (
     MANIFEST_FILE,
     WEIGHTS_FILE,
     Manifest,
+    OnnxFile,
     WeightsError,
     load_weights,
+    load_weights_bytes,
     parse_manifest,
+    verify_onnx,
 )
 from common.wire.messages import (
     Announce,
@@ -93,6 +109,15 @@ class ActiveChangedError(RegistryOpError):
 
 class StagedChangedError(RegistryOpError):
     """The staged version is no longer the one a promotion or halt was meant for."""
+
+
+class VersionFiles(NamedTuple):
+    """A verified version: its manifest and the bytes of its files."""
+
+    manifest: Manifest
+    manifest_bytes: bytes  # manifest.json
+    weights: bytes  # model.safetensors
+    onnx: bytes | None  # model.onnx, where the manifest names one
 
 
 class DataWindow(BaseModel):
@@ -230,8 +255,8 @@ class ChannelRegistry:
         """The manifest, once the weights match its sha256 and a trusted key signed it."""
         return self.files(version)[0]
 
-    def files(self, version: int) -> tuple[Manifest, bytes, bytes]:
-        """A verified version: its manifest, and the manifest.json and weights bytes."""
+    def files(self, version: int) -> VersionFiles:
+        """A verified version: the signature, then the weights and ONNX file it names."""
         directory = self.version_dir(version)
         what = f"channel {self.channel} version {version}"
         try:
@@ -239,6 +264,9 @@ class ChannelRegistry:
             weights = (directory / WEIGHTS_FILE).read_bytes()
             manifest = parse_manifest(manifest_bytes)
             verify_manifest(manifest, self._trusted)
+            onnx = None if manifest.onnx is None else (directory / ONNX_FILE).read_bytes()
+            if onnx is not None:
+                verify_onnx(manifest, onnx)
         except (OSError, WeightsError) as err:
             raise RegistryOpError(f"{what} failed verification: {err}") from err
         actual = hashlib.sha256(weights).hexdigest()
@@ -249,7 +277,7 @@ class ChannelRegistry:
             )
         if _registry_stamp(manifest) != (self.channel, version):
             raise RegistryOpError(f"{what}: signed for {_registry_stamp(manifest)}")
-        return manifest, manifest_bytes, weights
+        return VersionFiles(manifest, manifest_bytes, weights, onnx)
 
     def active(self) -> int:
         with self._lock:
@@ -325,10 +353,14 @@ class ChannelRegistry:
 
     def add_version(self, model_dir: Path, manifest: Manifest, window: DataWindow) -> int:
         """Store the weights of ``model_dir`` under ``manifest`` (signed here) as a new
-        version; not activated."""
+        version, with their ONNX file where they have one; not activated."""
         weights = (Path(model_dir) / WEIGHTS_FILE).read_bytes()
         if hashlib.sha256(weights).hexdigest() != manifest.sha256:
             raise RegistryOpError(f"{model_dir}: weights do not match the manifest's sha256")
+        onnx = self._export_onnx(manifest, weights)  # before the lock: it takes a second
+        record = (
+            None if onnx is None else OnnxFile(sha256=hashlib.sha256(onnx).hexdigest(), opset=OPSET)
+        )
         with self._lock:
             version = self._state.next_version
             # Reserve the number first: after a crash below it is skipped, never reused.
@@ -338,13 +370,38 @@ class ChannelRegistry:
                 "registry": {"channel": self.channel, "version": version},
                 "data_window": window.model_dump(mode="json"),
             }
-            signed = sign_manifest(manifest.model_copy(update={"training": training}), self._key)
-            self._write_version_dir(version, signed.model_dump_json(indent=2).encode(), weights)
+            update = {"training": training, "onnx": record}
+            signed = sign_manifest(manifest.model_copy(update=update), self._key)
+            extra = {} if onnx is None else onnx_files(signed, onnx)
+            manifest_bytes = signed.model_dump_json(indent=2).encode()
+            self._write_version_dir(version, manifest_bytes, weights, extra)
             self._manifests[version] = signed
             _log.info(
-                "%s: stored version %d (sha256 %s)", self.channel, version, signed.sha256[:12]
+                "%s: stored version %d (sha256 %s, %s)",
+                self.channel,
+                version,
+                signed.sha256[:12],
+                "no ONNX file" if onnx is None else f"ONNX file of {len(onnx)} bytes",
             )
             return version
+
+    def _export_onnx(self, manifest: Manifest, weights: bytes) -> bytes | None:
+        """The ONNX file of weights about to be stored, or None (logged: why not)."""
+        if not exporter_available():
+            _log.warning(
+                "%s: versions carry no ONNX file: torch's exporter needs the onnx package "
+                "(pip install 'rangeteach[onnx]')",
+                self.channel,
+            )
+            return None
+        try:
+            network, _ = load_weights_bytes(manifest.model_dump_json().encode(), weights)
+            return export_onnx(network, manifest.cutout.num_cutout_pts)
+        except WeightsError as err:
+            raise RegistryOpError(f"{self.channel}: weights that cannot be stored: {err}") from err
+        except OnnxError as err:  # DR-SPAAM: no ONNX path
+            _log.info("%s: the version carries no ONNX file: %s", self.channel, err)
+            return None
 
     def activate(
         self,
@@ -576,14 +633,19 @@ class ChannelRegistry:
         replace_file(self.directory / STATE_FILE, state.model_dump_json(indent=2).encode())
         self._state = state
 
-    def _write_version_dir(self, version: int, manifest: bytes, weights: bytes) -> None:
-        """Both files in a temporary directory, then one rename: a version is whole or absent."""
+    def _write_version_dir(
+        self, version: int, manifest: bytes, weights: bytes, extra: Mapping[str, bytes]
+    ) -> None:
+        """Every file (``extra`` by name) in a temporary directory, then one rename: a
+        version is whole or absent."""
         tmp = self._versions_dir / f".tmp-{version_name(version)}"
         final = self._versions_dir / version_name(version)
         if final.exists():
             raise RegistryOpError(f"{final} exists although version {version} was never issued")
         shutil.rmtree(tmp, ignore_errors=True)
         replace_file(tmp / WEIGHTS_FILE, weights)
+        for name, data in extra.items():
+            replace_file(tmp / name, data)
         replace_file(tmp / MANIFEST_FILE, manifest)
         _fsync_directory(tmp)
         os.rename(tmp, final)

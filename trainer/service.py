@@ -618,10 +618,10 @@ class TrainerService:
             )
         elif kind == "weights":
             version = keys.version_of(key)
-            _, manifest, weights = self.registry.channel(channel).files(version)
+            files = self.registry.channel(channel).files(version)
             query.reply(
                 keys.model_weights(channel, version),
-                WeightsBundle(manifest, weights).encode(),
+                WeightsBundle(files.manifest_bytes, files.weights, files.onnx).encode(),
                 encoding=encoding(WeightsBundle.ENCODING),
             )  # replies block when congested; their priority is the querier's (its get)
         else:

@@ -4,7 +4,10 @@ rollout on what the canary robots report."""
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
+import sys
 from pathlib import Path
 
 import orjson
@@ -13,7 +16,9 @@ import torch
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from pydantic import TypeAdapter
 
+from common.perception.detector import load_model
 from common.perception.models import ArchConfig
+from common.perception.onnx_backend import ONNX_FILE, OPSET, read_onnx
 from common.perception.weights import (
     MANIFEST_FILE,
     WEIGHTS_FILE,
@@ -42,9 +47,10 @@ CHANNEL = "site-a"
 
 
 def make_model(directory: Path, seed: int) -> Path:
-    """A freshly initialised DROW3 in the project's format."""
+    """A freshly initialised small student in the project's format (the registry exports
+    every version it stores to ONNX: a tenth of a second for it, a second for DROW3)."""
     torch.manual_seed(seed)
-    arch = ArchConfig.of("drow3")
+    arch = ArchConfig.of("student", width=4, context=4, stages=2)
     save_weights(directory, arch.build(), ModelInfo(arch=arch, beam_order="cw"))
     return directory
 
@@ -230,6 +236,51 @@ def test_tampered_or_foreign_versions_are_refused(
         ChannelRegistry(tmp_path / "other", CHANNEL, key).verify(1)
     assert seeded.active() == 3
     assert [e.action for e in seeded.audit()] == ["activate", "activate"]
+
+
+def test_a_version_carries_its_onnx_file_under_the_signature(seeded: ChannelRegistry) -> None:
+    directory = seeded.version_dir(1)
+    files = seeded.files(1)
+    assert files.manifest.onnx is not None and files.onnx is not None
+    assert files.onnx == (directory / ONNX_FILE).read_bytes()
+    assert hashlib.sha256(files.onnx).hexdigest() == files.manifest.onnx.sha256
+    assert files.manifest.onnx.opset == OPSET
+    # A version directory is a model directory: precision onnx runs its file, checked
+    # against its onnx.json and its signed manifest.
+    assert read_onnx(directory, files.manifest) == files.onnx
+    load_model(directory, precision="onnx")
+
+    flipped = bytearray(files.onnx)
+    flipped[len(flipped) // 2] ^= 0xFF
+    (directory / ONNX_FILE).write_bytes(bytes(flipped))
+    with pytest.raises(RegistryOpError, match="failed verification: ONNX sha256"):
+        seeded.files(1)
+    (directory / ONNX_FILE).unlink()
+    with pytest.raises(RegistryOpError, match="failed verification"):
+        seeded.files(1)
+
+
+def test_dr_spaam_versions_and_trainers_without_the_onnx_extra_carry_no_onnx_file(
+    seeded: ChannelRegistry,
+    models: list[Path],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    caplog.set_level(logging.INFO, logger="trainer.registry")
+    arch = ArchConfig.of("dr_spaam")
+    dr_spaam = tmp_path / "dr-spaam"
+    save_weights(dr_spaam, arch.build(), ModelInfo(arch=arch, beam_order="cw"))
+    version = add(seeded, dr_spaam)
+    assert seeded.files(version).onnx is None and seeded.manifest(version).onnx is None
+    assert not (seeded.version_dir(version) / ONNX_FILE).exists()
+    assert "DR-SPAAM has no ONNX path" in caplog.text
+
+    monkeypatch.setitem(sys.modules, "onnx", None)  # as if the extra were not installed
+    version = add(seeded, models[1])
+    assert seeded.files(version).onnx is None
+    assert b'"onnx"' not in (seeded.version_dir(version) / MANIFEST_FILE).read_bytes()
+    assert "versions carry no ONNX file" in caplog.text and "rangeteach[onnx]" in caplog.text
 
 
 def test_pins_override_the_active_version_per_robot(

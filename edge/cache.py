@@ -3,6 +3,7 @@
 Layout under the cache directory::
 
     versions/v{version}-{sha256[:16]}/{manifest.json, model.safetensors}
+                                      {model.onnx, onnx.json}  where the bundle carried it
     committed.json     {"v": 1, "version": k, "sha256": "..."}: what to start from
 
 A version is stored only after it was verified and is written to a temporary sibling that
@@ -19,6 +20,7 @@ import logging
 import os
 import shutil
 import tempfile
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,8 +68,16 @@ class ModelCache:
             return None
         return CachedVersion(version, sha256, directory)
 
-    def store(self, version: int, sha256: str, manifest: bytes, weights: bytes) -> CachedVersion:
-        """Write a verified model's two files as one atomic directory (idempotent)."""
+    def store(
+        self,
+        version: int,
+        sha256: str,
+        manifest: bytes,
+        weights: bytes,
+        extra: Mapping[str, bytes] | None = None,
+    ) -> CachedVersion:
+        """Write a verified model's files (``extra``: more of them by name, e.g. its ONNX
+        file) as one atomic directory (idempotent)."""
         known = self.get(version, sha256)
         if known is not None:
             self._touch(known.directory)
@@ -76,6 +86,8 @@ class ModelCache:
         tmp = Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{final.name}-", dir=self._versions))
         try:
             _write_synced(tmp / WEIGHTS_FILE, weights)
+            for name, data in (extra or {}).items():
+                _write_synced(tmp / name, data)
             _write_synced(tmp / MANIFEST_FILE, manifest)
             if final.exists():  # a broken leftover of the same name: replace it
                 shutil.rmtree(final)

@@ -3,9 +3,12 @@
 The follower's worker thread reacts to announcements (subscribed, and asked for at start
 and whenever a trainer's liveliness token appears), works out the version this robot
 must run (``Announce.wanted``), takes it from the local cache or fetches it from the
-trainer's queryable (timeout, retries with backoff), verifies it (sha256, the Ed25519
-signature of a trusted key, compatibility with this LiDAR and with the running model),
-stores it in the cache, loads it beside the running model and hands it to the agent, which
+trainer's queryable (timeout, retries with backoff), verifies it (the Ed25519 signature of
+a trusted key, then the sha256 of the weights and of the ONNX file the manifest names,
+compatibility with this LiDAR and with the running model), stores it in the cache (the
+ONNX file, where the bundle carries one, beside the weights with its ``onnx.json``, so that
+``precision: onnx`` runs it without exporting), loads it beside the running model and
+hands it to the agent, which
 swaps it in between two scans and reports back. Only then is it committed as the version
 to start from. Every outcome is a ``ModelEvent``; refused weights never reach the detector.
 None of this runs on the scan loop or in a Zenoh callback.
@@ -42,13 +45,16 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from common.data.sensors import LidarSpec
 from common.perception.detector import FULL_CIRCLE_TOLERANCE, LoadedModel, load_model
 from common.perception.models.checkpoints import DRSPAAMParams
+from common.perception.onnx_backend import OnnxError, onnx_files
 from common.perception.weights import (
     MANIFEST_FILE,
     WEIGHTS_FILE,
     Manifest,
     WeightsError,
     load_weights_bytes,
+    parse_manifest,
     read_manifest,
+    verify_onnx,
 )
 from common.wire import keys
 from common.wire.inbox import BoundedQueue, DropCounter
@@ -153,10 +159,18 @@ def verify_weights(
     trusted: Sequence[Ed25519PublicKey],
     lidar: LidarSpec,
     running: Manifest | None,
+    onnx: bytes | None = None,
 ) -> Manifest:
-    """The manifest of weights that may run here; WeightsError with the reason otherwise."""
+    """The manifest of weights (and of their ONNX file, if given) that may run here;
+    WeightsError with the reason otherwise.
+
+    The signature first: nothing it covers is read before a trusted key is known to have
+    signed it, and then each file is checked against the sha256 the manifest names.
+    """
+    verify_manifest(parse_manifest(manifest_bytes), trusted)
     _, manifest = load_weights_bytes(manifest_bytes, weights_bytes, expected_sha256=sha256)
-    verify_manifest(manifest, trusted)
+    if onnx is not None:
+        verify_onnx(manifest, onnx)
     problem = compatibility_problem(manifest, lidar, running)
     if problem is not None:
         raise WeightsError(f"incompatible: {problem}")
@@ -271,12 +285,12 @@ class ModelFollower:
         if committed is not None:
             try:
                 return self._load_cached(committed)
-            except (WeightsError, OSError) as err:
+            except (WeightsError, OnnxError, OSError) as err:
                 self.event("refused", committed.version, committed.sha256, f"cached: {err}")
         if self._config.initial_model is not None:
             try:
                 return self._load_initial()
-            except (WeightsError, OSError) as err:
+            except (WeightsError, OnnxError, OSError) as err:
                 self.event("refused", None, None, f"initial model: {err}")
         return None
 
@@ -527,7 +541,7 @@ class ModelFollower:
             retry_s = self._failed_fetch(wanted)
             self.event("fetch_failed", version, sha256, f"{err}; next try in {retry_s:.0f} s")
             return
-        except WeightsError as err:
+        except (WeightsError, OnnxError) as err:  # OnnxError: precision onnx cannot run it
             self._refused.add(wanted)
             self.event("refused", version, sha256, str(err))
             return
@@ -569,11 +583,13 @@ class ModelFollower:
             trusted=self._trusted,
             lidar=self._lidar(),
             running=None if self._running is None else self._running.manifest,
+            onnx=bundle.onnx,
         )
-        entry = self._cache.store(version, sha256, bundle.manifest, bundle.weights)
+        extra = {} if bundle.onnx is None else onnx_files(manifest, bundle.onnx)
+        entry = self._cache.store(version, sha256, bundle.manifest, bundle.weights, extra)
         try:
             loaded = self._load(entry.directory, f"v{version}", sha256)
-        except WeightsError:
+        except (WeightsError, OnnxError):
             self._cache.discard(entry)
             raise
         return RunningModel(loaded, manifest, version, sha256, origin="channel", cached=entry)

@@ -61,7 +61,7 @@ class StubTrainer:
             declared.undeclare()  # type: ignore[no-untyped-call]
 
     def serve(self, version: int, model: TinyModel) -> None:
-        self.bundles[version] = WeightsBundle(model.manifest, model.weights).encode()
+        self.bundles[version] = WeightsBundle(model.manifest, model.weights, model.onnx).encode()
 
     def announce(
         self,

@@ -24,8 +24,9 @@ from common.data.dataset import read_frames
 from common.data.mcaplog import McapLog
 from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS, TOPIC_TRACKS
 from common.data.sensors import Rig
+from common.perception.onnx_backend import read_onnx
 from common.perception.tracking.tracker import TrackerParams
-from common.perception.weights import ScanGeometry
+from common.perception.weights import ScanGeometry, read_manifest
 from common.sim.scenarios import budget_robot, drow_like
 from common.wire import bus, keys
 from common.wire.messages import TracksMsg
@@ -259,6 +260,46 @@ def test_bad_weights_and_garbage_are_refused_while_detections_continue(
     assert stats.drops["garbage_weights_reply"] == 2  # first try and one retry
     assert [e.kind for e in trainer.events].count("activated") == 0
     assert ModelCache(config.cache_dir).versions() == []  # refused weights never stored
+
+
+def test_the_onnx_file_travels_signed_and_runs_and_a_tampered_one_is_refused(
+    tmp_path: Path, zenoh_link: ZenohLink, trainer: StubTrainer, signing_keys: Keys
+) -> None:
+    key = signing_keys.trainer
+    robots_lidar = ScanGeometry.of_lidar(budget_robot().rig.lidar)
+    good = tiny_model(1, key, geometry=robots_lidar, onnx=True)
+    assert good.onnx is not None
+    flipped = bytearray(good.onnx)
+    flipped[len(flipped) // 2] ^= 0xFF
+    offers = {
+        # The signed manifest names other ONNX bytes than the bundle carries.
+        2: (replace(tiny_model(2, key, onnx=True), onnx=bytes(flipped)), "ONNX sha256"),
+        # ONNX bytes beside a manifest that names none: nothing signed them.
+        3: (replace(tiny_model(3, key), onnx=good.onnx), "does not name"),
+    }
+    for version, (model, _) in offers.items():
+        trainer.serve(version, model)
+    trainer.serve(1, good)
+    initial = tiny_model(0, key).write(tmp_path / "initial")
+    config = edge_config(tmp_path, zenoh_link, signing_keys, initial_model=initial)
+    config = config.model_copy(update={"precision": "onnx"})
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source),
+    ):
+        for version, (model, reason) in offers.items():
+            trainer.announce(version, model.sha256)
+            assert wait_until(partial(has_event_about, trainer, version), 10)
+            assert trainer.events[-1].kind == "refused" and reason in trainer.events[-1].reason
+        trainer.announce(1, good.sha256)
+        assert wait_until(lambda: versions_seen(trainer, 1) >= 3, 20)
+
+    assert [e.kind for e in trainer.events] == ["started", "refused", "refused", "activated"]
+    [entry] = ModelCache(config.cache_dir).versions()  # refused bundles never stored
+    assert (entry.version, entry.sha256) == (1, good.sha256)
+    # The file that ran is the one that travelled, beside the weights with its onnx.json.
+    assert read_onnx(entry.directory, read_manifest(entry.directory)) == good.onnx
 
 
 def test_keyframes_are_uplinked_at_the_configured_rate_and_resent_until_acked(

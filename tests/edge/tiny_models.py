@@ -13,10 +13,12 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from common.perception.models import DROW3
 from common.perception.models.checkpoints import ArchConfig
+from common.perception.onnx_backend import OPSET, export_onnx
 from common.perception.weights import (
     MANIFEST_FILE,
     WEIGHTS_FILE,
     ModelInfo,
+    OnnxFile,
     ScanGeometry,
     load_weights,
     parse_manifest,
@@ -29,6 +31,7 @@ from common.wire.signing import sign_manifest
 class TinyModel:
     manifest: bytes  # manifest.json as the trainer would serve it
     weights: bytes  # model.safetensors
+    onnx: bytes | None = None  # model.onnx, where the bundle carries it
 
     @property
     def sha256(self) -> str:
@@ -47,10 +50,12 @@ def tiny_model(
     *,
     geometry: ScanGeometry | None = None,
     poisoned: bool = False,
+    onnx: bool = False,
 ) -> TinyModel:
     """A fresh DROW3 (seeded), signed with ``key`` unless it is None.
 
     ``poisoned``: its classifier head is NaN, well-formed weights that detect nothing sane.
+    ``onnx``: with its ONNX file, named in the manifest as the trainer's registry does.
     """
     torch.manual_seed(seed)
     network = DROW3().eval()
@@ -61,9 +66,13 @@ def tiny_model(
     info = ModelInfo(arch=ArchConfig.of("drow3"), beam_order="cw", scan_geometry=geometry)
     payload = weights_to_bytes(network, info)
     manifest = parse_manifest(payload.manifest)
+    exported = export_onnx(network) if onnx else None
+    if exported is not None:
+        record = OnnxFile(sha256=hashlib.sha256(exported).hexdigest(), opset=OPSET)
+        manifest = manifest.model_copy(update={"onnx": record})
     if key is not None:
         manifest = sign_manifest(manifest, key)
-    return TinyModel(manifest.model_dump_json(indent=2).encode(), payload.weights)
+    return TinyModel(manifest.model_dump_json(indent=2).encode(), payload.weights, exported)
 
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"

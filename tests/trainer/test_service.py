@@ -16,7 +16,7 @@ import zenoh
 
 from common.data.mcaplog import iter_messages
 from common.data.runlog import TOPIC_EVENTS
-from common.perception.weights import ScanGeometry, load_weights_bytes
+from common.perception.weights import ScanGeometry, load_weights_bytes, verify_onnx
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
 from common.wire import bus, keys
@@ -194,6 +194,9 @@ def test_a_round_publishes_a_signed_version_that_clients_fetch_and_verify(
     _, manifest = load_weights_bytes(bundle.manifest, bundle.weights)
     verify_manifest(manifest, [public])
     assert manifest.sha256 == announce.sha256
+    # The ONNX file travels with the weights, covered by the signature through its sha256.
+    assert bundle.onnx is not None and manifest.onnx is not None
+    verify_onnx(manifest, bundle.onnx)
     assert manifest.parent == "1"
     assert {"AP0.5", "parent_AP0.5", "train_frames"} <= set(manifest.metrics)
     schedule = manifest.training["schedule"]

@@ -3,6 +3,7 @@ clear errors for files that must not be used."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -16,13 +17,21 @@ from common.perception.models import DROW3, DRSPAAM, ArchConfig
 from common.perception.onnx_backend import (
     ONNX_FILE,
     ONNX_INFO_FILE,
+    OPSET,
     OnnxError,
     export_onnx,
+    onnx_files,
     onnx_step,
     read_onnx,
     write_onnx,
 )
-from common.perception.weights import ModelInfo, read_manifest, save_weights
+from common.perception.weights import (
+    ModelInfo,
+    OnnxFile,
+    WeightsError,
+    read_manifest,
+    save_weights,
+)
 from tests.common.perception.test_student import TINY, room_scan, trained_like
 
 # Probabilities and offsets (m): float32 kernels of two libraries summing in other orders.
@@ -129,3 +138,27 @@ def test_a_missing_or_stale_onnx_file_is_a_clear_error(exported: Path) -> None:
     )
     with pytest.raises(OnnxError, match="other weights"):
         load_model(exported, precision="onnx")
+
+
+def test_a_file_other_than_the_one_the_manifest_names_is_refused(exported: Path) -> None:
+    # A manifest that names the exported file (as a registry version's signed one does).
+    manifest = read_manifest(exported)
+    data = (exported / ONNX_FILE).read_bytes()
+    named = manifest.model_copy(
+        update={"onnx": OnnxFile(sha256=hashlib.sha256(data).hexdigest(), opset=OPSET)}
+    )
+    files = onnx_files(named, data)
+    assert files[ONNX_FILE] == data and json.loads(files[ONNX_INFO_FILE])["input"] == "ranges"
+    assert read_onnx(exported, named) == data
+    with pytest.raises(WeightsError, match="ONNX sha256"):
+        onnx_files(named, data + b"\x00")
+
+    # Another network's file with a matching onnx.json: whole, but not the named one.
+    other = export_onnx(trained_like(seed=7))
+    replaced = named.model_copy(
+        update={"onnx": OnnxFile(sha256=hashlib.sha256(other).hexdigest(), opset=OPSET)}
+    )
+    for name, content in onnx_files(replaced, other).items():
+        (exported / name).write_bytes(content)
+    with pytest.raises(OnnxError, match="not the ONNX file the manifest names"):
+        read_onnx(exported, named)

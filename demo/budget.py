@@ -6,7 +6,9 @@ arriving until the first round can start, two rounds of training updates, valida
 candidate and active version on held-out keyframes in each round, and scoring every
 version on the held-out simulation at the end. The held-out simulation is the same on
 every machine (so versions compare across machines); the rounds' updates, keyframes and
-validation frames shrink or grow with the machine.
+validation frames shrink or grow with the machine. The simulated robot runs at real time,
+as a robot does (the edge must keep up with it): a round's window comes sooner by taking
+more keyframes of each second of sensor time, not by a faster robot.
 """
 
 from __future__ import annotations
@@ -53,9 +55,11 @@ SAMPLE_SHARE = 0.87
 MIN_STEPS = 20
 MAX_STEPS = 150
 PASSES = 2
-KEYFRAME_HZ = 4.0  # of sensor time: 2 keyframes of each 0.5-s place (deploy/demo-edge.yaml)
-FIRST_KEYFRAMES_S = 30.0  # the first round's keyframes should take about this long
-SIM_SPEEDS = (2.0, 3.0)  # faster costs the edge CPU: 45 scans/s simulated, logged, sent
+# Of sensor time: 2 to 5 keyframes of each 0.5-s place (deploy/demo-sim-robot.yaml); more
+# are alike (the robot scans at 15 Hz), fewer make a window wait.
+KEYFRAME_HZ = (4.0, 10.0)
+FIRST_KEYFRAMES_S = 90.0  # the first round's keyframes should take about this long
+SIM_SPEED = 1.0  # real time: the edge detects on a robot's scan rate, not on three times it
 # Tried in turn. 30 frames of the newest fifteen places are fewer than the gate could use,
 # but each validation frame costs what two training updates do, and the updates are what
 # the demo lacks (20-30 a round learn in about half the rounds; the round-recipe bench).
@@ -205,10 +209,11 @@ def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: in
         # The first keyframes' wait depends on the window the updates need: two guesses.
         keyframes = min_keyframes(val_frames)
         for _ in range(2):
-            first_keyframes = keyframes / (KEYFRAME_HZ * CONTENTION * sim_speed_for(keyframes))
+            hz = keyframe_hz_for(keyframes)
+            first_keyframes = keyframes / (hz * CONTENTION * SIM_SPEED)
             training = PLANNED_FRACTION * budget_s - fixed - first_keyframes - 2 * validation
             steps = min(MAX_STEPS, math.floor(trainer_updates * training / 2))
-            passes, keyframes = window_for(steps, val_frames)
+            passes, keyframes = window_for(steps, val_frames, hz)
         if steps >= MIN_STEPS:
             break
     else:
@@ -216,17 +221,17 @@ def plan_demo(speeds: Speeds, budget_s: float, heldout_frames: int, versions: in
             f"{budget_s:.0f} s do not fit two rounds of {MIN_STEPS} updates on this machine "
             f"({speeds.summary()}): scoring alone takes {scoring:.0f} s; give --budget more"
         )
-    sim_speed = sim_speed_for(keyframes)
+    hz = keyframe_hz_for(keyframes)
     return DemoPlan(
         round_steps=steps,
         round_keyframes=keyframes,
         passes=passes,
         val_frames=val_frames,
-        keyframe_hz=KEYFRAME_HZ,
-        sim_speed=sim_speed,
+        keyframe_hz=hz,
+        sim_speed=SIM_SPEED,
         estimate_s={
             "startup": STARTUP_S,
-            "first keyframes": keyframes / (KEYFRAME_HZ * CONTENTION * sim_speed),
+            "first keyframes": keyframes / (hz * CONTENTION * SIM_SPEED),
             "rounds": 2 * (steps / trainer_updates + validation),
             "probation": PROBATION_S,
             "rollbacks": ROLLBACKS_S,
@@ -242,25 +247,25 @@ def min_keyframes(val_frames: int) -> int:
     return math.ceil(val_frames / HOLDOUT_FRACTION)
 
 
-def training_keyframes(window: int) -> int:
+def training_keyframes(window: int, keyframe_hz: float) -> int:
     """What trains of a window: all but its newest segment and the guard before it."""
-    return window - math.ceil(HOLDOUT_FRACTION * window) - math.ceil(GUARD_S * KEYFRAME_HZ)
+    return window - math.ceil(HOLDOUT_FRACTION * window) - math.ceil(GUARD_S * keyframe_hz)
 
 
-def window_for(steps: int, val_frames: int) -> tuple[int, int]:
+def window_for(steps: int, val_frames: int, keyframe_hz: float) -> tuple[int, int]:
     """(passes, keyframes) of a round window whose samples ``steps`` updates of batch 8
     cover exactly, so that the learning rate decays to its end; at most ``PASSES`` passes."""
     smallest = min_keyframes(val_frames)
-    samples = SAMPLE_SHARE * training_keyframes(smallest)
+    samples = SAMPLE_SHARE * training_keyframes(smallest, keyframe_hz)
     passes = min(PASSES, max(1, round(steps * BATCH / samples)))
-    guard = math.ceil(GUARD_S * KEYFRAME_HZ)
+    guard = math.ceil(GUARD_S * keyframe_hz)
     training = steps * BATCH / (passes * SAMPLE_SHARE)
     wanted = math.ceil((training + guard) / (1.0 - HOLDOUT_FRACTION))
     return passes, max(smallest, wanted)
 
 
-def sim_speed_for(keyframes: int) -> float:
-    """Fast enough that a window's keyframes come within ``FIRST_KEYFRAMES_S``, within
-    ``SIM_SPEEDS``."""
-    wanted = keyframes / (KEYFRAME_HZ * FIRST_KEYFRAMES_S)
-    return round(min(max(wanted, SIM_SPEEDS[0]), SIM_SPEEDS[1]), 1)
+def keyframe_hz_for(keyframes: int) -> float:
+    """Keyframes per second of sensor time such that a window's come within
+    ``FIRST_KEYFRAMES_S`` at real time, within ``KEYFRAME_HZ``."""
+    wanted = keyframes / (SIM_SPEED * FIRST_KEYFRAMES_S)
+    return round(min(max(wanted, KEYFRAME_HZ[0]), KEYFRAME_HZ[1]), 1)

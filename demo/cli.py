@@ -69,7 +69,7 @@ class DemoConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     out: Path = Path("out/demo")
-    init_model: Path = Path("models/drow3-drow-like/model")
+    init_model: Path = Path("models/student-drow-like/model")
     trainer_config: Path = Path("deploy/demo-trainer.yaml")
     edge_config: Path = Path("deploy/demo-edge.yaml")
     sim_robot_config: Path = Path("deploy/demo-sim-robot.yaml")

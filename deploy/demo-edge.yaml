@@ -13,19 +13,20 @@ ros2:
       detections_topic: pano/detections
   calibration: deploy/demo-calibration.yaml
 keyframe_hz: 4.0
-# On a robot the trainer has a GPU box of its own; here both share two cores, and a
-# detector that never idles takes one of them whole. Busy half the time, it leaves the
-# trainer most of a core (demo/budget.py counts on it) and still detects every scan it takes.
-detector_duty: 0.5
+# The student (models/student-drow-like, the channel's model) takes 2-10 ms a 1091-beam
+# scan on one core, tracks and outputs a few more: the edge detects on every scan of the
+# robot's 15 Hz and still leaves the trainer more than a core, so it never rests.
+# (DROW3 takes a second a scan on a CPU without bf16 units and rests half the time here:
+# deploy/demo-edge-drow3.yaml.)
+detector_duty: 1.0
 stats_interval_s: 20.0
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5
   listen: [tcp/127.0.0.1:0]   # the demo passes --connect to the trainer's port
 # Probation sized so that a published version is decided within the demo: the panorama
 # camera has boxes with nearly every scan and 5-7 pseudo-labelled people in view, so it
-# decides after 20-23 shadow scans, one beside each detection. Next to a training round on
-# the 2-core AMD EPYC the detector takes 0.9-1.4 s a scan there, so a decision takes 1-2
-# minutes; the demo waits for it as long as its plan allows (demo/budget.py, PROBATION_S).
+# decides after 20-23 shadow scans, one beside each detection: a few seconds with the
+# student; the demo waits for it as long as its plan allows (demo/budget.py, PROBATION_S).
 probation:
   enabled: true
   every_k: 1               # every scan with boxes...

@@ -3,18 +3,19 @@
 # the validation frames arrive as RANGETEACH_TRAINER_ROUNDS__* environment overrides,
 # logged with the resolved config. Defaults: trainer/service_config.py, trainer/rounds.py.
 rounds:
-  # Measured on held-out places (`python -m bench.round_recipe --lr L --loss K
-  # [--no-mixup]`; DROW3 from the shipped model, rounds of 85 updates on 380 keyframes,
-  # 2-core AMD EPYC, AVX2): BCE + mixup at lr 3e-4 decaying to 1e-5 gains +2.4 AP0.5 in
-  # one round and +8.0 in two; lr 1e-4 +0.7, lr 1e-3 -0.7, BCE without mixup -2.1. The
-  # paper's partially Huberised loss with mixup lost 1.5 (lr 1e-4) to 7.4 (lr 1e-3) in a
-  # round of 47 updates: a new LiDAR's people are ones the shipped model scores low, and
-  # that loss bounds exactly their gradient.
-  lr: 3.0e-4
+  # The channel is the shipped student (models/student-drow-like), which the edge runs on
+  # every scan. Measured on held-out places (`python -m bench.round_recipe --init
+  # models/student-drow-like/model --cutouts-per-scan 0 --lr L --steps S`, two rounds on
+  # 380 keyframes each, 2-core AMD EPYC, AVX2): from 20.4 AP0.5, lr 1e-3 over 144 updates
+  # gains +6.3 in one round and +12.3 in two; lr 3e-3 +6.4 / +11.8; lr 3e-4 over 85
+  # updates +4.2 / +7.6; the loss on a balanced 16 beams per scan (DROW3's CPU recipe)
+  # +6.5 / +5.2. A whole scan costs the student the same for every beam, so all learn.
+  # DROW3's recipe: deploy/demo-trainer-drow3.yaml.
+  lr: 1.0e-3
   lr_final: 1.0e-5          # decaying over the round's passes
   loss: bce
   mixup: true
-  cutouts_per_scan: 16
+  cutouts_per_scan: null    # every beam of every scan in the loss
   # The newest fifth of each window validates, thinned to the plan's frames; the second
   # (two places) before it trains nothing, so the gate judges places the candidate never
   # saw, and its bootstrap resamples places. demo/budget.py sizes windows for these values.

@@ -9,6 +9,7 @@ import pytest
 from common.cli import build_parser
 from common.config import load_config
 from common.data.ros.calibration import load_calibration
+from common.perception.weights import load_weights
 from common.sim_ros2.cli import resolve_serve_config
 from common.wire.messages import RoundProgress
 from demo.budget import (
@@ -24,6 +25,7 @@ from demo.budget import (
     plan_demo,
     training_keyframes,
 )
+from demo.cli import DemoConfig
 from demo.watch import RoundWatch, describe_progress
 from edge.config import EdgeConfig
 from edge.main import cli_overrides, parser
@@ -44,7 +46,7 @@ def test_the_plan_fits_the_budget_and_grows_with_the_machine() -> None:
         assert plan.round_keyframes * HOLDOUT_FRACTION >= plan.val_frames
         # The updates cover the samples of what trains of the window, up to rounding.
         covered = plan.round_steps * 8 / plan.passes
-        samples = SAMPLE_SHARE * training_keyframes(plan.round_keyframes)
+        samples = SAMPLE_SHARE * training_keyframes(plan.round_keyframes, plan.keyframe_hz)
         assert abs(samples - covered) <= 8
     assert fast.round_steps > slow.round_steps
     assert fast.estimate_s["scoring"] < slow.estimate_s["scoring"]
@@ -139,3 +141,13 @@ def test_the_watch_keeps_each_round_and_how_it_ended() -> None:
         (2, "published", 2),
     ]
     assert watch.describe() == "round 2 (from version 1): published version 2 (AP0.5 0.5 >= 0.44)"
+
+
+def test_the_demo_runs_the_student_and_its_drow3_variant_runs_drow3() -> None:
+    student = DemoConfig()
+    drow3 = load_config(DemoConfig, path=ROOT / "deploy" / "demo-drow3.yaml", environ={})
+    for config, arch, duty in ((student, "student", 1.0), (drow3, "drow3", 0.5)):
+        assert load_weights(ROOT / config.init_model)[1].arch.name == arch
+        edge = load_config(EdgeConfig, path=ROOT / config.edge_config, environ={})
+        assert edge.detector_duty == duty
+        assert (ROOT / config.trainer_config).exists()

@@ -21,14 +21,17 @@ def test_the_annotated_example_spells_out_the_round_recipe() -> None:
 
 
 def test_the_demo_trains_with_bce_and_mixup_and_validates_on_its_newest_places() -> None:
-    config = load_config(TrainerServiceConfig, path=DEPLOY / "demo-trainer.yaml", environ={})
-    rounds = config.rounds
-    assert (rounds.loss, rounds.mixup, rounds.lr, rounds.lr_final) == ("bce", True, 3e-4, 1e-5)
-    assert (rounds.gate.holdout_fraction, rounds.gate.guard_s, rounds.gate.block_s) == (
-        0.2,
-        1.0,
-        0.5,
-    )
+    # The student's recipe (every beam, lr 1e-3) and DROW3's (16 cutouts a scan, lr 3e-4).
+    for name, lr, cutouts in (("demo-trainer", 1e-3, None), ("demo-trainer-drow3", 3e-4, 16)):
+        config = load_config(TrainerServiceConfig, path=DEPLOY / f"{name}.yaml", environ={})
+        rounds = config.rounds
+        assert (rounds.loss, rounds.mixup, rounds.lr, rounds.lr_final) == ("bce", True, lr, 1e-5)
+        assert rounds.cutouts_per_scan == cutouts
+        assert (rounds.gate.holdout_fraction, rounds.gate.guard_s, rounds.gate.block_s) == (
+            0.2,
+            1.0,
+            0.5,
+        )
 
 
 def test_the_annotated_example_spells_out_a_staged_rollout_that_is_off() -> None:

@@ -28,11 +28,10 @@ from common.perception.weights import load_weights
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 
-# What the trainer and the simulator get of their measured speed beside the edge, whose
-# detector is busy half the time (`detector_duty` 0.5 in deploy/demo-edge.yaml) and which
-# also runs the simulated robot and a new version in shadow: the trainer took 88-94 % of a
-# core and its rounds ran at 0.92 of the measured speeds in `make demo` on a 2-core AMD
-# EPYC (AVX2).
+# What the trainer gets of its measured speed beside the edge and the simulated robot: with
+# DROW3 on the edge (busy half the time, deploy/demo-edge-drow3.yaml) the trainer took 88-94 %
+# of a core and its rounds ran at 0.92 of the measured speeds on a 2-core AMD EPYC (AVX2);
+# the student's edge (deploy/demo-edge.yaml) needs less than DROW3's.
 CONTENTION = 0.9
 PLANNED_FRACTION = 0.9  # of the budget; the rest absorbs a noisy machine
 STARTUP_S = 10.0  # two services up, version 1 seeded, the edge's first model running (8-10 s)

@@ -5,7 +5,7 @@
     rangeteach convert                              common/data/cli.py
     rangeteach eval                                 common/perception/cli.py
     rangeteach eval-tracks                          common/perception/tracking/cli.py
-    rangeteach models import-reference              common/perception/cli.py
+    rangeteach models import-reference|export-onnx  common/perception/cli.py
     rangeteach models list|show|rollback|pin|unpin  common/wire/cli.py
     rangeteach train, rangeteach pseudo-labels      trainer/cli.py
     rangeteach experiment paper                     experiments/cli.py
@@ -33,6 +33,8 @@ from common.data.mcaplog import DatasetError
 from common.perception import cli as perception_cli
 from common.perception.tracking import cli as tracking_cli
 from common.sim import cli as sim_cli
+from common.sim.scenarios import jrdb_like
+from common.sim.simulation import place_scans
 from common.sim_ros2 import cli as sim_ros2_cli
 from common.wire import cli as wire_cli
 
@@ -57,7 +59,7 @@ def register_models(subparsers: Any) -> None:
     )
     actions = parser.add_subparsers(dest="models_command", required=True, metavar="ACTION")
     perception_cli.register_import_reference(actions)
-    perception_cli.register_export_onnx(actions)
+    perception_cli.register_export_onnx(actions, simulated=partial(place_scans, jrdb_like()))
     wire_cli.register_registry_actions(actions)
 
 

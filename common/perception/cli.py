@@ -13,17 +13,25 @@ import json
 import logging
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal, get_args
 
 import numpy as np
 
-from common.data.frame import Frame, GroundTruth
+from common.data.frame import Frame, GroundTruth, Scan
 from common.data.recording import read_recording
 from common.data.ros.topics import TopicMapping, add_topic_arguments, mapping_from_args
 from common.perception.cutout import CutoutParams
-from common.perception.detector import Detector, LoadedModel, Precision, load_model
+from common.perception.detector import (
+    Detector,
+    LoadedModel,
+    Precision,
+    load_model,
+    model_input,
+    network_view,
+)
 from common.perception.evaluation import (
     REPORT_RADII,
     EvalResult,
@@ -34,6 +42,7 @@ from common.perception.evaluation import (
     stack_truth,
 )
 from common.perception.evaluation_plot import plot_pr
+from common.perception.int8 import INT8_FILE, INT8_INFO_FILE, Int8Info, Int8Recipe, write_int8
 from common.perception.models.checkpoints import (
     RELEASE_ARCH_NAMES,
     ArchConfig,
@@ -42,7 +51,14 @@ from common.perception.models.checkpoints import (
     read_reference_checkpoint,
 )
 from common.perception.onnx_backend import BEAMS_AXIS, ONNX_FILE, ONNX_INFO_FILE, OPSET, write_onnx
-from common.perception.weights import BeamOrder, Manifest, ModelInfo, ScanGeometry, save_weights
+from common.perception.weights import (
+    BeamOrder,
+    Manifest,
+    ModelInfo,
+    ScanGeometry,
+    read_manifest,
+    save_weights,
+)
 
 EVAL_DESCRIPTION = """\
 ``rangeteach eval``: a model's AP0.3, AP0.5, peak F1 and EER on recorded datasets.
@@ -131,7 +147,7 @@ def register_eval(subparsers: Any) -> None:
         choices=get_args(Precision),
         default="auto",
         help="inference path: auto (bf16 where the CPU has it), fp32, bf16, eager (reference), "
-        "onnx (ONNX Runtime)",
+        "onnx (ONNX Runtime), onnx-int8 (its int8 file: models export-onnx --int8)",
     )
     add_topic_arguments(parser)
     parser.set_defaults(run=_run_eval)
@@ -246,26 +262,90 @@ def register_import_reference(actions: Any) -> None:
     imp.set_defaults(run=_run_import)
 
 
-def register_export_onnx(actions: Any) -> None:
-    """Add ``export-onnx`` to ``rangeteach models``' actions."""
+# Simulated calibration scans (seed, count); common/cli.py gives common.sim's, which this
+# room may not import.
+ScanSource = Callable[[int, int], Sequence[Scan]]
+CALIBRATION_SCANS = 32
+CALIBRATION_SEED = 5  # places no bench or test holds out
+CUTOUTS_PER_CALIBRATION_SCAN = 64
+
+
+def register_export_onnx(actions: Any, simulated: ScanSource | None = None) -> None:
+    """Add ``export-onnx`` to ``rangeteach models``' actions; ``simulated`` gives the
+    default int8 calibration scans."""
     exp: argparse.ArgumentParser = actions.add_parser(
         "export-onnx",
-        help="write DIR/model.onnx for ONNX Runtime, TensorRT or OpenVINO",
+        help="write DIR/model.onnx for ONNX Runtime, TensorRT or OpenVINO (and int8)",
         description=(
             f"Export a weights directory's network (DROW3 or the student) to DIR/{ONNX_FILE} "
             f"and DIR/{ONNX_INFO_FILE}: opset {OPSET}, the beam count a dynamic axis "
             f"'{BEAMS_AXIS}' (any LiDAR), the sigmoid included, cutouts and NMS left to the "
-            "caller. The edge's precision: onnx then runs that file."
+            "caller. The edge's precision: onnx then runs that file. With --int8, also "
+            f"DIR/{INT8_FILE} and DIR/{INT8_INFO_FILE} (static QDQ, common.perception.int8) "
+            "for precision: onnx-int8, calibrated on simulated jrdb-like scans or on "
+            "--calibration recordings (the robot's own are best)."
         ),
     )
     exp.add_argument("model", type=Path, metavar="DIR", help="weights directory")
-    exp.set_defaults(run=_run_export_onnx)
+    exp.add_argument("--int8", action="store_true", help="also write the int8 file")
+    exp.add_argument(
+        "--calibration",
+        type=Path,
+        nargs="+",
+        help="recordings whose scans calibrate int8 (default: simulated jrdb-like places)",
+    )
+    exp.add_argument("--calibration-scans", type=int, default=CALIBRATION_SCANS)
+    exp.add_argument("--reduce-range", action="store_true", help="7-bit weights (x86 without VNNI)")
+    exp.set_defaults(run=partial(_run_export_onnx, simulated=simulated))
 
 
-def _run_export_onnx(args: argparse.Namespace) -> int:
+def _run_export_onnx(args: argparse.Namespace, simulated: ScanSource | None) -> int:
+    if args.int8 and args.calibration_scans <= 0:
+        raise ValueError(f"--calibration-scans must be positive, got {args.calibration_scans}")
     info = write_onnx(args.model)
-    print(json.dumps({"out": str(args.model / ONNX_FILE), **info.model_dump(mode="json")}))
+    written: dict[str, Any] = {"out": str(args.model / ONNX_FILE), **info.model_dump(mode="json")}
+    if args.int8:
+        scans, where = calibration_scans(args.calibration, args.calibration_scans, simulated)
+        recipe = Int8Recipe(calibration=where, scans=len(scans), reduce_range=args.reduce_range)
+        int8 = quantize_directory(args.model, scans, recipe)
+        written["int8"] = {"out": str(args.model / INT8_FILE), **int8.model_dump(mode="json")}
+    print(json.dumps(written))
     return 0
+
+
+def calibration_scans(
+    files: Sequence[Path] | None, count: int, simulated: ScanSource | None
+) -> tuple[Sequence[Scan], str]:
+    """The int8 calibration scans (from ``files``, else simulated) and where they came from."""
+    if files is not None:
+        return recorded_scans(files, count)
+    if simulated is None:
+        raise ValueError("no calibration scans: give --calibration FILES")
+    where = f"simulated jrdb-like places, seed {CALIBRATION_SEED}"
+    return simulated(CALIBRATION_SEED, count), where
+
+
+def recorded_scans(files: Sequence[Path], count: int) -> tuple[list[Scan], str]:
+    """``count`` scans spread evenly over recordings, and a description of them."""
+    scans = [frame.scan for path in files for frame in read_recording(path)]
+    if not scans:
+        raise ValueError(f"no scans in {', '.join(map(str, files))}")
+    picked = np.linspace(0, len(scans) - 1, min(count, len(scans))).round().astype(int)
+    return [scans[i] for i in picked], f"{len(picked)} scans of {', '.join(p.name for p in files)}"
+
+
+def quantize_directory(directory: Path, scans: Sequence[Scan], recipe: Int8Recipe) -> Int8Info:
+    """Write ``directory``'s int8 file (its ``model.onnx`` must exist), calibrated on what the
+    facade feeds the network for ``scans`` (DROW3: a sample of each scan's cutouts)."""
+    manifest = read_manifest(directory)
+    if recipe.beams_per_scan is None and manifest.arch.network_input == "cutouts":
+        recipe = recipe.model_copy(update={"beams_per_scan": CUTOUTS_PER_CALIBRATION_SCAN})
+    p = manifest.cutout
+    inputs = []
+    for scan in scans:
+        ranges, phi, _ = network_view(scan, manifest.beam_order, p.padding_val)
+        inputs.append(model_input(ranges, phi, p, manifest.arch.network_input).numpy())
+    return write_int8(directory, manifest, inputs, recipe)
 
 
 def _arch_from_args(args: argparse.Namespace) -> ArchConfig:

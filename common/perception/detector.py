@@ -24,11 +24,13 @@ from common.data.frame import Scan
 from common.machine import CpuFeatures, cpu_features
 from common.perception.cutout import CutoutParams, sanitize_ranges, scans_to_cutout_torch
 from common.perception.detection import postprocess
+from common.perception.int8 import REMEDY as INT8_REMEDY
+from common.perception.int8 import read_int8
 from common.perception.models import DROW3, DRSPAAM, Network, Student
 from common.perception.models.checkpoints import DRSPAAMParams, NetworkInput
 from common.perception.models.fast import compile_for_inference
 from common.perception.models.student_fast import FastStudent
-from common.perception.onnx_backend import export_onnx, has_onnx, onnx_step, read_onnx
+from common.perception.onnx_backend import OnnxError, export_onnx, has_onnx, onnx_step, read_onnx
 from common.perception.weights import (
     ANGLE_TOLERANCE,
     BeamOrder,
@@ -157,6 +159,22 @@ def network_view(
     return ranges.astype(np.float32), phi, float(offset)
 
 
+def model_input(
+    ranges: np.ndarray,
+    phi: np.ndarray,
+    cutout: CutoutParams,
+    network_input: NetworkInput,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """What the network takes for one scan's ``network_view``: the ranges (N,) (the
+    student) or a cutout per beam (N, L)."""
+    r_t = torch.from_numpy(ranges).to(device)  # (N,)
+    if network_input == "ranges":
+        return r_t
+    phi_t = torch.from_numpy(phi).to(device)  # (N,)
+    return scans_to_cutout_torch(r_t.unsqueeze(0), phi_t, **cutout.model_dump())[:, 0]  # (N, L)
+
+
 def to_scan_frame(xy_net: np.ndarray, beam_order: BeamOrder, offset: float) -> np.ndarray:
     """Network-frame positions (D, 2) -> REP-103 positions in the scan's frame (D, 2)."""
     xy = xy_net.astype(np.float64)
@@ -222,12 +240,7 @@ class Detector:
             )
         p = model.cutout
         ranges, phi, offset = network_view(scan, model.beam_order, p.padding_val)
-        r_t = torch.from_numpy(ranges).to(self._device)  # (N,)
-        if model.network_input == "ranges":
-            x = r_t
-        else:
-            phi_t = torch.from_numpy(phi).to(self._device)
-            x = scans_to_cutout_torch(r_t.unsqueeze(0), phi_t, **p.model_dump())[:, 0]  # (N, L)
+        x = model_input(ranges, phi, p, model.network_input, self._device)
         state = self._carried_state(model, key)
         with torch.inference_mode():
             prob, reg, new_state = model.runner(x, state)
@@ -283,8 +296,10 @@ def loaded_model(
     )
 
 
-# "onnx": the network under ONNX Runtime on the CPU (common/perception/onnx_backend.py).
-Precision = Literal["auto", "fp32", "bf16", "eager", "onnx"]
+# "onnx": the network under ONNX Runtime on the CPU (common/perception/onnx_backend.py);
+# "onnx-int8": its int8 file (common/perception/int8.py).
+Precision = Literal["auto", "fp32", "bf16", "eager", "onnx", "onnx-int8"]
+ONNX_PRECISIONS = ("onnx", "onnx-int8")
 
 
 def inference_dtype(
@@ -295,7 +310,7 @@ def inference_dtype(
     ``auto`` is bf16 on CUDA and on a CPU with native bf16 (``cpu``, detected when not
     given), fp32 elsewhere: emulated bf16 is several times slower than fp32.
     """
-    if precision in ("eager", "onnx"):
+    if precision == "eager" or precision in ONNX_PRECISIONS:
         return None
     if precision == "fp32":
         return torch.float32
@@ -345,12 +360,15 @@ def load_model(
     ``auto`` takes the fast bf16 path where the CPU has native bf16 (``common.machine``) or
     on CUDA, the fast fp32 path otherwise; ``eager`` is the plain network, the reference
     for correctness; ``onnx`` runs the directory's ``model.onnx`` (checked against these
-    weights, ``common.perception.onnx_backend``) or, without one, these weights exported.
+    weights, ``common.perception.onnx_backend``) or, without one, these weights exported;
+    ``onnx-int8`` its ``model.int8.onnx`` (``common.perception.int8``), which must exist.
     """
     network, manifest = load_weights(directory, expected_sha256=expected_sha256)
-    onnx_model = (
-        read_onnx(directory, manifest) if precision == "onnx" and has_onnx(directory) else None
-    )
+    onnx_model = None
+    if precision == "onnx-int8":
+        onnx_model = read_int8(directory, manifest)
+    elif precision == "onnx" and has_onnx(directory):
+        onnx_model = read_onnx(directory, manifest)
     return prepare_model(
         network,
         manifest,
@@ -371,11 +389,17 @@ def prepare_model(
     onnx_model: bytes | None = None,
 ) -> LoadedModel:
     """A verified network (``common.perception.weights``) on ``device``, on the path
-    ``precision`` picks; ``onnx`` runs ``onnx_model``, or the network exported when None."""
+    ``precision`` picks; ``onnx`` runs ``onnx_model``, or the network exported when None;
+    ``onnx-int8`` runs ``onnx_model``, the network's int8 file (``read_int8``)."""
     dev = torch.device(device)
     network = network.to(dev).eval()
     runner: Runner | None
-    if precision == "onnx":
+    if precision == "onnx-int8" and onnx_model is None:
+        raise OnnxError(
+            "precision onnx-int8 needs the model's int8 file (a weights directory quantised "
+            f"with `{INT8_REMEDY}`); weights alone cannot be calibrated here"
+        )
+    if precision in ONNX_PRECISIONS:
         runner = onnx_runner(network, dev, onnx_model, manifest.cutout.num_cutout_pts)
     else:
         dtype = inference_dtype(precision, dev)

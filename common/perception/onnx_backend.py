@@ -30,7 +30,7 @@ import io
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import torch
@@ -147,23 +147,42 @@ def has_onnx(directory: Path | str) -> bool:
 def read_onnx(directory: Path | str, manifest: Manifest) -> bytes:
     """``directory``'s ONNX file, checked against its ``onnx.json`` and the weights."""
     directory = Path(directory)
-    path, info_path = directory / ONNX_FILE, directory / ONNX_INFO_FILE
+    data, info = read_verified(
+        directory / ONNX_FILE,
+        directory / ONNX_INFO_FILE,
+        manifest,
+        OnnxInfo,
+        remedy="run rangeteach models export-onnx",
+    )
+    if manifest.onnx is not None and info.onnx_sha256 != manifest.onnx.sha256:
+        raise OnnxError(
+            f"{directory / ONNX_FILE} is not the ONNX file the manifest names (sha256): replaced"
+        )
+    return data
+
+
+InfoT = TypeVar("InfoT", bound=OnnxInfo)
+
+
+def read_verified(
+    path: Path, info_path: Path, manifest: Manifest, info_type: type[InfoT], *, remedy: str
+) -> tuple[bytes, InfoT]:
+    """An ONNX file made from ``manifest``'s weights and its info, both checked: a missing,
+    stale or damaged file is an ``OnnxError`` (``remedy`` says how to make it)."""
     if not path.exists():
-        raise OnnxError(f"no {ONNX_FILE} in {directory}: run rangeteach models export-onnx")
+        raise OnnxError(f"no {path.name} in {path.parent}: {remedy}")
     if not info_path.exists():
-        raise OnnxError(f"{path} has no {ONNX_INFO_FILE} beside it: export it again")
+        raise OnnxError(f"{path} has no {info_path.name} beside it: {remedy}")
     try:
-        info = OnnxInfo.model_validate_json(info_path.read_bytes())
+        info = info_type.model_validate_json(info_path.read_bytes())
     except ValidationError as exc:
         raise OnnxError(f"{info_path} is not valid: {exc.error_count()} errors") from exc
     if info.weights_sha256 != manifest.sha256:
-        raise OnnxError(f"{path} was exported from other weights: export it again")
+        raise OnnxError(f"{path} was made from other weights: {remedy}")
     data = path.read_bytes()
     if hashlib.sha256(data).hexdigest() != info.onnx_sha256:
-        raise OnnxError(f"{path} differs from what was exported (sha256): corrupt or replaced")
-    if manifest.onnx is not None and info.onnx_sha256 != manifest.onnx.sha256:
-        raise OnnxError(f"{path} is not the ONNX file the manifest names (sha256): replaced")
-    return data
+        raise OnnxError(f"{path} differs from what was written (sha256): corrupt or replaced")
+    return data, info
 
 
 def onnx_files(manifest: Manifest, data: bytes) -> dict[str, bytes]:

@@ -219,6 +219,21 @@ def simulate_frames(
     return frames_from_records(records, names, tolerance_s=tolerance_s)
 
 
+def place_scans(
+    preset: Preset, seed: int, count: int, *, per_place: int = 4, every: int = 8
+) -> list[Scan]:
+    """``count`` scans of simulated places: ``per_place`` scans ``every`` scans apart from
+    each place (sequence) in turn, so that a few dozen scans see many rooms and crowds."""
+    seconds = (per_place * every + 1) / preset.rig.lidar.rate_hz
+    scans: list[Scan] = []
+    sequence = 0
+    while len(scans) < count:
+        frames = simulate_frames(preset, seed, seconds, sequence=sequence)
+        scans += [f.scan for f in frames[::every][:per_place]][: count - len(scans)]
+        sequence += 1
+    return scans
+
+
 def sequence_durations(sequence_seconds: float, seconds: float | None) -> Iterator[float]:
     """How long each of a run's sequences lasts: ``sequence_seconds`` until ``seconds`` are
     used up (``None``: forever)."""

@@ -23,48 +23,20 @@ MKL_ENABLE_INSTRUCTIONS=AVX2 ATEN_CPU_CAPABILITY=avx2``; the first line says wha
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from common.data.frame import Scan
+from bench.timing import WARMUP_SCANS, Variant, random_model, run_interleaved
 from common.machine import cpu_features
-from common.perception.detector import Detector, Precision, load_model, prepare_model
+from common.perception.detector import Detector, load_model
 from common.perception.models import ArchConfig
-from common.perception.weights import ModelInfo, parse_manifest, weights_to_bytes
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
 
-WARMUP_SCANS = 3
 SHIPPED_DROW3 = Path("models/drow3-drow-like/model")
-
-
-@dataclass
-class Variant:
-    name: str
-    detector: Detector
-    wall: list[float] = field(default_factory=list)  # s per scan
-    cpu: list[float] = field(default_factory=list)
-
-    def run(self, scan: Scan, record: bool) -> None:
-        t0, c0 = time.perf_counter(), time.process_time()
-        self.detector(scan)
-        t1, c1 = time.perf_counter(), time.process_time()
-        if record:
-            self.wall.append(t1 - t0)
-            self.cpu.append(c1 - c0)
-
-
-def random_model(arch: ArchConfig, precision: Precision) -> Detector:
-    torch.manual_seed(0)
-    network = arch.build().eval()
-    info = ModelInfo(arch=arch, beam_order="cw")
-    manifest = parse_manifest(weights_to_bytes(network, info).manifest)
-    return Detector(prepare_model(network, manifest, precision=precision))
 
 
 def variants(args: argparse.Namespace) -> list[Variant]:
@@ -82,12 +54,6 @@ def variants(args: argparse.Namespace) -> list[Variant]:
             model = load_model(args.student, precision=precision)  # type: ignore[arg-type]
             found.append(Variant(f"student {args.student} {precision}", Detector(model)))
     return found
-
-
-def run_interleaved(found: Sequence[Variant], scans: Sequence[Scan]) -> None:
-    for i, scan in enumerate(scans):
-        for variant in found:
-            variant.run(scan, record=i >= WARMUP_SCANS)
 
 
 def print_table(found: Sequence[Variant]) -> None:

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint imports typecheck pytest bench-sim bench-inference bench-student bench-ros2 bench-round-recipe experiment-small clean
+.PHONY: demo test lint imports typecheck pytest bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -45,6 +45,9 @@ bench-inference: $(STAMP)
 
 bench-student: $(STAMP)
 	$(BIN)/python -m bench.student_speed --scans 40
+
+bench-curve: $(STAMP)
+	$(BIN)/python -m bench.curve --plot docs/curve.png
 
 bench-round-recipe: $(STAMP)
 	$(BIN)/python -m bench.round_recipe

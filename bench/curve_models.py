@@ -31,6 +31,7 @@ from trainer.schedule import TrainSchedule
 from trainer.train import MODEL_DIR, TrainConfig, release_arch, train
 
 SHIPPED_DROW3 = Path("models/drow3-drow-like/model")
+REPO = Path(__file__).resolve().parents[1]
 CODE_ROOTS = ("common/perception", "common/sim", "trainer", "bench/curve_models.py")
 TRAIN_SEED = 7  # the demo robot's places
 BATCH = 8
@@ -61,9 +62,9 @@ def code_fingerprint(roots: tuple[str, ...] = CODE_ROOTS) -> str:
     """sha256 over the Python sources that train, simulate and run the models."""
     digest = hashlib.sha256()
     for root in roots:
-        path = Path(root)
+        path = REPO / root
         for file in sorted(path.rglob("*.py") if path.is_dir() else [path]):
-            digest.update(str(file).encode())
+            digest.update(str(file.relative_to(REPO)).encode())
             digest.update(file.read_bytes())
     return digest.hexdigest()
 

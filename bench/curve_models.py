@@ -25,6 +25,7 @@ from typing import Any
 from bench.round_recipe import places
 from common.perception.cutout import CutoutParams
 from common.perception.models import DRSPAAM, ArchConfig
+from common.perception.models.checkpoints import ArchName
 from common.perception.weights import ModelInfo, load_weights, save_weights
 from trainer.dataset import Recording
 from trainer.schedule import TrainSchedule
@@ -85,22 +86,31 @@ def passes(steps: int, frames: int, batch: int) -> int:
     return max(1, math.ceil(steps * batch / frames))
 
 
+def finetune_config(
+    arch: ArchName, schedule: TrainSchedule, init: Path, seed: int, steps: int, **extra: Any
+) -> TrainConfig:
+    """A fine-tuning run of ``steps`` updates on the round's pseudo-labels (BCE, as the
+    trainer's round recipe)."""
+    return TrainConfig(
+        arch=release_arch(arch, panoramic=True),
+        labels="pseudo",
+        loss="bce",
+        schedule=schedule,
+        init=init,
+        seed=seed,
+        max_steps=steps,
+        checkpoint_every=10**9,
+        **extra,
+    )
+
+
 def drow3_config(init: Path, steps: int, frames: int) -> TrainConfig:
     """The trainer's round recipe (``bench.round_recipe``'s defaults)."""
     schedule = TrainSchedule.online_finetune().model_copy(
         update={"lr0": 3e-4, "lr1": 1e-5, "epochs": passes(steps, frames, BATCH)}
     )
-    return TrainConfig(
-        arch=release_arch("drow3", panoramic=True),
-        labels="pseudo",
-        loss="bce",
-        mixup=True,
-        schedule=schedule,
-        init=init,
-        seed=TRAIN_SEED + 1,
-        max_steps=steps,
-        cutouts_per_scan=16,
-        checkpoint_every=10**9,
+    return finetune_config(
+        "drow3", schedule, init, TRAIN_SEED + 1, steps, mixup=True, cutouts_per_scan=16
     )
 
 
@@ -108,25 +118,9 @@ def dr_spaam_config(init: Path, steps: int, crop: int, frames: int) -> TrainConf
     """DR-SPAAM's recipe on crops of ``crop`` beams (its attention needs neighbours, so no
     per-scan cutout sample), fine-tuning as DROW3's round does."""
     base = TrainSchedule.dr_spaam()
-    schedule = base.model_copy(
-        update={
-            "lr0": 3e-4,
-            "lr1": 1e-5,
-            "epochs": passes(steps, frames, base.batch_size),
-            "decay_start_epoch": 0,
-            "crop_points": crop,
-        }
-    )
-    return TrainConfig(
-        arch=release_arch("dr_spaam", panoramic=True),
-        labels="pseudo",
-        loss="bce",
-        schedule=schedule,
-        init=init,
-        seed=TRAIN_SEED + 2,
-        max_steps=steps,
-        checkpoint_every=10**9,
-    )
+    update = {"lr0": 3e-4, "lr1": 1e-5, "decay_start_epoch": 0, "crop_points": crop}
+    schedule = base.model_copy(update={**update, "epochs": passes(steps, frames, base.batch_size)})
+    return finetune_config("dr_spaam", schedule, init, TRAIN_SEED + 2, steps)
 
 
 def student_config(width: int, teacher: Path | None, steps: int, frames: int) -> TrainConfig:

@@ -162,11 +162,16 @@ def seed_dr_spaam(drow3: Path, out: Path) -> Path:
 
 
 def trained(
-    role: str, config: TrainConfig, data: list[Recording], spec: dict[str, Any], cache: Path
+    role: str,
+    config: TrainConfig,
+    data: list[Recording],
+    spec: dict[str, Any],
+    code: str,
+    cache: Path,
 ) -> Path:
     """The model ``config`` makes on ``data`` (described by ``spec``), from the cache when
-    the same config, data and code made it before."""
-    out = cache / f"{role}-{cache_key(config, spec, code_fingerprint())}"
+    the same config, data and ``code`` (``code_fingerprint``) made it before."""
+    out = cache / f"{role}-{cache_key(config, spec, code)}"
     model = out / MODEL_DIR
     if not (model / "manifest.json").exists():
         print(f"training {role} into {out}", flush=True)
@@ -180,6 +185,7 @@ def round_models(
     """DROW3, DR-SPAAM and a student per width after the round, trained or from the cache."""
     data = places(0, size.places, size.place_seconds, size.every, TRAIN_SEED)
     frames = sum(len(r.frames) for r in data)
+    code = code_fingerprint()  # once: the code this process runs, not files edited since
     spec = {
         "preset": "jrdb-like",
         "seed": TRAIN_SEED,
@@ -189,14 +195,16 @@ def round_models(
         "init": load_weights(SHIPPED_DROW3)[1].sha256,
     }
     drow3 = trained(
-        "drow3", drow3_config(SHIPPED_DROW3, size.drow3_steps, frames), data, spec, cache
+        "drow3", drow3_config(SHIPPED_DROW3, size.drow3_steps, frames), data, spec, code, cache
     )
-    seeded = seed_dr_spaam(SHIPPED_DROW3, cache / "dr_spaam-seed")
+    seed_key = hashlib.sha256(f"{spec['init']} {code}".encode()).hexdigest()[:16]
+    seeded = seed_dr_spaam(SHIPPED_DROW3, cache / f"dr_spaam-seed-{seed_key}")
     dr_spaam = trained(
         "dr_spaam",
         dr_spaam_config(seeded, size.dr_spaam_steps, size.dr_spaam_crop, frames),
         data,
         spec,
+        code,
         cache,
     )
     teacher_spec = {**spec, "teacher": load_weights(drow3)[1].sha256}
@@ -206,6 +214,7 @@ def round_models(
             student_config(w, drow3, size.student_steps, frames),
             data,
             teacher_spec,
+            code,
             cache,
         )
         for w in widths

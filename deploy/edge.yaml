@@ -18,7 +18,7 @@ cache_dir: var/edge/models
 keep_versions: 3
 trusted_keys: [var/keys/trainer.pub]   # the trainer's public signing key
 initial_model: null                    # e.g. models/drow3-drow-like, used only if nothing is cached
-precision: auto
+precision: auto                        # fp32, bf16, onnx, onnx-int8 (a directory quantised with models export-onnx --int8)
 detector_duty: 1.0                     # the detector's busy share of its loop; 0.5 leaves half a core to the robot
 log:
   directory: var/edge/logs

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from common.data.frame import Scan
-from common.perception.detector import Detector, load_model
+from common.perception.detector import Detector, inference_dtype, load_model
 from common.perception.models import ArchConfig, Student
 from common.perception.models.checkpoints import guess_arch
 from common.perception.models.student import beam_features
@@ -130,5 +130,12 @@ def test_the_facade_detects_with_the_student(tmp_path: Path, precision: str) -> 
     reference = Detector(load_model(directory, precision="eager"))(scan)
     assert found.instance_mask.shape == (720,)
     assert len(found.scores) > 0 and np.all(np.diff(found.scores) <= 0)
+    if inference_dtype(precision, torch.device("cpu")) == torch.bfloat16:  # type: ignore[arg-type]
+        # auto on a CPU with native bf16 units: per-beam outputs within bf16's precision
+        # (NMS may then keep other votes among near-equal ones).
+        out = Detector(model).outputs(scan)
+        exact = Detector(load_model(directory, precision="eager")).outputs(scan)
+        np.testing.assert_allclose(out.prob, exact.prob, atol=2e-2)
+        return
     np.testing.assert_allclose(found.scores, reference.scores, atol=1e-5)
     np.testing.assert_allclose(found.xy, reference.xy, atol=1e-3)

@@ -22,6 +22,7 @@ rounds:
   cutouts_per_scan: auto               # DROW3 on CPU: 16 per scan; CUDA: all
   loss: bce                            # huber: the paper's; it learned a new LiDAR slower here (README)
   mixup: true
+  propagate: false                     # true: tracks carry camera-confirmed people out of view (README)
   gate:                                # trainer/gate.py: what validates, what must hold
     holdout_fraction: 0.25             # each robot's newest quarter of the window validates
     guard_s: 30.0                      # and the 30 s of sensor time before it train nothing

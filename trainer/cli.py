@@ -32,20 +32,22 @@ from common.data.sensors import LidarSpec
 from common.perception.cutout import PADDING
 from common.perception.detector import StreamKey
 from common.perception.models.checkpoints import ARCH_NAMES
-from common.perception.pseudo_labels import PseudoLabelParams, pseudo_labels_for_frame
+from common.perception.pseudo_labels import PseudoLabelParams
 from trainer.canary import add_canary, canary_dir, load_canary, remove_canary
 from trainer.dataset import (
     LabelSource,
     Recording,
     load_recording,
     pseudo_targets,
+    recording_labels,
     truth_targets,
     view_of,
 )
 from trainer.losses import ClsLossKind
+from trainer.propagation import CARRIED_CAMERA, PropagationParams
 from trainer.schedule import TrainSchedule
 from trainer.service_config import TrainerServiceConfig
-from trainer.targets import TargetParams, Targets, label_quality
+from trainer.targets import NEGATIVE, POSITIVE, TargetParams, Targets, label_quality
 from trainer.train import TrainConfig, release_arch, train
 
 log = logging.getLogger("rangeteach.train")
@@ -93,6 +95,12 @@ def register_train(subparsers: Any) -> None:
     parser.add_argument("--loss", choices=get_args(ClsLossKind), help="cls loss")
     parser.add_argument("--mixup", action=argparse.BooleanOptionalAction, default=None)
     parser.add_argument("--flip", action=argparse.BooleanOptionalAction, default=None)
+    parser.add_argument(
+        "--propagate",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="pseudo-labels: tracks carry camera-confirmed people out of view",
+    )
     parser.add_argument("--epochs", type=int)
     parser.add_argument("--max-steps", type=int)
     parser.add_argument("--cutouts-per-scan", type=int, help="balanced sample per scan")
@@ -114,6 +122,7 @@ def _run_train(args: argparse.Namespace) -> int:
         "loss": args.loss,
         "mixup": args.mixup,
         "flip": args.flip,
+        "propagate": args.propagate,
         "epochs": args.epochs,
         "max_steps": args.max_steps,
         "cutouts_per_scan": args.cutouts_per_scan,
@@ -167,6 +176,9 @@ class LabelStats:
     frames: int
     labels: np.ndarray  # (P,) range of every pseudo-label, m
     annotations: np.ndarray  # (G,) range of every person the LiDAR sees (SPEC 7), m
+    carried: int = 0  # of the labels, those tracks carried (trainer.propagation)
+    positives: int = 0  # points trained as positives
+    negatives: int = 0  # points trained as negatives
 
     def summary(self) -> dict[str, float | int | None]:
         return {
@@ -174,6 +186,9 @@ class LabelStats:
             "TNR": _percent(self.tnr),
             "frames": self.frames,
             "pseudo_labels": len(self.labels),
+            "carried_labels": self.carried,
+            "positive_points": self.positives,
+            "negative_points": self.negatives,
             "annotations": len(self.annotations),
         }
 
@@ -196,37 +211,49 @@ def label_stats(
     truth_boxes: bool = False,
     label_params: PseudoLabelParams | None = None,
     target_params: TargetParams | None = None,
+    propagation: PropagationParams | None = None,
 ) -> LabelStats:
     """TPR/TNR of pseudo-label targets against ground-truth targets over all frames with
-    ground truth, and the ranges of labels and annotations."""
+    ground truth, and the ranges of labels and annotations; ``propagation``: with what
+    tracks carry (over every frame of a recording, with truth or not)."""
     label_params = label_params or PseudoLabelParams()
     target_params = target_params or TargetParams()
     pseudo: list[Targets] = []
     truth: list[Targets] = []
     label_ranges: list[np.ndarray] = []
     annotation_ranges: list[np.ndarray] = []
+    carried = 0
     for recording in recordings:
-        for frame in recording.frames:
+        source = recording
+        if truth_boxes:
+            source = dataclasses.replace(
+                recording, frames=[with_truth_boxes(f) for f in recording.frames]
+            )
+        labels = recording_labels(source, label_params, propagation)
+        for frame, frame_labels in zip(recording.frames, labels, strict=True):
             if frame.truth is None:
                 continue
             # Classes do not depend on the beam order: rate them in the scan's own.
             view = view_of(frame, "ccw", PADDING)
-            source = with_truth_boxes(frame) if truth_boxes else frame
-            labels = pseudo_labels_for_frame(source, recording.rig, params=label_params)
-            pseudo.append(pseudo_targets(labels, view, "ccw", target_params))
+            pseudo.append(pseudo_targets(frame_labels, view, "ccw", target_params))
             truth.append(truth_targets(frame, view, "ccw", target_params))
-            label_ranges.append(np.hypot(*labels.locations.T))
+            label_ranges.append(np.hypot(*frame_labels.locations.T))
+            carried += int(np.count_nonzero(frame_labels.camera == CARRIED_CAMERA))
             seen = frame.truth.xy[frame.truth.visible]
             annotation_ranges.append(np.hypot(*seen.T))
     if not truth:
         raise ValueError("no frame has ground truth to rate pseudo-labels against")
-    tpr, tnr = label_quality(_stacked(pseudo), _stacked(truth))
+    stacked = _stacked(pseudo)
+    tpr, tnr = label_quality(stacked, _stacked(truth))
     return LabelStats(
         tpr=tpr,
         tnr=tnr,
         frames=len(truth),
         labels=np.concatenate(label_ranges),
         annotations=np.concatenate(annotation_ranges),
+        carried=carried,
+        positives=int(np.count_nonzero(stacked.cls == POSITIVE)),
+        negatives=int(np.count_nonzero(stacked.cls == NEGATIVE)),
     )
 
 
@@ -279,6 +306,11 @@ def register_pseudo_labels(subparsers: Any) -> None:
     )
     stats.add_argument("--data", type=Path, nargs="+", required=True, help="MCAP datasets")
     stats.add_argument("--plot", type=Path, help="write the distance histogram here (PNG)")
+    stats.add_argument(
+        "--propagate",
+        action="store_true",
+        help="also with what tracks carry out of the cameras' views (trainer.propagation)",
+    )
     stats.set_defaults(run=_run_stats)
 
 
@@ -286,6 +318,9 @@ def _run_stats(args: argparse.Namespace) -> int:
     recordings = [load_recording(p) for p in args.data]
     detector = label_stats(recordings)
     report: dict[str, Any] = {"detector_boxes": detector.summary()}
+    if args.propagate:
+        propagated = label_stats(recordings, propagation=PropagationParams())
+        report["detector_boxes_propagated"] = propagated.summary()
     if _all_boxes_have_truth(recordings):
         report["true_boxes"] = label_stats(recordings, truth_boxes=True).summary()
     else:

@@ -52,6 +52,7 @@ from common.perception.weights import BeamOrder
 from trainer.corrections import LabelCorrections, correct_targets
 from trainer.distillation import NO_SOFT_TARGET, DistillConfig, TeacherOutputs, distilled_targets
 from trainer.mixup import TrainBatch
+from trainer.propagation import PropagationParams, propagate, with_carried
 from trainer.targets import (
     IGNORED,
     NEGATIVE,
@@ -91,11 +92,17 @@ class SampleConfig(BaseModel):
     corrections: LabelCorrections = Field(
         LabelCorrections(), description="pseudo-label errors corrected from the truth (ablation)"
     )
+    propagate: bool = Field(
+        False, description="tracks carry camera-confirmed people out of view (trainer.propagation)"
+    )
+    propagation: PropagationParams = PropagationParams()
 
     @model_validator(mode="after")
     def _corrections_need_pseudo_labels(self) -> SampleConfig:
         if self.corrections.any and self.labels != "pseudo":
             raise ValueError("label corrections apply to pseudo-labels only")
+        if self.propagate and self.labels != "pseudo":
+            raise ValueError("propagation carries pseudo-labels only")
         if self.network_input == "ranges" and self.num_scans != 1:
             raise ValueError("a network over the ranges takes one scan (num_scans 1)")
         return self
@@ -209,9 +216,7 @@ def prepare_stream(
             "one recording per layout"
         )
     views = [view_of(f, config.beam_order, config.cutout.padding_val) for f in frames]
-    targets = [
-        _frame_targets(f, v, recording.rig, config) for f, v in zip(frames, views, strict=True)
-    ]
+    targets = recording_targets(recording, views, config)
     cls = np.stack([t.cls for t in targets])  # (F, N)
     reg = np.stack([t.reg for t in targets])  # (F, N, 2)
     soft = None
@@ -239,15 +244,35 @@ def prepare_stream(
     )
 
 
-def _frame_targets(frame: Frame, view: NetworkView, rig: Rig, config: SampleConfig) -> Targets:
+def recording_labels(
+    recording: Recording, params: PseudoLabelParams, propagation: PropagationParams | None = None
+) -> list[PseudoLabels]:
+    """Every frame's pseudo-labels; with ``propagation``, what tracks carry joined in."""
+    rig = recording.rig
+    labels = [pseudo_labels_for_frame(f, rig, params=params) for f in recording.frames]
+    if propagation is None:
+        return labels
+    carried = propagate(recording.frames, labels, rig, propagation)
+    return [with_carried(own, c) for own, c in zip(labels, carried, strict=True)]
+
+
+def recording_targets(
+    recording: Recording, views: Sequence[NetworkView], config: SampleConfig
+) -> list[Targets]:
+    """The targets of every frame of a recording, from its truth or its pseudo-labels
+    (pseudo-labels of one frame may depend on the others': ``propagate``)."""
+    frames, order, params = recording.frames, config.beam_order, config.targets
     if config.labels == "gt":
-        return truth_targets(frame, view, config.beam_order, config.targets)
-    labels = pseudo_labels_for_frame(frame, rig, params=config.pseudo_labels)
-    targets = pseudo_targets(labels, view, config.beam_order, config.targets)
+        return [truth_targets(f, v, order, params) for f, v in zip(frames, views, strict=True)]
+    propagation = config.propagation if config.propagate else None
+    labels = recording_labels(recording, config.pseudo_labels, propagation)
+    targets = [pseudo_targets(p, v, order, params) for p, v in zip(labels, views, strict=True)]
     if not config.corrections.any:
         return targets
-    truth = truth_targets(frame, view, config.beam_order, config.targets)
-    return correct_targets(targets, truth, config.corrections)
+    return [
+        correct_targets(t, truth_targets(f, v, order, params), config.corrections)
+        for t, f, v in zip(targets, frames, views, strict=True)
+    ]
 
 
 class Sample(NamedTuple):

@@ -98,6 +98,9 @@ class RoundConfig(BaseModel):
     # (README: Table IV at small scale, bench.round_recipe, the demo).
     loss: ClsLossKind = Field("bce", description="cls loss: bce, or the paper's huber")
     mixup: bool = True
+    propagate: bool = Field(
+        False, description="tracks carry camera-confirmed people out of view (trainer.propagation)"
+    )
     gate: GateConfig = GateConfig()
     carry_rounds: int = Field(
         2,
@@ -553,6 +556,7 @@ class ChannelTrainer:
             labels="pseudo",
             loss=c.loss,
             mixup=c.mixup,
+            propagate=c.propagate,
             schedule=schedule,
             init=init,
             # A carried round draws afresh: the version number has not moved.

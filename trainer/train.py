@@ -69,6 +69,7 @@ from trainer.dataset import (
 from trainer.distillation import DistillConfig, teacher_outputs
 from trainer.losses import ClsLossKind, cls_loss, detection_loss
 from trainer.mixup import MixupConfig, TrainBatch, mixup_step
+from trainer.propagation import PropagationParams
 from trainer.schedule import TrainSchedule, fractional_epoch, make_optimizer, set_learning_rate
 
 log = logging.getLogger("rangeteach.train")
@@ -119,6 +120,10 @@ class TrainConfig(BaseModel):
     corrections: LabelCorrections = Field(
         LabelCorrections(), description="pseudo-label errors corrected from the truth (ablation)"
     )
+    propagate: bool = Field(
+        False, description="tracks carry camera-confirmed people out of view (trainer.propagation)"
+    )
+    propagation: PropagationParams = PropagationParams()
     beam_order: BeamOrder = "cw"
     scan_geometry: ScanGeometry | None = Field(
         None, description="the one LiDAR the data (and the model) is for; None: not tied to one"
@@ -171,6 +176,8 @@ def sample_config(config: TrainConfig, schedule: TrainSchedule) -> SampleConfig:
         flip=config.flip,
         pseudo_labels=config.pseudo_labels,
         corrections=config.corrections,
+        propagate=config.propagate,
+        propagation=config.propagation,
     )
 
 
@@ -445,6 +452,7 @@ def model_info(
         "order": config.order,
         "pseudo_labels": config.pseudo_labels.model_dump(mode="json"),
         "corrections": config.corrections.model_dump(mode="json"),
+        "propagation": config.propagation.model_dump(mode="json") if config.propagate else None,
         "init": None if config.init is None else str(config.init),
         "val": [r.name for r in val],
         "command": command,

@@ -29,7 +29,7 @@ from common.perception.cli import detect_frames
 from common.perception.detector import load_model
 from common.perception.evaluation import ap_report
 from common.perception.weights import load_weights
-from common.sim.scenarios import jrdb_like
+from common.sim.scenarios import Preset, jrdb_like
 from common.sim.simulation import simulate_frames
 from trainer.dataset import Recording
 from trainer.schedule import TrainSchedule
@@ -41,8 +41,11 @@ HELD_OUT = (1000, 40, 2.0, 15)  # seed, places, seconds, every: demo/cli.py's de
 BATCH = 8
 
 
-def places(first: int, count: int, seconds: float, every: int, seed: int) -> list[Recording]:
-    preset = jrdb_like()
+def places(
+    first: int, count: int, seconds: float, every: int, seed: int, preset: Preset | None = None
+) -> list[Recording]:
+    """Places ``first`` .. ``first + count - 1`` of ``preset`` (the demo's jrdb-like)."""
+    preset = preset or jrdb_like()
     return [
         Recording(
             name=f"seed{seed}-place{i}",
@@ -53,14 +56,16 @@ def places(first: int, count: int, seconds: float, every: int, seed: int) -> lis
     ]
 
 
-def held_out_ap05(model_dir: Path) -> float:
-    seed, count, seconds, every = HELD_OUT
+def held_out_ap05(
+    model_dir: Path, preset: Preset | None = None, held_out: tuple[int, int, float, int] = HELD_OUT
+) -> float:
+    """AP0.5 (SPEC 7) on the held-out places of ``preset`` (the demo's jrdb-like)."""
+    seed, count, seconds, every = held_out
+    preset = preset or jrdb_like()
     model = load_model(model_dir)
     detections, truths = [], []
     for i in range(count):
-        d, t = detect_frames(
-            model, simulate_frames(jrdb_like(), seed, seconds, sequence=i)[::every]
-        )
+        d, t = detect_frames(model, simulate_frames(preset, seed, seconds, sequence=i)[::every])
         detections += d
         truths += t
     return 100.0 * ap_report(detections, truths)["AP0.5"]

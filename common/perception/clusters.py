@@ -7,8 +7,11 @@ lie more than ``jump_m`` apart; segments no wider than ``max_width_m`` (a leg, t
 together, a bin or a chair leg; not a wall or a counter) are kept, and their points are
 mean-shifted with the pseudo-labels' kernel (``common.perception.pseudo_labels``), so
 that the two legs of a person merge into one location, found as a camera's pseudo-label
-would find it. Clutter passes too: the clusters are candidates for a tracker to follow
-people through (``trainer.propagation``), never labels on their own.
+would find it. Clutter passes too, and so does a piece of wall seen through the gap between
+two legs: the clusters are candidates for a tracker to follow people through
+(``trainer.propagation``), never labels on their own. (Dropping the segments that lie
+behind both their neighbours cut a fifth of the clusters but made the labels the tracks
+carried on budget-robot worse, 92 % to 80 % within 0.5 m of a person, so they stay.)
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -36,6 +37,7 @@ from trainer.dataset import (
     view_of,
 )
 from trainer.mixup import TrainBatch
+from trainer.propagation import PropagationParams
 from trainer.schedule import TrainSchedule, make_optimizer
 from trainer.targets import IGNORED, POSITIVE, TargetParams
 from trainer.train import (
@@ -339,14 +341,17 @@ def test_cli_stats_and_train_on_an_mcap_file(
     parser = argparse.ArgumentParser()
     cli.register(parser.add_subparsers())
 
-    args = parser.parse_args(["pseudo-labels", "stats", "--data", str(path)])
+    args = parser.parse_args(["pseudo-labels", "stats", "--data", str(path), "--propagate"])
     assert args.run(args) == 0
-    assert '"true_boxes"' in capsys.readouterr().out
+    report = json.loads(capsys.readouterr().out)
+    assert {"true_boxes", "detector_boxes_propagated"} <= report.keys()
+    assert report["detector_boxes"]["carried_labels"] == 0
 
     out = tmp_path / "run"
     argv = ["train", "--arch", "drow3", "--data", str(path), "--labels", "pseudo"]
-    argv += ["--max-steps", "2", "--cutouts-per-scan", "8", "--out", str(out)]
+    argv += ["--max-steps", "2", "--cutouts-per-scan", "8", "--out", str(out), "--propagate"]
     args = parser.parse_args(argv)
     assert args.run(args) == 0
     _, manifest = load_weights(out / "model")
     assert manifest.training["labels"] == "pseudo" and manifest.training["steps"] == 2
+    assert manifest.training["propagation"] == PropagationParams().model_dump(mode="json")

@@ -108,7 +108,7 @@ def main() -> None:
     parser.add_argument("--place-seconds", type=float, default=15.0)
     parser.add_argument("--keyframe-hz", type=float, default=2.0)
     parser.add_argument("--steps", type=int, default=85, help="updates per fine-tune")
-    parser.add_argument("--seeds", type=int, default=2, help="fine-tunes per arm")
+    parser.add_argument("--seeds", type=int, default=1, help="fine-tunes per arm")
     parser.add_argument("--quick", action="store_true", help="4 places, 40 steps, 1 seed")
     parser.add_argument("--out", type=Path, default=Path("out/bench-propagation"))
     args = parser.parse_args()

@@ -51,7 +51,7 @@ class StaticParams(BaseModel):
 
 
 @dataclass(frozen=True, eq=False)
-class _History:
+class TrackHistory:
     """What each track seen at the last scan has shown so far, by ascending id."""
 
     ids: np.ndarray  # (K,) int64, ascending
@@ -61,7 +61,7 @@ class _History:
     boxed: np.ndarray  # (K,) bool, a box ever held it
 
     @classmethod
-    def empty(cls) -> _History:
+    def empty(cls) -> TrackHistory:
         return cls(
             np.zeros(0, np.int64),
             np.zeros((0, 2)),
@@ -70,15 +70,15 @@ class _History:
             np.zeros(0, bool),
         )
 
-    def of(self, ids: np.ndarray, xy: np.ndarray, stamp_ns: int) -> _History:
+    def of(self, ids: np.ndarray, xy: np.ndarray, stamp_ns: int) -> TrackHistory:
         """The histories of tracks ids (T,) (ascending) at xy (T, 2); new tracks start now,
         where they are."""
         if not len(self.ids):
             none = np.zeros(len(ids), np.int64)
-            return _History(ids, xy.copy(), none + stamp_ns, none, none.astype(bool))
+            return TrackHistory(ids, xy.copy(), none + stamp_ns, none, none.astype(bool))
         at = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)  # (T,)
         known = self.ids[at] == ids  # (T,)
-        return _History(
+        return TrackHistory(
             ids=ids,
             anchor=np.where(known[:, None], self.anchor[at], xy),
             still_since_ns=np.where(known, self.still_since_ns[at], stamp_ns),
@@ -93,11 +93,17 @@ class StaticFlagger:
 
     def __init__(self, params: StaticParams | None = None) -> None:
         self.params = StaticParams() if params is None else params
-        self._history = _History.empty()
+        self._history = TrackHistory.empty()
 
     def reset(self) -> None:
         """Forget every track's history (a new sensor stream)."""
-        self._history = _History.empty()
+        self._history = TrackHistory.empty()
+
+    @property
+    def history(self) -> TrackHistory:
+        """What the tracks of the last scan have shown so far (to see why one is flagged,
+        or not)."""
+        return self._history
 
     def step(self, tracks: Tracks, frame: Frame, rig: Rig) -> np.ndarray:
         """(T,) bool: which of ``tracks`` look like static false positives."""
@@ -107,7 +113,7 @@ class StaticFlagger:
         order = np.argsort(tracks.ids, kind="stable")  # (T,) ids ascending, for the lookup
         history = self._history.of(tracks.ids[order], xy[order], tracks.stamp_ns)
         moved = np.hypot(*(xy[order] - history.anchor).T) > params.still_radius_m  # (T,)
-        self._history = history = _History(
+        self._history = history = TrackHistory(
             ids=history.ids,
             anchor=np.where(moved[:, None], xy[order], history.anchor),
             still_since_ns=np.where(moved, tracks.stamp_ns, history.still_since_ns),

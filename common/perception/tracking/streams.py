@@ -17,7 +17,7 @@ from common.data.sensors import Rig
 from common.perception.detector import Detector, LoadedModel
 from common.perception.tracking.evaluation import FrameTracks
 from common.perception.tracking.motion import pose_of
-from common.perception.tracking.static import StaticFlagger, StaticParams
+from common.perception.tracking.static import StaticFlagger, StaticParams, TrackHistory
 from common.perception.tracking.tracker import Tracker, TrackerParams, Tracks
 
 
@@ -30,6 +30,7 @@ class TrackedScan:
     scores: np.ndarray  # (D,)
     tracks: Tracks
     static: np.ndarray  # (T,) bool, flagged as static false positives
+    history: TrackHistory  # what the flag has seen of each track so far
 
 
 def track_stream(
@@ -46,7 +47,8 @@ def track_stream(
     for frame in frames:
         found = detector(frame.scan)
         tracks = tracker.step(frame.scan.stamp_ns, found.xy, found.scores, pose_of(frame.odometry))
-        yield TrackedScan(frame, found.xy, found.scores, tracks, flagger.step(tracks, frame, rig))
+        flags = flagger.step(tracks, frame, rig)
+        yield TrackedScan(frame, found.xy, found.scores, tracks, flags, flagger.history)
 
 
 def frame_tracks(scan: TrackedScan) -> FrameTracks | None:

@@ -252,7 +252,7 @@ def recording_labels(
     labels = [pseudo_labels_for_frame(f, rig, params=params) for f in recording.frames]
     if propagation is None:
         return labels
-    carried = propagate(recording.frames, labels, rig, propagation)
+    carried = propagate(recording.frames, labels, rig, propagation, params)
     return [with_carried(own, c) for own, c in zip(labels, carried, strict=True)]
 
 

@@ -43,7 +43,8 @@ from common.data.geometry import polar_to_xy
 from common.data.sensors import Rig
 from common.perception.clusters import ClusterParams, person_clusters
 from common.perception.cutout import sanitize_ranges
-from common.perception.pseudo_labels import PseudoLabels, in_frame_views
+from common.perception.pseudo_labels import DEFAULT_PARAMS as DEFAULT_LABEL_PARAMS
+from common.perception.pseudo_labels import PseudoLabelParams, PseudoLabels, in_frame_views
 from common.perception.tracking.evaluation import distances
 from common.perception.tracking.motion import pose_of, to_scan
 from common.perception.tracking.tracker import NS, Tracker, TrackerParams, Tracks
@@ -94,13 +95,16 @@ class TrackedFrame:
 
 
 def detections_of(
-    frame: Frame, labels: PseudoLabels, params: PropagationParams
+    frame: Frame,
+    labels: PseudoLabels,
+    params: PropagationParams,
+    label_params: PseudoLabelParams = DEFAULT_LABEL_PARAMS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The frame's detections (D, 2) for the tracker, labels first, and (D,) which are
     labels: the clusters near no label join them."""
     scan = frame.scan
     ranges = sanitize_ranges(scan.ranges, scan.range_min, scan.range_max)  # (N,)
-    clusters = person_clusters(ranges, scan.angles(), params.clusters)  # (C, 2)
+    clusters = person_clusters(ranges, scan.angles(), label_params, params.clusters)  # (C, 2)
     located = labels.locations.astype(np.float64).reshape(-1, 2)  # (P, 2)
     if len(located) and len(clusters):
         clusters = clusters[distances(clusters, located).min(axis=1) > params.label_radius_m]
@@ -109,7 +113,10 @@ def detections_of(
 
 
 def track_frames(
-    frames: Sequence[Frame], labels: Sequence[PseudoLabels], params: PropagationParams
+    frames: Sequence[Frame],
+    labels: Sequence[PseudoLabels],
+    params: PropagationParams,
+    label_params: PseudoLabelParams = DEFAULT_LABEL_PARAMS,
 ) -> list[TrackedFrame]:
     """Every frame (in time order) through one tracker, with the frame's odometry as the
     LiDAR's pose; a stamp that does not follow the previous one starts the tracks afresh."""
@@ -120,7 +127,7 @@ def track_frames(
         last = tracker.last_stamp_ns
         if last is not None and stamp <= last:
             tracker.reset()
-        xy, from_label = detections_of(frame, frame_labels, params)
+        xy, from_label = detections_of(frame, frame_labels, params, label_params)
         tracks = tracker.step(stamp, xy, np.ones(len(xy)), pose_of(frame.odometry))
         tracked.append(TrackedFrame(xy, from_label, tracks))
     return tracked
@@ -188,11 +195,12 @@ def propagate(
     labels: Sequence[PseudoLabels],
     rig: Rig,
     params: PropagationParams | None = None,
+    label_params: PseudoLabelParams = DEFAULT_LABEL_PARAMS,
 ) -> list[Carried]:
     """What tracks add to each frame's pseudo-labels, for one recording's frames in time
-    order and their pseudo-labels (``pseudo_labels_for_frame``)."""
+    order and their pseudo-labels (``pseudo_labels_for_frame`` with ``label_params``)."""
     params = params or PropagationParams()
-    tracked = track_frames(frames, labels, params)
+    tracked = track_frames(frames, labels, params, label_params)
     confirmed = confirmations(tracked)
     return [
         carried_in_frame(f, rig, t, confirmed, params) for f, t in zip(frames, tracked, strict=True)

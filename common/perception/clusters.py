@@ -21,7 +21,8 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.data.geometry import polar_to_xy
-from common.perception.pseudo_labels import label_candidates, mean_shift
+from common.perception.pseudo_labels import DEFAULT_PARAMS as DEFAULT_LABEL_PARAMS
+from common.perception.pseudo_labels import PseudoLabelParams, label_candidates, mean_shift
 
 
 class ClusterParams(BaseModel):
@@ -32,8 +33,6 @@ class ClusterParams(BaseModel):
     jump_m: float = Field(0.15, gt=0.0, description="a gap this wide between points cuts")
     max_width_m: float = Field(0.4, gt=0.0, description="wider segments are not legs")
     min_points: int = Field(2, ge=1, description="segments with fewer points are noise")
-    max_range: float = Field(20.0, gt=0.0, description="points beyond are never used, m")
-    radius_m: float = Field(0.5, gt=0.0, description="mean-shift kernel: a person's legs")
     merge_m: float = Field(0.3, gt=0.0, description="modes closer than this are one person")
 
 
@@ -56,11 +55,16 @@ def segment_bounds(points_xy: np.ndarray, beams: np.ndarray, jump: float) -> np.
 
 
 def person_clusters(
-    ranges: npt.ArrayLike, angles: npt.ArrayLike, params: ClusterParams = DEFAULT_PARAMS
+    ranges: npt.ArrayLike,
+    angles: npt.ArrayLike,
+    labels: PseudoLabelParams = DEFAULT_LABEL_PARAMS,
+    params: ClusterParams = DEFAULT_PARAMS,
 ) -> np.ndarray:
-    """Locations (C, 2) in the scan frame of the person-sized clusters of a scan (N,)."""
+    """Locations (C, 2) in the scan frame of the person-sized clusters of a scan (N,): the
+    points the pseudo-labels may use (``labels.max_range``) mean-shifted as they are
+    (``labels.mean_shift_radius``)."""
     r = np.asarray(ranges, dtype=np.float64)
-    beams = np.flatnonzero(label_candidates(r, params.max_range))  # (K,)
+    beams = np.flatnonzero(label_candidates(r, labels.max_range))  # (K,)
     points = polar_to_xy(r[beams], np.asarray(angles, dtype=np.float64)[beams])  # (K, 2)
     bounds = segment_bounds(points, beams, params.jump_m)  # (S, 2)
     width = np.linalg.norm(points[bounds[:, 1] - 1] - points[bounds[:, 0]], axis=1)  # (S,)
@@ -74,7 +78,8 @@ def person_clusters(
     for s, e in kept:
         centre = points[s:e].mean(axis=0)
         start = legs[np.argmin(np.linalg.norm(legs - centre, axis=1))]
-        mode = mean_shift(legs, start, params.radius_m, _SHIFT_TOLERANCE_M, _SHIFT_ITERATIONS)
+        radius = labels.mean_shift_radius
+        mode = mean_shift(legs, start, radius, _SHIFT_TOLERANCE_M, _SHIFT_ITERATIONS)
         if not modes or np.min(np.linalg.norm(np.stack(modes) - mode, axis=1)) > params.merge_m:
             modes.append(mode)
     return np.stack(modes)

@@ -4,25 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.perception.clusters import ClusterParams, person_clusters, segment_bounds
-
-
-def polar(points_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ranges and bearings of points (K, 2), in ascending bearing as a scan holds them."""
-    phi = np.arctan2(points_xy[:, 1], points_xy[:, 0])
-    order = np.argsort(phi)
-    return np.hypot(*points_xy.T)[order], phi[order]
-
-
-def legs(centre: tuple[float, float], gap: float = 0.25, per_leg: int = 5) -> np.ndarray:
-    """Points (2 per_leg, 2) on the sensor-facing rims of two legs ``gap`` apart across."""
-    c = np.array(centre)
-    towards = -c / np.linalg.norm(c)
-    across = np.array([-towards[1], towards[0]])
-    facing = np.arctan2(towards[1], towards[0])
-    arc = facing + np.linspace(-1.0, 1.0, per_leg)
-    rim = 0.06 * np.stack([np.cos(arc), np.sin(arc)], axis=1)
-    return np.concatenate([c + 0.5 * gap * across + rim, c - 0.5 * gap * across + rim])
+from common.perception.clusters import person_clusters, segment_bounds
+from common.perception.pseudo_labels import PseudoLabelParams
+from common.perception.tracking.evaluation import distances
 
 
 def ray_cast(phi: np.ndarray, wall_x: float, circles: np.ndarray) -> np.ndarray:
@@ -45,13 +29,19 @@ def test_two_legs_are_one_person_and_a_wall_is_no_one() -> None:
     assert np.linalg.norm(found[0] - np.array([2.95, 0.0])) < 0.1
 
 
+def two_legs(x: float, y: float) -> np.ndarray:
+    """Circles (2, 3) of a person's legs, 0.25 m apart across the y axis."""
+    return np.array([[x, y + 0.125, 0.06], [x, y - 0.125, 0.06]])
+
+
 def test_two_people_apart_are_two_and_far_points_are_not_used() -> None:
-    people = np.concatenate([legs((2.0, -1.0)), legs((4.0, 2.0)), legs((25.0, 0.0))])
-    ranges, phi = polar(people)
-    found = person_clusters(ranges, phi, ClusterParams(max_range=20.0))
+    phi = np.radians(np.arange(-80.0, 80.0, 0.25))
+    legs = np.concatenate([two_legs(2.0, -1.0), two_legs(4.0, 2.0), two_legs(25.0, 0.0)])
+    ranges = ray_cast(phi, 30.0, legs)  # the wall and the third person beyond max_range
+    found = person_clusters(ranges, phi, PseudoLabelParams(max_range=20.0))
     assert len(found) == 2
-    nearest = np.linalg.norm(found[:, None] - np.array([[2.0, -1.0], [4.0, 2.0]]), axis=2)
-    assert np.all(nearest.min(axis=1) < 0.1)
+    nearest = distances(found, np.array([[2.0, -1.0], [4.0, 2.0]])).min(axis=1)
+    assert np.all(nearest < 0.1)
 
 
 def test_a_missing_beam_does_not_cut_but_a_jump_does() -> None:

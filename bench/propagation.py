@@ -11,6 +11,9 @@ on them once each way with the trainer's round recipe (``bench.round_recipe``: B
 mixup, lr 3e-4 decaying to 1e-5, ``--steps`` updates, 16 cutouts per scan, one torch
 thread) for each of ``--seeds`` training seeds, and every model scored (AP0.5, SPEC 7) on
 the preset's held-out places (round_recipe's: seed 1000, 40 places of 2 s, one scan in 15).
+Both presets with one seed take about 9 minutes on a loaded 2-core EPYC; ``--quick`` about
+one and a half per preset. AP0.5 differs by a few points between training seeds alone:
+compare means over ``--seeds``.
 """
 
 from __future__ import annotations

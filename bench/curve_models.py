@@ -4,8 +4,10 @@ A round, offline and in one process: DROW3 fine-tunes the shipped drow-like DROW
 pseudo-labels of jrdb-like places (the trainer's round recipe, ``bench.round_recipe``);
 DR-SPAAM starts from the shipped DROW3's layers (the two share their convolutions and
 heads; the attention starts fresh) and fine-tunes on the same pseudo-labels; each student
-width trains on them from scratch, distilled from the adapted DROW3
-(``trainer.distillation``): ``student_config`` is the one place that decides how.
+width trains on them distilled from the adapted DROW3 (``trainer.distillation``), starting
+from the shipped student where its width is the shipped one's (16, as a student channel
+starts from it) and from scratch otherwise: ``student_config`` is the one place that
+decides how.
 
 Every model lands in ``CACHE/<role>-<key>/model`` where ``key`` hashes the training
 config, the data's description and the code that trains and simulates
@@ -32,6 +34,7 @@ from trainer.schedule import TrainSchedule
 from trainer.train import MODEL_DIR, TrainConfig, release_arch, train
 
 SHIPPED_DROW3 = Path("models/drow3-drow-like/model")
+SHIPPED_STUDENT = Path("models/student-drow-like/model")
 REPO = Path(__file__).resolve().parents[1]
 CODE_ROOTS = ("common/perception", "common/sim", "trainer", "bench/curve_models.py")
 TRAIN_SEED = 7  # the demo robot's places
@@ -123,12 +126,20 @@ def dr_spaam_config(init: Path, steps: int, crop: int, frames: int) -> TrainConf
     return finetune_config("dr_spaam", schedule, init, TRAIN_SEED + 2, steps)
 
 
+def shipped_student(width: int) -> Path | None:
+    """The shipped student if it is of ``width``."""
+    shipped = load_weights(SHIPPED_STUDENT)[1].arch
+    return SHIPPED_STUDENT if shipped == ArchConfig.of("student", width=width) else None
+
+
 def student_config(width: int, teacher: Path | None, steps: int, frames: int) -> TrainConfig:
-    """A student of ``width`` from scratch on the round's pseudo-labels, distilled from
-    ``teacher`` (``None``: the pseudo-labels alone): the one place the students are made."""
+    """A student of ``width`` on the round's pseudo-labels, from the shipped student of that
+    width or from scratch, distilled from ``teacher`` (``None``: the pseudo-labels alone):
+    the one place the students are made."""
     return TrainConfig(
         arch=ArchConfig.of("student", width=width),
         labels="pseudo",
+        init=shipped_student(width),
         teacher=teacher,
         epochs=passes(steps, frames, BATCH),
         max_steps=steps,
@@ -207,7 +218,11 @@ def round_models(
         code,
         cache,
     )
-    teacher_spec = {**spec, "teacher": load_weights(drow3)[1].sha256}
+    teacher_spec = {
+        **spec,
+        "teacher": load_weights(drow3)[1].sha256,
+        "student_init": load_weights(SHIPPED_STUDENT)[1].sha256,
+    }
     students = {
         w: trained(
             f"student-w{w}",

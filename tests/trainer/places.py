@@ -1,12 +1,17 @@
-"""The trainer's tests' shared data: one robot's window of two places."""
+"""The trainer's tests' shared data: one robot's window of two places; a short jrdb-like
+recording on disk and the ``rangeteach`` parser the CLI tests run it through."""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+from pathlib import Path
 
 from common.data.frame import Frame
-from common.sim.scenarios import drow_like
-from common.sim.simulation import simulate_frames
+from common.sim.export import write_sequence
+from common.sim.scenarios import drow_like, jrdb_like
+from common.sim.simulation import SequenceSimulator, simulate_frames
+from trainer import cli
 from trainer.spool import SpooledFrame
 
 PRESET = drow_like()
@@ -27,3 +32,18 @@ def two_places_window() -> list[SpooledFrame]:
     second = [shifted(f, offset) for f in second]
     assert (len(first), len(second)) == (45, 15)
     return [SpooledFrame("r1", "boot1", seq, PRESET.rig, f) for seq, f in enumerate(first + second)]
+
+
+def jrdb_file(directory: Path, seconds: float = 0.3) -> Path:
+    """A jrdb-like recording of ``seconds`` in ``directory``."""
+    preset = jrdb_like()
+    path = directory / "seq.mcap"
+    write_sequence(path, preset, list(SequenceSimulator(preset, 1, 0).run(seconds)), {})
+    return path
+
+
+def trainer_parser() -> argparse.ArgumentParser:
+    """The trainer's ``rangeteach`` subcommands."""
+    parser = argparse.ArgumentParser()
+    cli.register(parser.add_subparsers())
+    return parser

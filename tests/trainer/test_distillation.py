@@ -3,7 +3,6 @@ learns them (trainer.distillation, TrainConfig.teacher, --teacher)."""
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,8 @@ from common.sim.export import write_sequence
 from common.sim.scenarios import drow_like, jrdb_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
 from common.wire.signing import write_keypair
-from trainer import cli, service_main
+from tests.trainer.places import jrdb_file, trainer_parser
+from trainer import service_main
 from trainer.dataset import Recording, SampleConfig, TrainingSet, prepare_stream
 from trainer.distillation import DistillConfig, distilled_targets, teacher_outputs, to_beam_order
 from trainer.gate import GateConfig
@@ -166,11 +166,8 @@ def test_a_resume_file_of_another_teacher_is_refused(
 
 
 def test_cli_distils_a_teacher(teacher_dir: Path, tmp_path: Path) -> None:
-    preset = jrdb_like()
-    path = tmp_path / "seq.mcap"
-    write_sequence(path, preset, list(SequenceSimulator(preset, 1, 0).run(0.3)), {})
-    parser = argparse.ArgumentParser()
-    cli.register(parser.add_subparsers())
+    path = jrdb_file(tmp_path)
+    parser = trainer_parser()
     out = tmp_path / "run"
     argv = ["train", "--arch", "student", "--width", "4", "--data", str(path)]
     argv += ["--labels", "pseudo", "--teacher", str(teacher_dir)]

@@ -3,7 +3,6 @@ its beams, mixup, the CLI's --arch student --width."""
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
@@ -13,10 +12,9 @@ import torch
 from common.perception.detector import Detector, load_model
 from common.perception.models import ArchConfig, Student
 from common.perception.weights import load_weights
-from common.sim.export import write_sequence
 from common.sim.scenarios import jrdb_like
-from common.sim.simulation import SequenceSimulator, simulate_frames
-from trainer import cli
+from common.sim.simulation import simulate_frames
+from tests.trainer.places import jrdb_file, trainer_parser
 from trainer.dataset import Recording, SampleConfig, TrainingSet, prepare_stream
 from trainer.schedule import TrainSchedule, make_optimizer
 from trainer.targets import IGNORED, POSITIVE
@@ -90,11 +88,8 @@ def test_train_with_mixup_writes_a_student_the_facade_runs(jrdb: Recording, tmp_
 
 
 def test_cli_trains_a_student_of_the_given_width(tmp_path: Path) -> None:
-    preset = jrdb_like()
-    path = tmp_path / "seq.mcap"
-    write_sequence(path, preset, list(SequenceSimulator(preset, 1, 0).run(0.3)), {})
-    parser = argparse.ArgumentParser()
-    cli.register(parser.add_subparsers())
+    path = jrdb_file(tmp_path)
+    parser = trainer_parser()
     out = tmp_path / "run"
     argv = ["train", "--arch", "student", "--width", "4", "--data", str(path)]
     argv += ["--max-steps", "2", "--out", str(out)]

@@ -133,13 +133,22 @@ def shipped_student(width: int) -> Path | None:
 
 
 def student_config(width: int, teacher: Path | None, steps: int, frames: int) -> TrainConfig:
-    """A student of ``width`` on the round's pseudo-labels, from the shipped student of that
-    width or from scratch, distilled from ``teacher`` (``None``: the pseudo-labels alone):
-    the one place the students are made."""
+    """A student of ``width`` on the round's pseudo-labels, distilled from ``teacher``
+    (``None``: the pseudo-labels alone): from the shipped student of that width with the
+    demo's round recipe (deploy/demo-trainer.yaml: every beam, BCE with mixup, lr 1e-3
+    decaying to 1e-5), otherwise from scratch on the release's schedule. The one place the
+    students are made."""
+    init = shipped_student(width)
+    if init is not None:
+        schedule = TrainSchedule.online_finetune().model_copy(
+            update={"lr0": 1e-3, "lr1": 1e-5, "epochs": passes(steps, frames, BATCH)}
+        )
+        return finetune_config(
+            "student", schedule, init, TRAIN_SEED + 3, steps, mixup=True, teacher=teacher
+        ).model_copy(update={"arch": ArchConfig.of("student", width=width)})
     return TrainConfig(
         arch=ArchConfig.of("student", width=width),
         labels="pseudo",
-        init=shipped_student(width),
         teacher=teacher,
         epochs=passes(steps, frames, BATCH),
         max_steps=steps,

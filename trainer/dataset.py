@@ -50,7 +50,7 @@ from common.perception.models.checkpoints import NetworkInput
 from common.perception.pseudo_labels import PseudoLabelParams, PseudoLabels, pseudo_labels_for_frame
 from common.perception.weights import BeamOrder
 from trainer.corrections import LabelCorrections, correct_targets
-from trainer.distillation import NO_SOFT_TARGET, DistillConfig, TeacherOutputs, distilled_targets
+from trainer.distillation import DistillConfig, TeacherOutputs, distilled_targets
 from trainer.mixup import TrainBatch
 from trainer.propagation import PropagationParams, propagate, with_carried
 from trainer.targets import (
@@ -221,18 +221,9 @@ def prepare_stream(
     reg = np.stack([t.reg for t in targets])  # (F, N, 2)
     soft = None
     if teacher is not None:
-        if teacher.prob.shape != cls.shape:
-            raise ValueError(
-                f"{recording.name}: the teacher's outputs {teacher.prob.shape} do not fit its "
-                f"{cls.shape[0]} frames of {cls.shape[1]} beams"
-            )
-        joined = [
-            distilled_targets(c, r, p, q, distill or DistillConfig())
-            for c, r, p, q in zip(cls, reg, teacher.prob, teacher.reg, strict=True)
-        ]
-        cls = np.stack([j.cls for j in joined])
-        reg = np.stack([j.reg for j in joined])
-        soft = np.stack([j.soft for j in joined])
+        cls, soft, reg = distilled_targets(
+            cls, reg, teacher.prob, teacher.reg, distill or DistillConfig()
+        )
     return Stream(
         name=recording.name,
         source=recording.source,
@@ -389,7 +380,7 @@ class TrainingSet:
             kept[chosen] = cls[chosen]
             cls = kept
             if soft is not None:
-                kept_soft = np.full(len(soft), NO_SOFT_TARGET, dtype=np.float32)
+                kept_soft = np.full(len(soft), IGNORED, dtype=np.float32)
                 kept_soft[chosen] = soft[chosen]
                 soft = kept_soft
         return Sample(

@@ -30,8 +30,6 @@ from common.perception.detector import BeamOutputs, Detector, LoadedModel
 from common.perception.weights import BeamOrder
 from trainer.targets import IGNORED, NEGATIVE, POSITIVE, REGRESSION_ONLY
 
-NO_SOFT_TARGET = -2.0  # a beam with no cls loss, as mixup marks them
-
 
 class DistillConfig(BaseModel):
     """How a teacher's outputs join the labels (``distilled_targets``)."""
@@ -54,9 +52,9 @@ class TeacherOutputs(NamedTuple):
 
 
 class DistilledTargets(NamedTuple):
-    cls: np.ndarray  # (N,) int8 codes; REGRESSION_ONLY where the teacher's offsets teach
-    soft: np.ndarray  # (N,) float32 cls target in [0, 1] for every beam
-    reg: np.ndarray  # (N, 2) float32
+    cls: np.ndarray  # (..., N) int8 codes; REGRESSION_ONLY where the teacher's offsets teach
+    soft: np.ndarray  # (..., N) float32 cls target in [0, 1] for every beam
+    reg: np.ndarray  # (..., N, 2) float32
 
 
 def to_beam_order(out: BeamOutputs, order: BeamOrder) -> tuple[np.ndarray, np.ndarray]:
@@ -94,17 +92,17 @@ def distilled_targets(
     teacher_reg: np.ndarray,
     config: DistillConfig,
 ) -> DistilledTargets:
-    """One frame's label targets (codes (N,), offsets (N, 2)) joined with the teacher's
-    probabilities (N,) and offsets (N, 2) (pure)."""
+    """Label targets (codes (..., N), offsets (..., N, 2): one frame or a recording's
+    frames) joined with the teacher's probabilities (..., N) and offsets (..., N, 2) (pure)."""
     if teacher_prob.shape != cls.shape or teacher_reg.shape != reg.shape:
         raise ValueError(
             f"teacher outputs {teacher_prob.shape}/{teacher_reg.shape} do not fit the "
-            f"frame's {cls.shape[0]} beams"
+            f"labels' {cls.shape}"
         )
-    labelled = (cls == POSITIVE) | (cls == NEGATIVE)  # (N,)
+    labelled = (cls == POSITIVE) | (cls == NEGATIVE)  # (..., N)
     w = config.label_weight
     soft = np.where(labelled, w * (cls == POSITIVE) + (1.0 - w) * teacher_prob, teacher_prob)
-    teaches_reg = (cls == IGNORED) & (teacher_prob >= config.reg_threshold)  # (N,)
+    teaches_reg = (cls == IGNORED) & (teacher_prob >= config.reg_threshold)  # (..., N)
     codes = np.where(teaches_reg, REGRESSION_ONLY, cls).astype(np.int8)
-    offsets = np.where(teaches_reg[:, None], teacher_reg, reg).astype(np.float32)
+    offsets = np.where(teaches_reg[..., None], teacher_reg, reg).astype(np.float32)
     return DistilledTargets(codes, soft.astype(np.float32), offsets)

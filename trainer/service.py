@@ -30,6 +30,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from functools import partial
 from types import TracebackType
 from typing import Any, Literal, Self
 
@@ -65,7 +66,6 @@ from trainer.rounds import (
     InsufficientDataError,
     RoundAbandonedError,
     RoundResult,
-    TeacherVersion,
     active_teacher,
     round_due,
 )
@@ -258,7 +258,7 @@ class TrainerService:
             progress_interval_s=config.progress_interval_s,
             rollout=config.rollout_of(channel),
             fleet=lambda: self._fleet(channel),
-            teacher=lambda: self._teacher_of(channel),
+            teacher=partial(active_teacher, self.registry, config.channel_teacher.get(channel)),
         )
         new_frames = self._unused_frames(channel, lidar)
         return _ChannelRounds(trainer, new_frames, time.monotonic(), lidar=lidar)
@@ -490,10 +490,6 @@ class TrainerService:
                         _log.info("round abandoned: %s", err)
                         self._event("round_abandoned", {"channel": channel, "reason": str(err)})
                         return
-
-    def _teacher_of(self, channel: str) -> TeacherVersion | None:
-        """The active version of the channel that teaches ``channel`` (None: none does)."""
-        return active_teacher(self.registry, self.config.channel_teacher.get(channel))
 
     def _due(self, channel: str) -> bool:
         with self._lock:

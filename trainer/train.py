@@ -54,6 +54,7 @@ from common.perception.weights import (
     ScanGeometry,
     load_weights,
     parse_manifest,
+    read_manifest,
     save_weights,
     weights_to_bytes,
 )
@@ -198,13 +199,19 @@ def initial_model(config: TrainConfig) -> tuple[torch.nn.Module, str | None]:
             f"{config.init} was trained on {manifest.beam_order!r} beams, this run feeds "
             f"{config.beam_order!r}"
         )
-    trained_for, run_for = manifest.scan_geometry, config.scan_geometry
+    check_model_lidar(config.init, manifest, config.scan_geometry)
+    return network, manifest.sha256
+
+
+def check_model_lidar(directory: Path, manifest: Manifest, run_for: ScanGeometry | None) -> None:
+    """ValueError if the model in ``directory`` is for another LiDAR than the run's (None,
+    or a model not tied to one: any)."""
+    trained_for = manifest.scan_geometry
     if trained_for is not None and run_for is not None and not trained_for.fits(run_for):
         raise ValueError(
-            f"{config.init} is for another LiDAR ({trained_for.describe()}) than this run "
+            f"{directory} is for another LiDAR ({trained_for.describe()}) than this run "
             f"({run_for.describe()})"
         )
-    return network, manifest.sha256
 
 
 def teacher_of(config: TrainConfig) -> Manifest | None:
@@ -212,13 +219,8 @@ def teacher_of(config: TrainConfig) -> Manifest | None:
     LiDAR than the run's."""
     if config.teacher is None:
         return None
-    _, manifest = load_weights(config.teacher)
-    trained_for, run_for = manifest.scan_geometry, config.scan_geometry
-    if trained_for is not None and run_for is not None and not trained_for.fits(run_for):
-        raise ValueError(
-            f"teacher {config.teacher} is for another LiDAR ({trained_for.describe()}) than "
-            f"this run ({run_for.describe()})"
-        )
+    manifest = read_manifest(config.teacher)  # the weights are read, and verified, to run it
+    check_model_lidar(config.teacher, manifest, config.scan_geometry)
     return manifest
 
 

@@ -62,6 +62,7 @@ from trainer.targets import (
     Targets,
     make_pseudo_targets,
     make_targets,
+    mirrored_offsets,
 )
 
 LabelSource = Literal["gt", "pseudo"]
@@ -280,8 +281,8 @@ def mirror(
 
     Reversing the beams mirrors the scene; offsets across the ray (dx) change sign.
     """
-    flipped_reg = reg[::-1] * np.array([-1.0, 1.0], dtype=np.float32)  # (N, 2)
-    return scans[:, ::-1], cls[::-1], flipped_reg, None if soft is None else soft[::-1]
+    flipped = None if soft is None else soft[::-1]
+    return scans[:, ::-1], cls[::-1], mirrored_offsets(reg), flipped
 
 
 def balanced_points(cls: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:

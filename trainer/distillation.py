@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.data.frame import Frame
 from common.perception.detector import BeamOutputs, Detector, LoadedModel
 from common.perception.weights import BeamOrder
-from trainer.targets import IGNORED, NEGATIVE, POSITIVE, REGRESSION_ONLY
+from trainer.targets import IGNORED, NEGATIVE, POSITIVE, REGRESSION_ONLY, mirrored_offsets
 
 
 class DistillConfig(BaseModel):
@@ -62,7 +62,7 @@ def to_beam_order(out: BeamOutputs, order: BeamOrder) -> tuple[np.ndarray, np.nd
     the scene mirrored, which reverses the beams and flips the offset across the ray."""
     if out.beam_order == order:
         return out.prob, out.reg
-    return out.prob[::-1].copy(), out.reg[::-1] * np.array([-1.0, 1.0], dtype=np.float32)
+    return out.prob[::-1].copy(), mirrored_offsets(out.reg)
 
 
 def teacher_outputs(

@@ -58,6 +58,12 @@ class Targets(NamedTuple):
     reg: np.ndarray  # (N, 2) float32, canonical (dx, dy) to the nearest person; 0 without
 
 
+def mirrored_offsets(reg: np.ndarray) -> np.ndarray:
+    """Per-beam canonical offsets (N, 2) of the scene mirrored left-right: the beams in
+    reverse order, the offset across the ray (dx) negated."""
+    return reg[::-1] * np.array([-1.0, 1.0], dtype=np.float32)
+
+
 def _regression_mask(cls: np.ndarray) -> np.ndarray:
     return (cls == POSITIVE) | (cls == REGRESSION_ONLY)
 

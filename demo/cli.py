@@ -29,12 +29,14 @@ from typing import Any, TypeVar
 
 import torch
 import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import load_config
 from common.data.runlog import coverage
 from common.wire import keys
 from common.wire.bus import ZenohSettings, open_session
+from common.wire.control import sign_request
 from common.wire.messages import (
     RegistryError,
     RegistryReply,
@@ -42,7 +44,7 @@ from common.wire.messages import (
     WeightsBundle,
 )
 from common.wire.registry_client import RegistryQueryError, query_registry
-from common.wire.signing import load_public_key, write_keypair
+from common.wire.signing import load_private_key, load_public_key, write_keypair
 from demo.budget import DemoPlan, Speeds, measure_speeds, plan_demo
 from demo.report import (
     HeldOut,
@@ -185,13 +187,14 @@ class Link:
         )
 
 
-def trainer_args(config: DemoConfig, endpoint: str, key: Path) -> list[str]:
+def trainer_args(config: DemoConfig, endpoint: str, key: Path, operator: Path) -> list[str]:
     return [
         "-m", "trainer.service_main",
         "--config", str(config.trainer_config),
         "--channel", config.channel,
         "--data-dir", str(config.out / "trainer"),
         "--signing-key", str(key),
+        "--operator-key", str(operator),
         "--init-model", str(config.init_model),
         "--listen", endpoint,
     ]  # fmt: skip
@@ -243,9 +246,11 @@ class Operator:
         events: EdgeEvents,
         watch: RoundWatch,
         sizing: Sizing,
+        key: Ed25519PrivateKey,
     ) -> None:
         self.session = session
         self.config = config
+        self.key = key  # signs the operator's registry changes
         self.services = services
         self.events = events
         self.watch = watch
@@ -345,8 +350,10 @@ class Operator:
     def rollback(self, version: int) -> float:
         """Roll the channel to ``version``; seconds until the edge reported running it."""
         sent = time.monotonic()
-        request = RegistryRequest(
-            op="rollback", version=version, by="demo", reason="operator checks rollback"
+        request = sign_request(
+            RegistryRequest(op="rollback", version=version, reason="operator checks rollback"),
+            self.config.channel,
+            self.key,
         )
         reply = registry(self.session, self.config, request)
         log.info("rollback to %d: active is now %d", version, reply.active)
@@ -411,6 +418,7 @@ def run(config: DemoConfig) -> int:
     sizing = size_demo(config)
     measured = time.monotonic() - start
     private_key, public_key = write_keypair(config.out / "keys", "trainer")
+    operator_key, operator_public = write_keypair(config.out / "keys", "operator")
     link = Link.on_free_ports()
     services = Services(config.out)
     events, watch = EdgeEvents(), RoundWatch()
@@ -418,14 +426,16 @@ def run(config: DemoConfig) -> int:
     background = ThreadPoolExecutor(max_workers=1)
     simulated = background.submit(heldout_frames, config.held_out)
     try:
-        trainer = trainer_args(config, link.trainer, private_key)
+        trainer = trainer_args(config, link.trainer, private_key, operator_public)
         services.start(
             "trainer-service", trainer, config.threads_per_service, sizing.plan.trainer_env()
         )
         with open_session(link.operator_settings()) as session:
             session.declare_subscriber(keys.robot_events(config.robot), events.on_sample)
             session.declare_subscriber(keys.model_progress(config.channel), watch.on_sample)
-            operator = Operator(session, config, services, events, watch, sizing)
+            operator = Operator(
+                session, config, services, events, watch, sizing, load_private_key(operator_key)
+            )
             robot = sim_robot_args(config, link) + sizing.plan.sim_args()
             edge = edge_args(config, link, public_key) + sizing.plan.edge_args()
             demo = drive(operator, robot, edge)

@@ -7,6 +7,11 @@ channels: [jrdb-like]
 channel_robots: {}                     # channel -> [robots]; a channel not listed takes all of its LiDAR
 data_dir: var/trainer                  # registry/, spool/, logs/, rounds/
 signing_key: var/keys/trainer.key      # create with: trainer-service --generate-key var/keys
+trusted_keys: []                       # older trainer public keys (a key rotation's old one)
+key_rotations: []                      # trainer-service --rotate-key OLD.key NEW.pub OUT files, oldest first
+operator_keys: []                      # operators' .pub (rangeteach models new-key); none: no registry changes
+request_max_age_s: 60                  # a signed registry change is refused after this (either way)
+announce_ttl_s: 300                    # edges ignore an announcement this long after it was signed
 init_model: models/drow3-drow-like/model   # version 1 of a channel that has none
 channel_init_model: {}                 # channel -> its own version 1, e.g. {site-a-student: models/student-drow-like/model}
 channel_teacher: {}                    # student channel -> the channel it distils, e.g. {site-a-student: site-a}

@@ -1,11 +1,18 @@
 """Following a model channel: announcements in, verified and loaded models out.
 
 The follower's worker thread reacts to announcements (subscribed, and asked for at start
-and whenever a trainer's liveliness token appears), works out the version this robot
-must run (``Announce.wanted``), takes it from the local cache or fetches it from the
-trainer's queryable (timeout, retries with backoff), verifies it (the Ed25519 signature of
-a trusted key, then the sha256 of the weights and of the ONNX file the manifest names,
-compatibility with this LiDAR and with the running model), stores it in the cache (the
+and whenever a trainer's liveliness token appears). It acts only on one signed by a trusted
+trainer key (``common.wire.control.TrainerTrust``, with the key rotations the trainer
+sends), for its channel, unexpired, and not older than the highest activation it acted on
+(kept across restarts with the accepted rotations: ``edge.control_state``). It works out
+the version this robot must run (``Announce.wanted``), takes it from the local cache or
+fetches it from the trainer's queryable (timeout, retries with backoff; every replier's
+bundle is tried), verifies it (the Ed25519 signature of a trusted key on the manifest's
+bytes before anything parses them, then that the signed manifest is of the announced
+weights, channel and version, the sha256 of the weights and of the ONNX file it names, and
+only then compatibility with this LiDAR and with the running model: bytes that are not the
+announced version's are a rogue replier's, fetched again later, never a refusal of the
+version), stores it in the cache (the
 ONNX file, where the bundle carries one, beside the weights with its ``onnx.json``, so that
 ``precision: onnx`` runs it without exporting), loads it beside the running model and
 hands it to the agent, which
@@ -30,6 +37,7 @@ restarted trainer knows which canaries run a staged version.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import threading
@@ -52,16 +60,17 @@ from common.perception.weights import (
     Manifest,
     WeightsError,
     load_weights_bytes,
-    parse_manifest,
     read_manifest,
     verify_onnx,
 )
 from common.wire import keys
+from common.wire.control import AuthError, TrainerTrust
 from common.wire.inbox import BoundedQueue, DropCounter
 from common.wire.messages import Announce, EventKind, MessageError, ModelEvent, WeightsBundle
-from common.wire.signing import verify_manifest
+from common.wire.signing import key_id, verify_manifest, verify_manifest_bytes
 from edge.cache import CachedVersion, ModelCache
 from edge.config import EdgeConfig
+from edge.control_state import ControlState
 from edge.probation import Admission, admission
 
 _log = logging.getLogger("rangeteach.edge.follower")
@@ -151,6 +160,12 @@ def compatibility_problem(
     return None
 
 
+class NotGenuineError(WeightsError):
+    """Bytes that are not the announced version's, whoever sent them (a forged signature, other
+    weights, another version's manifest): another replier may hold the real ones, so the
+    version is fetched again later, never refused for it."""
+
+
 def verify_weights(
     manifest_bytes: bytes,
     weights_bytes: bytes,
@@ -160,21 +175,55 @@ def verify_weights(
     lidar: LidarSpec,
     running: Manifest | None,
     onnx: bytes | None = None,
+    registry: tuple[str, int] | None = None,
 ) -> Manifest:
     """The manifest of weights (and of their ONNX file, if given) that may run here;
-    WeightsError with the reason otherwise.
+    NotGenuineError if the bytes are not the announced ones (``sha256``; ``registry``: the
+    channel and version the signed manifest must name), WeightsError with the reason if
+    they are but cannot run here.
 
-    The signature first: nothing it covers is read before a trusted key is known to have
-    signed it, and then each file is checked against the sha256 the manifest names.
+    The signature first: nothing it covers is parsed before a trusted key is known to have
+    signed it, and then each file is checked against the sha256 the manifest names before
+    a network is built from it.
     """
-    verify_manifest(parse_manifest(manifest_bytes), trusted)
+    try:
+        manifest = verify_manifest_bytes(manifest_bytes, trusted)
+    except WeightsError as err:
+        raise NotGenuineError(str(err)) from None
+    problem = _not_the_announced(manifest, weights_bytes, onnx, sha256, registry)
+    if problem is not None:
+        raise NotGenuineError(problem)
     _, manifest = load_weights_bytes(manifest_bytes, weights_bytes, expected_sha256=sha256)
-    if onnx is not None:
-        verify_onnx(manifest, onnx)
     problem = compatibility_problem(manifest, lidar, running)
     if problem is not None:
         raise WeightsError(f"incompatible: {problem}")
     return manifest
+
+
+def _not_the_announced(
+    manifest: Manifest,
+    weights: bytes,
+    onnx: bytes | None,
+    sha256: str,
+    registry: tuple[str, int] | None,
+) -> str | None:
+    """Why signed ``manifest`` and its files are not the announced version's, or None."""
+    if manifest.sha256 != sha256:
+        return f"the manifest is of weights {manifest.sha256[:12]}, not the announced {sha256[:12]}"
+    actual = hashlib.sha256(weights).hexdigest()
+    if actual != sha256:
+        return f"weights sha256 {actual[:12]} differs from the signed manifest's {sha256[:12]}"
+    stamp = manifest.training.get("registry")
+    if registry is not None and isinstance(stamp, dict):
+        named = (stamp.get("channel"), stamp.get("version"))
+        if named != registry:
+            return f"the signed manifest is of channel/version {named}, not {registry}"
+    if onnx is not None:
+        try:
+            verify_onnx(manifest, onnx)
+        except WeightsError as err:
+            return str(err)
+    return None
 
 
 # ---------------------------------------------------------------- worker inbox items
@@ -258,7 +307,8 @@ class ModelFollower:
         self._session = session
         self._config = config
         self._cache = cache
-        self._trusted = tuple(trusted)
+        self._control = ControlState.load(cache.directory)
+        self._trust = _trust_of(trusted, self._control)
         self._lidar = lidar
         self._handoff = handoff
         self._emit = emit
@@ -274,7 +324,6 @@ class ModelFollower:
         self._held_back: set[tuple[int | None, str]] = set()
         self._passed: set[tuple[int | None, str]] = set()
         self._failures: dict[tuple[int, str], tuple[int, float]] = {}  # (count, retry at)
-        self._activation_seen = -1
         self._declared: list[zenoh.Subscriber[None]] = []
 
     # ------------------------------------------------------------ start-up
@@ -301,9 +350,10 @@ class ModelFollower:
             manifest_bytes,
             weights_bytes,
             sha256=entry.sha256,
-            trusted=self._trusted,
+            trusted=self._trust.keys,
             lidar=self._lidar(),
             running=None if self._running is None else self._running.manifest,
+            registry=(self._config.channel, entry.version),
         )
         return RunningModel(
             loaded=self._load(entry.directory, f"v{entry.version}", entry.sha256),
@@ -321,8 +371,8 @@ class ModelFollower:
         manifest = read_manifest(directory)
         if manifest.signature is None:
             _log.warning("initial model %s is unsigned: running it as explicitly given", directory)
-        elif self._trusted:
-            verify_manifest(manifest, self._trusted)
+        elif self._trust.keys:
+            verify_manifest(manifest, self._trust.keys)
         else:
             _log.warning("initial model %s is signed but no key is trusted to check it", directory)
         problem = compatibility_problem(manifest, self._lidar(), None)
@@ -473,13 +523,24 @@ class ModelFollower:
             self.event("running", running.version, running.sha256, running.describe())
 
     def _decode_announce(self, data: bytes, source: str) -> Announce | None:
+        """The announcement once a trusted trainer key is known to have signed it, for this
+        channel, unexpired; None (a counted drop) for anything else."""
         try:
-            announce = Announce.decode(data)
+            announce, learnt = self._trust.open_announce(data)
         except MessageError as err:
             self._drops.drop(f"garbage_{source}", str(err))
             return None
+        except AuthError as err:
+            self._drops.drop(f"untrusted_{source}", str(err))
+            return None
+        if learnt:
+            _log.warning("trainer key rotated: trusting %s", [key_id(k) for k in self._trust.keys])
+            self._control.set_rotations(self._trust.rotations)
         if announce.channel != self._config.channel:
             self._drops.drop(f"{source}_other_channel", announce.channel)
+            return None
+        if announce.expires_ns is None or announce.expires_ns < time.time_ns():
+            self._drops.drop(f"expired_{source}", f"activation {announce.activation}")
             return None
         return announce
 
@@ -508,9 +569,11 @@ class ModelFollower:
         return sorted(announces, key=lambda a: a.activation)
 
     def _follow(self, announce: Announce) -> None:
-        if announce.activation < self._activation_seen:
-            return  # an older state than one already acted on (reordered or late reply)
-        self._activation_seen = announce.activation
+        if not self._control.accept_activation(announce.channel, announce.activation):
+            # An older state than one already acted on: a reordered or late reply, a replay,
+            # or a trainer whose registry was lost (delete control.json to follow it).
+            self._drops.drop("stale_announce", f"activation {announce.activation}")
+            return
         robot = self._config.robot
         version, sha256 = announce.wanted(robot)
         wanted = (version, sha256)
@@ -574,17 +637,34 @@ class ModelFollower:
         """A loaded, verified model of (version, sha256) from the cache or the trainer."""
         cached = self._cache.get(version, sha256)
         if cached is not None:
-            return self._load_cached(cached)
-        bundle = self._fetch(version)
-        manifest = verify_weights(
-            bundle.manifest,
-            bundle.weights,
-            sha256=sha256,
-            trusted=self._trusted,
-            lidar=self._lidar(),
-            running=None if self._running is None else self._running.manifest,
-            onnx=bundle.onnx,
-        )
+            try:
+                return self._load_cached(cached)
+            except NotGenuineError as err:
+                _log.warning("cached v%d no longer verifies (%s): fetching it again", version, err)
+                self._cache.discard(cached)
+        problems = []
+        for bundle in self._fetch(version):
+            try:
+                manifest = verify_weights(
+                    bundle.manifest,
+                    bundle.weights,
+                    sha256=sha256,
+                    trusted=self._trust.keys,
+                    lidar=self._lidar(),
+                    running=None if self._running is None else self._running.manifest,
+                    onnx=bundle.onnx,
+                    registry=(self._config.channel, version),
+                )
+            except NotGenuineError as err:
+                self._drops.drop("forged_weights_reply", str(err))
+                problems.append(str(err))
+                continue
+            return self._store_and_load(version, sha256, bundle, manifest)
+        raise FetchError(f"no reply holds the announced v{version}: {'; '.join(problems)}")
+
+    def _store_and_load(
+        self, version: int, sha256: str, bundle: WeightsBundle, manifest: Manifest
+    ) -> RunningModel:
         extra = {} if bundle.onnx is None else onnx_files(manifest, bundle.onnx)
         entry = self._cache.store(version, sha256, bundle.manifest, bundle.weights, extra)
         try:
@@ -594,8 +674,9 @@ class ModelFollower:
             raise
         return RunningModel(loaded, manifest, version, sha256, origin="channel", cached=entry)
 
-    def _fetch(self, version: int) -> WeightsBundle:
-        """The bundle from the trainer's queryable, with retries; FetchError after the last."""
+    def _fetch(self, version: int) -> list[WeightsBundle]:
+        """Every well-formed bundle of the first try that had one (each replier's: one may
+        be a rogue's), with retries; FetchError after the last try."""
         fetch = self._config.fetch
         key = keys.model_weights(self._config.channel, version)
         problem = "no reply"
@@ -609,6 +690,9 @@ class ModelFollower:
                     self._session.get(
                         key,
                         timeout=fetch.timeout_s,
+                        # Every replier's answer, not zenoh's pick of one: a rogue's garbage
+                        # must not hide the trainer's bundle.
+                        consolidation=zenoh.ConsolidationMode.NONE,
                         congestion_control=zenoh.CongestionControl.BLOCK,
                         priority=zenoh.Priority.DATA_LOW,
                         cancellation_token=self._cancel,
@@ -618,16 +702,19 @@ class ModelFollower:
                 problem = f"query failed: {err}"
                 continue
             problem = "no reply" if not replies else problem
+            bundles = []
             for reply in replies:
                 if reply.ok is None:
                     assert reply.err is not None
                     problem = f"error reply: {reply.err.payload.to_bytes()[:500]!r}"
                     continue
                 try:
-                    return WeightsBundle.decode(reply.ok.payload.to_bytes())
+                    bundles.append(WeightsBundle.decode(reply.ok.payload.to_bytes()))
                 except MessageError as err:
                     self._drops.drop("garbage_weights_reply", str(err))
                     problem = str(err)
+            if bundles:
+                return bundles
         raise FetchError(f"{key}: {fetch.retries + 1} tries, last: {problem}")
 
     def _activated(self, model: RunningModel, activation_s: float, watched: bool) -> None:
@@ -723,6 +810,16 @@ class ModelFollower:
             self._cache.discard(model.cached)
         back = "no model" if restored is None else restored.describe()
         self.event("fallback", model.version, model.sha256, f"{reason}; back to {back}")
+
+
+def _trust_of(configured: Sequence[Ed25519PublicKey], control: ControlState) -> TrainerTrust:
+    """The configured keys with the rotations this edge accepted before it restarted."""
+    try:
+        return TrainerTrust(configured, control.rotations)
+    except AuthError as err:
+        _log.warning("%s: its key rotations do not verify (%s): dropping them", control.path, err)
+        control.set_rotations(())
+        return TrainerTrust(configured)
 
 
 def _with_timing(model: RunningModel, *, ready_at: float, prepare_s: float) -> RunningModel:

@@ -29,9 +29,10 @@ from common.sim_ros2.robot import SimRos2Robot
 from common.wire import bus, keys
 from common.wire.bus import ZenohSettings
 from common.wire.cli import format_reply
-from common.wire.messages import Announce, ModelEvent, RegistryRequest
+from common.wire.control import sign_request
+from common.wire.messages import Announce, ModelEvent, RegistryRequest, SignedMessage
 from common.wire.registry_client import query_registry
-from common.wire.signing import write_keypair
+from common.wire.signing import load_private_key, write_keypair
 from edge.agent import EdgeAgent
 from edge.config import EdgeConfig, LogConfig, ProbationConfig, Ros2Config, SourceConfig
 from edge.main import open_source, ros_node
@@ -94,6 +95,7 @@ def trainer_config(data_dir: Path, link: ZenohSettings, key: Path) -> TrainerSer
         channels=(CHANNEL,),
         data_dir=data_dir,
         signing_key=key,
+        operator_keys=(key.with_name("operator.pub"),),
         init_model=INIT_MODEL,
         zenoh=link,
         rounds=ROUNDS,
@@ -126,6 +128,7 @@ def fleet(tmp_path: Path) -> Iterator[tuple[ExitStack, ZenohSettings, Path, Path
     """A router; client settings reaching it; the trainer's key pair."""
     port = endpoint(free_port())
     private, public = write_keypair(tmp_path / "keys", "trainer")
+    write_keypair(tmp_path / "keys", "operator")
     with ExitStack() as stack:
         stack.enter_context(zenoh.open(bus.zenoh_config(hermetic("router", listen=(port,)))))
         yield stack, hermetic("client", connect=(port,)), private, public
@@ -137,10 +140,13 @@ def start_edge(stack: ExitStack, config: EdgeConfig) -> EdgeAgent:
     return stack.enter_context(EdgeAgent(config, session, source))
 
 
-def rollback(session: zenoh.Session, version: int) -> float:
-    """Roll the channel to ``version`` by query; the time the request was sent."""
+def rollback(session: zenoh.Session, version: int, trainer_key: Path) -> float:
+    """Roll the channel to ``version`` by a query the operator signs; the time it was sent."""
     sent = time.monotonic()
-    request = RegistryRequest(op="rollback", version=version, by="test", reason="checking")
+    operator = load_private_key(trainer_key.with_name("operator.key"))
+    request = sign_request(
+        RegistryRequest(op="rollback", version=version, reason="checking"), CHANNEL, operator
+    )
     reply = query_registry(session, CHANNEL, request, timeout_s=10.0)
     assert reply.active == version
     return sent
@@ -164,10 +170,12 @@ def test_keyframes_become_a_version_the_edges_follow_through_rollbacks(
 
     # The operator rolls back and forward; the edge follows each time.
     for version in (1, 2):
-        sent = rollback(operator, version)
+        sent = rollback(operator, version, private)
         assert wait_until(partial(events.activated, "r1", version), 10.0)
         assert time.monotonic() - sent < 10.0
-    same = query_registry(operator, CHANNEL, RegistryRequest(op="rollback", version=2), 10.0)
+    operator_key = load_private_key(private.with_name("operator.key"))
+    again = sign_request(RegistryRequest(op="rollback", version=2), CHANNEL, operator_key)
+    same = query_registry(operator, CHANNEL, again, 10.0)
     assert same.note == "version 2 is already active"
     audit = [(e.action, e.to_version) for e in same.audit or ()]
     assert audit[-2:] == [("rollback", 1), ("rollback", 2)]  # the repeat added nothing
@@ -232,7 +240,8 @@ class Staged:
         self.count = 0
 
     def on_sample(self, sample: zenoh.Sample) -> None:
-        staged = Announce.decode(sample.payload.to_bytes()).staged is not None
+        body = SignedMessage.decode(sample.payload.to_bytes()).body
+        staged = Announce.decode(body).staged is not None
         with self._lock:
             self.count += staged
 

@@ -68,6 +68,7 @@ from common.perception.weights import (
     parse_manifest,
     verify_onnx,
 )
+from common.wire.control import sign_announce
 from common.wire.messages import (
     Announce,
     AuditAction,
@@ -78,10 +79,11 @@ from common.wire.messages import (
     RegistryReply,
     RegistryRequest,
     RobotName,
+    SignedMessage,
     StagedVersion,
     VersionSummary,
 )
-from common.wire.signing import sign_manifest, verify_manifest
+from common.wire.signing import key_id, sign_manifest, verify_manifest
 from trainer.rollout import FAILURES, FleetWatch, RolloutConfig, RolloutDecision, StagedRollout
 
 _log = logging.getLogger(__name__)
@@ -292,8 +294,8 @@ class ChannelRegistry:
     def sha256(self, version: int) -> str:
         return self.manifest(version).sha256
 
-    def announce(self, trainer: str) -> Announce:
-        """The channel's whole state as the edges need it."""
+    def announce(self, trainer: str, *, ttl_s: float = 300.0) -> Announce:
+        """The channel's whole state as the edges need it, valid for ``ttl_s`` from now."""
         with self._lock:
             state = self.state
             active = self.active()
@@ -308,14 +310,51 @@ class ChannelRegistry:
                 sha256=self.manifest(active).sha256,
                 pins=pins,
                 activation=state.activation,
-                stamp_ns=self._clock_ns(),
+                stamp_ns=(now := self._clock_ns()),
                 trainer=trainer,
                 by_operator=state.active_by_operator,
                 staged=None
                 if staged is None
                 else StagedVersion(staged.version, self.sha256(staged.version), staged.robots),
                 recalled=state.recalled,
+                expires_ns=now + int(ttl_s * 1e9),
             )
+
+    def signed_announce(
+        self, trainer: str, *, ttl_s: float, chain: Sequence[bytes] = ()
+    ) -> SignedMessage:
+        """``announce`` signed with the trainer's key, with the key's rotation ``chain``."""
+        return sign_announce(self.announce(trainer, ttl_s=ttl_s), self._key, chain)
+
+    def resign_older(self) -> list[int]:
+        """Re-sign, with the current key, every version that an older trusted key signed (a
+        key rotation retires the old key on the edges, and they could no longer run those
+        versions: a rollback to one must still work). The weights and their sha256 stay."""
+        current = key_id(self._key.public_key())
+        resigned = []
+        with self._lock:
+            for version in self.versions():
+                manifest = self.manifest(version)
+                if manifest.signature is None or manifest.signature.split(":")[1] == current:
+                    continue
+                try:
+                    self.verify(version)  # an older key's signature must hold to be vouched for
+                except RegistryOpError as err:
+                    _log.warning("%s: not re-signing version %d: %s", self.channel, version, err)
+                    continue
+                signed = sign_manifest(manifest, self._key)
+                path = self.version_dir(version) / MANIFEST_FILE
+                replace_file(path, signed.model_dump_json(indent=2).encode())
+                self._manifests[version] = signed
+                resigned.append(version)
+        if resigned:
+            _log.warning(
+                "%s: re-signed versions %s (signed by an older key) with key %s",
+                self.channel,
+                resigned,
+                current,
+            )
+        return resigned
 
     def summary(self, version: int) -> VersionSummary:
         manifest = self.manifest(version)
@@ -703,11 +742,15 @@ class ModelRegistry:
         *,
         rollouts: Mapping[str, RolloutConfig] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        announce_ttl_s: float = 300.0,
+        key_rotations: Sequence[bytes] = (),
     ) -> None:
         self._channels = dict(channels)
         self.trainer = check_name(trainer, "trainer")
         self._rollouts = dict(rollouts or {})
         self._watch = FleetWatch(clock)
+        self._announce_ttl_s = announce_ttl_s
+        self._key_rotations = tuple(key_rotations)
 
     @property
     def channels(self) -> list[str]:
@@ -725,7 +768,13 @@ class ModelRegistry:
         return self._rollouts.get(channel, RolloutConfig())
 
     def announce(self, channel: str) -> Announce:
-        return self.channel(channel).announce(self.trainer)
+        return self.channel(channel).announce(self.trainer, ttl_s=self._announce_ttl_s)
+
+    def signed_announce(self, channel: str) -> SignedMessage:
+        """What goes on the wire: the announcement inside the trainer's signature."""
+        return self.channel(channel).signed_announce(
+            self.trainer, ttl_s=self._announce_ttl_s, chain=self._key_rotations
+        )
 
     def followers(self, channel: str) -> set[str]:
         """Robots heard following ``channel`` (their events named it) since the start."""
@@ -785,12 +834,13 @@ class ModelRegistry:
         return registry.halt(by=by, reason=decision.reason, version=version, robots=decision.robots)
 
     def handle(
-        self, channel: str, request: RegistryRequest
+        self, channel: str, request: RegistryRequest, *, by: str
     ) -> tuple[RegistryReply, AuditEntry | None]:
         """Run an operator's request: the channel's state after it, and the audited change
-        (None for queries and for requests that change nothing, like a repeated rollback)."""
+        (None for queries and for requests that change nothing, like a repeated rollback).
+        ``by``: who asked, as the caller established it (``common.wire.control``)."""
         registry = self.channel(channel)
-        by, reason, version = request.by, request.reason, request.version
+        reason, version = request.reason, request.version
         staged_before = registry.staged
         changed: AuditEntry | None = None
         if request.op == "rollback" and version is not None:

@@ -8,7 +8,7 @@ training:
   and then acknowledges, batching acks over ``ack_interval_s``.
 - rounds: one round at a time over all channels (``trainer.rounds``), when one is due;
   its RoundProgress is put on ``rt/models/{channel}/progress``.
-- announcer: puts every channel's Announce at once on any change and every
+- announcer: puts every channel's signed Announce at once on any change and every
   ``announce_interval_s`` (heartbeat; a restarted trainer republishes at start).
 - queries: answers announce, weights and registry queries from the inbox.
 - events: reads the robots' ModelEvents and liveliness, marks each refusal (a version a
@@ -31,6 +31,7 @@ from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import partial
+from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal, Self
 
@@ -42,9 +43,15 @@ from common.data.runlog import RunLog
 from common.perception.weights import ScanGeometry
 from common.wire import keys
 from common.wire.bus import encoding, open_session, put, session_identity
+from common.wire.control import (
+    AuthError,
+    RequestGuard,
+    check_rotation_chain,
+    load_operator_keys,
+)
 from common.wire.inbox import BoundedQueue, DropCounter
 from common.wire.messages import (
-    Announce,
+    MAX_LINK_BYTES,
     AuditEntry,
     FrameAck,
     Keyframe,
@@ -55,6 +62,7 @@ from common.wire.messages import (
     RegistryRequest,
     RigCache,
     RoundProgress,
+    SignedMessage,
     SimTruthMsg,
     WeightsBundle,
 )
@@ -94,9 +102,15 @@ def open_registry(
         )
     key = load_private_key(key_path)
     trusted = [load_public_key(p) for p in config.trusted_keys]
+    rotations = [_read_rotation(p) for p in config.key_rotations]
+    try:
+        check_rotation_chain(rotations, trusted, key.public_key())
+    except AuthError as err:
+        raise RegistryOpError(str(err)) from err
     channels: dict[str, ChannelRegistry] = {}
     for channel in config.channels:
         registry = ChannelRegistry(config.registry_dir, channel, key, trusted=trusted)
+        registry.resign_older()
         if registry.state.active is None:
             init_model = config.init_model_of(channel)
             if init_model is None:
@@ -106,7 +120,24 @@ def open_registry(
             registry.seed(init_model, by=config.name)
         channels[channel] = registry
     rollouts = {channel: config.rollout_of(channel) for channel in config.channels}
-    return ModelRegistry(channels, config.name, rollouts=rollouts, clock=clock)
+    return ModelRegistry(
+        channels,
+        config.name,
+        rollouts=rollouts,
+        clock=clock,
+        announce_ttl_s=config.announce_ttl_s,
+        key_rotations=rotations,
+    )
+
+
+def _read_rotation(path: Path) -> bytes:
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise RegistryOpError(f"cannot read key rotation {path}: {err}") from err
+    if len(data) > MAX_LINK_BYTES:
+        raise RegistryOpError(f"{path} ({len(data)} bytes) is not a key rotation")
+    return data
 
 
 @dataclass
@@ -155,6 +186,9 @@ class TrainerService:
         self._declared: list[Any] = []
         self._session: zenoh.Session | None = None
         self._registry: ModelRegistry | None = None
+        self._guard = RequestGuard(
+            load_operator_keys(config.operator_keys), max_age_s=config.request_max_age_s
+        )
         self._spool: Spool | None = None
         self._events: RunLog | None = None
         self._rounds: dict[str, _ChannelRounds] = {}
@@ -556,11 +590,11 @@ class TrainerService:
             return
         for channel in self.config.channels:
             try:
-                announce = self.registry.announce(channel)
+                announce = self.registry.signed_announce(channel)
             except RegistryOpError as err:
                 _log.error("cannot announce %s: %s", channel, err)
                 continue
-            put(session, keys.model_announce(channel), announce.encode(), Announce.ENCODING)
+            put(session, keys.model_announce(channel), announce.encode(), SignedMessage.ENCODING)
 
     def _publish_progress(self, progress: RoundProgress) -> None:
         session = self._session
@@ -583,6 +617,12 @@ class TrainerService:
             with query:
                 try:
                     self._answer(kind, query)
+                except AuthError as err:
+                    self.drops.drop("unauthorised_registry_request", str(err))
+                    query.reply_err(
+                        RegistryError(error=f"refused: {err}"[:2000]).encode(),
+                        encoding=encoding(RegistryError.ENCODING),
+                    )
                 except (RegistryOpError, MessageError, ValueError) as err:
                     self.drops.drop(f"bad_{kind}_query", str(err))
                     query.reply_err(
@@ -602,11 +642,10 @@ class TrainerService:
         key = str(query.key_expr)
         channel = keys.channel_of(key)
         if kind == "announce":
-            announce = self.registry.announce(channel)
             query.reply(
                 keys.model_announce(channel),
-                announce.encode(),
-                encoding=encoding(Announce.ENCODING),
+                self.registry.signed_announce(channel).encode(),
+                encoding=encoding(SignedMessage.ENCODING),
             )
         elif kind == "weights":
             version = keys.version_of(key)
@@ -618,7 +657,8 @@ class TrainerService:
             )  # replies block when congested; their priority is the querier's (its get)
         else:
             request = RegistryRequest.from_parameters_text(str(query.parameters))
-            reply, entry = self.registry.handle(channel, request)
+            by = self._operator_of(request, channel)
+            reply, entry = self.registry.handle(channel, request, by=by)
             if entry is not None:
                 self._event(
                     "activation", {"channel": channel, **_AUDIT.dump_python(entry, mode="json")}
@@ -629,6 +669,12 @@ class TrainerService:
                 reply.encode(),
                 encoding=encoding(RegistryReply.ENCODING),
             )
+
+    def _operator_of(self, request: RegistryRequest, channel: str) -> str:
+        """Who asks: the operator whose allow-listed key signed a mutation, else anyone."""
+        if not request.mutates:
+            return "anyone"
+        return self._guard.check(request, channel)
 
     # ------------------------------------------------------------ robots' events
 

@@ -51,6 +51,26 @@ class TrainerServiceConfig(BaseModel):
     trusted_keys: tuple[Path, ...] = Field(
         default=(), description="older trainer public keys whose versions may be rolled back to"
     )
+    key_rotations: tuple[Path, ...] = Field(
+        default=(),
+        description="key rotations (`trainer-service --rotate-key`), oldest first: sent with "
+        "every announcement, so that edges trusting an old key learn the signing key",
+    )
+    operator_keys: tuple[Path, ...] = Field(
+        default=(),
+        description="operators' public keys (PEM) allowed to change the registry (rollback, "
+        "pin, unpin, promote, halt); a file's stem names its operator in the audit log; "
+        "none: no changes at all",
+    )
+    request_max_age_s: float = Field(
+        default=60.0, gt=0.0, le=3600.0, description="a signed registry request's lifetime"
+    )
+    announce_ttl_s: float = Field(
+        default=300.0,
+        gt=0.0,
+        description="an announcement expires this long after it was signed (edges' clocks "
+        "must agree with the trainer's within it)",
+    )
     init_model: Path | None = Field(
         default=None, description="weights directory that seeds a channel without versions"
     )

@@ -9,7 +9,8 @@ close the session.
 Offline: ``--replay FILES...`` trains rounds from recorded edge logs, spool files or any
 dataset file into the registry, without a network. ``--generate-key DIR`` writes the
 trainer's Ed25519 key pair (``DIR/trainer.key``, 0600, and ``DIR/trainer.pub`` for the
-edges' ``trusted_keys``) and exits.
+edges' ``trusted_keys``) and exits; ``--rotate-key OLD_KEY NEW_PUB OUT`` writes the record
+by which the old key hands over to a new one (``common.wire.control``) and exits.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ from common.data.mcaplog import DatasetError
 from common.data.ros.topics import TopicMapping, add_topic_arguments, mapping_from_args
 from common.data.runlog import RunLog
 from common.shutdown import stop_on_signals
-from common.wire.signing import SigningKeyError, write_keypair
+from common.wire.control import sign_rotation
+from common.wire.signing import SigningKeyError, load_private_key, load_public_key, write_keypair
 from trainer.lidars import report_selection, select_lidar
 from trainer.rounds import ChannelTrainer, RoundResult, active_teacher, replay_rounds
 from trainer.service import TrainerService, open_registry
@@ -110,6 +112,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--channel", action="append", help="a model channel to serve (repeatable)")
     p.add_argument("--data-dir", type=Path, help="registry, spool and logs go here")
     p.add_argument("--signing-key", type=Path, help="Ed25519 private key (PEM)")
+    p.add_argument(
+        "--operator-key",
+        type=Path,
+        nargs="+",
+        metavar="PUB",
+        help="operators' public keys allowed to change the registry (operator_keys)",
+    )
     p.add_argument("--init-model", type=Path, help="weights directory seeding a new channel")
     p.add_argument("--connect", nargs="+", metavar="ENDPOINT", help="e.g. tcp/10.0.0.1:7447")
     p.add_argument("--listen", nargs="+", metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447")
@@ -123,6 +132,14 @@ def parser() -> argparse.ArgumentParser:
         help="train offline on rangeteach MCAP files, rosbag2 or ROS 1 bags",
     )
     p.add_argument("--generate-key", type=Path, metavar="DIR", help="write a key pair, exit")
+    p.add_argument(
+        "--rotate-key",
+        nargs=3,
+        type=Path,
+        metavar=("OLD_KEY", "NEW_PUB", "OUT"),
+        help="write OUT: the old private key hands over to the new public key (list OUT in "
+        "key_rotations, sign with the new key, keep the old .pub in trusted_keys), exit",
+    )
     add_topic_arguments(p)
     return p
 
@@ -133,6 +150,7 @@ def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "channels": args.channel,
         "data_dir": args.data_dir,
         "signing_key": args.signing_key,
+        "operator_keys": args.operator_key,
         "init_model": args.init_model,
         "device": args.device,
         "zenoh.connect": args.connect,
@@ -153,6 +171,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         print(f"wrote {private} (keep it secret) and {public} (give it to the edges)")
         return 0
+    if args.rotate_key is not None:
+        return _rotate_key(*args.rotate_key)
     try:
         config = load_config(
             TrainerServiceConfig, path=args.config, env_prefix=ENV_PREFIX, cli=cli_overrides(args)
@@ -168,6 +188,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (SigningKeyError, ValueError, OSError, DatasetError) as err:
         print(f"trainer-service: {err}", file=sys.stderr)
         return 2
+
+
+def _rotate_key(old: Path, new: Path, out: Path) -> int:
+    try:
+        link = sign_rotation(load_private_key(old), load_public_key(new))
+        with out.open("xb") as f:  # never replace a record an edge may already hold
+            f.write(link)
+    except (FileExistsError, OSError, ValueError) as err:
+        print(f"trainer-service: {err}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {out}: list it in key_rotations, set signing_key to {new.with_suffix('.key')} "
+        f"and add {old.with_suffix('.pub')} to trusted_keys"
+    )
+    return 0
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ class CutoutParams(BaseModel):
     fixed: bool = True
     window_width: float = Field(1.0, gt=0.0)
     window_depth: float = Field(0.5, gt=0.0)
-    num_cutout_pts: int = Field(56, ge=2)
+    num_cutout_pts: int = Field(56, ge=2, le=512)  # a manifest's: bounded
     padding_val: float = PADDING
     area_mode: bool = True
 

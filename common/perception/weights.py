@@ -65,7 +65,7 @@ class ScanGeometry(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    beams: int = Field(ge=2)
+    beams: int = Field(ge=2, le=1 << 16)
     angle_min: float = Field(ge=-2 * math.pi, le=2 * math.pi)
     angle_increment: float = Field(gt=0.0)
     fov: float = Field(gt=0.0, le=2 * math.pi + 1e-6)
@@ -117,7 +117,7 @@ class ModelInfo(BaseModel):
     arch: ArchConfig
     cutout: CutoutParams = CutoutParams()
     # DROW3 stacks the newest T scans; DR-SPAAM was trained on sequences of T and streams.
-    num_scans: int = Field(default=1, ge=1)
+    num_scans: int = Field(default=1, ge=1, le=64)  # bounded: each is a scan kept in memory
     # SPEC section 1: the released networks saw beams clockwise (the DROW frame): "cw".
     beam_order: BeamOrder
     scan_geometry: ScanGeometry | None = None  # None: not tied to one sensor

@@ -5,11 +5,15 @@ Each action is one Zenoh query on ``rt/models/{channel}/registry``
 channel's whole state or a clear error. A rollback or pin is a new audited activation on
 the trainer; the edges follow its announcement. ``promote`` and ``halt`` end a staged
 rollout before its canary robots' health does: its version becomes active for all, or its
-canaries go back to the active version.
+canaries go back to the active version. Every action but ``list`` and ``show`` is signed
+with the operator's key (``--key``; ``rangeteach models new-key`` makes one), whose public
+half the trainer must list in ``operator_keys``: the audit log names that key.
 
+    rangeteach models new-key alice --dir ~/.rangeteach
     rangeteach models list --channel site-a --connect tcp/10.0.0.1:7447
-    rangeteach models rollback --channel site-a --version 3 --by alice --reason "misses kids"
-    rangeteach models halt --channel site-a --by alice --reason "r7 bumps into carts"
+    rangeteach models rollback --channel site-a --version 3 --key ~/.rangeteach/alice.key \
+        --reason "misses kids"
+    rangeteach models halt --channel site-a --key ~/.rangeteach/alice.key --reason "r7 bumps"
 """
 
 from __future__ import annotations
@@ -24,7 +28,9 @@ import orjson
 import zenoh
 
 from common.wire.bus import ZenohSettings, open_session
+from common.wire.control import sign_request
 from common.wire.messages import (
+    MUTATIONS,
     AuditEntry,
     RegistryReply,
     RegistryRequest,
@@ -32,6 +38,7 @@ from common.wire.messages import (
     VersionSummary,
 )
 from common.wire.registry_client import RegistryQueryError, query_registry
+from common.wire.signing import load_private_key, write_keypair
 
 ACTIONS = ("list", "show", "rollback", "pin", "unpin", "promote", "halt")
 SHOWN_METRICS = ("AP0.5", "pseudo_AP0.5")
@@ -149,7 +156,13 @@ def register_registry_actions(actions: Any) -> None:
             help="promote, halt: only if this is the staged version",
         )
         parser.add_argument("--robot", required=action in ("pin", "unpin"))
-        parser.add_argument("--by", default="anonymous", help="who asks (goes to the audit log)")
+        if action in MUTATIONS:
+            parser.add_argument(
+                "--key",
+                type=Path,
+                required=True,
+                help="your Ed25519 private key (PEM): it signs the request, the audit names it",
+            )
         parser.add_argument("--reason", default="", help="why (goes to the audit log)")
         where = parser.add_mutually_exclusive_group()
         where.add_argument("--connect", metavar="ENDPOINT", help="e.g. tcp/10.0.0.1:7447")
@@ -157,19 +170,29 @@ def register_registry_actions(actions: Any) -> None:
         parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait")
         parser.add_argument("--json", action="store_true", help="print the reply as JSON")
         parser.set_defaults(run=_run, registry_op=action)
+    keygen = actions.add_parser("new-key", help="write an operator key pair NAME.key, NAME.pub")
+    keygen.add_argument("name", help="the operator's name: the trainer's audit log shows it")
+    keygen.add_argument("--dir", type=Path, required=True, help="where to write the pair")
+    keygen.set_defaults(run=_new_key)
+
+
+def _new_key(args: argparse.Namespace) -> int:
+    private, public = write_keypair(args.dir, args.name)
+    print(
+        f"wrote {private} (keep it private) and {public} (list it in the trainer's operator_keys)"
+    )
+    return 0
 
 
 def _run(args: argparse.Namespace) -> int:
     try:
         request = RegistryRequest(
-            op=args.registry_op,
-            version=args.version,
-            robot=args.robot,
-            by=args.by,
-            reason=args.reason,
+            op=args.registry_op, version=args.version, robot=args.robot, reason=args.reason
         )
     except ValueError as err:
         raise RegistryQueryError(f"bad request: {err}") from err
+    if request.mutates:
+        request = sign_request(request, args.channel, load_private_key(args.key))
     try:
         session = open_session(zenoh_settings(args.connect, args.zenoh_config))
     except zenoh.ZError as err:

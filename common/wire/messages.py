@@ -73,9 +73,10 @@ _FRAMING = struct.Struct("<4sHI")
 _LENGTH = struct.Struct("<I")  # of a later part, where a message has more than two
 _KEYFRAME_MAGIC = b"RTKF"
 _BUNDLE_MAGIC = b"RTWB"
+_SIGNED_MAGIC = b"RTSG"
 _KEYFRAME_FIELDS = frozenset({"robot", "boot", "seq", "rig", "boxes", "odometry", "truth"})
 _JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
-_DIGITS = re.compile(r"[0-9]{1,18}")
+_STAMP_DIGITS = re.compile(r"[0-9]{1,19}")  # nanoseconds until the year 2262
 _T = TypeVar("_T")
 
 
@@ -737,10 +738,20 @@ class Announce(_JsonMessage):
     Version 3 added ``staged`` (a round's version that only the canary robots it names run
     until it is promoted to all) and ``recalled`` (the canaries of a halted rollout: they
     go back to the active version at once, as they ran it before the staged one).
+
+    Version 4 added ``expires_ns``: after it an edge ignores the announcement (a replayed
+    old state cannot steer an edge that has none of its own). From version 4 on an
+    announcement travels only inside a ``SignedMessage`` of the trainer's key
+    (``common.wire.control``).
     """
 
-    VERSION: ClassVar[int] = 3
-    ADDED_IN: ClassVar[Mapping[str, int]] = {"by_operator": 2, "staged": 3, "recalled": 3}
+    VERSION: ClassVar[int] = 4
+    ADDED_IN: ClassVar[Mapping[str, int]] = {
+        "by_operator": 2,
+        "staged": 3,
+        "recalled": 3,
+        "expires_ns": 4,
+    }
     ENCODING: ClassVar[str] = _encoding(_JSON, "Announce", VERSION)
 
     channel: ChannelName
@@ -753,6 +764,7 @@ class Announce(_JsonMessage):
     by_operator: bool = False
     staged: StagedVersion | None = None
     recalled: tuple[RobotName, ...] = ()
+    expires_ns: Stamp | None = None  # None: an announcement of before version 4
 
     def wanted(self, robot: str) -> tuple[int, str]:
         """(version, sha256) that ``robot`` must run: its pin if any, else the staged version
@@ -934,6 +946,86 @@ class WeightsBundle:
         _check_size("ONNX file", len(self.onnx or b""), MAX_ONNX_BYTES)
 
 
+# ---------------------------------------------------------------- signed messages
+
+MAX_SIGNED_BODY_BYTES = 256 * 1024  # an announcement of a large fleet is tens of kB
+MAX_SIGNATURE_TEXT = 128
+MAX_CHAIN_LINKS = 8
+MAX_LINK_BYTES = 1024
+
+
+@dataclasses.dataclass(frozen=True)
+class SignedMessage:
+    """A message's exact bytes with an Ed25519 signature over them and, optionally, the
+    chain of key rotations that leads from a key the receiver trusts to the signer.
+
+    Layout: b"RTSG", u16 version, u32 length of the signature (ASCII
+    ``ed25519:<key id>:<base64>``), the signature, then the body (u32 length and bytes),
+    then each link of the chain (u32 length and bytes: an encoded ``SignedMessage`` whose
+    body is a ``KeyRotation``). Decoding checks only the framing and the sizes: the
+    receiver verifies the signature before it decodes the body (``common.wire.control``).
+    """
+
+    ENCODING: ClassVar[str] = _encoding(_BINARY, "SignedMessage")
+
+    body: bytes
+    signature: str
+    chain: tuple[bytes, ...] = ()
+
+    def encode(self) -> bytes:
+        with _decoding("SignedMessage"):
+            signature = self.signature.encode("ascii")
+            self._check(len(signature))
+            rest = _length_prefixed(self.body) + b"".join(map(_length_prefixed, self.chain))
+            return _frame_binary(_SIGNED_MAGIC, signature, rest)
+
+    @classmethod
+    def decode(cls, data: object) -> Self:
+        with _decoding("SignedMessage"):
+            signature, rest = _unframe_binary(data, _SIGNED_MAGIC)
+            _check_size("signature", len(signature), MAX_SIGNATURE_TEXT)
+            body, rest = _split_length_prefixed(rest, "body", MAX_SIGNED_BODY_BYTES)
+            chain: list[bytes] = []
+            while rest:
+                if len(chain) == MAX_CHAIN_LINKS:
+                    raise MessageError(f"more than {MAX_CHAIN_LINKS} key rotations")
+                link, rest = _split_length_prefixed(rest, "key rotation", MAX_LINK_BYTES)
+                chain.append(link)
+            try:
+                text = signature.decode("ascii")
+            except UnicodeDecodeError:
+                raise MessageError("the signature is not ASCII") from None
+            message = cls(body, text, tuple(chain))
+            message._check(len(signature))
+            return message
+
+    def _check(self, signature_bytes: int) -> None:
+        _check_size("signature", signature_bytes, MAX_SIGNATURE_TEXT)
+        _check_size("body", len(self.body), MAX_SIGNED_BODY_BYTES)
+        if len(self.chain) > MAX_CHAIN_LINKS:
+            raise MessageError(f"more than {MAX_CHAIN_LINKS} key rotations")
+        for link in self.chain:
+            _check_size("key rotation", len(link), MAX_LINK_BYTES)
+
+
+KeyId = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{16}$")]
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class KeyRotation(_JsonMessage):
+    """The trainer's signing key ``old_key`` hands over to ``new_key`` (the raw 32-byte
+    Ed25519 public key, base64): the body of a ``SignedMessage`` signed by the old key. An
+    edge that trusts the old key trusts the new one from then on, and the old one no more.
+    """
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "KeyRotation")
+
+    old_key: KeyId
+    new_key: Annotated[str, StringConstraints(min_length=44, max_length=44)]
+    stamp_ns: Stamp
+    reason: Text = ""
+
+
 # ---------------------------------------------------------------- registry queries
 
 RegistryOp = Literal["list", "show", "rollback", "pin", "unpin", "promote", "halt"]
@@ -945,6 +1037,8 @@ AuditAction = Literal["activate", "rollback", "pin", "unpin", "refused", "stage"
 _AUDIT_ACTIONS_V2 = frozenset({"activate", "rollback", "pin", "unpin", "refused"})
 _NEEDS_VERSION = frozenset({"show", "rollback", "pin"})
 _NEEDS_ROBOT = frozenset({"pin", "unpin"})
+MUTATIONS: frozenset[str] = frozenset({"rollback", "pin", "unpin", "promote", "halt"})
+_SIGNED_FIELDS = ("op", "version", "robot", "reason", "nonce", "stamp_ns")
 
 
 class RegistryRequest(BaseModel):
@@ -953,6 +1047,11 @@ class RegistryRequest(BaseModel):
     ``promote`` and ``halt`` act on the channel's staged rollout; with ``version``, only if
     that is the staged version (so that an operator never promotes one staged after they
     looked).
+
+    A mutation (``MUTATIONS``) carries ``nonce``, ``stamp_ns`` and the operator's
+    ``signature`` over ``signed_payload(channel)``; the trainer checks them and writes the
+    key that signed as the audit entry's ``by`` (``common.wire.control``). ``list`` and
+    ``show`` need none.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -960,8 +1059,20 @@ class RegistryRequest(BaseModel):
     op: RegistryOp
     version: Version | None = None
     robot: RobotName | None = None
-    by: Annotated[str, StringConstraints(min_length=1, max_length=64)] = "anonymous"
     reason: Annotated[str, StringConstraints(max_length=500)] = ""
+    nonce: Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{32}$")] | None = None
+    stamp_ns: Stamp | None = None
+    signature: Annotated[str, StringConstraints(max_length=MAX_SIGNATURE_TEXT)] | None = None
+
+    @property
+    def mutates(self) -> bool:
+        return self.op in MUTATIONS
+
+    def signed_payload(self, channel: str) -> bytes:
+        """What the operator signs: the channel and every field but the signature, as
+        canonical JSON (so that a request cannot be moved to another channel)."""
+        fields = {k: getattr(self, k) for k in _SIGNED_FIELDS}
+        return orjson.dumps({"channel": channel, **fields}, option=orjson.OPT_SORT_KEYS)
 
     @model_validator(mode="after")
     def _arguments_of_op(self) -> Self:
@@ -980,8 +1091,9 @@ class RegistryRequest(BaseModel):
             unknown = raw.keys() - cls.model_fields.keys()
             if unknown:
                 raise MessageError(f"unknown parameters {sorted(unknown)}")
-            if "version" in raw and not _DIGITS.fullmatch(raw["version"]):
-                raise MessageError(f"version {raw['version']!r} is not a non-negative integer")
+            for number in ("version", "stamp_ns"):
+                if number in raw and not _STAMP_DIGITS.fullmatch(raw[number]):
+                    raise MessageError(f"{number} {raw[number]!r} is not a non-negative integer")
             return cls.model_validate(raw)
 
     @classmethod
@@ -995,7 +1107,7 @@ class RegistryRequest(BaseModel):
             return cls.from_parameters((k, v) for k, _, v in pairs)
 
     def to_parameters(self) -> str:
-        """``op=rollback;version=2;by=alice``: zenoh's ``;``-separated pairs, values quoted."""
+        """``op=rollback;version=2;reason=...``: zenoh's ``;``-separated pairs, values quoted."""
         values = self.model_dump(exclude_none=True, exclude_defaults=True)
         values["op"] = self.op
         order = [k for k in type(self).model_fields if k in values]

@@ -1,11 +1,17 @@
-"""Ed25519 signatures over weights manifests: the trainer signs, the edge verifies.
+"""Ed25519 signatures: keys, signing and verifying bytes, and weights manifests.
 
-The manifest's sha256 covers the weights file and the signature covers the manifest, so
-together they cover both. The signed bytes are ``signing_payload``: the manifest as
-canonical JSON (sorted keys, compact) with ``signature`` set to null, which is the same for
-a manifest and for that manifest parsed back from its JSON. A signature reads
-``ed25519:<key id>:<base64 of 64 bytes>``; the key id is the first 16 hex digits of the
-sha256 of the raw public key, so a verifier names the key it does not trust.
+A signature reads ``ed25519:<key id>:<base64 of 64 bytes>``; the key id is the first 16 hex
+digits of the sha256 of the raw public key, so a verifier names the key it does not trust.
+``sign_bytes`` and ``verify_bytes`` sign and check exact bytes (the trainer's announcements,
+an operator's registry requests: ``common.wire.control``).
+
+A weights manifest carries its own signature: the manifest's sha256 covers the weights file
+and the signature covers the manifest, so together they cover both. The signed bytes are
+``signing_payload``: the manifest as canonical JSON (sorted keys, compact) with
+``signature`` set to null, which is the same for a manifest and for that manifest parsed
+back from its JSON. ``verify_manifest_bytes`` checks them on the received JSON before the
+manifest is validated as one, so that nothing an attacker wrote reaches the manifest's
+parser or the network's builder.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ import binascii
 import hashlib
 import os
 import stat
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import orjson
@@ -24,7 +30,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from common.names import check_name
-from common.perception.weights import Manifest, WeightsError
+from common.perception.weights import Manifest, WeightsError, parse_manifest
 
 SCHEME = "ed25519"
 PRIVATE_SUFFIX = ".key"
@@ -34,6 +40,10 @@ _SIGNATURE_BYTES = 64
 
 class SigningKeyError(ValueError):
     """A key file that cannot be used: unreadable, not an Ed25519 key, or too open."""
+
+
+class SignatureError(ValueError):
+    """Bytes whose signature does not hold: none, malformed, by an unknown key, or wrong."""
 
 
 def generate_keypair() -> tuple[bytes, bytes]:
@@ -111,53 +121,105 @@ def _stat(path: Path) -> os.stat_result:
 
 def key_id(public_key: Ed25519PublicKey) -> str:
     """16 hex digits of sha256 over the raw 32-byte public key."""
-    raw = public_key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
-    return hashlib.sha256(raw).hexdigest()[:16]
+    return hashlib.sha256(raw_public_key(public_key)).hexdigest()[:16]
+
+
+def trust_map(keys: Sequence[Ed25519PublicKey]) -> dict[str, Ed25519PublicKey]:
+    """``{key id: key}``: how a verifier looks up the signer a signature names."""
+    return {key_id(k): k for k in keys}
+
+
+def raw_public_key(key: Ed25519PublicKey) -> bytes:
+    return key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+
+
+def public_key_from_raw(raw: bytes) -> Ed25519PublicKey:
+    """The key of 32 raw bytes; SignatureError for anything else."""
+    if len(raw) != 32:
+        raise SignatureError(f"a public key is 32 bytes, not {len(raw)}")
+    return Ed25519PublicKey.from_public_bytes(raw)
+
+
+def sign_bytes(payload: bytes, key: Ed25519PrivateKey) -> str:
+    """``ed25519:<key id>:<base64>`` over exactly ``payload``."""
+    signature = base64.b64encode(key.sign(payload)).decode("ascii")
+    return f"{SCHEME}:{key_id(key.public_key())}:{signature}"
+
+
+def verify_bytes(
+    signature: str | None, payload: bytes, trusted: Mapping[str, Ed25519PublicKey]
+) -> str:
+    """The id of the trusted key that signed ``payload``; SignatureError saying why not."""
+    if signature is None:
+        raise SignatureError("unsigned")
+    scheme, signer, raw = _parse_signature(signature)
+    if scheme != SCHEME:
+        raise SignatureError(f"bad signature: scheme {scheme!r} is not {SCHEME!r}")
+    key = trusted.get(signer)
+    if key is None:
+        raise SignatureError(f"signed by unknown key {signer} (trusted: {sorted(trusted)})")
+    try:
+        key.verify(raw, payload)
+    except InvalidSignature:
+        raise SignatureError(f"bad signature by key {signer}: changed after signing") from None
+    return signer
 
 
 def signing_payload(manifest: Manifest) -> bytes:
     """The bytes a signature covers: canonical JSON of the manifest with signature=None."""
-    fields = manifest.model_dump(mode="json")
-    fields["signature"] = None
+    return _canonical_manifest(manifest.model_dump(mode="json"))
+
+
+def _canonical_manifest(fields: dict[str, object]) -> bytes:
+    fields = {**fields, "signature": None}
     return orjson.dumps(fields, option=orjson.OPT_SORT_KEYS)
 
 
 def sign_manifest(manifest: Manifest, key: Ed25519PrivateKey) -> Manifest:
     """``manifest`` with ``signature`` set (any previous signature is replaced)."""
-    signature = base64.b64encode(key.sign(signing_payload(manifest))).decode("ascii")
-    return manifest.model_copy(
-        update={"signature": f"{SCHEME}:{key_id(key.public_key())}:{signature}"}
-    )
+    return manifest.model_copy(update={"signature": sign_bytes(signing_payload(manifest), key)})
 
 
 def verify_manifest(manifest: Manifest, trusted: Sequence[Ed25519PublicKey]) -> None:
     """Return if a trusted key signed ``manifest``; else WeightsError saying why not."""
     if manifest.signature is None:
         raise WeightsError("unsigned manifest: the edge accepts only signed weights")
-    scheme, signer, signature = _parse_signature(manifest.signature)
-    if scheme != SCHEME:
-        raise WeightsError(f"bad signature: scheme {scheme!r} is not {SCHEME!r}")
-    keys = {key_id(k): k for k in trusted}
-    if signer not in keys:
-        raise WeightsError(f"signed by unknown key {signer} (trusted: {sorted(keys)})")
     try:
-        keys[signer].verify(signature, signing_payload(manifest))
-    except InvalidSignature:
-        raise WeightsError(
-            f"bad signature by key {signer}: the manifest was changed after signing"
-        ) from None
+        verify_bytes(manifest.signature, signing_payload(manifest), trust_map(trusted))
+    except SignatureError as err:
+        raise WeightsError(f"manifest: {err}") from None
+
+
+def verify_manifest_bytes(data: bytes, trusted: Sequence[Ed25519PublicKey]) -> Manifest:
+    """The manifest of ``data`` (manifest.json as received) once a trusted key is known to
+    have signed it; WeightsError otherwise. Only the JSON syntax is read before the
+    signature is checked: the manifest's fields are validated after."""
+    try:
+        raw = orjson.loads(data)
+    except orjson.JSONDecodeError as err:
+        raise WeightsError(f"manifest is not JSON: {err}") from None
+    if not isinstance(raw, dict):
+        raise WeightsError("manifest must be a JSON object")
+    signature = raw.get("signature")
+    if not isinstance(signature, str):
+        raise WeightsError("unsigned manifest: the edge accepts only signed weights")
+    try:
+        verify_bytes(signature, _canonical_manifest(raw), trust_map(trusted))
+    except SignatureError as err:
+        raise WeightsError(f"manifest: {err}") from None
+    return parse_manifest(data)  # its models forbid fields this release does not know
 
 
 def _parse_signature(text: str) -> tuple[str, str, bytes]:
     parts = text.split(":")
     if len(parts) != 3:
-        raise WeightsError("bad signature: expected 'ed25519:<key id>:<base64>'")
+        raise SignatureError("bad signature: expected 'ed25519:<key id>:<base64>'")
     try:
         signature = base64.b64decode(parts[2], validate=True)
     except (binascii.Error, ValueError):
-        raise WeightsError("bad signature: not base64") from None
+        raise SignatureError("bad signature: not base64") from None
     if len(signature) != _SIGNATURE_BYTES:
-        raise WeightsError(f"bad signature: {len(signature)} bytes, expected {_SIGNATURE_BYTES}")
+        raise SignatureError(f"bad signature: {len(signature)} bytes, expected {_SIGNATURE_BYTES}")
     return parts[0], parts[1], signature
 
 

@@ -22,8 +22,8 @@ def signing_keys(tmp_path_factory: pytest.TempPathFactory) -> Keys:
 
 
 @pytest.fixture
-def trainer(zenoh_link: ZenohLink) -> Iterator[StubTrainer]:
+def trainer(zenoh_link: ZenohLink, signing_keys: Keys) -> Iterator[StubTrainer]:
     with zenoh.open(bus.zenoh_config(zenoh_link.listener)) as session:
-        test_trainer = StubTrainer(session)
+        test_trainer = StubTrainer(session, signing_keys.trainer)
         yield test_trainer
         test_trainer.close()

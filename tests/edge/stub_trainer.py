@@ -1,7 +1,8 @@
 """What the edge tests talk to: a stub trainer on a real Zenoh session, the keys, the config.
 
-The stub serves an Announce and WeightsBundles from queryables, puts announcements, and
-records what the edge publishes (events, detections, keyframes).
+The stub serves an Announce (signed with its key, as trainer-service signs) and
+WeightsBundles from queryables, puts announcements, and records what the edge publishes
+(events, detections, keyframes).
 """
 
 from __future__ import annotations
@@ -15,12 +16,14 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from common.wire import bus, keys
+from common.wire.control import sign_announce
 from common.wire.messages import (
     Announce,
     DetectionsMsg,
     FrameAck,
     Keyframe,
     ModelEvent,
+    SignedMessage,
     StagedVersion,
     WeightsBundle,
 )
@@ -35,9 +38,13 @@ CHANNEL = "test"
 class StubTrainer:
     """Serves one channel like trainer-service does and records what the edge sends."""
 
-    def __init__(self, session: zenoh.Session, name: str = "test-trainer") -> None:
+    def __init__(
+        self, session: zenoh.Session, key: Ed25519PrivateKey, name: str = "test-trainer"
+    ) -> None:
         self.session = session
+        self.key = key
         self.name = name
+        self.chain: tuple[bytes, ...] = ()  # key rotations sent with every announcement
         self.bundles: dict[int, bytes] = {}
         self.state: Announce | None = None
         self.announce_queries = 0
@@ -71,6 +78,7 @@ class StubTrainer:
         by_operator: bool = False,
         staged: StagedVersion | None = None,
         recalled: tuple[str, ...] = (),
+        ttl_s: float = 300.0,
     ) -> None:
         """A new channel state: ``version`` active (an operator's rollback if ``by_operator``),
         ``staged`` on its canaries, the canaries of a halted rollout ``recalled``."""
@@ -85,8 +93,15 @@ class StubTrainer:
             by_operator=by_operator,
             staged=staged,
             recalled=recalled,
+            expires_ns=time.time_ns() + int(ttl_s * 1e9),
         )
-        bus.put(self.session, keys.model_announce(CHANNEL), self.state.encode(), Announce.ENCODING)
+        bus.put(
+            self.session, keys.model_announce(CHANNEL), self.signed_state(), SignedMessage.ENCODING
+        )
+
+    def signed_state(self) -> bytes:
+        assert self.state is not None
+        return sign_announce(self.state, self.key, self.chain).encode()
 
     def ack(self, boot: str, seqs: tuple[int, ...]) -> None:
         ack = FrameAck(robot=ROBOT, boot=boot, seqs=seqs)
@@ -99,7 +114,7 @@ class StubTrainer:
         with query:
             self.announce_queries += 1
             if self.state is not None:
-                query.reply(keys.model_announce(CHANNEL), self.state.encode())
+                query.reply(keys.model_announce(CHANNEL), self.signed_state())
 
     def _on_weights_query(self, query: zenoh.Query) -> None:
         with query:

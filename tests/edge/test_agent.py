@@ -69,7 +69,7 @@ def test_swaps_to_a_new_signed_version_without_missing_a_scan_then_restarts_from
         open_source(config.source) as source,
         bus.open_session(config.zenoh) as session,
     ):
-        trainer = StubTrainer(trainer_session)
+        trainer = StubTrainer(trainer_session, signing_keys.trainer)
         trainer.serve(1, v1)
         with EdgeAgent(config, session, source) as agent:
             assert wait_until(lambda: versions_seen(trainer, None) >= 3, 20)
@@ -77,7 +77,7 @@ def test_swaps_to_a_new_signed_version_without_missing_a_scan_then_restarts_from
             trainer.announce(1, v1.sha256)
             assert wait_until(lambda: versions_seen(trainer, 1) >= 3, 20)
             # A trainer that appears (a restarted one, say) is told what runs here.
-            appeared = StubTrainer(trainer_session, name="restarted")
+            appeared = StubTrainer(trainer_session, signing_keys.trainer, name="restarted")
             assert wait_until(lambda: bool(trainer.events_of("running")), 10)
             appeared.close()
         stats = agent.stats()
@@ -130,7 +130,7 @@ def test_tracks_of_every_detected_scan_are_published_and_logged_in_the_scans_fra
     )
     heard: list[bytes] = []
     with zenoh.open(bus.zenoh_config(zenoh_link.listener)) as trainer_session:
-        trainer = StubTrainer(trainer_session)
+        trainer = StubTrainer(trainer_session, signing_keys.trainer)
         tracks_sub = trainer_session.declare_subscriber(
             keys.robot_tracks(ROBOT), lambda sample: heard.append(sample.payload.to_bytes())
         )
@@ -213,15 +213,17 @@ def reply_garbage(query: zenoh.Query) -> None:
         query.reply(keys.model_announce(CHANNEL), b"{not json")
 
 
-def test_bad_weights_and_garbage_are_refused_while_detections_continue(
+def test_bad_weights_and_garbage_never_run_while_detections_continue(
     tmp_path: Path, zenoh_link: ZenohLink, trainer: StubTrainer, signing_keys: Keys
 ) -> None:
     key, rogue = signing_keys.trainer, signing_keys.rogue
     other_lidar = ScanGeometry.of_lidar(drow_like().rig.lidar)  # 450 beams, not the robot's 400
+    # Bytes that are not the announced version's may be a rogue replier's: fetched again
+    # later, never refused. Signed, genuine bytes that cannot run here are refused.
     offers = {
-        2: (corrupted(tiny_model(2, key)), "refused", "sha256"),
-        3: (tiny_model(3, None), "refused", "unsigned"),
-        4: (tiny_model(4, rogue), "refused", "unknown key"),
+        2: (corrupted(tiny_model(2, key)), "fetch_failed", "the manifest is of weights"),
+        3: (tiny_model(3, None), "fetch_failed", "unsigned"),
+        4: (tiny_model(4, rogue), "fetch_failed", "unknown key"),
         5: (tiny_model(5, key, geometry=other_lidar), "refused", "450 beams"),
         6: (tiny_model(6, key, poisoned=True), "fallback", "non-finite detections"),
     }
@@ -243,7 +245,9 @@ def test_bad_weights_and_garbage_are_refused_while_detections_continue(
             assert wait_until(partial(has_event_about, trainer, version), 10)
             assert trainer.events[-1].kind == kind and reason in trainer.events[-1].reason
         trainer.announce(7, "0" * 64)
-        assert wait_until(lambda: bool(trainer.events_of("fetch_failed")), 10)
+        assert wait_until(
+            lambda: any(e.version == 7 for e in trainer.events_of("fetch_failed")), 10
+        )
         for key_expr in (keys.model_announce(CHANNEL), keys.robot_acks(ROBOT)):
             trainer.session.put(key_expr, b"\x00 not a message")
         seen = len(trainer.detections)
@@ -258,11 +262,12 @@ def test_bad_weights_and_garbage_are_refused_while_detections_continue(
     assert stats.scans_taken == stats.scans_detected  # v6's scan was redone by the initial model
     assert stats.detector_errors == 1 and stats.swaps == 1
     assert stats.drops["garbage_weights_reply"] == 2  # first try and one retry
+    assert stats.drops["forged_weights_reply"] == 3  # versions 2, 3 and 4
     assert [e.kind for e in trainer.events].count("activated") == 0
     assert ModelCache(config.cache_dir).versions() == []  # refused weights never stored
 
 
-def test_the_onnx_file_travels_signed_and_runs_and_a_tampered_one_is_refused(
+def test_the_onnx_file_travels_signed_and_runs_and_a_tampered_one_never_runs(
     tmp_path: Path, zenoh_link: ZenohLink, trainer: StubTrainer, signing_keys: Keys
 ) -> None:
     key = signing_keys.trainer
@@ -291,12 +296,15 @@ def test_the_onnx_file_travels_signed_and_runs_and_a_tampered_one_is_refused(
         for version, (model, reason) in offers.items():
             trainer.announce(version, model.sha256)
             assert wait_until(partial(has_event_about, trainer, version), 10)
-            assert trainer.events[-1].kind == "refused" and reason in trainer.events[-1].reason
+            # Not the signed bytes: perhaps a rogue's reply, so tried again later.
+            last = trainer.events[-1]
+            assert last.kind == "fetch_failed" and reason in last.reason
         trainer.announce(1, good.sha256)
         assert wait_until(lambda: versions_seen(trainer, 1) >= 3, 20)
 
-    assert [e.kind for e in trainer.events] == ["started", "refused", "refused", "activated"]
-    [entry] = ModelCache(config.cache_dir).versions()  # refused bundles never stored
+    kinds = ["started", "fetch_failed", "fetch_failed", "activated"]
+    assert [e.kind for e in trainer.events] == kinds
+    [entry] = ModelCache(config.cache_dir).versions()  # tampered bundles never stored
     assert (entry.version, entry.sha256) == (1, good.sha256)
     # The file that ran is the one that travelled, beside the weights with its onnx.json.
     assert read_onnx(entry.directory, read_manifest(entry.directory)) == good.onnx

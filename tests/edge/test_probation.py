@@ -26,15 +26,17 @@ from common.perception.comparison import FrameDetections
 from common.perception.weights import parse_manifest
 from common.wire import bus, keys
 from common.wire.cli import format_reply
+from common.wire.control import sign_request
 from common.wire.messages import (
     Announce,
     DetectionsMsg,
     ModelEvent,
     RegistryRequest,
+    SignedMessage,
     StagedVersion,
 )
 from common.wire.registry_client import query_registry
-from common.wire.signing import write_keypair
+from common.wire.signing import load_private_key, write_keypair
 from edge.agent import EdgeAgent, EdgeStats
 from edge.cache import COMMITTED_FILE
 from edge.config import EdgeConfig, ProbationConfig
@@ -221,7 +223,7 @@ class Heard:
             self.detections.append(DetectionsMsg.decode(sample.payload.to_bytes()))
 
     def _announce(self, sample: zenoh.Sample) -> None:
-        Announce.decode(sample.payload.to_bytes())
+        Announce.decode(SignedMessage.decode(sample.payload.to_bytes()).body)
         with self.lock:
             self.announces += 1
 
@@ -247,10 +249,10 @@ def every_scan_detected(stats: EdgeStats) -> bool:
 
 
 @pytest.fixture
-def stub(zenoh_link: ZenohLink) -> Iterator[tuple[StubTrainer, Heard]]:
+def stub(zenoh_link: ZenohLink, signing_keys: Keys) -> Iterator[tuple[StubTrainer, Heard]]:
     heard = Heard()
     with zenoh.open(bus.zenoh_config(zenoh_link.listener)) as session:
-        trainer = StubTrainer(session)
+        trainer = StubTrainer(session, signing_keys.trainer)
         subscribers = heard.listen(session)
         yield trainer, heard
         for s in subscribers:
@@ -412,11 +414,13 @@ def test_a_worse_version_is_refused_on_probation_and_the_trainer_marks_it(
     # Three parties (trainer, edge, operator) meet through a router, as a fleet does.
     client = zenoh_router.clients[0]
     private, public = write_keypair(tmp_path / "keys", "trainer")
+    operator_private, operator_public = write_keypair(tmp_path / "keys", "operator")
     trainer_config = TrainerServiceConfig(
         name="t1",
         channels=(CHANNEL,),
         data_dir=tmp_path / "trainer",
         signing_key=private,
+        operator_keys=(operator_public,),
         init_model=SHIPPED,
         zenoh=client,
         device="cpu",
@@ -457,10 +461,11 @@ def test_a_worse_version_is_refused_on_probation_and_the_trainer_marks_it(
                 2,
             )
             # An operator who rolls the channel back and forth to it overrules the robot.
+            operator_key = load_private_key(operator_private)
             for target in (1, 2):
-                query_registry(
-                    operator, CHANNEL, RegistryRequest(op="rollback", version=target), 10.0
-                )
+                rollback = RegistryRequest(op="rollback", version=target)
+                signed = sign_request(rollback, CHANNEL, operator_key)
+                query_registry(operator, CHANNEL, signed, 10.0)
             assert wait_until(lambda: heard.event("activated", 2) is not None, WAIT_S)
         stats = agent.stats()
         for s in subscribers:

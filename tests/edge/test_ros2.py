@@ -115,7 +115,7 @@ def test_the_edge_detects_a_ros2_robot_uplinks_calibrated_keyframes_and_publishe
     poses, markers, scored, people, track_markers = Heard(), Heard(), Heard(), Heard(), Heard()
     with ExitStack() as stack:
         robot_side = stack.enter_context(robot_session(zenoh_link.listener))
-        trainer = StubTrainer(robot_side)
+        trainer = StubTrainer(robot_side, signing_keys.trainer)
         stack.callback(trainer.close)
         for topic, msgtype, heard in (
             ("/people/poses", POSE_ARRAY, poses),
@@ -220,7 +220,7 @@ def test_frames_without_a_calibration_are_detected_but_never_uplinked_until_the_
     )
     with ExitStack() as stack:
         robot_side = stack.enter_context(robot_session(zenoh_link.listener))
-        trainer = StubTrainer(robot_side)
+        trainer = StubTrainer(robot_side, signing_keys.trainer)
         stack.callback(trainer.close)
         robot = SimRos2Robot(robot_side, PRESET, publish_tf=False)
         stack.callback(robot.close)
@@ -346,7 +346,7 @@ def test_the_calibration_yaml_wins_over_tf_and_gives_a_panorama_no_camera_info_d
     )
     with ExitStack() as stack:
         robot_side = stack.enter_context(robot_session(zenoh_link.listener))
-        trainer = StubTrainer(robot_side)
+        trainer = StubTrainer(robot_side, signing_keys.trainer)
         stack.callback(trainer.close)
         robot = SimRos2Robot(robot_side, PRESET)  # publishes the true extrinsics on /tf_static
         stack.callback(robot.close)

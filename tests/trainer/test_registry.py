@@ -314,22 +314,22 @@ def test_requests_reply_the_channel_state_or_a_clear_error(
 ) -> None:
     add(seeded, models[1], frames=42)
     registry = ModelRegistry({CHANNEL: seeded}, "trainer")
-    reply, change = registry.handle(CHANNEL, RegistryRequest(op="list"))
+    reply, change = registry.handle(CHANNEL, RegistryRequest(op="list"), by="t")
     assert change is None
     assert [(v.version, v.active, v.parent) for v in reply.versions] == [
         (1, True, None),
         (2, False, 1),
     ]
     assert reply.versions[1].data_window["frames"] == 42
-    reply, change = registry.handle(CHANNEL, RegistryRequest(op="rollback", version=2, by="al"))
+    reply, change = registry.handle(CHANNEL, RegistryRequest(op="rollback", version=2), by="al")
     assert change is not None and change.by == "al"
     assert reply.active == 2
-    reply, _ = registry.handle(CHANNEL, RegistryRequest(op="show", version=1))
+    reply, _ = registry.handle(CHANNEL, RegistryRequest(op="show", version=1), by="t")
     assert reply.manifest is not None and reply.manifest["sha256"] == seeded.manifest(1).sha256
     with pytest.raises(RegistryOpError, match="unknown channel 'nope'"):
-        registry.handle("nope", RegistryRequest(op="list"))
+        registry.handle("nope", RegistryRequest(op="list"), by="t")
     with pytest.raises(RegistryOpError, match="no version 7"):
-        registry.handle(CHANNEL, RegistryRequest(op="rollback", version=7))
+        registry.handle(CHANNEL, RegistryRequest(op="rollback", version=7), by="t")
 
 
 def test_a_robots_refusal_is_a_mark_that_changes_nothing_that_runs(
@@ -450,8 +450,8 @@ def test_a_rollback_ends_a_staged_rollout_and_a_pin_still_wins(
     announce = seeded.announce("t")
     assert announce.wanted("r2") == (2, seeded.sha256(2)) and announce.wanted("r1")[0] == 3
     registry = ModelRegistry({CHANNEL: seeded}, "t")
-    request = RegistryRequest(op="rollback", version=2, by="alice", reason="all on 2")
-    reply, entry = registry.handle(CHANNEL, request)
+    request = RegistryRequest(op="rollback", version=2, reason="all on 2")
+    reply, entry = registry.handle(CHANNEL, request, by="alice")
     assert entry is not None and reply.note == "the staged rollout of version 3 ended with it"
     assert reply.staged is None and seeded.staged is None
     announce = seeded.announce("t")
@@ -550,17 +550,36 @@ def test_an_operator_promotes_or_halts_a_staged_rollout_by_request(
 ) -> None:
     registry = ModelRegistry({CHANNEL: seeded}, "t")
     with pytest.raises(RegistryOpError, match="no staged version"):
-        registry.handle(CHANNEL, RegistryRequest(op="promote"))
+        registry.handle(CHANNEL, RegistryRequest(op="promote"), by="t")
     add(seeded, models[1])
     seeded.stage(2, ["r1"], by="t", reason="round from 1")
     with pytest.raises(StagedChangedError, match="version 3 is not staged"):
-        registry.handle(CHANNEL, RegistryRequest(op="promote", version=3))
-    halt = RegistryRequest(op="halt", by="alice", reason="bumps into carts")
-    reply, entry = registry.handle(CHANNEL, halt)
+        registry.handle(CHANNEL, RegistryRequest(op="promote", version=3), by="t")
+    halt = RegistryRequest(op="halt", reason="bumps into carts")
+    reply, entry = registry.handle(CHANNEL, halt, by="alice")
     assert entry is not None and (entry.action, entry.by, entry.robots) == ("halt", "alice", ())
     assert reply.staged is None and reply.active == 1
     assert "halt 2 -> 1 by alice: bumps into carts" in format_reply(reply, "list")
     seeded.stage(2, ["r1"], by="t", reason="round from 1")
-    reply, entry = registry.handle(CHANNEL, RegistryRequest(op="promote", version=2, by="bob"))
+    reply, entry = registry.handle(CHANNEL, RegistryRequest(op="promote", version=2), by="bob")
     assert entry is not None and (entry.action, entry.by) == ("promote", "bob")
     assert reply.active == 2 and reply.staged is None
+
+
+def test_after_a_key_rotation_older_versions_are_re_signed_and_unknown_ones_never_are(
+    seeded: ChannelRegistry, key: Ed25519PrivateKey, models: list[Path], tmp_path: Path
+) -> None:
+    add(seeded, models[1])
+    new = Ed25519PrivateKey.generate()
+    # The old key is still trusted on this trainer: its versions are vouched for anew.
+    rotated = ChannelRegistry(tmp_path, CHANNEL, new, trusted=[key.public_key()])
+    assert rotated.resign_older() == [1, 2]
+    for version in (1, 2):
+        verify_manifest(rotated.verify(version), [new.public_key()])  # edges trust only it
+        assert rotated.sha256(version) == seeded.sha256(version)  # the same weights
+    assert rotated.resign_older() == []
+    # A trainer that does not trust the signer re-signs nothing it cannot verify.
+    stranger = ChannelRegistry(tmp_path, CHANNEL, Ed25519PrivateKey.generate())
+    assert stranger.resign_older() == []
+    with pytest.raises(RegistryOpError, match="failed verification"):
+        stranger.verify(1)

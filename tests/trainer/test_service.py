@@ -13,6 +13,7 @@ from pathlib import Path
 import orjson
 import pytest
 import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from common.data.mcaplog import iter_messages
 from common.data.runlog import TOPIC_EVENTS
@@ -20,6 +21,7 @@ from common.perception.weights import ScanGeometry, load_weights_bytes, verify_o
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
 from common.wire import bus, keys
+from common.wire.control import sign_request
 from common.wire.messages import (
     Announce,
     AuditEntry,
@@ -31,9 +33,16 @@ from common.wire.messages import (
     RegistryReply,
     RegistryRequest,
     RoundProgress,
+    SignedMessage,
     WeightsBundle,
 )
-from common.wire.signing import load_public_key, verify_manifest, write_keypair
+from common.wire.signing import (
+    key_id,
+    load_private_key,
+    load_public_key,
+    verify_manifest,
+    write_keypair,
+)
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer import service_main
 from trainer.gate import GateConfig
@@ -72,11 +81,13 @@ def keyframes() -> list[Keyframe]:
 
 def make_config(data_dir: Path, port: int, rounds: RoundConfig = ROUNDS) -> TrainerServiceConfig:
     private, _ = write_keypair(data_dir / "keys", "trainer")
+    _, alice = write_keypair(data_dir / "keys", "alice")
     return TrainerServiceConfig(
         name="t1",
         channels=(CHANNEL,),
         data_dir=data_dir,
         signing_key=private,
+        operator_keys=(alice,),
         init_model=INIT_MODEL,
         zenoh=hermetic(listen=(endpoint(port),)),
         rounds=rounds,
@@ -98,7 +109,9 @@ class Client:
 
     def on_announce(self, sample: zenoh.Sample) -> None:
         with self.lock:
-            self.announces.append(Announce.decode(sample.payload.to_bytes()))
+            self.announces.append(
+                Announce.decode(SignedMessage.decode(sample.payload.to_bytes()).body)
+            )
 
     def on_progress(self, sample: zenoh.Sample) -> None:
         with self.lock:
@@ -225,22 +238,63 @@ def registry_query(client: Client, channel: str, parameters: str) -> zenoh.Reply
     return reply
 
 
+def operator_key(config: TrainerServiceConfig, name: str = "alice") -> Ed25519PrivateKey:
+    return load_private_key(config.data_dir / "keys" / f"{name}.key")
+
+
 def test_rollback_by_query_is_audited_idempotent_and_announced(trained: Running) -> None:
-    client = trained.client
+    client, alice = trained.client, operator_key(trained.config)
     assert wait_until(lambda: (a := client.latest()) is not None and a.active == 2, 5.0)
-    request = RegistryRequest(op="rollback", version=1, by="alice", reason="regressed at night")
-    for _ in range(2):  # the second is a no-op
-        reply = registry_query(client, CHANNEL, request.to_parameters())
+    request = RegistryRequest(op="rollback", version=1, reason="regressed at night")
+    for _ in range(2):  # the second (signed anew) is a no-op
+        signed = sign_request(request, CHANNEL, alice)
+        reply = registry_query(client, CHANNEL, signed.to_parameters())
         assert reply.ok is not None
         state = RegistryReply.decode(reply.ok.payload.to_bytes())
         assert state.active == 1
     assert state.audit is not None
     rollbacks = [e for e in state.audit if e.action == "rollback"]
-    assert [(e.from_version, e.to_version, e.by) for e in rollbacks] == [(2, 1, "alice")]
+    alice_id = key_id(alice.public_key())
+    assert [(e.from_version, e.to_version, e.by) for e in rollbacks] == [
+        (2, 1, f"alice ({alice_id})")
+    ]
     assert wait_until(lambda: (a := client.latest()) is not None and a.active == 1, 3.0)
-    back = RegistryRequest(op="rollback", version=2, by="alice")
+    back = sign_request(RegistryRequest(op="rollback", version=2), CHANNEL, alice)
     assert registry_query(client, CHANNEL, back.to_parameters()).ok is not None
     assert wait_until(lambda: (a := client.latest()) is not None and a.active == 2, 3.0)
+
+
+def test_registry_changes_need_an_allow_listed_fresh_signature(
+    trained: Running, tmp_path: Path
+) -> None:
+    client, alice = trained.client, operator_key(trained.config)
+    mallory = load_private_key(write_keypair(tmp_path, "mallory")[0])
+    rollback = RegistryRequest(op="rollback", version=1, reason="mine now")
+    replayed = sign_request(
+        rollback.model_copy(update={"op": "halt", "version": None}), CHANNEL, alice
+    )
+    assert registry_query(client, CHANNEL, replayed.to_parameters()).err is not None  # no rollout
+    now = time.time_ns()
+    attacks = {
+        "unsigned": (rollback, "must be signed by an operator key"),
+        "unknown key": (sign_request(rollback, CHANNEL, mallory), "unknown key"),
+        "other channel": (sign_request(rollback, "elsewhere", alice), "changed after signing"),
+        "edited": (
+            sign_request(rollback, CHANNEL, alice).model_copy(update={"version": 2}),
+            "changed after signing",
+        ),
+        "stale": (sign_request(rollback, CHANNEL, alice, stamp_ns=now - 120 * 10**9), "stale"),
+        "replayed": (replayed, "replayed request"),
+    }
+    before = trained.service.registry.channel(CHANNEL).state
+    for name, (request, expected) in attacks.items():
+        reply = registry_query(client, CHANNEL, request.to_parameters())
+        assert reply.err is not None, name
+        assert expected in RegistryError.decode(reply.err.payload.to_bytes()).error, name
+    assert trained.service.registry.channel(CHANNEL).state == before
+    assert trained.service.drops.counts()["unauthorised_registry_request"] >= len(attacks)
+    # Reading needs no key.
+    assert registry_query(client, CHANNEL, "op=list").ok is not None
 
 
 def refusals(service: TrainerService) -> list[AuditEntry]:
@@ -282,7 +336,8 @@ def test_a_robots_refusal_is_marked_in_the_audit_log_and_changes_nothing(
     ("key", "expected"),
     [
         (f"{keys.model_registry('nope')}?op=list", "unknown channel 'nope'"),
-        (f"{keys.model_registry(CHANNEL)}?op=rollback;version=9", "no version 9"),
+        (f"{keys.model_registry(CHANNEL)}?op=rollback;version=9", "must be signed"),
+        (f"{keys.model_registry(CHANNEL)}?op=show;version=9", "no version 9"),
         (f"{keys.model_registry(CHANNEL)}?op=explode", "op"),
         (f"{keys.model_registry(CHANNEL)}?op=show;version=two", "not a non-negative integer"),
         (f"{keys.model_registry(CHANNEL)}?op=pin;version=1", "robot"),

@@ -41,6 +41,9 @@ class CheckpointError(ValueError):
     """A release checkpoint that cannot be used as it is."""
 
 
+MAX_CUTOUT_POINTS = 512
+
+
 class DROW3Params(BaseModel):
     """DROW3's constructor arguments, with the release's names and defaults."""
 
@@ -57,10 +60,11 @@ class DRSPAAMParams(BaseModel):
 
     arch: Literal["dr_spaam"] = "dr_spaam"
     dropout: float = Field(default=0.5, ge=0.0, lt=1.0)
-    num_pts: int = Field(default=56, ge=8)
+    # Upper bounds: a manifest names the network to build, so none may ask for gigabytes.
+    num_pts: int = Field(default=56, ge=8, le=MAX_CUTOUT_POINTS)
     alpha: float = Field(default=0.5, ge=0.0, le=1.0)
-    embedding_length: int = Field(default=128, ge=1)
-    window_size: int = Field(default=7, ge=1)
+    embedding_length: int = Field(default=128, ge=1, le=1024)
+    window_size: int = Field(default=7, ge=1, le=64)
     panoramic_scan: bool = False
 
     @field_validator("num_pts")

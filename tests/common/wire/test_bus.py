@@ -159,7 +159,7 @@ def test_queries_get_replies_and_error_replies(zenoh_link: ZenohLink) -> None:
 
 def test_registry_parameters_survive_a_real_query(zenoh_link: ZenohLink) -> None:
     seen: list[RegistryRequest] = []
-    request = RegistryRequest(op="rollback", version=2, by="ops;team", reason="a=b & c%")
+    request = RegistryRequest(op="rollback", version=2, reason="a=b & c%; ops")
 
     def serve(query: zenoh.Query) -> None:
         with query:

@@ -22,7 +22,9 @@ from common.data.sensors import Rig
 from common.sim.scenarios import preset
 from common.sim.simulation import simulate_frames
 from common.wire.messages import (
+    MAX_CHAIN_LINKS,
     MAX_MANIFEST_BYTES,
+    MAX_SIGNED_BODY_BYTES,
     MAX_WEIGHTS_BYTES,
     Announce,
     AuditEntry,
@@ -30,6 +32,7 @@ from common.wire.messages import (
     DetectionsMsg,
     FrameAck,
     Keyframe,
+    KeyRotation,
     MessageError,
     ModelEvent,
     PinnedVersion,
@@ -40,6 +43,7 @@ from common.wire.messages import (
     RolloutSummary,
     RoundProgress,
     ScanMsg,
+    SignedMessage,
     SimTruthMsg,
     StagedVersion,
     TracksMsg,
@@ -375,6 +379,8 @@ def control_messages() -> list[object]:
         Announce("c", 1, SHA_B, {}, 4, 0, "t", by_operator=True),
         staged_announce(),
         dataclasses.replace(announce(), recalled=("r1", "r3")),
+        dataclasses.replace(announce(), expires_ns=10**18),
+        KeyRotation("0123456789abcdef", "A" * 43 + "=", 5, "the old key's laptop was lost"),
         ModelEvent("r1", 5, "refused", 4, SHA_A, "signed by unknown key 0011"),
         ModelEvent("r1", 5, "running", 4, SHA_A, "v4", channel="site-a"),
         ModelEvent("r1", 5, "started", None, None, ""),
@@ -467,7 +473,7 @@ def test_announce_says_what_each_robot_runs() -> None:
     rolled_back = dataclasses.replace(a, by_operator=True)
     assert rolled_back.chosen_by_operator("r1")
     v1 = {**orjson.loads(a.encode()), "v": 1}
-    for later in ("by_operator", "staged", "recalled"):
+    for later in ("by_operator", "staged", "recalled", "expires_ns"):
         del v1[later]
     assert Announce.decode(orjson.dumps(v1)) == a  # a trainer of two releases ago
     with pytest.raises(MessageError, match="not in version 1"):
@@ -493,7 +499,7 @@ def test_a_staged_version_goes_to_its_canaries_as_a_rounds_version() -> None:
 
 def test_an_announce_of_version_2_still_reads_and_staged_fields_need_version_3() -> None:
     v2 = {**orjson.loads(announce().encode()), "v": 2, "by_operator": True}
-    del v2["staged"], v2["recalled"]
+    del v2["staged"], v2["recalled"], v2["expires_ns"]
     assert Announce.decode(orjson.dumps(v2)) == dataclasses.replace(announce(), by_operator=True)
     staged = orjson.loads(staged_announce().encode())["staged"]
     for later in ({"staged": staged}, {"recalled": ["r1"]}):
@@ -546,6 +552,24 @@ def test_weights_bundle_round_trip() -> None:
             empty.encode()
 
 
+def test_signed_message_round_trip_and_limits() -> None:
+    for chain in ((), (b"first rotation", b"second")):
+        message = SignedMessage(b'{"v": 4}', "ed25519:0123456789abcdef:" + "A" * 88, chain)
+        data = message.encode()
+        assert data[:6] == b"RTSG\x01\x00"
+        assert SignedMessage.decode(data) == message
+    assert SignedMessage.ENCODING.endswith("SignedMessage/1")
+    too_many = SignedMessage(b"{}", "ed25519:x:y", (b"l",) * (MAX_CHAIN_LINKS + 1))
+    with pytest.raises(MessageError, match="more than 8 key rotations"):
+        too_many.encode()
+    claim = struct.pack("<I", MAX_SIGNED_BODY_BYTES + 1)
+    data = struct.pack("<4sHI", b"RTSG", 1, 3) + b"sig" + claim + b"x" * 10
+    with pytest.raises(MessageError, match=r"body of \d+ bytes exceeds the limit"):
+        SignedMessage.decode(data)
+    with pytest.raises(MessageError, match="not ASCII"):
+        SignedMessage.decode(struct.pack("<4sHI", b"RTSG", 1, 2) + "é".encode() + b"\0" * 4)
+
+
 def version_1_bundle(manifest: bytes, weights: bytes) -> bytes:
     """A bundle as a trainer of before ONNX files sent it: the weights are the rest."""
     return struct.pack("<4sHI", b"RTWB", 1, len(manifest)) + manifest + weights
@@ -588,8 +612,15 @@ def test_bundle_parts_over_their_limits_are_refused_before_they_are_read() -> No
     [
         RegistryRequest(op="list"),
         RegistryRequest(op="show", version=3),
-        RegistryRequest(op="rollback", version=2, by="alice@site;b", reason="AP fell = bad; 100%"),
-        RegistryRequest(op="pin", version=1, robot="r2", by="bob"),
+        RegistryRequest(op="rollback", version=2, reason="AP fell = bad; 100%"),
+        RegistryRequest(
+            op="pin",
+            version=1,
+            robot="r2",
+            nonce="0f" * 16,
+            stamp_ns=1_766_000_000_000_000_000,
+            signature="ed25519:0123456789abcdef:" + "A" * 86 + "==",
+        ),
         RegistryRequest(op="unpin", robot="r2"),
     ],
 )
@@ -602,8 +633,8 @@ def test_registry_request_travels_as_zenoh_parameters(request_: RegistryRequest)
 
 
 def test_registry_request_text_is_readable() -> None:
-    request_ = RegistryRequest(op="rollback", version=2, by="alice")
-    assert request_.to_parameters() == "op=rollback;version=2;by=alice"
+    request_ = RegistryRequest(op="rollback", version=2, reason="worse at night")
+    assert request_.to_parameters() == "op=rollback;version=2;reason=worse%20at%20night"
 
 
 @pytest.mark.parametrize(
@@ -619,7 +650,10 @@ def test_registry_request_text_is_readable() -> None:
         ({"op": "unpin"}, "needs robot"),
         ({"op": "pin", "version": "1", "robot": "a*"}, "invalid robot"),
         ({"op": "list", "force": "1"}, "unknown parameters"),
-        ({"op": "list", "by": ""}, "by"),
+        ({"op": "list", "by": "alice"}, "unknown parameters"),  # the signature says who
+        ({"op": "halt", "stamp_ns": "1e9"}, "stamp_ns '1e9' is not a non-negative integer"),
+        ({"op": "halt", "nonce": "xyz"}, "nonce"),
+        ({"op": "halt", "signature": "s" * 200}, "signature"),
     ],
 )
 def test_bad_registry_requests_are_message_errors(params: dict[str, str], reason: str) -> None:
@@ -650,6 +684,10 @@ def decoders(rig: Rig, frame: Frame) -> dict[str, tuple[Callable[[bytes], object
             WeightsBundle(b"{}", b"w" * 100, b"o" * 50).encode(),
         ),
         "SimTruthMsg": (SimTruthMsg.decode, SimTruthMsg("r1", _truth_of(frame)).encode()),
+        "SignedMessage": (
+            SignedMessage.decode,
+            SignedMessage(b"{}", "ed25519:0123456789abcdef:" + "A" * 88, (b"link",)).encode(),
+        ),
     }
     for message in control_messages():
         cls = type(message)

@@ -1,4 +1,5 @@
-"""Replacing a file so that readers see the old or the new content, never a mixture."""
+"""Writing files whole: replacing one so that readers see the old or the new content, never
+a mixture, and creating a secret that must not replace anything."""
 
 from __future__ import annotations
 
@@ -20,3 +21,13 @@ def replace_file(path: Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_new(path: Path, data: bytes, mode: int) -> None:
+    """Create ``path`` with ``mode`` from the start (keys: never readable by others, even
+    briefly) and fsync it; FileExistsError if anything is there (never followed or replaced)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())

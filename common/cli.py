@@ -7,6 +7,8 @@
     rangeteach eval-tracks                          common/perception/tracking/cli.py
     rangeteach models import-reference|export-onnx  common/perception/cli.py
     rangeteach models list|show|rollback|pin|unpin  common/wire/cli.py
+    rangeteach models promote|halt|new-key          common/wire/cli.py
+    rangeteach pki init|issue|router-config         common/wire/cli.py
     rangeteach train, rangeteach pseudo-labels      trainer/cli.py
     rangeteach experiment paper                     experiments/cli.py
     rangeteach demo                                 demo/cli.py
@@ -70,6 +72,7 @@ def commands() -> dict[str, Register]:
         "eval": perception_cli.register_eval,
         "eval-tracks": tracking_cli.register,
         "models": register_models,
+        "pki": wire_cli.register_pki,
         "sim": partial(sim_cli.register, actions=(sim_ros2_cli.register_serve,)),
     }
     for ep in entry_points(group="rangeteach.commands"):

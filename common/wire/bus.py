@@ -1,16 +1,18 @@
 """Opening Zenoh sessions and putting messages: the one place that knows Zenoh's knobs.
 
 ``ZenohSettings`` names a Zenoh JSON5 file (``deploy/zenoh-*.json5``) and the few fields a
-deployment overrides; ``open_session`` builds the config, opens the session and logs who it
-is. ``put`` picks congestion control and priority by what is sent: sensor streams drop when
-the link is full (only the newest scan matters), bulk data (keyframes, weights) blocks at
-low priority so it never delays scans and is never silently lost.
+deployment overrides (mutual TLS among them); ``open_session`` builds the config, opens the
+session and logs who it is; ``router_config`` is a fleet router's whole config. ``put``
+picks congestion control and priority by what is sent: sensor streams drop when the link
+is full (only the newest scan matters), bulk data (keyframes, weights) blocks at low
+priority so it never delays scans and is never silently lost.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -24,12 +26,25 @@ Mode = Literal["peer", "client", "router"]
 Endpoint = Annotated[str, StringConstraints(pattern=r"^[a-z0-9]+/\S+$")]
 
 
+class TlsSettings(BaseModel):
+    """Mutual TLS (``tls/`` endpoints): the site's CA and this party's certificate and key
+    (``rangeteach pki``). Both ends prove who they are; a client also checks that the
+    router's certificate names the host it connects to."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    root_ca: Path
+    certificate: Path
+    private_key: Path
+
+
 class ZenohSettings(BaseModel):
     """How a service joins Zenoh: a JSON5 file, then these overrides (None = keep the file's)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     config_file: Path | None = None
+    tls: TlsSettings | None = Field(default=None, description="mutual TLS for tls/ endpoints")
     mode: Mode | None = None
     connect: tuple[Endpoint, ...] = Field(default=(), description="e.g. tcp/127.0.0.1:7447")
     listen: tuple[Endpoint, ...] = ()
@@ -49,10 +64,41 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         "scouting/gossip/enabled": settings.gossip_scouting,
         "transport/shared_memory/enabled": settings.shared_memory,
     }
+    if settings.tls is not None:
+        for file in (settings.tls.root_ca, settings.tls.certificate, settings.tls.private_key):
+            if not file.is_file():
+                raise FileNotFoundError(f"TLS file {file} does not exist (rangeteach pki issue)")
+        overrides["transport/link/tls"] = tls_section(settings.tls)
     for path, value in overrides.items():
         if value is not None:
             config.insert_json5(path, json.dumps(value))
     return config
+
+
+def tls_section(tls: TlsSettings) -> dict[str, object]:
+    """Zenoh's ``transport/link/tls``: the same certificate listens and connects."""
+    return {
+        "root_ca_certificate": str(tls.root_ca),
+        "listen_certificate": str(tls.certificate),
+        "listen_private_key": str(tls.private_key),
+        "connect_certificate": str(tls.certificate),
+        "connect_private_key": str(tls.private_key),
+        "enable_mtls": True,
+    }
+
+
+def router_config(
+    listen: Sequence[str], tls: TlsSettings, access_control: Mapping[str, object]
+) -> dict[str, object]:
+    """A whole router config (``zenohd -c``): TLS only, mutual, no scouting, and the fleet's
+    access control (``common.wire.acl``)."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tls": tls_section(tls)}},
+        "access_control": dict(access_control),
+    }
 
 
 def _read_config(path: Path) -> zenoh.Config:

@@ -27,7 +27,9 @@ from typing import Any
 import orjson
 import zenoh
 
-from common.wire.bus import ZenohSettings, open_session
+from common.atomicfile import write_new
+from common.wire.acl import access_control
+from common.wire.bus import TlsSettings, ZenohSettings, open_session, router_config
 from common.wire.control import sign_request
 from common.wire.messages import (
     MUTATIONS,
@@ -37,6 +39,7 @@ from common.wire.messages import (
     RolloutSummary,
     VersionSummary,
 )
+from common.wire.pki import CA_CERT, ROLES, init_ca, issue, party_files
 from common.wire.registry_client import RegistryQueryError, query_registry
 from common.wire.signing import load_private_key, write_keypair
 
@@ -203,4 +206,62 @@ def _run(args: argparse.Namespace) -> int:
         print(orjson.dumps(orjson.loads(reply.encode()), option=orjson.OPT_INDENT_2).decode())
     else:
         print(format_reply(reply, args.registry_op, args.version))
+    return 0
+
+
+# ---------------------------------------------------------------- pki
+
+
+def register_pki(subparsers: Any) -> None:
+    """``rangeteach pki init|issue|router-config``: a site's certificates and its router."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "pki", help="a site's CA, certificates for mutual TLS, and its router's config"
+    )
+    actions = parser.add_subparsers(dest="pki_command", required=True, metavar="ACTION")
+    init = actions.add_parser("init", help="write the site's CA: DIR/ca.pem, DIR/ca.key (0600)")
+    init.add_argument("--dir", type=Path, required=True)
+    init.add_argument("--site", required=True, help="the site's name, in the CA's")
+    init.set_defaults(run=_pki_init)
+    issue_ = actions.add_parser(
+        "issue", help="a party's certificate and key, common name ROLE.NAME, signed by the CA"
+    )
+    issue_.add_argument("--dir", type=Path, required=True, help="the CA's directory")
+    issue_.add_argument("role", choices=ROLES)
+    issue_.add_argument("name", help="the robot's, trainer's (its `name`), operator's or router's")
+    issue_.add_argument(
+        "--host", nargs="+", default=(), help="DNS names or IPs it listens on (routers)"
+    )
+    issue_.add_argument("--out", type=Path, help="where to write (default: the CA's directory)")
+    issue_.set_defaults(run=_pki_issue)
+    router = actions.add_parser(
+        "router-config", help="a router's Zenoh config: mutual TLS and the fleet's access control"
+    )
+    router.add_argument("--dir", type=Path, required=True, help="holds ca.pem and the router's")
+    router.add_argument("--name", required=True, help="the router's certificate name")
+    router.add_argument("--listen", nargs="+", required=True, help="e.g. tls/0.0.0.0:7447")
+    for role in ("robots", "trainers", "operators"):
+        router.add_argument(f"--{role}", nargs="*", default=(), help=f"the fleet's {role}")
+    router.add_argument("--out", type=Path, required=True, help="the JSON5 file for zenohd -c")
+    router.set_defaults(run=_pki_router_config)
+
+
+def _pki_init(args: argparse.Namespace) -> int:
+    certificate = init_ca(args.dir, args.site)
+    print(f"wrote {certificate} (give it to every party) and its key (keep it offline)")
+    return 0
+
+
+def _pki_issue(args: argparse.Namespace) -> int:
+    certificate, key = issue(args.dir, args.role, args.name, hosts=args.host, out=args.out)
+    print(f"wrote {certificate} and {key} (for {args.role} {args.name} only)")
+    return 0
+
+
+def _pki_router_config(args: argparse.Namespace) -> int:
+    certificate, key = party_files(args.dir, "router", args.name)
+    tls = TlsSettings(root_ca=args.dir / CA_CERT, certificate=certificate, private_key=key)
+    rules = access_control(args.robots, args.trainers, args.operators)
+    config = router_config(args.listen, tls, rules)
+    write_new(args.out, json.dumps(config, indent=2).encode() + b"\n", 0o644)
+    print(f"wrote {args.out}: zenohd -c {args.out}")
     return 0

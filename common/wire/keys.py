@@ -39,6 +39,11 @@ _MODELS = f"{ROOT}/models"
 _ALIVE = f"{ROOT}/alive"
 _SIM = f"{ROOT}/sim"
 
+# Whole subtrees, for a router's access control (common.wire.acl).
+ALL_ROBOTS = f"{_ROBOTS}/**"
+ALL_MODELS = f"{_MODELS}/**"
+ALL_SIM = f"{_SIM}/**"
+ALL_ACKS = f"{_ROBOTS}/*/acks"
 ALL_FRAMES = f"{_ROBOTS}/*/frames"
 ALL_EVENTS = f"{_ROBOTS}/*/events"
 ALL_ANNOUNCES = f"{_MODELS}/*/announce"
@@ -49,6 +54,11 @@ ALL_ALIVE = f"{_ALIVE}/**"
 ALL_ALIVE_ROBOTS = f"{_ALIVE}/robots/*"
 ALL_ALIVE_TRAINERS = f"{_ALIVE}/trainers/*"
 ALL_SIM_TRUTH = f"{_SIM}/*/truth"
+
+
+def robot_subtree(robot: str) -> str:
+    """Every key a robot puts: its own and no other robot's."""
+    return f"{_robot(robot)}/**"
 
 
 def robot_scan(robot: str) -> str:

@@ -29,6 +29,7 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
+from common.atomicfile import write_new
 from common.names import check_name
 from common.perception.weights import Manifest, WeightsError, parse_manifest
 
@@ -68,18 +69,9 @@ def write_keypair(directory: Path, name: str) -> tuple[Path, Path]:
             raise FileExistsError(f"{path} exists: refusing to replace a signing key")
     directory.mkdir(parents=True, exist_ok=True)
     private, public = generate_keypair()
-    _write_new(private_path, private, 0o600)
-    _write_new(public_path, public, 0o644)
+    write_new(private_path, private, 0o600)
+    write_new(public_path, public, 0o644)
     return private_path, public_path
-
-
-def _write_new(path: Path, data: bytes, mode: int) -> None:
-    # O_EXCL: never follow or replace an existing file; the mode applies from creation on.
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
 
 
 def load_private_key(path: Path) -> Ed25519PrivateKey:

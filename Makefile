@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint imports typecheck pytest bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe experiment-small clean
+.PHONY: demo test lint imports typecheck pytest fuzz bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,11 @@ typecheck: $(STAMP)
 
 pytest: $(STAMP)
 	$(BIN)/pytest -W error
+
+# The decoders' property tests with 100x the inputs CI tries, new ones each run.
+fuzz: $(STAMP)
+	RANGETEACH_FUZZ_EXAMPLES=20000 $(BIN)/pytest -W error -p no:logging tests/common/wire/test_fuzz.py \
+		--hypothesis-show-statistics -q
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim_speed

@@ -20,6 +20,7 @@ import os
 import struct
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -47,8 +48,18 @@ _MESSAGE_LOG_TIME_AT = 6
 _OPCODES = frozenset(int(op) for op in Opcode)
 # Beyond any uint64 log time: "no later chunk".
 _NEVER = 1 << 64
-# What parsing a damaged or truncated record raises.
-_DAMAGE = (McapError, ValueError, struct.error, zstandard.ZstdError)
+# What parsing a damaged or truncated record raises (the MCAP library reads lengths, ids and
+# offsets as they are: a damaged one is a lookup, an overflow or a short read there).
+_DAMAGE = (
+    McapError,
+    ValueError,
+    struct.error,
+    zstandard.ZstdError,
+    OverflowError,
+    EOFError,
+    KeyError,
+    IndexError,
+)
 
 
 class DatasetError(Exception):
@@ -334,25 +345,37 @@ class McapLog:
             yield from self._walked_messages(wanted)
             return
         query = None if wanted is None else sorted(wanted)
-        for schema, channel, message in self._reader.iter_messages(query, log_time_order=True):
-            name = "" if schema is None else schema.name
-            yield LoggedMessage(channel.topic, name, message.log_time, message.data)
+        with self._damage_is_an_error():
+            for schema, channel, message in self._reader.iter_messages(query, log_time_order=True):
+                name = "" if schema is None else schema.name
+                yield LoggedMessage(channel.topic, name, message.log_time, message.data)
 
     def metadata(self) -> dict[str, dict[str, str]]:
         """Metadata records by name (a later record of the same name wins)."""
         if self._reader is not None:
-            return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
+            with self._damage_is_an_error():
+                return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
         found = self._records_of(Opcode.METADATA, Metadata.read)
         return {m.name: dict(m.metadata) for m in found}
 
     def attachments(self) -> list[AttachmentRecord]:
         if self._reader is not None:
-            found: Iterable[Attachment] = self._reader.iter_attachments()
+            with self._damage_is_an_error():
+                found: Iterable[Attachment] = list(self._reader.iter_attachments())
         else:
             found = self._records_of(Opcode.ATTACHMENT, Attachment.read)
         return [
             AttachmentRecord(a.name, a.media_type, a.log_time, a.create_time, a.data) for a in found
         ]
+
+    @contextmanager
+    def _damage_is_an_error(self) -> Iterator[None]:
+        """A whole file (its summary and footer intact) whose records are damaged inside:
+        a DatasetError naming the file, not the reader library's exception."""
+        try:
+            yield
+        except _DAMAGE as err:
+            raise DatasetError(f"{self.path}: damaged record: {err}") from err
 
     def _open_index(self) -> tuple[SeekingReader | None, Summary | None, bool]:
         """The summary-indexed reader of a whole file, or (None, None, salvaged)."""

@@ -17,6 +17,20 @@ the write-ahead log of what runs: an entry is appended and fsynced before ``stat
 changes, and on open every entry newer than the state's activation counter is applied
 again. History is never rewritten: a rollback is a new activation.
 
+What a crash or a bad disk can leave, and what opening a channel does about it (each
+logged as an error, so an operator sees it):
+
+- a torn last line of ``audit.jsonl`` (no newline, or not an entry): cut off. Only the last
+  append can have been interrupted, and its change never reached ``state.json`` (that is
+  written after the append's fsync) nor its caller (no reply before it), so nothing that
+  happened is lost;
+- ``state.json`` missing, or not a registry state: rebuilt from the audit log (every field
+  of the state is an audited change; the version directories give the next number), the
+  damaged file kept beside it as ``state.json.corrupt``;
+- a line before the last that is not an entry: RegistryOpError, the channel is not opened.
+  Every later line was appended after that one's fsync, so this is damage to history that
+  had been written whole, not a crash's; skipping it could rebuild a different state.
+
 A staged rollout: ``stage`` makes a version the one its canary robots run (every other robot
 keeps the active version); ``promote`` makes it active for all; ``halt`` ends it and recalls
 the canaries to the active version. A newer stage replaces a staged version, and an
@@ -90,6 +104,7 @@ _log = logging.getLogger(__name__)
 
 VERSIONS_DIR = "versions"
 STATE_FILE = "state.json"
+CORRUPT_STATE_FILE = "state.json.corrupt"  # a damaged state.json, kept for the operator
 AUDIT_FILE = "audit.jsonl"
 _VERSION_DIR = re.compile(r"[0-9]{6,}")
 _TMP_DIR = re.compile(r"\.tmp-([0-9]{6,})")
@@ -637,25 +652,60 @@ class ChannelRegistry:
     # ------------------------------------------------------------ files
 
     def _recover(self) -> RegistryState:
-        """state.json brought up to date with the audit log and the version directories."""
+        """state.json brought up to date with the audit log and the version directories,
+        or rebuilt from the audit log where it is missing or damaged (see the module's
+        docstring); RegistryOpError where the audit log itself is damaged."""
         path = self.directory / STATE_FILE
-        state = RegistryState()
-        if path.exists():
-            try:
-                state = RegistryState.model_validate_json(path.read_bytes())
-            except ValidationError as err:
-                raise RegistryOpError(f"{path} is not a registry state: {err}") from err
+        audit = _repair_audit(self.directory / AUDIT_FILE)
+        state = self._stored_state(path, audit)
         recovered = state
-        for entry in self.audit():
+        for entry in audit:
             if entry.activation > recovered.activation:
-                _log.warning("%s: re-applying audited %s after a crash", self.channel, entry)
                 recovered = apply_entry(recovered, entry)
-        highest = max(self.versions() + self._discard_partial_versions(), default=0)
+        if recovered.activation != state.activation:
+            _log.warning(
+                "%s: applied the audited changes %d to %d, which state.json did not hold "
+                "(a crash between an audit append and the state's replacement, or a rebuild)",
+                self.channel,
+                state.activation + 1,
+                recovered.activation,
+            )
+        numbered = [e.to_version for e in audit]
+        highest = max(self.versions() + self._discard_partial_versions() + numbered, default=0)
         if highest >= recovered.next_version:
             recovered = recovered.model_copy(update={"next_version": highest + 1})
         if recovered != state or not path.exists():
             self._write_state(recovered)
         return recovered
+
+    def _stored_state(self, path: Path, audit: Sequence[AuditEntry]) -> RegistryState:
+        """``state.json`` as stored; an empty state to rebuild from the audit log where it
+        is missing or damaged (then logged as an error, and a damaged one kept aside)."""
+        try:
+            return RegistryState.model_validate_json(path.read_bytes())
+        except FileNotFoundError:
+            if audit or self.versions():
+                _log.error(
+                    "%s: %s is missing: rebuilding the registry state from the %d entries of %s",
+                    self.channel,
+                    path,
+                    len(audit),
+                    AUDIT_FILE,
+                )
+        except ValidationError as err:
+            kept = path.with_name(CORRUPT_STATE_FILE)
+            os.replace(path, kept)
+            _log.error(
+                "%s: %s is not a registry state (%s): rebuilding it from the %d entries of "
+                "%s; the damaged file is kept as %s",
+                self.channel,
+                path,
+                _first_error(err),
+                len(audit),
+                AUDIT_FILE,
+                kept,
+            )
+        return RegistryState()
 
     def _discard_partial_versions(self) -> list[int]:
         """Remove versions a crash left half-written; their numbers."""
@@ -712,23 +762,72 @@ def _append_synced(path: Path, line: bytes) -> None:
 
 
 def _read_audit(path: Path) -> list[AuditEntry]:
-    """Every entry; a torn last line (a crash mid-append, never applied) is cut off."""
+    """Every entry of the complete lines (a line being appended right now is not one yet);
+    RegistryOpError if one is not an entry."""
     if not path.exists():
         return []
     data = path.read_bytes()
     complete = data[: data.rfind(b"\n") + 1]
-    if len(complete) != len(data):
-        _log.warning("%s: cutting a torn last line left by a crash", path)
+    return [_audit_entry(path, number, line) for number, line in _numbered(complete)]
+
+
+def _repair_audit(path: Path) -> list[AuditEntry]:
+    """Every entry, once a torn last line (a crash mid-append, never applied) is cut off,
+    loudly; RegistryOpError for any earlier line that is not an entry (real damage)."""
+    if not path.exists():
+        return []
+    data = path.read_bytes()
+    lines = _numbered(data)
+    torn = bool(data) and (not data.endswith(b"\n") or _parse_audit(lines[-1][1]) is None)
+    if torn:
+        number, line = lines.pop()
+        keep = len(data) - len(line) - (1 if data.endswith(b"\n") else 0)
+        _log.error(
+            "%s:%d: cutting a torn last line of %d bytes (a crash mid-append; its change "
+            "was never applied): %r",
+            path,
+            number,
+            len(data) - keep,
+            line[:80],
+        )
         with open(path, "r+b") as f:
-            f.truncate(len(complete))
+            f.truncate(keep)
             os.fsync(f.fileno())
-    entries = []
-    for number, line in enumerate(complete.splitlines(), 1):
-        try:
-            entries.append(_AUDIT.validate_json(line))
-        except ValidationError as err:
-            raise RegistryOpError(f"{path}:{number} is not an audit entry: {err}") from err
-    return entries
+    return [_audit_entry(path, number, line) for number, line in lines]
+
+
+def _numbered(data: bytes) -> list[tuple[int, bytes]]:
+    """The lines of ``data`` (the last one may lack its newline), numbered from 1; split at
+    newlines only, as they were appended (a torn line may hold any byte)."""
+    lines = data.split(b"\n")
+    if lines[-1] == b"":
+        lines.pop()
+    return list(enumerate(lines, 1))
+
+
+def _parse_audit(line: bytes) -> AuditEntry | None:
+    try:
+        return _AUDIT.validate_json(line)
+    except ValidationError:
+        return None
+
+
+def _audit_entry(path: Path, number: int, line: bytes) -> AuditEntry:
+    try:
+        return _AUDIT.validate_json(line)
+    except ValidationError as err:
+        raise RegistryOpError(
+            f"{path}:{number} is not an audit entry ({_first_error(err)}) and lines follow it: "
+            "the audit log is damaged (a crash only ever tears the last line). Restore it from "
+            f"a backup, or, to give up the history from there on, keep lines 1-{number - 1} "
+            "and start the trainer again"
+        ) from err
+
+
+def _first_error(err: ValidationError) -> str:
+    first = err.errors()[0]
+    where = ".".join(str(p) for p in first["loc"])
+    return f"{where}: {first['msg']}" if where else first["msg"]
 
 
 class ModelRegistry:

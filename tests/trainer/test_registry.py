@@ -32,12 +32,14 @@ from common.wire.signing import verify_manifest
 from tests.clock import ManualClock
 from trainer.registry import (
     AUDIT_FILE,
+    CORRUPT_STATE_FILE,
     STATE_FILE,
     ActiveChangedError,
     ChannelRegistry,
     DataWindow,
     ModelRegistry,
     RegistryOpError,
+    RegistryState,
     StagedChangedError,
     version_name,
 )
@@ -151,6 +153,103 @@ def test_an_audited_change_lost_from_the_state_is_reapplied(
     assert reopened.state.activation == 2
     assert [e.activation for e in reopened.audit()] == [1, 2]
     assert (seeded.directory / AUDIT_FILE).read_bytes().endswith(b"\n")
+
+
+def history(seeded: ChannelRegistry, models: list[Path]) -> None:
+    """Every kind of audited change, so that a rebuilt state must get each field right."""
+    add(seeded, models[1])
+    add(seeded, models[2])
+    seeded.activate(2, by="trainer", reason="round")
+    seeded.pin("r1", 1, by="bob", reason="trial")
+    seeded.pin("r2", 3, by="bob", reason="trial")
+    seeded.unpin("r2", by="bob", reason="done")
+    seeded.rollback(1, by="alice", reason="misses children")
+    seeded.mark_refused(2, seeded.sha256(2), robot="r4", by="robot r4", reason="fallback")
+    seeded.stage(3, ["r3", "r4"], by="trainer", reason="round from 1: pass")
+    seeded.halt(by="trainer", reason="r4 probation_refused", robots=["r4"])
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [b"", b"\x00" * 300, b'{"active": 2, "pins": {"r1"', b'{"active": "two"}', None],
+    ids=["empty", "zeroed", "cut", "not-a-state", "missing"],
+)
+def test_a_damaged_or_missing_state_is_rebuilt_from_the_audit_log(
+    tmp_path: Path,
+    seeded: ChannelRegistry,
+    key: Ed25519PrivateKey,
+    models: list[Path],
+    damage: bytes | None,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    history(seeded, models)
+    want = seeded.state
+    assert want.pins and want.recalled and want.active_by_operator  # what a rebuild must redo
+    state_path = seeded.directory / STATE_FILE
+    if damage is None:
+        state_path.unlink()
+    else:
+        state_path.write_bytes(damage)
+    with caplog.at_level(logging.ERROR, logger="trainer.registry"):
+        reopened = open_registry(tmp_path, key)
+    assert reopened.state == want
+    assert RegistryState.model_validate_json(state_path.read_bytes()) == want
+    [logged] = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+    assert "rebuilding" in logged and "9 entries" in logged
+    kept = seeded.directory / CORRUPT_STATE_FILE
+    assert (kept.read_bytes() if kept.exists() else None) == damage
+    assert add(reopened, models[0]) == 4  # the next number too
+
+
+def test_a_new_channel_starts_without_a_rebuild(
+    tmp_path: Path, key: Ed25519PrivateKey, caplog: pytest.LogCaptureFixture
+) -> None:
+    with caplog.at_level(logging.WARNING, logger="trainer.registry"):
+        registry = open_registry(tmp_path, key)
+    assert registry.state == RegistryState() and caplog.records == []
+
+
+@pytest.mark.parametrize("tear", ["half", "zeroed"])
+def test_a_torn_last_audit_line_is_cut_and_its_change_never_happened(
+    tmp_path: Path,
+    seeded: ChannelRegistry,
+    key: Ed25519PrivateKey,
+    models: list[Path],
+    tear: str,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    history(seeded, models)
+    state_path, audit_path = seeded.directory / STATE_FILE, seeded.directory / AUDIT_FILE
+    before = seeded.state, state_path.read_bytes(), audit_path.read_bytes()
+    seeded.rollback(3, by="alice", reason="all on 3")
+    # The crash came mid-append: state.json is the one before, the line is torn as a
+    # filesystem leaves it (a prefix; or, with delayed allocation, the size but zeros).
+    line = audit_path.read_bytes()[len(before[2]) :]
+    torn = line[: len(line) // 2] if tear == "half" else b"\x00" * len(line)
+    audit_path.write_bytes(before[2] + torn)
+    state_path.write_bytes(before[1])
+    with caplog.at_level(logging.ERROR, logger="trainer.registry"):
+        reopened = open_registry(tmp_path, key)
+    assert reopened.state == before[0]
+    assert audit_path.read_bytes() == before[2]
+    [logged] = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+    assert f"{AUDIT_FILE}:10: cutting a torn last line of {len(torn)} bytes" in logged
+    again = reopened.rollback(3, by="alice", reason="again")
+    assert again is not None and again.activation == 9  # and it appends on
+
+
+def test_a_damaged_audit_line_before_the_last_is_an_error_that_keeps_the_log(
+    tmp_path: Path, seeded: ChannelRegistry, key: Ed25519PrivateKey, models: list[Path]
+) -> None:
+    history(seeded, models)
+    audit_path = seeded.directory / AUDIT_FILE
+    lines = audit_path.read_bytes().splitlines(keepends=True)
+    lines[4] = b"\x00" * (len(lines[4]) - 1) + b"\n"  # a bad sector, not a crash
+    audit_path.write_bytes(b"".join(lines))
+    with pytest.raises(RegistryOpError, match=f"{AUDIT_FILE}:5 is not an audit entry") as err:
+        open_registry(tmp_path, key)
+    assert "keep lines 1-4" in str(err.value)
+    assert audit_path.read_bytes() == b"".join(lines)  # nothing cut: history is the operator's
 
 
 def test_rollback_is_a_new_audited_activation_and_idempotent(

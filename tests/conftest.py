@@ -1,9 +1,16 @@
-"""Fixtures shared by every room's tests: Zenoh peers that reach only each other."""
+"""Fixtures shared by every room's tests: Zenoh peers that reach only each other, disk
+faults."""
 
 from __future__ import annotations
 
+import errno
+import os
+from collections.abc import Callable
+from pathlib import Path
+
 import pytest
 
+from tests.disk_faults import FailingFsync
 from tests.hermetic import ZenohLink, ZenohRouter, endpoint, free_port, hermetic
 
 
@@ -20,3 +27,16 @@ def zenoh_router() -> ZenohRouter:
     port = endpoint(free_port())
     client = hermetic("client", connect=(port,))
     return ZenohRouter(router=hermetic("router", listen=(port,)), clients=(client, client))
+
+
+@pytest.fixture
+def failing_fsync(monkeypatch: pytest.MonkeyPatch) -> Callable[[Path], FailingFsync]:
+    """``failing_fsync(directory)``: a FailingFsync (EIO) in place of ``os.fsync`` for the
+    test."""
+
+    def install(directory: Path, error: int = errno.EIO) -> FailingFsync:
+        fault = FailingFsync(directory, os.fsync, error)
+        monkeypatch.setattr(os, "fsync", fault)
+        return fault
+
+    return install

@@ -5,7 +5,8 @@ training:
 
 - Zenoh callbacks only enqueue (``common.wire.inbox``): keyframe payloads and queries.
 - ingest: decodes keyframes (garbage is counted and dropped), spools them, syncs the spool
-  and then acknowledges, batching acks over ``ack_interval_s``.
+  and then acknowledges what the sync made durable (``Spool.durable``: never a frame whose
+  write or fsync failed), batching acks over ``ack_interval_s``.
 - rounds: one round at a time over all channels (``trainer.rounds``), when one is due;
   its RoundProgress is put on ``rt/models/{channel}/progress``.
 - announcer: puts every channel's signed Announce at once on any change and every
@@ -440,7 +441,7 @@ class TrainerService:
         try:
             added = self.spool.add(keyframe)
         except (OSError, ValueError) as err:
-            # Not acked: the edge sends it again.
+            # Not acked (nor are the stream's frames not yet synced): the edge resends them.
             self.drops.drop("spool_failed", f"{key}: {err}")
             return
         pending.setdefault((keyframe.robot, keyframe.boot), []).append(keyframe.seq)
@@ -477,18 +478,19 @@ class TrainerService:
             )
 
     def _acknowledge(self, pending: Mapping[tuple[str, str], list[int]]) -> None:
-        """Sync the spool, then ack: an ack always means the frames are on disk."""
-        try:
-            self.spool.sync()
-        except OSError as err:
-            _log.error("spool sync failed, not acknowledging %d streams: %s", len(pending), err)
-            return
+        """Sync the spool, then ack what it holds durably: an ack always means the frame is
+        on disk. A frame whose write or sync failed is not acked (counted, logged) and is
+        written again when the edge resends it; a later good sync never acks it."""
+        for (robot, boot), err in self.spool.sync().items():
+            _log.error("spool sync of %s/%s failed: %s", robot, boot, err)
         session = self._session
-        if session is None:
-            return
         for (robot, boot), seqs in pending.items():
-            ack = FrameAck(robot=robot, boot=boot, seqs=tuple(seqs))
-            put(session, keys.robot_acks(robot), ack.encode(), FrameAck.ENCODING)
+            durable = tuple(s for s in seqs if self.spool.durable((robot, boot, s)))
+            for seq in (s for s in seqs if s not in durable):
+                self.drops.drop("spool_failed", f"{robot}/{boot} keyframe {seq} is not on disk")
+            if durable and session is not None:
+                ack = FrameAck(robot=robot, boot=boot, seqs=durable)
+                put(session, keys.robot_acks(robot), ack.encode(), FrameAck.ENCODING)
 
     # ------------------------------------------------------------ rounds
 

@@ -9,6 +9,13 @@ know which ``(robot, boot, seq)`` it holds, and rebuilds exactly the frames it r
 from the stamps they name (re-pairing boxes by time could pair them differently). Files a
 crash cut short (``.mcap.part``) are salvaged up to their last complete chunk; a frame lost
 with its chunk was never acknowledged, so the edge sends it again.
+
+A failed write or fsync (a full or failing disk) is a crash of that one file: the file is
+closed where it stands and left as a ``.part`` (``RunLog.close_unfinished``), and the frames
+of its stream added since its last good sync are forgotten, so that none of them is
+acknowledged and each resend is written again, to a new file. Trusting the old file instead
+would be wrong twice over: after a failed fsync the kernel may have dropped the pages it
+could not write, and a later fsync of that file can succeed without them.
 """
 
 from __future__ import annotations
@@ -109,8 +116,10 @@ class KeyframeRecord(BaseModel):
 class Spool:
     """Received keyframes: deduplicated, written, synced on demand; thread-safe.
 
-    ``add`` writes (buffered); ``sync`` makes everything added so far durable, which the
-    caller does before acknowledging. The newest ``memory_frames`` stay in memory for rounds.
+    ``add`` writes (buffered); ``sync`` makes what was added so far durable, and the caller
+    acknowledges only what is ``durable`` after it: a frame whose write or sync failed is
+    forgotten (see the module's docstring). The newest ``memory_frames`` stay in memory for
+    rounds.
     """
 
     def __init__(self, directory: Path, config: SpoolConfig | None = None) -> None:
@@ -119,6 +128,8 @@ class Spool:
         self._lock = threading.Lock()
         self._logs: dict[tuple[str, str], RunLog] = {}
         self._seen: dict[tuple[str, str], set[int]] = {}
+        # Added to a stream's file since its last good sync: not durable yet.
+        self._unsynced: dict[tuple[str, str], set[int]] = {}
         self._frames: deque[SpooledFrame] = deque(maxlen=config.memory_frames)
         self._held = 0
         self.duplicates = 0
@@ -135,8 +146,17 @@ class Spool:
         with self._lock:
             return seq in self._seen.get((robot, boot), ())
 
+    def durable(self, key: FrameKey) -> bool:
+        """Whether the frame is held and was synced: what may be acknowledged."""
+        robot, boot, seq = key
+        with self._lock:
+            stream = (robot, boot)
+            return seq in self._seen.get(stream, ()) and seq not in self._unsynced.get(stream, ())
+
     def add(self, keyframe: Keyframe) -> bool:
-        """Write ``keyframe`` unless it is held already (then False: a resend)."""
+        """Write ``keyframe`` unless it is held already (then False: a resend). OSError if
+        the write failed: then it and the stream's other frames not yet synced are
+        forgotten, and a resend writes each again."""
         stream = (keyframe.robot, keyframe.boot)
         frame = keyframe.frame
         with self._lock:
@@ -145,21 +165,36 @@ class Spool:
                 self.duplicates += 1
                 return False
             log = self._log_for(keyframe)
-            log.write_frame(frame)
             record = KeyframeRecord.of(keyframe).model_dump(mode="json")
-            log.write_event(frame.scan.stamp_ns, KEYFRAME_EVENT, record)
+            try:
+                log.write_frame(frame)
+                log.write_event(frame.scan.stamp_ns, KEYFRAME_EVENT, record)
+            except OSError:
+                self._forget_unsynced(stream)
+                raise
             seen.add(keyframe.seq)
+            self._unsynced.setdefault(stream, set()).add(keyframe.seq)
             self._held += 1
             self._frames.append(
                 SpooledFrame(keyframe.robot, keyframe.boot, keyframe.seq, keyframe.rig, frame)
             )
             return True
 
-    def sync(self) -> None:
-        """Everything added so far is on disk when this returns."""
+    def sync(self) -> dict[tuple[str, str], OSError]:
+        """Make every frame added so far durable, file by file; the streams ``(robot,
+        boot)`` whose file failed to sync, with the error (their unsynced frames are
+        forgotten: not ``durable``, and a resend is written again)."""
+        failed: dict[tuple[str, str], OSError] = {}
         with self._lock:
-            for log in self._logs.values():
-                log.sync()
+            for stream, log in list(self._logs.items()):
+                try:
+                    log.sync()
+                except OSError as err:
+                    failed[stream] = err
+                    self._forget_unsynced(stream)
+                    continue
+                self._unsynced.pop(stream, None)
+        return failed
 
     def frames(self) -> list[SpooledFrame]:
         """The frames in memory, oldest first."""
@@ -177,13 +212,45 @@ class Spool:
                 log.close()
             self._logs.clear()
 
+    def _finish(self, stream: tuple[str, str]) -> None:
+        """Finish a stream's file (which syncs it); its frames are durable then, or
+        forgotten if that failed (call with the lock held)."""
+        try:
+            self._logs.pop(stream).close()
+        except OSError as err:
+            _log.error("spool: finishing the file of %s/%s failed: %s", *stream, err)
+            self._forget_unsynced(stream)
+            return
+        self._unsynced.pop(stream, None)
+
+    def _forget_unsynced(self, stream: tuple[str, str]) -> None:
+        """After a failed write or sync of the stream's file: close it where it stands and
+        forget its frames that were not synced, as if the trainer had crashed (call with
+        the lock held)."""
+        log = self._logs.pop(stream, None)
+        if log is not None:
+            log.close_unfinished()
+        lost = self._unsynced.pop(stream, set())
+        if not lost:
+            return
+        self._seen[stream] -= lost
+        self._held -= len(lost)
+        kept = [f for f in self._frames if (f.robot, f.boot) != stream or f.seq not in lost]
+        self._frames = deque(kept, maxlen=self._frames.maxlen)
+        _log.error(
+            "spool: %d frames of %s/%s are not on disk (their file failed): not acknowledged, "
+            "written again when the edge resends them",
+            len(lost),
+            *stream,
+        )
+
     def _log_for(self, keyframe: Keyframe) -> RunLog:
         stream = (keyframe.robot, keyframe.boot)
         log = self._logs.get(stream)
         if log is None:
             # A new boot of a robot: its earlier boot is over, finish that file.
             for old in [s for s in self._logs if s[0] == keyframe.robot]:
-                self._logs.pop(old).close()
+                self._finish(old)
             log = RunLog(
                 self.directory / keyframe.robot,
                 keyframe.boot,

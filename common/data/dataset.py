@@ -543,8 +543,19 @@ class DatasetWriter:
         self._mcap = McapWriter(
             path, chunk_size=chunk_size, flush_interval_s=flush_interval_s, overwrite=overwrite
         )
+        try:
+            self._register(extra, annotations)
+            # The calibration must survive even a crash before the first flush.
+            self._mcap.sync()
+        except BaseException:
+            self._mcap.close_unfinished()  # a full disk: no file handle left behind
+            raise
+
+    def _register(self, info: Mapping[str, str], annotations: bool) -> None:
+        """The calibration, the dataset's metadata and its channels."""
+        rig = self.rig
         self._mcap.add_metadata(CALIBRATION_METADATA, {"rig": rig.model_dump_json()})
-        self._mcap.add_metadata(DATASET_METADATA, {"format_version": FORMAT_VERSION, **extra})
+        self._mcap.add_metadata(DATASET_METADATA, {"format_version": FORMAT_VERSION, **info})
         self._scan_view = self._mcap.channel(TOPIC_SCAN, PROTOBUF_ENCODING, LASER_SCAN_SCHEMA)
         self._scan_raw = self._mcap.channel(TOPIC_SCAN_RAW, RAW_ENCODING, SCAN_RAW_SCHEMA)
         self._odometry = self._mcap.channel(TOPIC_ODOM, JSON_ENCODING, ODOMETRY_SCHEMA)
@@ -556,8 +567,6 @@ class DatasetWriter:
             c: self._mcap.channel(annotations_topic(c), JSON_ENCODING, IMAGE_ANNOTATIONS_SCHEMA)
             for c in (cameras if annotations else [])
         }
-        # The calibration must survive even a crash before the first flush.
-        self._mcap.sync()
 
     @property
     def path(self) -> Path:

@@ -220,6 +220,20 @@ class McapWriter:
         _fsync_directory(self.path.parent)
         return self.path
 
+    def close_unfinished(self) -> None:
+        """Close the file as it stands after a write or fsync of it failed: no summary, no
+        sync, no rename, so the ``.part`` reads back like a crash's (up to its last whole
+        chunk). After a failed fsync the kernel may have dropped the pages it could not
+        write, and a later fsync of the same file can succeed without them: nothing more
+        is written to this one."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._file.close()  # flushes what Python buffered, if the disk takes it
+        except OSError as err:
+            _log.warning("%s: closing it after a failed write: %s", self.part_path, err)
+
     def _abandon(self) -> None:
         if self._closed:
             return

@@ -481,6 +481,16 @@ class RunLog:
             if self._segment is not None:
                 self._segment.mcap.sync()
 
+    def close_unfinished(self) -> None:
+        """Close the log after a write or sync of it failed: the open segment stays the
+        ``.part`` a crash would leave (``McapWriter.close_unfinished``) and nothing more is
+        written to it. A writer that goes on opens a new log."""
+        with self._lock:
+            self._closed = True
+            if self._segment is not None:
+                segment, self._segment = self._segment, None
+                segment.mcap.close_unfinished()
+
     def close(self) -> list[Path]:
         """Finish the open segment; every finished segment, oldest first."""
         with self._lock:

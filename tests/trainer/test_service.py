@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,6 +43,7 @@ from common.wire.signing import (
     verify_manifest,
     write_keypair,
 )
+from tests.disk_faults import FailingFsync
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer import service_main
 from trainer.gate import GateConfig
@@ -186,6 +187,34 @@ def test_every_keyframe_is_spooled_acked_and_deduplicated(
     # Acked means on disk: an independent reader finds every acked frame.
     on_disk = {f.seq for p in trained.service.spool.files() for f in read_spool_file(p)}
     assert on_disk >= trained.client.acked
+
+
+def test_a_keyframe_is_acked_only_once_a_file_that_never_failed_holds_it(
+    tmp_path: Path, keyframes: list[Keyframe], failing_fsync: Callable[[Path], FailingFsync]
+) -> None:
+    port = free_port()
+    config = make_config(tmp_path, port)  # 24 new frames for a round: none runs here
+    fsync = failing_fsync(config.spool_dir)
+    with TrainerService(config) as service, client_session(port) as session:
+        client = connect(session)
+        client.send(keyframes[0])
+        assert wait_until(lambda: client.acked == {0}, 10.0), service.stats()
+        fsync.on = True  # the disk fails under the open spool file
+        client.send(keyframes[1])
+        assert wait_until(lambda: fsync.failures > 0, 10.0), service.stats()
+        fsync.on = False
+        client.send(keyframes[2])
+        assert wait_until(lambda: 2 in client.acked, 10.0), service.stats()
+        assert 1 not in client.acked  # its ack would have come first
+        assert service.stats()["drops"]["spool_failed"] == 1
+        client.send(keyframes[1])  # the edge's resend, after its ack timeout
+        assert wait_until(lambda: client.acked == {0, 1, 2}, 10.0), service.stats()
+        # After a failed fsync a file's later fsyncs prove nothing: what was acked since
+        # is in files that never failed one.
+        failed = {p.resolve() for p in fsync.failed}
+        trusted = [p for p in service.spool.files() if p.resolve() not in failed]
+        assert sorted(f.seq for p in trusted for f in read_spool_file(p)) == [1, 2]
+        assert service.stats()["spooled"] == 3
 
 
 def test_a_round_publishes_a_signed_version_that_clients_fetch_and_verify(

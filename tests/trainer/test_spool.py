@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from common.data.frame import Frame
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
 from common.wire.messages import Keyframe
+from tests.disk_faults import FailingFsync, file_size_limit
 from trainer.spool import (
     Spool,
     SpoolConfig,
@@ -104,6 +106,66 @@ def test_a_crash_after_sync_loses_no_frame_and_dedup_survives(
     again = Spool(tmp_path)
     assert len(again) == 7
     again.close()
+
+
+@pytest.mark.parametrize("fault", ["fsync_eio", "write_efbig"])
+def test_a_frame_whose_write_or_fsync_failed_is_not_durable_until_written_again(
+    tmp_path: Path,
+    keyframes: list[Keyframe],
+    failing_fsync: Callable[[Path], FailingFsync],
+    fault: str,
+) -> None:
+    spool = Spool(tmp_path)
+    assert spool.add(keyframes[0])
+    assert spool.sync() == {}
+    assert spool.durable((ROBOT, "boot-a", 0))
+    assert spool.add(keyframes[1])
+    assert spool.holds((ROBOT, "boot-a", 1)) and not spool.durable((ROBOT, "boot-a", 1))
+    [first] = spool.files()
+    if fault == "fsync_eio":
+        fsync = failing_fsync(tmp_path)
+        fsync.on = True
+        failed = spool.sync()
+        fsync.on = False
+    else:
+        with file_size_limit(first.stat().st_size):  # the disk is full for this file
+            failed = spool.sync()
+    [(stream, err)] = failed.items()
+    assert stream == (ROBOT, "boot-a") and isinstance(err, OSError)
+    # Forgotten, so that nothing acks it and its resend is written again, to a new file.
+    assert not spool.holds((ROBOT, "boot-a", 1)) and not spool.durable((ROBOT, "boot-a", 1))
+    assert spool.durable((ROBOT, "boot-a", 0)) and len(spool) == 1
+    assert [f.seq for f in spool.frames()] == [0]
+    assert spool.add(keyframes[1]) and spool.duplicates == 0
+    assert spool.sync() == {} and spool.durable((ROBOT, "boot-a", 1))
+    [second] = [p for p in spool.files() if p != first]
+    assert [f.seq for f in read_spool_file(second)] == [1]  # not in the failed file's trust
+    assert first.name.endswith(".mcap.part")  # left as a crash would, nothing more in it
+    spool.close()
+    restarted = Spool(tmp_path)
+    assert len(restarted) == 2 and restarted.durable((ROBOT, "boot-a", 1))
+    restarted.close()
+
+
+def test_a_failed_write_forgets_the_streams_unsynced_frames(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    spool = Spool(tmp_path, SpoolConfig(max_bytes=1 << 20))
+    spool.add(keyframes[0])
+    spool.sync()
+    spool.add(keyframes[1])  # buffered, not synced
+    [first] = spool.files()
+    frames = [k.frame for k in keyframes]
+    with file_size_limit(first.stat().st_size), pytest.raises(OSError):
+        # Past a chunk's size (an eighth of max_bytes) the write itself reaches the disk.
+        for seq in range(2, 1000):
+            frame = frames[seq % len(frames)]
+            spool.add(Keyframe(ROBOT, "boot-a", seq, keyframes[0].rig, frame))
+    assert [f.seq for f in spool.frames()] == [0] and len(spool) == 1
+    assert not spool.holds((ROBOT, "boot-a", 1))
+    assert spool.add(keyframes[1]) and spool.sync() == {}
+    assert spool.durable((ROBOT, "boot-a", 1))
+    spool.close()
 
 
 def test_duplicates_are_dropped_and_counted(tmp_path: Path, keyframes: list[Keyframe]) -> None:

@@ -23,7 +23,9 @@ Threads, and why each exists:
 - the follower's worker (``edge.follower``): announcements, fetch, verification, loading.
 - the recorder (``edge.recorder``): the MCAP run log, whose fsyncs nobody else waits for.
 
-Zenoh callbacks only enqueue raw payloads; workers decode them.
+Zenoh callbacks only enqueue raw payloads; workers decode them. The source, detect, uplink
+and recorder threads are ``common.shutdown.Workers``: one that raises stops the agent
+(``died``), and ``edge-agent`` exits with ``EXIT_WORKER_DIED`` so that it is restarted.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from common.perception.detector import Detector, ScanDetections, ScanError, chec
 from common.perception.pseudo_labels import ConvergenceError, pseudo_truth
 from common.perception.tracking.tracker import TrackingError
 from common.perception.weights import ScanGeometry
+from common.shutdown import WorkerDeath, Workers
 from common.wire import bus, keys
 from common.wire.inbox import BoundedQueue, DropCounter, LatestSlot
 from common.wire.messages import (
@@ -161,6 +164,7 @@ class EdgeStats:
     tracking_ms_p50: float | None  # tracker + static flag + message, per tracked scan
     rested_s: float  # the detector loop's rests (``detector_duty``)
     drops: dict[str, int] = field(default_factory=dict)  # garbage and other drops by reason
+    worker_deaths: dict[str, int] = field(default_factory=dict)  # threads that raised, by name
 
 
 def load_trusted_keys(paths: Sequence[Path]) -> list[Ed25519PublicKey]:
@@ -190,6 +194,7 @@ class EdgeAgent:
         self._source_done = threading.Event()
         self._finished = threading.Event()
         self._drops = DropCounter(f"edge {config.robot}")
+        self._workers = Workers(_log, self._on_worker_death)
         self._latest: LatestSlot[_TakenScan] = LatestSlot()
         self._handoff: LatestSlot[Handover] = LatestSlot()
         self._acks: BoundedQueue[bytes] = BoundedQueue(ACK_INBOX_SIZE)
@@ -227,9 +232,9 @@ class EdgeAgent:
         self._keyframe_seq = 0
         self._declared: list[zenoh.Subscriber[None] | zenoh.LivelinessToken] = []
         self._threads = [
-            threading.Thread(target=self._read_source, name="edge-source", daemon=True),
-            threading.Thread(target=self._detect_loop, name="edge-detect", daemon=True),
-            threading.Thread(target=self._uplink_loop, name="edge-uplink", daemon=True),
+            self._workers.thread(self._read_source, "edge-source"),
+            self._workers.thread(self._detect_loop, "edge-detect"),
+            self._workers.thread(self._uplink_loop, "edge-uplink"),
         ]
         # Counters, each written by one thread only.
         self._frames_read = 0
@@ -297,8 +302,14 @@ class EdgeAgent:
             thread.start()
 
     def wait(self, timeout: float | None = None) -> bool:
-        """Block until the source is exhausted and its last scan processed (True) or timeout."""
+        """Block until the source is exhausted and its last scan processed, or a worker
+        thread died (``died``): True; False on timeout."""
         return self._finished.wait(timeout)
+
+    @property
+    def died(self) -> bool:
+        """Whether a worker thread raised (logged; ``stats().worker_deaths``)."""
+        return self._workers.died.is_set()
 
     def close(self) -> None:
         """Stop the threads, finish the log; the session and source stay the caller's."""
@@ -346,6 +357,7 @@ class EdgeAgent:
             rested_s=self._rested_s,
             drops=self._drops.counts()
             | {f"source_{reason}": n for reason, n in self._source.counts().items()},
+            worker_deaths=self._workers.counts(),
         )
 
     @property
@@ -365,10 +377,15 @@ class EdgeAgent:
             max_seconds=log.max_seconds,
             flush_interval_s=log.flush_interval_s,
         )
-        return Recorder(run_log, self._drops)
+        return Recorder(run_log, self._drops, self._workers)
 
     def _lidar(self) -> LidarSpec:
         return self._rig.lidar
+
+    def _on_worker_death(self, death: WorkerDeath) -> None:
+        """The agent stops with its thread: a robot half running is worse than a restart."""
+        self._stop.set()
+        self._finished.set()
 
     # ------------------------------------------------------------ source thread
 

@@ -4,6 +4,10 @@
 Settings: ``EdgeConfig`` defaults < ``--config`` YAML (see ``deploy/edge.yaml``) <
 ``RANGETEACH_EDGE_*`` environment variables (``RANGETEACH_EDGE_SOURCE__SPEED=2``) < flags.
 SIGINT and SIGTERM stop the source, finish the MCAP log and close the session.
+
+Exit status: 0 stopped or the source's end; 1 cannot start (the reason printed); 2 invalid
+configuration; ``EXIT_WORKER_DIED`` (3) a worker thread raised (logged with its
+traceback), so that systemd's ``Restart=on-failure`` starts the agent again.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from common.data.ros.calibration import CalibrationError
 from common.data.ros.messages import RosDistro, RosTypes
 from common.data.ros.topics import parse_camera as bag_camera
 from common.perception.detector import Precision
-from common.shutdown import stop_on_signals
+from common.shutdown import EXIT_WORKER_DIED, stop_on_signals
 from common.sim.scenarios import PRESET_NAMES
 from common.wire import bus
 from common.wire.rmw_zenoh import RosNode
@@ -88,7 +92,8 @@ def ros_node(config: EdgeConfig, session: zenoh.Session) -> AbstractContextManag
 
 
 def run(config: EdgeConfig, *, stop: threading.Event | None = None) -> int:
-    """Run until ``stop`` is set, a signal arrives or the source is exhausted."""
+    """Run until ``stop`` is set, a signal arrives, the source is exhausted (then 0) or a
+    worker thread dies (then ``EXIT_WORKER_DIED``)."""
     stop = stop or threading.Event()
     _log.info("resolved config: %s", config.model_dump_json())
     with (
@@ -104,7 +109,7 @@ def run(config: EdgeConfig, *, stop: threading.Event | None = None) -> int:
                 if time.monotonic() >= next_stats:
                     _log.info("stats: %s", agent.stats())
                     next_stats += config.stats_interval_s
-    return 0
+    return EXIT_WORKER_DIED if agent.died else 0
 
 
 def parser() -> argparse.ArgumentParser:

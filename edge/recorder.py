@@ -19,6 +19,7 @@ import numpy as np
 
 from common.data.runlog import RunLog
 from common.data.sensors import Rig
+from common.shutdown import Workers
 from common.wire.inbox import BoundedQueue, DropCounter
 from edge.sources.base import SourceFrame
 
@@ -58,13 +59,13 @@ _Entry = SourceFrame | _Detections | _Tracks | _Event
 class Recorder:
     """Queues log entries from any thread; one thread writes them to a ``RunLog``."""
 
-    def __init__(self, log: RunLog, drops: DropCounter) -> None:
+    def __init__(self, log: RunLog, drops: DropCounter, workers: Workers) -> None:
         self._log = log
         self._drops = drops
         self._queue: BoundedQueue[_Entry] = BoundedQueue(QUEUE_SIZE)
         self._stop = threading.Event()
         self._rig: Rig | None = log.rig
-        self._thread = threading.Thread(target=self._write_loop, name="edge-recorder", daemon=True)
+        self._thread = workers.thread(self._write_loop, "edge-recorder")
         self._thread.start()
 
     @property

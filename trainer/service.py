@@ -18,6 +18,11 @@ training:
   authenticated yet: a refusal is a mark for the operator and changes nothing that runs,
   but a forged event could halt a rollout or hasten its promotion.
 
+Each is a ``common.shutdown.Workers`` thread: one that raises is logged with its traceback,
+counted (``worker_deaths`` in the stats, a ``worker_died`` event) and sets ``died``, and
+``trainer-service`` then stops and exits with ``EXIT_WORKER_DIED`` so that it is restarted,
+rather than serving on without, say, its ingest.
+
 Stopping (``stop``, SIGINT/SIGTERM in the entry point) ends a running round at its next
 step boundary without publishing, spools and acknowledges what was already received,
 finishes the MCAP files and closes the session.
@@ -42,6 +47,7 @@ from pydantic import TypeAdapter
 
 from common.data.runlog import RunLog
 from common.perception.weights import ScanGeometry
+from common.shutdown import WorkerDeath, Workers
 from common.wire import keys
 from common.wire.bus import encoding, open_session, put, session_identity
 from common.wire.control import (
@@ -168,6 +174,7 @@ class TrainerService:
         self.config = config
         self._clock = clock
         self.drops = DropCounter(f"trainer {config.name}", logger=_log)
+        self._workers = Workers(_log, self._on_worker_death)
         self._stop = threading.Event()
         self._wake_rounds = threading.Event()
         self._announce_now = threading.Event()
@@ -246,7 +253,7 @@ class TrainerService:
             ("events", self._robot_event_loop),
         ]
         for name, target in workers:
-            thread = threading.Thread(target=target, name=f"trainer-{name}", daemon=True)
+            thread = self._workers.thread(target, f"trainer-{name}")
             thread.start()
             self._threads.append(thread)
 
@@ -338,6 +345,11 @@ class TrainerService:
             return list(self._results)
 
     @property
+    def died(self) -> threading.Event:
+        """Set once a worker thread raised: the service should stop (``service_main.run``)."""
+        return self._workers.died
+
+    @property
     def round_channel(self) -> str | None:
         """The channel a round is training right now, if any."""
         with self._lock:
@@ -354,6 +366,7 @@ class TrainerService:
             "duplicates": spool.duplicates,
             "drops": self.drops.counts(),
             "rounds": len(self.results),
+            "worker_deaths": self._workers.counts(),
             # Keyframes that do not train a channel: their LiDAR is not the channel's.
             "other_lidar": other_lidar,
         }
@@ -730,6 +743,9 @@ class TrainerService:
             self._event(
                 "refusal", {"channel": event.channel, **_AUDIT.dump_python(entry, mode="json")}
             )
+
+    def _on_worker_death(self, death: WorkerDeath) -> None:
+        self._event("worker_died", {"thread": death.thread, "error": repr(death.error)})
 
     # ------------------------------------------------------------ event log
 

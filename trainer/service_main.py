@@ -4,7 +4,9 @@
 Settings: ``TrainerServiceConfig`` defaults < ``--config`` YAML (see ``deploy/trainer.yaml``)
 < ``RANGETEACH_TRAINER_*`` environment variables (``RANGETEACH_TRAINER_ROUNDS__MAX_STEPS=50``)
 < flags. SIGINT and SIGTERM end a running round at its next step, finish the MCAP files and
-close the session.
+close the session. Exit status: 0 stopped; 2 cannot start (invalid configuration, no key,
+a damaged audit log: the reason printed); ``EXIT_WORKER_DIED`` (3) a worker thread raised
+(logged with its traceback), so that systemd's ``Restart=on-failure`` starts it again.
 
 Offline: ``--replay FILES...`` trains rounds from recorded edge logs, spool files or any
 dataset file into the registry, without a network. ``--generate-key DIR`` writes the
@@ -32,7 +34,7 @@ from common.config import ConfigError, load_config
 from common.data.mcaplog import DatasetError
 from common.data.ros.topics import TopicMapping, add_topic_arguments, mapping_from_args
 from common.data.runlog import RunLog
-from common.shutdown import stop_on_signals
+from common.shutdown import EXIT_WORKER_DIED, stop_on_signals
 from common.wire.control import sign_rotation
 from common.wire.signing import SigningKeyError, load_private_key, load_public_key, write_keypair
 from trainer.lidars import report_selection, select_lidar
@@ -46,14 +48,17 @@ _log = logging.getLogger("rangeteach.trainer")
 ENV_PREFIX = "RANGETEACH_TRAINER_"
 KEY_NAME = "trainer"
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+POLL_S = 0.2
 
 
 def run(config: TrainerServiceConfig, *, stop: threading.Event | None = None) -> int:
-    """Serve until ``stop`` is set or a signal arrives."""
+    """Serve until ``stop`` is set or a signal arrives (then 0), or a worker thread dies
+    (then ``EXIT_WORKER_DIED``)."""
     stop = stop or threading.Event()
-    with stop_on_signals(stop), TrainerService(config):
-        stop.wait()
-    return 0
+    with stop_on_signals(stop), TrainerService(config) as service:
+        while not stop.is_set() and not service.died.wait(POLL_S):
+            continue
+    return EXIT_WORKER_DIED if service.died.is_set() else 0
 
 
 def replay(

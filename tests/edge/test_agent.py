@@ -10,6 +10,8 @@ from __future__ import annotations
 import itertools
 import os
 import signal
+import subprocess
+import sys
 import threading
 from collections import Counter
 from dataclasses import replace
@@ -17,6 +19,7 @@ from functools import partial
 from pathlib import Path
 
 import pytest
+import yaml
 import zenoh
 from pydantic import ValidationError
 
@@ -27,18 +30,21 @@ from common.data.sensors import Rig
 from common.perception.onnx_backend import read_onnx
 from common.perception.tracking.tracker import TrackerParams
 from common.perception.weights import ScanGeometry, read_manifest
+from common.shutdown import EXIT_WORKER_DIED
+from common.sim.export import write_sequence
 from common.sim.scenarios import budget_robot, drow_like
+from common.sim.simulation import SequenceSimulator
 from common.wire import bus, keys
 from common.wire.messages import TracksMsg
 from edge.agent import EdgeAgent
 from edge.cache import ModelCache
-from edge.config import SourceConfig, TrackingConfig
+from edge.config import EdgeConfig, LogConfig, SourceConfig, TrackingConfig
 from edge.main import open_source, resolve_config, run
 from edge.sources import SimSource, Source, SourceFrame
 from edge.uplink import KeyframeDecimator, Outbox
 from tests.edge.stub_trainer import CHANNEL, ROBOT, Keys, StubTrainer, edge_config
 from tests.edge.tiny_models import TinyModel, tiny_model
-from tests.hermetic import ZenohLink, wait_until
+from tests.hermetic import ZenohLink, endpoint, hermetic, wait_until
 
 
 def logged_topics(segments: list[Path]) -> Counter[str]:
@@ -439,6 +445,43 @@ def test_sigterm_stops_the_agent_and_finishes_its_log(
     assert files and all(f.suffix == ".mcap" for f in files)  # finished, no .part left
     assert sum(1 for path in files for _ in read_frames(path)) > 0
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def corrupt_middle(path: Path) -> Path:
+    """Garble bytes inside ``path``'s data (its chunk), past the header and calibration the
+    replay source checks when it opens: the file reads as a dataset, then fails to."""
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 3
+    data[middle : middle + 2000] = bytes(b ^ 0x5A for b in data[middle : middle + 2000])
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_a_worker_thread_that_dies_ends_edge_agent_with_exit_3(tmp_path: Path) -> None:
+    preset = budget_robot()
+    recording = tmp_path / "recording.mcap"
+    write_sequence(recording, preset, list(SequenceSimulator(preset, 1, 0).run(1.0)), {})
+    # Where ReplaySource opens it (the rig), the file is fine; its frames do not decompress.
+    config = EdgeConfig(
+        robot=ROBOT,
+        channel=CHANNEL,
+        source=SourceConfig(kind="replay", replay=(corrupt_middle(recording),)),
+        zenoh=hermetic(listen=(endpoint(0),)),
+        cache_dir=tmp_path / "cache",
+        log=LogConfig(directory=tmp_path / "logs"),
+    )
+    config_file = tmp_path / "edge.yaml"
+    config_file.write_text(yaml.safe_dump(config.model_dump(mode="json", exclude_defaults=True)))
+    agent = subprocess.run(
+        [sys.executable, "-m", "edge.main", "--config", str(config_file)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert agent.returncode == EXIT_WORKER_DIED == 3, agent.stderr[-3000:]
+    assert "thread edge-source died, so the service stops" in agent.stderr
+    assert "ZstdError" in agent.stderr  # the traceback says why
+    assert "worker_deaths={'edge-source': 1}" in agent.stderr  # the final stats count it
 
 
 def test_keyframes_keep_their_rate_whatever_the_lidar_rate() -> None:

@@ -18,6 +18,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from common.data.mcaplog import iter_messages
 from common.data.runlog import TOPIC_EVENTS
 from common.perception.weights import ScanGeometry, load_weights_bytes, verify_onnx
+from common.shutdown import EXIT_WORKER_DIED
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
 from common.wire import bus, keys
@@ -378,6 +379,38 @@ def test_bad_requests_get_clear_error_replies(trained: Running, key: str, expect
     [reply] = trained.client.get(key)
     assert reply.ok is None and reply.err is not None
     assert expected in RegistryError.decode(reply.err.payload.to_bytes()).error
+
+
+def test_a_worker_thread_that_dies_ends_the_service_with_exit_3(
+    tmp_path: Path, failing_fsync: Callable[[Path], FailingFsync]
+) -> None:
+    port = free_port()
+    config = make_config(tmp_path, port)
+    stop, exits = threading.Event(), list[int]()
+    runner = threading.Thread(target=lambda: exits.append(service_main.run(config, stop=stop)))
+    runner.start()
+    try:
+        with client_session(port) as session:
+            announce = keys.model_announce(CHANNEL)
+            assert wait_until(lambda: bool(list(session.get(announce, timeout=1.0))), 60.0)
+            [reply] = list(session.get(announce, timeout=5.0))
+            assert reply.ok is not None
+            signed = SignedMessage.decode(reply.ok.payload.to_bytes())
+            sha256 = Announce.decode(signed.body).sha256
+            # The registry's disk fails: marking a robot's refusal cannot append to the
+            # audit log, which nothing on the events thread expects.
+            failing_fsync(config.registry_dir).on = True
+            event = ModelEvent("r9", 1, "refused", 1, sha256, "bad weights", channel=CHANNEL)
+            bus.put(session, keys.robot_events("r9"), event.encode(), ModelEvent.ENCODING)
+            runner.join(60.0)
+    finally:
+        stop.set()
+        runner.join()
+    assert exits == [EXIT_WORKER_DIED] == [3]
+    [log] = (tmp_path / "logs").glob("t1-*.mcap")
+    died = [orjson.loads(m.data)["payload"] for m in iter_messages(log) if b"worker_died" in m.data]
+    assert [d["thread"] for d in died] == ["trainer-events"]
+    assert "Input/output error" in died[0]["error"]
 
 
 def test_a_restart_mid_round_keeps_every_frame_and_version(

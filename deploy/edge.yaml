@@ -24,6 +24,9 @@ log:
   directory: var/edge/logs
   max_bytes: 268435456
   max_seconds: 600
+# Keyframes wait for the trainer's ack on disk, at most outbox_size of them (the oldest make
+# room), and what a restart finds there is sent first; outbox_dir (unset: CACHE_DIR/outbox)
+# moves them.
 outbox_size: 256
 ack_timeout_s: 5.0
 # A version a round published first runs in shadow beside the running one, then is

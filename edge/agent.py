@@ -18,8 +18,9 @@ Threads, and why each exists:
   version's detections of a scan; what it costs the loop, the newest-scan slot turns into
   a lower detection rate, never into latency. The watch of a version that just took over
   runs here too.
-- ``uplink``: sends keyframes (``BLOCK``, ``DATA_LOW``) and resends those the trainer has
-  not acknowledged; applies acknowledgements.
+- ``uplink``: keeps the outbox on disk (``edge.uplink.OutboxStore``: what earlier boots
+  left is sent after a restart), sends keyframes (``BLOCK``, ``DATA_LOW``) and resends
+  those the trainer has not acknowledged; applies acknowledgements, of earlier boots too.
 - the follower's worker (``edge.follower``): announcements, fetch, verification, loading.
 - the recorder (``edge.recorder``): the MCAP run log, whose fsyncs nobody else waits for.
 
@@ -85,7 +86,7 @@ from edge.recorder import Recorder
 from edge.ros_outputs import RosOutputs
 from edge.sources.base import Source, SourceFrame
 from edge.tracking import EdgeTracks, reported
-from edge.uplink import KeyframeDecimator, Outbox
+from edge.uplink import KeyframeDecimator, Outbox, OutboxStore
 
 _log = logging.getLogger("rangeteach.edge")
 
@@ -198,7 +199,7 @@ class EdgeAgent:
         self._latest: LatestSlot[_TakenScan] = LatestSlot()
         self._handoff: LatestSlot[Handover] = LatestSlot()
         self._acks: BoundedQueue[bytes] = BoundedQueue(ACK_INBOX_SIZE)
-        self._outbox = Outbox(config.outbox_size, config.ack_timeout_s)
+        self._outbox = self._open_outbox()
         self._decimator = KeyframeDecimator(config.keyframe_hz)
         self._recorder: Recorder | None = None
         self._ros_node = ros_node if config.ros2_outputs_on() else None
@@ -382,6 +383,23 @@ class EdgeAgent:
     def _lidar(self) -> LidarSpec:
         return self._rig.lidar
 
+    def _open_outbox(self) -> Outbox:
+        """The outbox, with what earlier boots left in its store (sent first)."""
+        config = self.config
+        store = OutboxStore(config.outbox_path)
+        stored, problems = store.load(config.robot)
+        for problem in problems:
+            self._drops.drop("outbox_garbage", problem)
+        if stored:
+            boots = sorted({k.boot for k in stored})
+            _log.info(
+                "outbox %s: %d keyframes of earlier boots (%s) not acknowledged yet",
+                store.directory,
+                len(stored),
+                ", ".join(boots),
+            )
+        return Outbox(config.outbox_size, config.ack_timeout_s, store=store, stored=stored)
+
     def _on_worker_death(self, death: WorkerDeath) -> None:
         """The agent stops with its thread: a robot half running is worse than a restart."""
         self._stop.set()
@@ -435,9 +453,10 @@ class EdgeAgent:
             return
         self._keyframe_seq += 1
         self._keyframes += 1
-        evicted = self._outbox.add(seq, payload)
+        evicted = self._outbox.add(self.boot, seq, payload)
         if evicted is not None:
-            self._drops.drop("outbox_full", f"keyframe {evicted} never acknowledged")
+            boot, old = evicted
+            self._drops.drop("outbox_full", f"keyframe {boot}/{old} never acknowledged")
 
     # ------------------------------------------------------------ detect thread
 
@@ -773,6 +792,8 @@ class EdgeAgent:
         while not self._stop.is_set():
             for data in self._acks.drain():
                 self._apply_ack(data)
+            for problem in self._outbox.persist():  # on disk before it is first sent
+                self._drops.drop("outbox_store_failed", problem)
             for outgoing in self._outbox.take_due():
                 try:
                     bus.put(self._session, key, outgoing.payload, Keyframe.ENCODING, bulk=True)
@@ -789,10 +810,11 @@ class EdgeAgent:
         except MessageError as err:
             self._drops.drop("garbage_ack", str(err))
             return
-        if ack.robot != self.config.robot or ack.boot != self.boot:
+        ours = ack.boot == self.boot or self._outbox.holds_boot(ack.boot)
+        if ack.robot != self.config.robot or not ours:
             self._drops.drop("ack_of_other_boot", f"{ack.robot}/{ack.boot}")
             return
-        self._outbox.ack(ack.seqs)
+        self._outbox.ack(ack.boot, ack.seqs)
 
     # ------------------------------------------------------------ shared
 

@@ -288,12 +288,24 @@ class EdgeConfig(BaseModel):
         "(1: never rests); a version in shadow has probation.cpu_share on top",
     )
     log: LogConfig = LogConfig()
-    outbox_size: int = Field(default=256, ge=1, description="keyframes kept until acknowledged")
+    outbox_size: int = Field(
+        default=256, ge=1, description="keyframes kept until acknowledged, in memory and on disk"
+    )
+    outbox_dir: Path | None = Field(
+        default=None,
+        description="where keyframes wait for their ack across restarts; None: "
+        "CACHE_DIR/outbox (like the cache, this robot's own)",
+    )
     ack_timeout_s: float = Field(default=5.0, gt=0.0, description="resend unacked keyframes")
     fetch: FetchConfig = FetchConfig()
     probation: ProbationConfig = ProbationConfig()
     tracking: TrackingConfig = TrackingConfig()
     stats_interval_s: float = Field(default=30.0, gt=0.0)
+
+    @property
+    def outbox_path(self) -> Path:
+        """Where the outbox lives: beside the model cache unless ``outbox_dir`` says."""
+        return self.outbox_dir if self.outbox_dir is not None else self.cache_dir / "outbox"
 
     def ros2_outputs_on(self) -> bool:
         """Whether the edge publishes its detections to the ROS 2 graph."""

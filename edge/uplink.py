@@ -5,15 +5,31 @@ each keyframe until the trainer acknowledges it (which it does only once the key
 on its disk) and resends it after a timeout; the trainer dedupes by ``(robot, boot,
 seq)``, so resending is always safe. The outbox is bounded: when the trainer is away for
 long, the oldest unacknowledged keyframes make room (counted).
+
+``OutboxStore`` keeps the outbox on disk, so that a restarted edge sends what its earlier
+boots had not got acknowledged, under their own boot and seq (the trainer may hold some
+already and drops those as resends). A keyframe is written there before it is first sent
+and deleted once acknowledged or pushed out; the uplink thread does both, so the source
+thread never waits on the disk. The store holds at most the outbox's capacity. A disk that
+fails leaves the outbox in memory only (counted) and is tried again.
 """
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+from common.atomicfile import replace_file
+from common.wire.messages import Keyframe, MessageError, RigCache
+
+FrameId = tuple[str, int]  # (boot, seq)
+_STORED = re.compile(r"([0-9]{12})\.rtkf")
 
 
 class KeyframeDecimator:
@@ -41,70 +57,172 @@ class KeyframeDecimator:
         return True
 
 
+class StoredKeyframe(NamedTuple):
+    """A keyframe an earlier boot left in the outbox."""
+
+    order: int  # its place in the outbox: older ones first
+    boot: str
+    seq: int
+    payload: bytes
+
+
+class OutboxStore:
+    """The outbox on disk: one file per keyframe, ``DIR/NNNNNNNNNNNN.rtkf`` (its place in
+    the outbox) holding its wire bytes, each written whole (``replace_file``)."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = Path(directory)
+
+    def load(self, robot: str) -> tuple[list[StoredKeyframe], list[str]]:
+        """The keyframes of ``robot`` waiting here, oldest first, and what was not one
+        (each such file removed: it could never be acknowledged)."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        found, problems = [], []
+        for path in sorted(self.directory.iterdir()):
+            match = _STORED.fullmatch(path.name)
+            if match is None:
+                path.unlink()  # a write a crash cut short (replace_file's temporary), or junk
+                continue
+            try:
+                payload = path.read_bytes()
+                keyframe = Keyframe.decode(payload, rigs=RigCache())
+            except (OSError, MessageError) as err:
+                problems.append(f"{path}: {err}")
+                path.unlink(missing_ok=True)
+                continue
+            if keyframe.robot != robot:
+                problems.append(f"{path}: a keyframe of {keyframe.robot}, not of {robot}")
+                path.unlink()
+                continue
+            found.append(StoredKeyframe(int(match.group(1)), keyframe.boot, keyframe.seq, payload))
+        return found, problems
+
+    def write(self, order: int, payload: bytes) -> None:
+        replace_file(self._path(order), payload)
+
+    def remove(self, order: int) -> None:
+        self._path(order).unlink(missing_ok=True)
+
+    def _path(self, order: int) -> Path:
+        return self.directory / f"{order:012d}.rtkf"
+
+
 @dataclass
 class _Entry:
     payload: bytes
+    order: int  # in the store, across restarts
+    stored: bool = False
     sent_at: float | None = None  # monotonic s of the last send; None: never sent
     sends: int = 0
 
 
 @dataclass(frozen=True)
 class Outgoing:
+    boot: str
     seq: int
     payload: bytes
     resend: bool
 
 
 class Outbox:
-    """Thread-safe: producers ``add``, the ack subscriber ``ack``s, one sender ``take_due``s."""
+    """Thread-safe: producers ``add``, the ack subscriber ``ack``s, one sender ``persist``s
+    and ``take_due``s. With a ``store``, ``stored`` are the keyframes it held at start."""
 
     def __init__(
         self,
         capacity: int,
         ack_timeout_s: float,
         *,
+        store: OutboxStore | None = None,
+        stored: Iterable[StoredKeyframe] = (),
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self._capacity = capacity
         self._timeout = ack_timeout_s
+        self._store = store
         self._clock = clock
         self._cond = threading.Condition()
-        self._entries: OrderedDict[int, _Entry] = OrderedDict()  # by seq, oldest first
+        self._entries: OrderedDict[FrameId, _Entry] = OrderedDict()  # oldest first
+        self._unstore: list[int] = []  # stored entries acked or pushed out: files to delete
         self.dropped = 0
         self.acked = 0
+        for kept in sorted(stored):
+            self._entries[(kept.boot, kept.seq)] = _Entry(kept.payload, kept.order, stored=True)
+            self._make_room(self._capacity)
+        self._next_order = max((e.order for e in self._entries.values()), default=-1) + 1
 
     def __len__(self) -> int:
         with self._cond:
             return len(self._entries)
 
-    def add(self, seq: int, payload: bytes) -> int | None:
-        """Queue a keyframe to send; the seq it pushed out when full, else None."""
+    def add(self, boot: str, seq: int, payload: bytes) -> FrameId | None:
+        """Queue a keyframe to send; the one it pushed out when full, else None."""
         with self._cond:
-            evicted = None
-            if len(self._entries) >= self._capacity:
-                evicted, _ = self._entries.popitem(last=False)
-                self.dropped += 1
-            self._entries[seq] = _Entry(payload)
+            evicted = self._make_room(self._capacity - 1)
+            self._entries[(boot, seq)] = _Entry(payload, self._next_order)
+            self._next_order += 1
             self._cond.notify()
             return evicted
 
-    def ack(self, seqs: Iterable[int]) -> int:
+    def ack(self, boot: str, seqs: Iterable[int]) -> int:
         """Forget acknowledged keyframes; how many were still waiting (repeats are normal)."""
         with self._cond:
-            found = sum(self._entries.pop(seq, None) is not None for seq in seqs)
+            found = 0
+            for seq in seqs:
+                entry = self._entries.pop((boot, seq), None)
+                if entry is not None:
+                    found += 1
+                    self._forget(entry)
             self.acked += found
             return found
+
+    def holds_boot(self, boot: str) -> bool:
+        """Whether keyframes of ``boot`` wait here (an earlier boot's, after a restart)."""
+        with self._cond:
+            return any(b == boot for b, _ in self._entries)
+
+    def persist(self) -> list[str]:
+        """Write the new keyframes to the store and delete those acknowledged or pushed out;
+        what failed (a keyframe that failed stays in memory and is tried again)."""
+        store = self._store
+        if store is None:
+            return []
+        with self._cond:
+            new = [(k, e.order, e.payload) for k, e in self._entries.items() if not e.stored]
+            unstore, self._unstore = self._unstore, []
+        problems = []
+        for order in unstore:
+            try:
+                store.remove(order)
+            except OSError as err:
+                problems.append(f"removing keyframe file {order}: {err}")
+        written = []
+        for key, order, payload in new:
+            try:
+                store.write(order, payload)
+            except OSError as err:
+                problems.append(f"keyframe {key[0]}/{key[1]}: {err}")
+                continue
+            written.append((key, order))
+        with self._cond:
+            for key, order in written:
+                entry = self._entries.get(key)
+                if entry is not None and entry.order == order:
+                    entry.stored = True
+                else:
+                    self._unstore.append(order)  # acked or pushed out while it was written
+        return problems
 
     def take_due(self) -> list[Outgoing]:
         """Keyframes to send now (new ones, and unacknowledged ones past the timeout)."""
         now = self._clock()
         with self._cond:
             due: list[Outgoing] = []
-            for seq, entry in self._entries.items():
+            for (boot, seq), entry in self._entries.items():
                 if entry.sent_at is None or now - entry.sent_at >= self._timeout:
-                    due.append(Outgoing(seq, entry.payload, resend=entry.sends > 0))
+                    due.append(Outgoing(boot, seq, entry.payload, resend=entry.sends > 0))
                     entry.sent_at, entry.sends = now, entry.sends + 1
             return due
 
@@ -112,6 +230,19 @@ class Outbox:
         """Sleep until a keyframe is added, the oldest resend is due, or ``timeout`` s."""
         with self._cond:
             self._cond.wait(min(timeout, self._next_due_in()))
+
+    def _make_room(self, size: int) -> FrameId | None:
+        """Push out the oldest keyframes until at most ``size`` wait; the last pushed out."""
+        evicted = None
+        while len(self._entries) > size:
+            evicted, entry = self._entries.popitem(last=False)
+            self._forget(entry)
+            self.dropped += 1
+        return evicted
+
+    def _forget(self, entry: _Entry) -> None:
+        if entry.stored:
+            self._unstore.append(entry.order)
 
     def _next_due_in(self) -> float:
         now = self._clock()

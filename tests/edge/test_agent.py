@@ -33,15 +33,15 @@ from common.perception.weights import ScanGeometry, read_manifest
 from common.shutdown import EXIT_WORKER_DIED
 from common.sim.export import write_sequence
 from common.sim.scenarios import budget_robot, drow_like
-from common.sim.simulation import SequenceSimulator
+from common.sim.simulation import SequenceSimulator, simulate_frames
 from common.wire import bus, keys
-from common.wire.messages import TracksMsg
+from common.wire.messages import Keyframe, TracksMsg
 from edge.agent import EdgeAgent
 from edge.cache import ModelCache
 from edge.config import EdgeConfig, LogConfig, SourceConfig, TrackingConfig
 from edge.main import open_source, resolve_config, run
 from edge.sources import SimSource, Source, SourceFrame
-from edge.uplink import KeyframeDecimator, Outbox
+from edge.uplink import KeyframeDecimator, Outbox, OutboxStore
 from tests.edge.stub_trainer import CHANNEL, ROBOT, Keys, StubTrainer, edge_config
 from tests.edge.tiny_models import TinyModel, tiny_model
 from tests.hermetic import ZenohLink, endpoint, hermetic, wait_until
@@ -353,6 +353,57 @@ def resent_all(trainer: StubTrainer, count: int) -> bool:
     return sorted(receipts) == list(range(count)) and min(receipts.values()) >= 2
 
 
+def test_keyframes_not_acked_before_a_restart_are_sent_after_it(
+    tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys
+) -> None:
+    # The edge listens and the trainer, when there is one, connects: the edge runs alone.
+    source_config = SourceConfig(preset="budget-robot", seed=2, seconds=3.0, speed=3.0)
+    config = edge_config(
+        tmp_path,
+        zenoh_link,
+        signing_keys,
+        source=source_config,
+        zenoh=zenoh_link.listener,
+        ack_timeout_s=0.3,
+    )
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source) as first,
+    ):
+        assert first.wait(10)  # six keyframes sent to nobody
+        assert wait_until(lambda: len(list(config.outbox_path.iterdir())) == 6, 5)
+    assert first.stats().keyframes_acked == 0
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source) as restarted,
+    ):
+        assert restarted.boot != first.boot and restarted.wait(10)
+        with zenoh.open(bus.zenoh_config(zenoh_link.connector)) as trainer_session:
+            trainer = StubTrainer(trainer_session, signing_keys.trainer)  # up after the restart
+            both = {first.boot: set(range(6)), restarted.boot: set(range(6))}
+
+            def arrived() -> dict[str, set[int]]:
+                return {b: set(stamps_by_seq(trainer, b)) for b in both}
+
+            assert wait_until(lambda: arrived() == both, 10), arrived()
+            trainer.ack(first.boot, tuple(range(6)))
+            assert wait_until(lambda: restarted.stats().outbox_pending == 6, 5)
+            trainer.ack(restarted.boot, tuple(range(6)))
+            assert wait_until(lambda: restarted.stats().outbox_pending == 0, 5)
+            assert wait_until(lambda: not any(config.outbox_path.iterdir()), 5)
+            trainer.close()
+    assert restarted.stats().keyframes_acked == 12
+    assert "ack_of_other_boot" not in restarted.stats().drops
+    # The first boot's keyframes are its run's: the same simulated one as the second's.
+    assert stamps_by_seq(trainer, first.boot) == stamps_by_seq(trainer, restarted.boot)
+
+
+def stamps_by_seq(trainer: StubTrainer, boot: str) -> dict[int, int]:
+    return {k.seq: k.frame.scan.stamp_ns for k in trainer.keyframes if k.boot == boot}
+
+
 class GlitchingSource(Source):
     """The simulator, but every other scan arrives one beam short (a driver glitch)."""
 
@@ -493,13 +544,49 @@ def test_keyframes_keep_their_rate_whatever_the_lidar_rate() -> None:
     assert all(7e9 / 15 - 1 <= gap <= 8e9 / 15 + 1 for gap in gaps)  # 7 or 8 scans apart
 
 
+def test_the_outbox_on_disk_holds_at_most_its_capacity_and_only_this_robots_keyframes(
+    tmp_path: Path,
+) -> None:
+    rig = budget_robot().rig
+    frames = simulate_frames(budget_robot(), seed=1, seconds=1.0)[:5]
+    payloads = [Keyframe(ROBOT, "b1", seq, rig, f).encode() for seq, f in enumerate(frames)]
+    store = OutboxStore(tmp_path / "outbox")
+    outbox = Outbox(3, ack_timeout_s=1.0, store=store, stored=store.load(ROBOT)[0])
+    for seq, payload in enumerate(payloads[:4]):
+        outbox.add("b1", seq, payload)  # the fourth pushes the first out before it is stored
+    assert outbox.persist() == []
+    assert len(list(store.directory.iterdir())) == 3
+    outbox.ack("b1", [2])
+    assert outbox.persist() == [] and len(list(store.directory.iterdir())) == 2
+    # What a restart finds: the two left, a temporary file a crash left, junk, another
+    # robot's keyframe.
+    (store.directory / ".000000000009.rtkf.x1y2.tmp").write_bytes(payloads[4][:10])
+    (store.directory / "000000000010.rtkf").write_bytes(b"RTKF garbage")
+    other = Keyframe("r2", "b9", 0, rig, frames[4]).encode()
+    (store.directory / "000000000011.rtkf").write_bytes(other)
+    stored, problems = store.load(ROBOT)
+    assert [(k.boot, k.seq, k.payload) for k in stored] == [
+        ("b1", 1, payloads[1]),
+        ("b1", 3, payloads[3]),
+    ]
+    assert len(problems) == 2 and "not of r1" in problems[1]
+    assert len(list(store.directory.iterdir())) == 2  # what can never be acked is gone
+    smaller = Outbox(1, ack_timeout_s=1.0, store=store, stored=stored)  # outbox_size lowered
+    assert [(o.boot, o.seq, o.resend) for o in smaller.take_due()] == [("b1", 3, False)]
+    assert smaller.dropped == 1 and smaller.persist() == []
+    assert [k.seq for k in store.load(ROBOT)[0]] == [3]
+    assert smaller.add("b2", 0, Keyframe(ROBOT, "b2", 0, rig, frames[0]).encode()) == ("b1", 3)
+    assert smaller.persist() == []
+    assert [(k.order, k.boot, k.seq) for k in store.load(ROBOT)[0]] == [(4, "b2", 0)]
+
+
 def test_a_full_outbox_makes_room_by_dropping_the_oldest() -> None:
     now = [0.0]
     outbox = Outbox(2, ack_timeout_s=1.0, clock=lambda: now[0])
-    assert outbox.add(0, b"a") is None and outbox.add(1, b"b") is None
-    assert outbox.add(2, b"c") == 0 and outbox.dropped == 1
+    assert outbox.add("b", 0, b"a") is None and outbox.add("b", 1, b"b") is None
+    assert outbox.add("b", 2, b"c") == ("b", 0) and outbox.dropped == 1
     assert [(o.seq, o.resend) for o in outbox.take_due()] == [(1, False), (2, False)]
     assert outbox.take_due() == []
     now[0] = 1.0
     assert [(o.seq, o.resend) for o in outbox.take_due()] == [(1, True), (2, True)]
-    assert outbox.ack([2, 2, 7]) == 1 and len(outbox) == 1
+    assert outbox.ack("b", [2, 2, 7]) == 1 and len(outbox) == 1

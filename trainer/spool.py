@@ -164,9 +164,9 @@ class Spool:
             if keyframe.seq in seen:
                 self.duplicates += 1
                 return False
-            log = self._log_for(keyframe)
             record = KeyframeRecord.of(keyframe).model_dump(mode="json")
             try:
+                log = self._log_for(keyframe)  # a new rig finishes a segment: a write too
                 log.write_frame(frame)
                 log.write_event(frame.scan.stamp_ns, KEYFRAME_EVENT, record)
             except OSError:

@@ -168,6 +168,24 @@ def test_a_failed_write_forgets_the_streams_unsynced_frames(
     spool.close()
 
 
+def test_a_new_rig_whose_segment_cannot_be_finished_is_a_failed_write(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    spool = Spool(tmp_path)
+    spool.add(keyframes[0])
+    spool.sync()
+    spool.add(keyframes[1])  # buffered, not synced
+    lidar = keyframes[2].rig.lidar.model_copy(update={"mounting_height": 0.5})
+    moved = keyframes[2].rig.model_copy(update={"lidar": lidar})  # recalibrated
+    [first] = spool.files()
+    with file_size_limit(first.stat().st_size), pytest.raises(OSError):
+        spool.add(Keyframe(ROBOT, "boot-a", 2, moved, keyframes[2].frame))
+    assert not spool.holds((ROBOT, "boot-a", 1)) and len(spool) == 1
+    assert spool.add(keyframes[1]) and spool.sync() == {}
+    assert spool.durable((ROBOT, "boot-a", 1))
+    spool.close()
+
+
 def test_duplicates_are_dropped_and_counted(tmp_path: Path, keyframes: list[Keyframe]) -> None:
     spool = Spool(tmp_path)
     assert spool.add(keyframes[0])

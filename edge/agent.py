@@ -318,6 +318,8 @@ class EdgeAgent:
         for thread in self._threads:
             if thread.is_alive():
                 thread.join()
+        for problem in self._outbox.persist():  # what the source added as the uplink stopped
+            self._drops.drop("outbox_store_failed", problem)
         self._follower.close()
         for declared in self._declared:
             declared.undeclare()  # type: ignore[no-untyped-call]  # unannotated in zenoh 1.10

@@ -372,8 +372,8 @@ def test_keyframes_not_acked_before_a_restart_are_sent_after_it(
         EdgeAgent(config, session, source) as first,
     ):
         assert first.wait(10)  # six keyframes sent to nobody
-        assert wait_until(lambda: len(list(config.outbox_path.iterdir())) == 6, 5)
     assert first.stats().keyframes_acked == 0
+    assert len(list(config.outbox_path.iterdir())) == 6  # every one, once it stopped
     with (
         open_source(config.source) as source,
         bus.open_session(config.zenoh) as session,

@@ -18,12 +18,15 @@ Threads, and why each exists:
   version's detections of a scan; what it costs the loop, the newest-scan slot turns into
   a lower detection rate, never into latency. The watch of a version that just took over
   runs here too.
-- ``uplink``: sends keyframes (``BLOCK``, ``DATA_LOW``) and resends those the trainer has
-  not acknowledged; applies acknowledgements.
+- ``uplink``: keeps the outbox on disk (``edge.uplink.OutboxStore``: what earlier boots
+  left is sent after a restart), sends keyframes (``BLOCK``, ``DATA_LOW``) and resends
+  those the trainer has not acknowledged; applies acknowledgements, of earlier boots too.
 - the follower's worker (``edge.follower``): announcements, fetch, verification, loading.
 - the recorder (``edge.recorder``): the MCAP run log, whose fsyncs nobody else waits for.
 
-Zenoh callbacks only enqueue raw payloads; workers decode them.
+Zenoh callbacks only enqueue raw payloads; workers decode them. The source, detect, uplink
+and recorder threads are ``common.shutdown.Workers``: one that raises stops the agent
+(``died``), and ``edge-agent`` exits with ``EXIT_WORKER_DIED`` so that it is restarted.
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ from common.perception.detector import Detector, ScanDetections, ScanError, chec
 from common.perception.pseudo_labels import ConvergenceError, pseudo_truth
 from common.perception.tracking.tracker import TrackingError
 from common.perception.weights import ScanGeometry
+from common.shutdown import WorkerDeath, Workers
 from common.wire import bus, keys
 from common.wire.inbox import BoundedQueue, DropCounter, LatestSlot
 from common.wire.messages import (
@@ -82,7 +86,7 @@ from edge.recorder import Recorder
 from edge.ros_outputs import RosOutputs
 from edge.sources.base import Source, SourceFrame
 from edge.tracking import EdgeTracks, reported
-from edge.uplink import KeyframeDecimator, Outbox
+from edge.uplink import KeyframeDecimator, Outbox, OutboxStore
 
 _log = logging.getLogger("rangeteach.edge")
 
@@ -161,6 +165,7 @@ class EdgeStats:
     tracking_ms_p50: float | None  # tracker + static flag + message, per tracked scan
     rested_s: float  # the detector loop's rests (``detector_duty``)
     drops: dict[str, int] = field(default_factory=dict)  # garbage and other drops by reason
+    worker_deaths: dict[str, int] = field(default_factory=dict)  # threads that raised, by name
 
 
 def load_trusted_keys(paths: Sequence[Path]) -> list[Ed25519PublicKey]:
@@ -190,10 +195,11 @@ class EdgeAgent:
         self._source_done = threading.Event()
         self._finished = threading.Event()
         self._drops = DropCounter(f"edge {config.robot}")
+        self._workers = Workers(_log, self._on_worker_death)
         self._latest: LatestSlot[_TakenScan] = LatestSlot()
         self._handoff: LatestSlot[Handover] = LatestSlot()
         self._acks: BoundedQueue[bytes] = BoundedQueue(ACK_INBOX_SIZE)
-        self._outbox = Outbox(config.outbox_size, config.ack_timeout_s)
+        self._outbox = self._open_outbox()
         self._decimator = KeyframeDecimator(config.keyframe_hz)
         self._recorder: Recorder | None = None
         self._ros_node = ros_node if config.ros2_outputs_on() else None
@@ -227,9 +233,9 @@ class EdgeAgent:
         self._keyframe_seq = 0
         self._declared: list[zenoh.Subscriber[None] | zenoh.LivelinessToken] = []
         self._threads = [
-            threading.Thread(target=self._read_source, name="edge-source", daemon=True),
-            threading.Thread(target=self._detect_loop, name="edge-detect", daemon=True),
-            threading.Thread(target=self._uplink_loop, name="edge-uplink", daemon=True),
+            self._workers.thread(self._read_source, "edge-source"),
+            self._workers.thread(self._detect_loop, "edge-detect"),
+            self._workers.thread(self._uplink_loop, "edge-uplink"),
         ]
         # Counters, each written by one thread only.
         self._frames_read = 0
@@ -297,8 +303,14 @@ class EdgeAgent:
             thread.start()
 
     def wait(self, timeout: float | None = None) -> bool:
-        """Block until the source is exhausted and its last scan processed (True) or timeout."""
+        """Block until the source is exhausted and its last scan processed, or a worker
+        thread died (``died``): True; False on timeout."""
         return self._finished.wait(timeout)
+
+    @property
+    def died(self) -> bool:
+        """Whether a worker thread raised (logged; ``stats().worker_deaths``)."""
+        return self._workers.died.is_set()
 
     def close(self) -> None:
         """Stop the threads, finish the log; the session and source stay the caller's."""
@@ -306,6 +318,8 @@ class EdgeAgent:
         for thread in self._threads:
             if thread.is_alive():
                 thread.join()
+        for problem in self._outbox.persist():  # what the source added as the uplink stopped
+            self._drops.drop("outbox_store_failed", problem)
         self._follower.close()
         for declared in self._declared:
             declared.undeclare()  # type: ignore[no-untyped-call]  # unannotated in zenoh 1.10
@@ -346,6 +360,7 @@ class EdgeAgent:
             rested_s=self._rested_s,
             drops=self._drops.counts()
             | {f"source_{reason}": n for reason, n in self._source.counts().items()},
+            worker_deaths=self._workers.counts(),
         )
 
     @property
@@ -365,10 +380,32 @@ class EdgeAgent:
             max_seconds=log.max_seconds,
             flush_interval_s=log.flush_interval_s,
         )
-        return Recorder(run_log, self._drops)
+        return Recorder(run_log, self._drops, self._workers)
 
     def _lidar(self) -> LidarSpec:
         return self._rig.lidar
+
+    def _open_outbox(self) -> Outbox:
+        """The outbox, with what earlier boots left in its store (sent first)."""
+        config = self.config
+        store = OutboxStore(config.outbox_path)
+        stored, problems = store.load(config.robot)
+        for problem in problems:
+            self._drops.drop("outbox_garbage", problem)
+        if stored:
+            boots = sorted({k.boot for k in stored})
+            _log.info(
+                "outbox %s: %d keyframes of earlier boots (%s) not acknowledged yet",
+                store.directory,
+                len(stored),
+                ", ".join(boots),
+            )
+        return Outbox(config.outbox_size, config.ack_timeout_s, store=store, stored=stored)
+
+    def _on_worker_death(self, death: WorkerDeath) -> None:
+        """The agent stops with its thread: a robot half running is worse than a restart."""
+        self._stop.set()
+        self._finished.set()
 
     # ------------------------------------------------------------ source thread
 
@@ -418,9 +455,10 @@ class EdgeAgent:
             return
         self._keyframe_seq += 1
         self._keyframes += 1
-        evicted = self._outbox.add(seq, payload)
+        evicted = self._outbox.add(self.boot, seq, payload)
         if evicted is not None:
-            self._drops.drop("outbox_full", f"keyframe {evicted} never acknowledged")
+            boot, old = evicted
+            self._drops.drop("outbox_full", f"keyframe {boot}/{old} never acknowledged")
 
     # ------------------------------------------------------------ detect thread
 
@@ -756,6 +794,8 @@ class EdgeAgent:
         while not self._stop.is_set():
             for data in self._acks.drain():
                 self._apply_ack(data)
+            for problem in self._outbox.persist():  # on disk before it is first sent
+                self._drops.drop("outbox_store_failed", problem)
             for outgoing in self._outbox.take_due():
                 try:
                     bus.put(self._session, key, outgoing.payload, Keyframe.ENCODING, bulk=True)
@@ -772,10 +812,11 @@ class EdgeAgent:
         except MessageError as err:
             self._drops.drop("garbage_ack", str(err))
             return
-        if ack.robot != self.config.robot or ack.boot != self.boot:
+        ours = ack.boot == self.boot or self._outbox.holds_boot(ack.boot)
+        if ack.robot != self.config.robot or not ours:
             self._drops.drop("ack_of_other_boot", f"{ack.robot}/{ack.boot}")
             return
-        self._outbox.ack(ack.seqs)
+        self._outbox.ack(ack.boot, ack.seqs)
 
     # ------------------------------------------------------------ shared
 

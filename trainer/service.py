@@ -5,7 +5,8 @@ training:
 
 - Zenoh callbacks only enqueue (``common.wire.inbox``): keyframe payloads and queries.
 - ingest: decodes keyframes (garbage is counted and dropped), spools them, syncs the spool
-  and then acknowledges, batching acks over ``ack_interval_s``.
+  and then acknowledges what the sync made durable (``Spool.durable``: never a frame whose
+  write or fsync failed), batching acks over ``ack_interval_s``.
 - rounds: one round at a time over all channels (``trainer.rounds``), when one is due;
   its RoundProgress is put on ``rt/models/{channel}/progress``.
 - announcer: puts every channel's signed Announce at once on any change and every
@@ -16,6 +17,11 @@ training:
   rollout when its canary robots' health calls for it (``trainer.rollout``). Robots are not
   authenticated yet: a refusal is a mark for the operator and changes nothing that runs,
   but a forged event could halt a rollout or hasten its promotion.
+
+Each is a ``common.shutdown.Workers`` thread: one that raises is logged with its traceback,
+counted (``worker_deaths`` in the stats, a ``worker_died`` event) and sets ``died``, and
+``trainer-service`` then stops and exits with ``EXIT_WORKER_DIED`` so that it is restarted,
+rather than serving on without, say, its ingest.
 
 Stopping (``stop``, SIGINT/SIGTERM in the entry point) ends a running round at its next
 step boundary without publishing, spools and acknowledges what was already received,
@@ -41,6 +47,7 @@ from pydantic import TypeAdapter
 
 from common.data.runlog import RunLog
 from common.perception.weights import ScanGeometry
+from common.shutdown import WorkerDeath, Workers
 from common.wire import keys
 from common.wire.bus import encoding, open_session, put, session_identity
 from common.wire.control import (
@@ -167,6 +174,7 @@ class TrainerService:
         self.config = config
         self._clock = clock
         self.drops = DropCounter(f"trainer {config.name}", logger=_log)
+        self._workers = Workers(_log, self._on_worker_death)
         self._stop = threading.Event()
         self._wake_rounds = threading.Event()
         self._announce_now = threading.Event()
@@ -245,7 +253,7 @@ class TrainerService:
             ("events", self._robot_event_loop),
         ]
         for name, target in workers:
-            thread = threading.Thread(target=target, name=f"trainer-{name}", daemon=True)
+            thread = self._workers.thread(target, f"trainer-{name}")
             thread.start()
             self._threads.append(thread)
 
@@ -337,6 +345,11 @@ class TrainerService:
             return list(self._results)
 
     @property
+    def died(self) -> threading.Event:
+        """Set once a worker thread raised: the service should stop (``service_main.run``)."""
+        return self._workers.died
+
+    @property
     def round_channel(self) -> str | None:
         """The channel a round is training right now, if any."""
         with self._lock:
@@ -353,6 +366,7 @@ class TrainerService:
             "duplicates": spool.duplicates,
             "drops": self.drops.counts(),
             "rounds": len(self.results),
+            "worker_deaths": self._workers.counts(),
             # Keyframes that do not train a channel: their LiDAR is not the channel's.
             "other_lidar": other_lidar,
         }
@@ -440,7 +454,7 @@ class TrainerService:
         try:
             added = self.spool.add(keyframe)
         except (OSError, ValueError) as err:
-            # Not acked: the edge sends it again.
+            # Not acked (nor are the stream's frames not yet synced): the edge resends them.
             self.drops.drop("spool_failed", f"{key}: {err}")
             return
         pending.setdefault((keyframe.robot, keyframe.boot), []).append(keyframe.seq)
@@ -477,18 +491,19 @@ class TrainerService:
             )
 
     def _acknowledge(self, pending: Mapping[tuple[str, str], list[int]]) -> None:
-        """Sync the spool, then ack: an ack always means the frames are on disk."""
-        try:
-            self.spool.sync()
-        except OSError as err:
-            _log.error("spool sync failed, not acknowledging %d streams: %s", len(pending), err)
-            return
+        """Sync the spool, then ack what it holds durably: an ack always means the frame is
+        on disk. A frame whose write or sync failed is not acked (counted, logged) and is
+        written again when the edge resends it; a later good sync never acks it."""
+        for (robot, boot), err in self.spool.sync().items():
+            _log.error("spool sync of %s/%s failed: %s", robot, boot, err)
         session = self._session
-        if session is None:
-            return
         for (robot, boot), seqs in pending.items():
-            ack = FrameAck(robot=robot, boot=boot, seqs=tuple(seqs))
-            put(session, keys.robot_acks(robot), ack.encode(), FrameAck.ENCODING)
+            durable = tuple(s for s in seqs if self.spool.durable((robot, boot, s)))
+            for seq in (s for s in seqs if s not in durable):
+                self.drops.drop("spool_failed", f"{robot}/{boot} keyframe {seq} is not on disk")
+            if durable and session is not None:
+                ack = FrameAck(robot=robot, boot=boot, seqs=durable)
+                put(session, keys.robot_acks(robot), ack.encode(), FrameAck.ENCODING)
 
     # ------------------------------------------------------------ rounds
 
@@ -728,6 +743,9 @@ class TrainerService:
             self._event(
                 "refusal", {"channel": event.channel, **_AUDIT.dump_python(entry, mode="json")}
             )
+
+    def _on_worker_death(self, death: WorkerDeath) -> None:
+        self._event("worker_died", {"thread": death.thread, "error": repr(death.error)})
 
     # ------------------------------------------------------------ event log
 

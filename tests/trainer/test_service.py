@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,6 +18,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from common.data.mcaplog import iter_messages
 from common.data.runlog import TOPIC_EVENTS
 from common.perception.weights import ScanGeometry, load_weights_bytes, verify_onnx
+from common.shutdown import EXIT_WORKER_DIED
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
 from common.wire import bus, keys
@@ -43,6 +44,7 @@ from common.wire.signing import (
     verify_manifest,
     write_keypair,
 )
+from tests.disk_faults import FailingFsync
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
 from trainer import service_main
 from trainer.gate import GateConfig
@@ -186,6 +188,34 @@ def test_every_keyframe_is_spooled_acked_and_deduplicated(
     # Acked means on disk: an independent reader finds every acked frame.
     on_disk = {f.seq for p in trained.service.spool.files() for f in read_spool_file(p)}
     assert on_disk >= trained.client.acked
+
+
+def test_a_keyframe_is_acked_only_once_a_file_that_never_failed_holds_it(
+    tmp_path: Path, keyframes: list[Keyframe], failing_fsync: Callable[[Path], FailingFsync]
+) -> None:
+    port = free_port()
+    config = make_config(tmp_path, port)  # 24 new frames for a round: none runs here
+    fsync = failing_fsync(config.spool_dir)
+    with TrainerService(config) as service, client_session(port) as session:
+        client = connect(session)
+        client.send(keyframes[0])
+        assert wait_until(lambda: client.acked == {0}, 10.0), service.stats()
+        fsync.on = True  # the disk fails under the open spool file
+        client.send(keyframes[1])
+        assert wait_until(lambda: fsync.failures > 0, 10.0), service.stats()
+        fsync.on = False
+        client.send(keyframes[2])
+        assert wait_until(lambda: 2 in client.acked, 10.0), service.stats()
+        assert 1 not in client.acked  # its ack would have come first
+        assert service.stats()["drops"]["spool_failed"] == 1
+        client.send(keyframes[1])  # the edge's resend, after its ack timeout
+        assert wait_until(lambda: client.acked == {0, 1, 2}, 10.0), service.stats()
+        # After a failed fsync a file's later fsyncs prove nothing: what was acked since
+        # is in files that never failed one.
+        failed = {p.resolve() for p in fsync.failed}
+        trusted = [p for p in service.spool.files() if p.resolve() not in failed]
+        assert sorted(f.seq for p in trusted for f in read_spool_file(p)) == [1, 2]
+        assert service.stats()["spooled"] == 3
 
 
 def test_a_round_publishes_a_signed_version_that_clients_fetch_and_verify(
@@ -349,6 +379,38 @@ def test_bad_requests_get_clear_error_replies(trained: Running, key: str, expect
     [reply] = trained.client.get(key)
     assert reply.ok is None and reply.err is not None
     assert expected in RegistryError.decode(reply.err.payload.to_bytes()).error
+
+
+def test_a_worker_thread_that_dies_ends_the_service_with_exit_3(
+    tmp_path: Path, failing_fsync: Callable[[Path], FailingFsync]
+) -> None:
+    port = free_port()
+    config = make_config(tmp_path, port)
+    stop, exits = threading.Event(), list[int]()
+    runner = threading.Thread(target=lambda: exits.append(service_main.run(config, stop=stop)))
+    runner.start()
+    try:
+        with client_session(port) as session:
+            announce = keys.model_announce(CHANNEL)
+            assert wait_until(lambda: bool(list(session.get(announce, timeout=1.0))), 60.0)
+            [reply] = list(session.get(announce, timeout=5.0))
+            assert reply.ok is not None
+            signed = SignedMessage.decode(reply.ok.payload.to_bytes())
+            sha256 = Announce.decode(signed.body).sha256
+            # The registry's disk fails: marking a robot's refusal cannot append to the
+            # audit log, which nothing on the events thread expects.
+            failing_fsync(config.registry_dir).on = True
+            event = ModelEvent("r9", 1, "refused", 1, sha256, "bad weights", channel=CHANNEL)
+            bus.put(session, keys.robot_events("r9"), event.encode(), ModelEvent.ENCODING)
+            runner.join(60.0)
+    finally:
+        stop.set()
+        runner.join()
+    assert exits == [EXIT_WORKER_DIED] == [3]
+    [log] = (tmp_path / "logs").glob("t1-*.mcap")
+    died = [orjson.loads(m.data)["payload"] for m in iter_messages(log) if b"worker_died" in m.data]
+    assert [d["thread"] for d in died] == ["trainer-events"]
+    assert "Input/output error" in died[0]["error"]
 
 
 def test_a_restart_mid_round_keeps_every_frame_and_version(

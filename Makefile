@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint imports typecheck pytest fuzz bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe experiment-small clean
+.PHONY: demo test lint imports typecheck pytest fuzz bench-fleet bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,9 @@ pytest: $(STAMP)
 fuzz: $(STAMP)
 	RANGETEACH_FUZZ_EXAMPLES=20000 $(BIN)/pytest -W error -p no:logging tests/common/wire/test_fuzz.py \
 		--hypothesis-show-statistics -q
+
+bench-fleet: $(STAMP)
+	$(BIN)/python -m bench.fleet_load --robots 1 2 4 8 16 --seconds 20
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim_speed

@@ -187,7 +187,9 @@ class Link:
         )
 
 
-def trainer_args(config: DemoConfig, endpoint: str, key: Path, operator: Path) -> list[str]:
+def trainer_args(
+    config: DemoConfig, endpoint: str, key: Path, operator: Path, robot: Path
+) -> list[str]:
     return [
         "-m", "trainer.service_main",
         "--config", str(config.trainer_config),
@@ -195,6 +197,7 @@ def trainer_args(config: DemoConfig, endpoint: str, key: Path, operator: Path) -
         "--data-dir", str(config.out / "trainer"),
         "--signing-key", str(key),
         "--operator-key", str(operator),
+        "--robot-key", f"{config.robot}={robot}",
         "--init-model", str(config.init_model),
         "--listen", endpoint,
     ]  # fmt: skip
@@ -210,7 +213,7 @@ def sim_robot_args(config: DemoConfig, link: Link) -> list[str]:
     ]  # fmt: skip
 
 
-def edge_args(config: DemoConfig, link: Link, public_key: Path) -> list[str]:
+def edge_args(config: DemoConfig, link: Link, public_key: Path, robot_key: Path) -> list[str]:
     return [
         "-m", "edge.main",
         "--config", str(config.edge_config),
@@ -218,6 +221,7 @@ def edge_args(config: DemoConfig, link: Link, public_key: Path) -> list[str]:
         "--channel", config.channel,
         "--connect", link.trainer, link.operator, link.robot,
         "--trusted-key", str(public_key),
+        "--signing-key", str(robot_key),
         "--log-dir", str(config.out / "edge" / "logs"),
         "--cache-dir", str(config.out / "edge" / "models"),
         "--initial-model", str(config.init_model),
@@ -419,6 +423,7 @@ def run(config: DemoConfig) -> int:
     measured = time.monotonic() - start
     private_key, public_key = write_keypair(config.out / "keys", "trainer")
     operator_key, operator_public = write_keypair(config.out / "keys", "operator")
+    robot_key, robot_public = write_keypair(config.out / "keys", config.robot)
     link = Link.on_free_ports()
     services = Services(config.out)
     events, watch = EdgeEvents(), RoundWatch()
@@ -426,7 +431,7 @@ def run(config: DemoConfig) -> int:
     background = ThreadPoolExecutor(max_workers=1)
     simulated = background.submit(heldout_frames, config.held_out)
     try:
-        trainer = trainer_args(config, link.trainer, private_key, operator_public)
+        trainer = trainer_args(config, link.trainer, private_key, operator_public, robot_public)
         services.start(
             "trainer-service", trainer, config.threads_per_service, sizing.plan.trainer_env()
         )
@@ -437,7 +442,7 @@ def run(config: DemoConfig) -> int:
                 session, config, services, events, watch, sizing, load_private_key(operator_key)
             )
             robot = sim_robot_args(config, link) + sizing.plan.sim_args()
-            edge = edge_args(config, link, public_key) + sizing.plan.edge_args()
+            edge = edge_args(config, link, public_key, robot_key) + sizing.plan.edge_args()
             demo = drive(operator, robot, edge)
     finally:
         services.stop()

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import zenoh
 
+from common.wire.control import unsigned_body
 from common.wire.messages import MessageError, ModelEvent, RoundProgress
 
 log = logging.getLogger("rangeteach.demo")
@@ -34,7 +35,7 @@ class EdgeEvents:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            event = ModelEvent.decode(sample.payload.to_bytes())
+            event = ModelEvent.decode(unsigned_body(sample.payload.to_bytes()))
         except MessageError:
             self.garbage += 1
             return

@@ -41,6 +41,7 @@ zenoh:
   multicast_scouting: false
 cache_dir: var/edge/models
 trusted_keys: [var/keys/trainer.pub]
+signing_key: null                      # this robot's key (edge-agent --generate-key DIR): signs keyframes and events
 initial_model: models/drow3-drow-like/model
 log:
   directory: var/edge/logs

@@ -17,6 +17,7 @@ zenoh:
 cache_dir: var/edge/models
 keep_versions: 3
 trusted_keys: [var/keys/trainer.pub]   # the trainer's public signing key
+signing_key: null                      # this robot's key (edge-agent --generate-key DIR): signs keyframes and events
 initial_model: null                    # e.g. models/drow3-drow-like, used only if nothing is cached
 precision: auto                        # fp32, bf16, onnx, onnx-int8 (a directory quantised with models export-onnx --int8)
 detector_duty: 1.0                     # the detector's busy share of its loop; 0.5 leaves half a core to the robot
@@ -24,6 +25,9 @@ log:
   directory: var/edge/logs
   max_bytes: 268435456
   max_seconds: 600
+  retention:                   # finished segments, oldest first, never the one being written
+    max_bytes: 8589934592      # 8 GiB
+    max_age_s: 1209600         # 14 days
 # Keyframes wait for the trainer's ack on disk, at most outbox_size of them (the oldest make
 # room), and what a restart finds there is sent first; outbox_dir (unset: CACHE_DIR/outbox)
 # moves them.

@@ -10,12 +10,23 @@ signing_key: var/keys/trainer.key      # create with: trainer-service --generate
 trusted_keys: []                       # older trainer public keys (a key rotation's old one)
 key_rotations: []                      # trainer-service --rotate-key OLD.key NEW.pub OUT files, oldest first
 operator_keys: []                      # operators' .pub (rangeteach models new-key); none: no registry changes
+robot_keys: {}                         # robot -> its .pub (edge-agent --generate-key): it signs keyframes and events
+unsigned_robots: []                    # robots the TLS router vouches for (bare messages count); '*': any
+truth_robots: []                       # simulated robots whose keyframes' ground truth is used
+max_frame_bytes: 4194304               # a bigger keyframe is dropped
+max_frames_per_s: 30                   # per robot on average (bursts of frame_burst); more are dropped, resent
+frame_burst: 512
 request_max_age_s: 60                  # a signed registry change is refused after this (either way)
 announce_ttl_s: 300                    # edges ignore an announcement this long after it was signed
 init_model: models/drow3-drow-like/model   # version 1 of a channel that has none
 channel_init_model: {}                 # channel -> its own version 1, e.g. {site-a-student: models/student-drow-like/model}
 channel_teacher: {}                    # student channel -> the channel it distils, e.g. {site-a-student: site-a}
 device: auto                           # CUDA when present
+retention:                             # applied every interval_s; oldest first, never a file being written
+  spool: {max_bytes: 107374182400, max_age_s: 7776000}   # 100 GiB, 90 days (rounds train on the newest)
+  logs: {max_bytes: 10737418240, max_age_s: 2592000}     # 10 GiB, 30 days
+  keep_versions: 50                    # per channel, and always the active, pinned, staged and last known good
+  interval_s: 600
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5   # listens on tcp/127.0.0.1:7447
 rounds:

@@ -55,6 +55,7 @@ from common.perception.tracking.tracker import TrackingError
 from common.perception.weights import ScanGeometry
 from common.shutdown import WorkerDeath, Workers
 from common.wire import bus, keys
+from common.wire.control import AuthError, open_signed, sign_message
 from common.wire.inbox import BoundedQueue, DropCounter, LatestSlot
 from common.wire.messages import (
     BoxesMsg,
@@ -64,10 +65,11 @@ from common.wire.messages import (
     MessageError,
     ModelEvent,
     ScanMsg,
+    SignedMessage,
     TracksMsg,
 )
 from common.wire.rmw_zenoh import RosNode
-from common.wire.signing import load_public_key
+from common.wire.signing import load_private_key, load_public_key, trust_map
 from edge.cache import ModelCache
 from edge.config import EdgeConfig
 from edge.follower import Handover, ModelFollower, RunningModel
@@ -208,6 +210,9 @@ class EdgeAgent:
             EdgeTracks(config.robot, config.tracking) if config.tracking.enabled else None
         )
         self._cache = ModelCache(config.cache_dir, keep=config.keep_versions)
+        self._signing_key = (
+            None if config.signing_key is None else load_private_key(config.signing_key)
+        )
         trusted = load_trusted_keys(config.trusted_keys)
         if not trusted:
             _log.warning("no trusted keys configured: every version the channel offers is refused")
@@ -380,7 +385,7 @@ class EdgeAgent:
             max_seconds=log.max_seconds,
             flush_interval_s=log.flush_interval_s,
         )
-        return Recorder(run_log, self._drops, self._workers)
+        return Recorder(run_log, self._drops, self._workers, self.config.log.retention)
 
     def _lidar(self) -> LidarSpec:
         return self._rig.lidar
@@ -797,8 +802,9 @@ class EdgeAgent:
             for problem in self._outbox.persist():  # on disk before it is first sent
                 self._drops.drop("outbox_store_failed", problem)
             for outgoing in self._outbox.take_due():
+                payload, encoding = self._signed(outgoing.payload, Keyframe.ENCODING)
                 try:
-                    bus.put(self._session, key, outgoing.payload, Keyframe.ENCODING, bulk=True)
+                    bus.put(self._session, key, payload, encoding, bulk=True)
                 except zenoh.ZError as err:
                     self._drops.drop("publish_failed", f"{key}: {err}")
                     continue
@@ -807,8 +813,13 @@ class EdgeAgent:
             self._outbox.wait(READ_TIMEOUT_S)
 
     def _apply_ack(self, data: bytes) -> None:
+        """An ack a trusted trainer key signed removes its frames from the outbox; any
+        other is dropped (a forged ack would lose frames)."""
         try:
-            ack = FrameAck.decode(data)
+            ack = FrameAck.decode(open_signed(data, trust_map(self._follower.trusted_keys)))
+        except AuthError as err:
+            self._drops.drop("untrusted_ack", str(err))
+            return
         except MessageError as err:
             self._drops.drop("garbage_ack", str(err))
             return
@@ -820,6 +831,12 @@ class EdgeAgent:
 
     # ------------------------------------------------------------ shared
 
+    def _signed(self, payload: bytes, encoding: str) -> tuple[bytes, str]:
+        """``payload`` signed with this robot's key, if it has one (what the trainer counts)."""
+        if self._signing_key is None:
+            return payload, encoding
+        return sign_message(payload, self._signing_key), SignedMessage.ENCODING
+
     def _publish(
         self,
         key: str,
@@ -827,7 +844,10 @@ class EdgeAgent:
         what: str,
     ) -> None:
         try:
-            bus.put(self._session, key, message.encode(), message.ENCODING)
+            payload, encoding = message.encode(), message.ENCODING
+            if isinstance(message, ModelEvent):
+                payload, encoding = self._signed(payload, encoding)
+            bus.put(self._session, key, payload, encoding)
         except MessageError as err:
             self._drops.drop(f"{what}_invalid", str(err))
         except zenoh.ZError as err:

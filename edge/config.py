@@ -12,6 +12,7 @@ from typing import Any, Literal, Self
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.config import deep_merge
+from common.data.retention import GIB, RetentionConfig
 from common.data.ros.messages import RosDistro
 from common.data.ros.scans import PERSON_CLASSES
 from common.data.ros.topics import TopicMapping
@@ -165,6 +166,10 @@ class LogConfig(BaseModel):
     max_bytes: int = Field(default=256 * MIB, ge=MIB)
     max_seconds: float = Field(default=600.0, gt=0.0)
     flush_interval_s: float = Field(default=2.0, gt=0.0)
+    retention: RetentionConfig = Field(
+        default=RetentionConfig(max_bytes=8 * GIB, max_age_s=14 * 86400.0),
+        description="the directory's finished segments, oldest first (a robot's disk is small)",
+    )
 
 
 class FetchConfig(BaseModel):
@@ -273,6 +278,12 @@ class EdgeConfig(BaseModel):
     keep_versions: int = Field(default=3, ge=1)
     trusted_keys: tuple[Path, ...] = Field(
         default=(), description="public keys (PEM) whose signatures the edge accepts"
+    )
+    signing_key: Path | None = Field(
+        default=None,
+        description="this robot's Ed25519 private key (edge-agent --generate-key): it signs "
+        "keyframes and events; its .pub goes to the trainer's robot_keys. None: sent "
+        "unsigned, for a trainer that trusts the transport (unsigned_robots)",
     )
     initial_model: Path | None = Field(
         default=None, description="weights directory to start from when nothing is cached"

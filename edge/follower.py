@@ -326,6 +326,12 @@ class ModelFollower:
         self._failures: dict[tuple[int, str], tuple[int, float]] = {}  # (count, retry at)
         self._declared: list[zenoh.Subscriber[None]] = []
 
+    @property
+    def trusted_keys(self) -> tuple[Ed25519PublicKey, ...]:
+        """The trainer keys that count now (configured, with the rotations accepted): they
+        sign announcements, weights and acks."""
+        return self._trust.keys
+
     # ------------------------------------------------------------ start-up
 
     def startup_model(self) -> RunningModel | None:

@@ -35,7 +35,7 @@ from common.shutdown import EXIT_WORKER_DIED, stop_on_signals
 from common.sim.scenarios import PRESET_NAMES
 from common.wire import bus
 from common.wire.rmw_zenoh import RosNode
-from common.wire.signing import SigningKeyError
+from common.wire.signing import SigningKeyError, write_keypair
 from edge.agent import EdgeAgent
 from edge.config import EdgeConfig, Ros2Config, SourceConfig
 from edge.sources import ReplaySource, SimSource, Source
@@ -133,6 +133,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", type=Path, help="local model cache")
     p.add_argument("--initial-model", type=Path, help="weights directory if nothing is cached")
     p.add_argument("--trusted-key", type=Path, nargs="+", metavar="PUB", help="Ed25519 PEM")
+    p.add_argument("--signing-key", type=Path, metavar="KEY", help="this robot's Ed25519 key")
+    p.add_argument(
+        "--generate-key",
+        type=Path,
+        metavar="DIR",
+        help="write this robot's key pair DIR/ROBOT.key (0600) and ROBOT.pub (for the trainer's "
+        "robot_keys), exit",
+    )
     p.add_argument("--precision", choices=get_args(Precision))
     # --scan-topic, --camera, --calibration and --mounting-height map a bag too (rosbag).
     ros = p.add_argument_group("ROS 2 (--source ros2 or rosbag, and the ROS 2 outputs)")
@@ -172,6 +180,7 @@ def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "cache_dir": args.cache_dir,
         "initial_model": args.initial_model,
         "trusted_keys": args.trusted_key,
+        "signing_key": args.signing_key,
         "precision": args.precision,
         "ros2.domain_id": args.ros_domain,
         "ros2.namespace": args.ros_namespace,
@@ -214,6 +223,16 @@ def resolve_config(
     )
 
 
+def _generate_key(directory: Path, robot: str) -> int:
+    try:
+        private, public = write_keypair(directory, robot)
+    except (FileExistsError, OSError, ValueError) as err:
+        print(f"edge-agent: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {private} (keep it on {robot}) and {public} (the trainer's robot_keys)")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
     zenoh.init_log_from_env_or("error")
@@ -222,6 +241,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, ValidationError) as err:
         print(f"edge-agent: invalid configuration: {err}", file=sys.stderr)
         return 2
+    generate = parser().parse_args(argv).generate_key
+    if generate is not None:
+        return _generate_key(generate, config.robot)
     try:
         return run(config)
     except (

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from common.data.retention import RetentionConfig, expired, remove, stat_files
 from common.data.runlog import RunLog
 from common.data.sensors import Rig
 from common.shutdown import Workers
@@ -27,6 +29,7 @@ _log = logging.getLogger("rangeteach.edge.recorder")
 
 QUEUE_SIZE = 2048
 POLL_S = 0.1
+PRUNE_INTERVAL_S = 60.0  # old segments go at most this late
 
 
 @dataclass(frozen=True)
@@ -59,8 +62,15 @@ _Entry = SourceFrame | _Detections | _Tracks | _Event
 class Recorder:
     """Queues log entries from any thread; one thread writes them to a ``RunLog``."""
 
-    def __init__(self, log: RunLog, drops: DropCounter, workers: Workers) -> None:
+    def __init__(
+        self,
+        log: RunLog,
+        drops: DropCounter,
+        workers: Workers,
+        retention: RetentionConfig | None = None,
+    ) -> None:
         self._log = log
+        self._retention = retention
         self._drops = drops
         self._queue: BoundedQueue[_Entry] = BoundedQueue(QUEUE_SIZE)
         self._stop = threading.Event()
@@ -105,12 +115,22 @@ class Recorder:
             self._drops.drop("log_queue_full", "the disk cannot keep up")
 
     def _write_loop(self) -> None:
+        next_prune = time.monotonic()
         while not self._stop.is_set():
             entry = self._queue.get(timeout=POLL_S)
             if entry is not None:
                 self._write(entry)
+            if self._retention is not None and time.monotonic() >= next_prune:
+                next_prune = time.monotonic() + PRUNE_INTERVAL_S
+                self._prune(self._retention)
         for entry in self._queue.drain():
             self._write(entry)
+
+    def _prune(self, retention: RetentionConfig) -> None:
+        """Old segments of this and earlier runs go, never the one being written."""
+        writing = self._log.current_path
+        segments = [p for p in self._log.directory.glob("*.mcap*") if p != writing]
+        remove(expired(stat_files(segments), retention, time.time()), "edge logs")
 
     def _write(self, entry: _Entry) -> None:
         try:

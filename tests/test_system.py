@@ -29,7 +29,7 @@ from common.sim_ros2.robot import SimRos2Robot
 from common.wire import bus, keys
 from common.wire.bus import ZenohSettings
 from common.wire.cli import format_reply
-from common.wire.control import sign_request
+from common.wire.control import sign_request, unsigned_body
 from common.wire.messages import Announce, ModelEvent, RegistryRequest, SignedMessage
 from common.wire.registry_client import query_registry
 from common.wire.signing import load_private_key, write_keypair
@@ -49,6 +49,7 @@ from trainer.service_config import TrainerServiceConfig
 
 INIT_MODEL = Path(__file__).resolve().parents[1] / "models" / "drow3-drow-like" / "model"
 CHANNEL = "fleet"
+ROBOTS = ("r1", "r2", "r2-late")  # every robot of these tests, each with its own key
 REFUSALS = ("refused", "fetch_failed", "fallback", "probation_refused", "rolled_back_collapse")
 ROUNDS = RoundConfig(
     min_new_frames=24,
@@ -71,7 +72,7 @@ class Events:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         with self._lock:
-            self._events.append(ModelEvent.decode(sample.payload.to_bytes()))
+            self._events.append(ModelEvent.decode(unsigned_body(sample.payload.to_bytes())))
 
     def activated(self, robot: str, version: int) -> bool:
         return bool(self.activations(robot, version))
@@ -96,6 +97,9 @@ def trainer_config(data_dir: Path, link: ZenohSettings, key: Path) -> TrainerSer
         data_dir=data_dir,
         signing_key=key,
         operator_keys=(key.with_name("operator.pub"),),
+        # Each robot signs its keyframes and events with its own key (fleet below).
+        robot_keys={robot: key.with_name(f"{robot}.pub") for robot in ROBOTS},
+        truth_robots=ROBOTS,  # simulated: their truth validates
         init_model=INIT_MODEL,
         zenoh=link,
         rounds=ROUNDS,
@@ -114,6 +118,7 @@ def edge_config(robot: str, work: Path, link: ZenohSettings, public_key: Path) -
         zenoh=link,
         cache_dir=work / robot / "models",
         trusted_keys=(public_key,),
+        signing_key=public_key.with_name(f"{robot}.key"),
         initial_model=INIT_MODEL,
         log=LogConfig(directory=work / robot / "logs"),
         # The drow-like robot's narrow camera labels a person every few seconds: probation
@@ -129,6 +134,8 @@ def fleet(tmp_path: Path) -> Iterator[tuple[ExitStack, ZenohSettings, Path, Path
     port = endpoint(free_port())
     private, public = write_keypair(tmp_path / "keys", "trainer")
     write_keypair(tmp_path / "keys", "operator")
+    for robot in ROBOTS:
+        write_keypair(tmp_path / "keys", robot)
     with ExitStack() as stack:
         stack.enter_context(zenoh.open(bus.zenoh_config(hermetic("router", listen=(port,)))))
         yield stack, hermetic("client", connect=(port,)), private, public

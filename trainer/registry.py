@@ -110,6 +110,7 @@ _VERSION_DIR = re.compile(r"[0-9]{6,}")
 _TMP_DIR = re.compile(r"\.tmp-([0-9]{6,})")
 _AUDIT = TypeAdapter(AuditEntry)
 AUDIT_REPLY_ENTRIES = 50  # newest audit entries in a list reply
+_CHANGES_ACTIVE = frozenset({"activate", "rollback", "promote"})
 # What a robot reports that the registry marks: it refused the version (on probation, its
 # weights, or on its first scan) or rolled it back when its detections collapsed; each is
 # a canary's failure of a staged version too.
@@ -340,6 +341,36 @@ class ChannelRegistry:
     ) -> SignedMessage:
         """``announce`` signed with the trainer's key, with the key's rotation ``chain``."""
         return sign_announce(self.announce(trainer, ttl_s=ttl_s), self._key, chain)
+
+    def kept_versions(self, keep: int) -> set[int]:
+        """The versions retention never removes: the newest ``keep``, the active one, every
+        pinned one, the staged one, and the last known good (the version active before the
+        current one, what an operator rolls back to first)."""
+        with self._lock:
+            state = self.state
+            protected = set(self.versions()[-keep:]) | set(state.pins.values())
+            if state.active is not None:
+                protected.add(state.active)
+            if state.staged is not None:
+                protected.add(state.staged.version)
+            for entry in reversed(self.audit()):
+                if entry.action in _CHANGES_ACTIVE and entry.from_version is not None:
+                    protected.add(entry.from_version)
+                    break
+            return protected
+
+    def prune_versions(self, keep: int) -> list[int]:
+        """Remove every version ``kept_versions`` does not keep (logged); their numbers.
+        The audit log still names them; a rollback to one is an error ("no version")."""
+        with self._lock:
+            kept = self.kept_versions(keep)
+            removed = [v for v in self.versions() if v not in kept]
+            for version in removed:
+                shutil.rmtree(self.version_dir(version))
+                self._manifests.pop(version, None)
+        if removed:
+            _log.warning("%s: removed versions %s (retention)", self.channel, removed)
+        return removed
 
     def resign_older(self) -> list[int]:
         """Re-sign, with the current key, every version that an older trusted key signed (a
@@ -584,8 +615,9 @@ class ChannelRegistry:
 
         A mark for the operator (``rangeteach models show``), never a change of what runs:
         the state, and so the announcement and its activation counter, stay as they are.
-        The report comes from a robot and is not authenticated, so it is trusted for nothing
-        more than this. RegistryOpError if the channel has no such version.
+        The report is the robot's own (the service takes it only from a robot it trusts:
+        ``common.wire.control.RobotTrust``), so it is trusted for nothing more than this.
+        RegistryOpError if the channel has no such version.
         """
         check_name(robot, "robot")
         with self._lock:

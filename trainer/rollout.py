@@ -15,8 +15,9 @@ version's health (``CanaryHealth``, whose time comes from an injected clock). ``
 keeps the robots' liveliness and each channel's health in step with the registry's staged
 rollout; ``trainer.registry.ModelRegistry`` feeds it and applies its decisions.
 
-Robots are not authenticated yet (the robot-identity issue): a forged event can halt a
-rollout (the safe direction) or claim healthy time for a canary and so hasten a promotion.
+The service hears events only from robots it trusts (``common.wire.control.RobotTrust``),
+so a forged event can neither halt a rollout nor claim healthy time for a canary; a trusted
+robot's report is still its own word.
 """
 
 from __future__ import annotations

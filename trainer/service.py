@@ -30,6 +30,7 @@ finishes the MCAP files and closes the session.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -43,8 +44,10 @@ from typing import Any, Literal, Self
 
 import orjson
 import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from pydantic import TypeAdapter
 
+from common.data.retention import expired, remove, stat_files
 from common.data.runlog import RunLog
 from common.perception.weights import ScanGeometry
 from common.shutdown import WorkerDeath, Workers
@@ -53,10 +56,12 @@ from common.wire.bus import encoding, open_session, put, session_identity
 from common.wire.control import (
     AuthError,
     RequestGuard,
+    RobotTrust,
     check_rotation_chain,
     load_operator_keys,
+    sign_message,
 )
-from common.wire.inbox import BoundedQueue, DropCounter
+from common.wire.inbox import BoundedQueue, DropCounter, RateLimit
 from common.wire.messages import (
     MAX_LINK_BYTES,
     AuditEntry,
@@ -197,6 +202,12 @@ class TrainerService:
         self._guard = RequestGuard(
             load_operator_keys(config.operator_keys), max_age_s=config.request_max_age_s
         )
+        self._robots = RobotTrust(
+            {robot: load_public_key(path) for robot, path in config.robot_keys.items()},
+            config.unsigned_robots,
+        )
+        self._frame_rate = RateLimit(config.max_frames_per_s, config.frame_burst)
+        self._key: Ed25519PrivateKey | None = None  # the trainer's: signs acks
         self._spool: Spool | None = None
         self._events: RunLog | None = None
         self._rounds: dict[str, _ChannelRounds] = {}
@@ -221,6 +232,9 @@ class TrainerService:
         self._stop.clear()
         _log.info("trainer-service %s config: %s", config.name, config.model_dump_json())
         self._registry = open_registry(config, clock=self._clock)
+        self._key = load_private_key(config.key_path)
+        if not self._robots.trusts_anyone:
+            _log.warning("no robot is trusted (robot_keys, unsigned_robots): no keyframe counts")
         self._spool = Spool(config.spool_dir, config.spool)
         self._events = RunLog(
             config.log_dir,
@@ -404,7 +418,7 @@ class TrainerService:
         rigs = RigCache()
         pending: dict[tuple[str, str], list[int]] = {}
         last_flush = time.monotonic()
-        last_stats = time.monotonic()
+        last_stats = last_kept = time.monotonic()
         while True:
             stopping = self._stop.is_set()
             wait = max(0.0, self.config.ack_interval_s - (time.monotonic() - last_flush))
@@ -418,12 +432,29 @@ class TrainerService:
                 self._wake_rounds.set()
             if item is None or now - last_flush >= self.config.ack_interval_s:
                 last_flush = now
+            if now - last_kept >= self.config.retention.interval_s:
+                last_kept = now
+                self._apply_retention()
             if now - last_stats >= self.config.stats_interval_s:
                 last_stats = now
                 self._event("stats", self.stats())
                 _log.info("trainer-service %s: %s", self.config.name, self.stats())
             if stopping and item is None:
                 return
+
+    def _apply_retention(self) -> None:
+        """Old spool and log files and old versions go (``TrainerRetention``)."""
+        retention = self.config.retention
+        self.spool.prune(retention.spool)
+        events = self._events
+        writing = None if events is None else events.current_path
+        logs = [p for p in self.config.log_dir.glob("*.mcap*") if p != writing]
+        remove(expired(stat_files(logs), retention.logs, time.time()), "trainer logs")
+        for channel in self.config.channels:
+            try:
+                self.registry.channel(channel).prune_versions(retention.keep_versions)
+            except (OSError, RegistryOpError) as err:
+                _log.error("retention of channel %s's versions: %s", channel, err)
 
     def _take_truths(self) -> None:
         for key, payload in self._truths_in.drain():
@@ -441,13 +472,30 @@ class TrainerService:
     ) -> None:
         try:
             robot = keys.robot_of(key)
-            keyframe = Keyframe.decode(payload, rigs=rigs)
+        except ValueError as err:
+            self.drops.drop("garbage", f"{key}: {err}")
+            return
+        if len(payload) > self.config.max_frame_bytes:
+            self.drops.drop("oversized_frame", f"{key}: {len(payload)} bytes")
+            return
+        if not self._frame_rate.allow(robot):
+            self.drops.drop("rate_limited", f"{robot}: more than its share; resent later")
+            return
+        try:
+            keyframe = Keyframe.decode(self._robots.open(robot, payload), rigs=rigs)
+        except AuthError as err:
+            self.drops.drop("untrusted_frame", f"{key}: {err}")
+            return
         except (ValueError, MessageError) as err:
             self.drops.drop("garbage", f"{key}: {err}")
             return
         if keyframe.robot != robot:
             self.drops.drop("wrong_robot", f"{key} carries a keyframe of {keyframe.robot}")
             return
+        if keyframe.frame.has_truth and robot not in self.config.truth_robots:
+            # A real robot has no truth; a forged one would steer the gate.
+            self.drops.drop("truth_ignored", f"{robot} is not in truth_robots")
+            keyframe = dataclasses.replace(keyframe, frame=keyframe.frame.without_truth())
         if self.config.sim_truth:
             self._take_truths()
             keyframe = self.sim_truth.attach(keyframe)
@@ -501,9 +549,11 @@ class TrainerService:
             durable = tuple(s for s in seqs if self.spool.durable((robot, boot, s)))
             for seq in (s for s in seqs if s not in durable):
                 self.drops.drop("spool_failed", f"{robot}/{boot} keyframe {seq} is not on disk")
-            if durable and session is not None:
-                ack = FrameAck(robot=robot, boot=boot, seqs=durable)
-                put(session, keys.robot_acks(robot), ack.encode(), FrameAck.ENCODING)
+            if durable and session is not None and self._key is not None:
+                # Signed, so that an edge drops only acks it can attribute to a trainer.
+                ack = FrameAck(robot=robot, boot=boot, seqs=durable).encode()
+                signed = sign_message(ack, self._key)
+                put(session, keys.robot_acks(robot), signed, SignedMessage.ENCODING)
 
     # ------------------------------------------------------------ rounds
 
@@ -727,7 +777,10 @@ class TrainerService:
         """Mark a robot's refusal in the registry; anything malformed is a counted drop."""
         try:
             robot = keys.robot_of(key)
-            event = ModelEvent.decode(payload)
+            event = ModelEvent.decode(self._robots.open(robot, payload))
+        except AuthError as err:
+            self.drops.drop("untrusted_event", f"{key}: {err}")
+            return
         except (ValueError, MessageError) as err:
             self.drops.drop("garbage_event", f"{key}: {err}")
             return

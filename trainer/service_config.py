@@ -8,10 +8,11 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Self
+from typing import Annotated, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from common.data.retention import RetentionConfig
 from common.wire.bus import ZenohSettings
 from common.wire.messages import ChannelName, RobotName, TrainerName
 from trainer.rollout import RolloutConfig
@@ -20,6 +21,8 @@ from trainer.spool import SpoolConfig
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 MiB = 1 << 20
+GiB = 1 << 30
+DAY = 86400.0
 
 
 class EventLogConfig(BaseModel):
@@ -30,6 +33,19 @@ class EventLogConfig(BaseModel):
     max_bytes: int = Field(default=64 * MiB, ge=MiB)
     max_seconds: float = Field(default=3600.0, gt=0.0)
     flush_interval_s: float = Field(default=2.0, gt=0.0)
+
+
+class TrainerRetention(BaseModel):
+    """What stays on the trainer's disk: spool and log files by age and size (oldest go
+    first, never one being written), and registry versions by count (never the active,
+    a pinned, the staged or the last known good one)."""
+
+    model_config = _FROZEN
+
+    spool: RetentionConfig = RetentionConfig(max_bytes=100 * GiB, max_age_s=90 * DAY)
+    logs: RetentionConfig = RetentionConfig(max_bytes=10 * GiB, max_age_s=30 * DAY)
+    keep_versions: int = Field(default=50, ge=1, description="per channel, besides those kept")
+    interval_s: float = Field(default=600.0, gt=0.0, description="how often it is applied")
 
 
 class TrainerServiceConfig(BaseModel):
@@ -62,6 +78,31 @@ class TrainerServiceConfig(BaseModel):
         "pin, unpin, promote, halt); a file's stem names its operator in the audit log; "
         "none: no changes at all",
     )
+    robot_keys: dict[RobotName, Path] = Field(
+        default_factory=dict,
+        description="robot -> its Ed25519 public key (edge-agent --generate-key): its "
+        "keyframes and events count only signed by it",
+    )
+    unsigned_robots: tuple[Annotated[str, Field(pattern=r"^(\*|[A-Za-z0-9_.\-]{1,64})$")], ...] = (
+        Field(
+            default=(),
+            description="robots whose unsigned keyframes and events count, because the "
+            "transport vouches for them (the TLS router lets robot.R put only under its own "
+            "keys); '*': any robot; a robot in neither list is refused",
+        )
+    )
+    truth_robots: tuple[RobotName, ...] = Field(
+        default=(),
+        description="simulated robots whose keyframes' ground truth is used; any other "
+        "robot's truth is dropped (a real robot has none, a forged one would steer the gate)",
+    )
+    max_frame_bytes: int = Field(default=4 * MiB, ge=64 * 1024, description="per keyframe")
+    max_frames_per_s: float = Field(
+        default=30.0, gt=0.0, description="per robot, on average; more are dropped (resent)"
+    )
+    frame_burst: int = Field(
+        default=512, ge=1, description="keyframes a robot may send at once (its outbox)"
+    )
     request_max_age_s: float = Field(
         default=60.0, gt=0.0, le=3600.0, description="a signed registry request's lifetime"
     )
@@ -93,6 +134,7 @@ class TrainerServiceConfig(BaseModel):
     )
     device: str = Field(default="auto", description="auto: CUDA when present")
     spool: SpoolConfig = SpoolConfig()
+    retention: TrainerRetention = TrainerRetention()
     log: EventLogConfig = EventLogConfig()
     announce_interval_s: float = Field(default=2.0, gt=0.0, description="heartbeat")
     progress_interval_s: float = Field(

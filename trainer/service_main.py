@@ -118,6 +118,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--data-dir", type=Path, help="registry, spool and logs go here")
     p.add_argument("--signing-key", type=Path, help="Ed25519 private key (PEM)")
     p.add_argument(
+        "--robot-key",
+        action="append",
+        metavar="ROBOT=PUB",
+        help="a robot's public key: its keyframes and events count signed by it (repeat)",
+    )
+    p.add_argument(
         "--operator-key",
         type=Path,
         nargs="+",
@@ -149,6 +155,17 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def robot_keys(pairs: Sequence[str]) -> dict[str, str]:
+    """``["r7=keys/r7.pub", ...]`` -> ``{"r7": "keys/r7.pub"}``; ConfigError if malformed."""
+    keys: dict[str, str] = {}
+    for pair in pairs:
+        robot, sep, path = pair.partition("=")
+        if not sep or not robot or not path:
+            raise ConfigError(f"--robot-key {pair!r}: use ROBOT=PUB")
+        keys[robot] = path
+    return keys
+
+
 def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The flags, as TrainerServiceConfig fields (dotted: nested; None: not given)."""
     return {
@@ -156,6 +173,7 @@ def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "data_dir": args.data_dir,
         "signing_key": args.signing_key,
         "operator_keys": args.operator_key,
+        "robot_keys": None if args.robot_key is None else robot_keys(args.robot_key),
         "init_model": args.init_model,
         "device": args.device,
         "zenoh.connect": args.connect,

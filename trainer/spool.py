@@ -20,9 +20,11 @@ could not write, and a later fsync of that file can succeed without them.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import re
 import threading
+import time
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -49,6 +51,7 @@ from common.data.dataset import (
 from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
 from common.data.mcaplog import iter_messages
 from common.data.recording import detect_format, read_recording
+from common.data.retention import RetentionConfig, expired, remove, stat_files
 from common.data.ros.topics import TopicMapping
 from common.data.runlog import EVENT_VERSION, TOPIC_EVENTS, RunLog
 from common.data.sensors import Rig
@@ -204,6 +207,18 @@ class Spool:
     def files(self) -> list[Path]:
         """Every spool file, finished (.mcap) or cut short (.mcap.part)."""
         return sorted(spool_files(self.directory))
+
+    def prune(self, config: RetentionConfig, now: float | None = None) -> list[Path]:
+        """Remove the oldest spool files beyond ``config``'s limits, never one being
+        written; the frames in memory (what rounds train on) stay. The paths removed."""
+        with self._lock:
+            writing = {log.current_path for log in self._logs.values()}
+            candidates = [p for p in spool_files(self.directory) if p not in writing]
+            old = expired(stat_files(candidates), config, time.time() if now is None else now)
+            for f in old:
+                with contextlib.suppress(DatasetError):  # unreadable: it held nothing counted
+                    self._held -= len(read_spool_file(f.path))
+            return remove(old, f"spool {self.directory}")
 
     def close(self) -> None:
         """Finish every open file."""

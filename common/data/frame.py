@@ -6,7 +6,7 @@ on-disk and on-wire encodings live in ``common.data.dataset`` and ``common.wire.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -96,6 +96,15 @@ class Frame:
     boxes: tuple[CameraBoxes, ...] = ()
     odometry: Odometry | None = None
     truth: GroundTruth | None = None
+
+    @property
+    def has_truth(self) -> bool:
+        return self.truth is not None or any(b.truth is not None for b in self.boxes)
+
+    def without_truth(self) -> Frame:
+        """The frame as a real robot records it: no people truth, no box truth."""
+        boxes = tuple(replace(b, truth=None) for b in self.boxes)
+        return replace(self, boxes=boxes, truth=None)
 
 
 def count_points_near(

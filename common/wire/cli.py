@@ -80,7 +80,7 @@ def format_reply(reply: RegistryReply, action: str, shown: int | None = None) ->
         lines += [_audit_row(e) for e in reply.audit[-AUDIT_SHOWN:]]
     refusals = [e for e in reply.audit or () if e.action == "refused" and e.to_version == shown]
     if action == "show" and refusals:
-        lines += ["", "refused by robots (their own reports, not authenticated):"]
+        lines += ["", "refused by robots (their own reports):"]
         lines += [_audit_row(e) for e in refusals]
     if reply.manifest is not None:
         lines += ["", "manifest:", json.dumps(reply.manifest, indent=2)]

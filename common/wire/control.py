@@ -292,3 +292,62 @@ def check_rotation_chain(
             f"key_rotations end at {[key_id(k) for k in trust.keys]}, not at the signing "
             f"key {key_id(current)}"
         )
+
+
+# ---------------------------------------------------------------- robots' messages and acks
+
+
+def sign_message(body: bytes, key: Ed25519PrivateKey) -> bytes:
+    """``body`` in a ``SignedMessage`` of ``key``: a robot's keyframe or event, an ack."""
+    return SignedMessage(body, sign_bytes(body, key)).encode()
+
+
+def unsigned_body(payload: bytes) -> bytes:
+    """The message of ``payload`` for a reader that only watches (an operator's console):
+    the body of a ``SignedMessage`` unchecked, or ``payload`` itself. Never for deciding."""
+    try:
+        return SignedMessage.decode(payload).body
+    except MessageError:
+        return payload
+
+
+def open_signed(payload: bytes, trusted: Mapping[str, Ed25519PublicKey]) -> bytes:
+    """The body of ``payload`` once one of ``trusted`` is known to have signed it;
+    MessageError (not a SignedMessage) or AuthError (not signed by one of them)."""
+    message = SignedMessage.decode(payload)
+    try:
+        verify_bytes(message.signature, message.body, trusted)
+    except SignatureError as err:
+        raise AuthError(str(err)) from None
+    return message.body
+
+
+class RobotTrust:
+    """Which robots' keyframes and events a trainer takes, and how it knows them: a robot
+    with a key (``robot_keys``) signs each one; a robot the transport vouches for
+    (``unsigned_robots``: the TLS router lets ``robot.R`` put only under its own keys, or
+    ``*`` for any) may send them bare. Anyone else is refused."""
+
+    def __init__(self, keys: Mapping[str, Ed25519PublicKey], unsigned: Sequence[str]) -> None:
+        self._keys = {robot: {key_id(k): k} for robot, k in keys.items()}
+        self._unsigned = frozenset(unsigned)
+
+    @property
+    def trusts_anyone(self) -> bool:
+        return bool(self._keys) or bool(self._unsigned)
+
+    def open(self, robot: str, payload: bytes) -> bytes:
+        """The message ``robot`` sent in ``payload``; AuthError or MessageError if it is not
+        established that ``robot`` sent it."""
+        key = self._keys.get(robot)
+        if key is not None:
+            try:
+                return open_signed(payload, key)
+            except MessageError as err:
+                raise AuthError(
+                    f"robot {robot} signs its messages; this is not signed: {err}"
+                ) from None
+
+        if robot in self._unsigned or "*" in self._unsigned:
+            return payload
+        raise AuthError(f"robot {robot} is not trusted (robot_keys, unsigned_robots)")

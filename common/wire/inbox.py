@@ -3,7 +3,8 @@
 A Zenoh callback runs on the session's thread: a slow one stalls every subscriber of the
 session. Callbacks only put into these (no decoding, no Zenoh calls); workers take.
 ``LatestSlot`` is for sensor streams (only the newest item matters), ``BoundedQueue`` for
-work that must be done in order while it fits, ``DropCounter`` for what was thrown away.
+work that must be done in order while it fits, ``DropCounter`` for what was thrown away,
+``RateLimit`` for how much one sender may hand in.
 """
 
 from __future__ import annotations
@@ -138,3 +139,26 @@ class DropCounter:
     def total(self) -> int:
         with self._lock:
             return sum(self._counts.values())
+
+
+class RateLimit:
+    """A token bucket per sender: ``rate`` items per second on average, ``burst`` at once
+    (an edge resending its outbox after an outage sends that many together). Not thread-safe:
+    one worker asks."""
+
+    def __init__(
+        self, rate: float, burst: int, *, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self._rate = rate
+        self._burst = float(burst)
+        self._clock = clock
+        self._buckets: dict[str, tuple[float, float]] = {}  # sender -> (tokens, at)
+
+    def allow(self, sender: str) -> bool:
+        """Whether ``sender`` may have one more item now (it is counted if so)."""
+        now = self._clock()
+        tokens, at = self._buckets.get(sender, (self._burst, now))
+        tokens = min(self._burst, tokens + (now - at) * self._rate)
+        allowed = tokens >= 1.0
+        self._buckets[sender] = (tokens - 1.0 if allowed else tokens, now)
+        return allowed

@@ -948,7 +948,7 @@ class WeightsBundle:
 
 # ---------------------------------------------------------------- signed messages
 
-MAX_SIGNED_BODY_BYTES = 256 * 1024  # an announcement of a large fleet is tens of kB
+MAX_SIGNED_BODY_BYTES = 4 * MIB  # a keyframe with its truth is tens of kB; an announcement less
 MAX_SIGNATURE_TEXT = 128
 MAX_CHAIN_LINKS = 8
 MAX_LINK_BYTES = 1024

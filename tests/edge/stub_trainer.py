@@ -16,7 +16,7 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from common.wire import bus, keys
-from common.wire.control import sign_announce
+from common.wire.control import sign_announce, sign_message, unsigned_body
 from common.wire.messages import (
     Announce,
     DetectionsMsg,
@@ -104,8 +104,9 @@ class StubTrainer:
         return sign_announce(self.state, self.key, self.chain).encode()
 
     def ack(self, boot: str, seqs: tuple[int, ...]) -> None:
-        ack = FrameAck(robot=ROBOT, boot=boot, seqs=seqs)
-        bus.put(self.session, keys.robot_acks(ROBOT), ack.encode(), FrameAck.ENCODING)
+        ack = FrameAck(robot=ROBOT, boot=boot, seqs=seqs).encode()
+        signed = sign_message(ack, self.key)  # the edge drops acks it cannot attribute
+        bus.put(self.session, keys.robot_acks(ROBOT), signed, SignedMessage.ENCODING)
 
     def events_of(self, kind: str) -> list[ModelEvent]:
         return [e for e in self.events if e.kind == kind]
@@ -125,13 +126,13 @@ class StubTrainer:
                 query.reply_err(f"no version {version}")
 
     def _event(self, sample: zenoh.Sample) -> None:
-        self.events.append(ModelEvent.decode(sample.payload.to_bytes()))
+        self.events.append(ModelEvent.decode(unsigned_body(sample.payload.to_bytes())))
 
     def _detection(self, sample: zenoh.Sample) -> None:
         self.detections.append(DetectionsMsg.decode(sample.payload.to_bytes()))
 
     def _keyframe(self, sample: zenoh.Sample) -> None:
-        self.keyframes.append(Keyframe.decode(sample.payload.to_bytes()))
+        self.keyframes.append(Keyframe.decode(unsigned_body(sample.payload.to_bytes())))
 
 
 @dataclass(frozen=True)

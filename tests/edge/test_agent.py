@@ -35,7 +35,8 @@ from common.sim.export import write_sequence
 from common.sim.scenarios import budget_robot, drow_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
 from common.wire import bus, keys
-from common.wire.messages import Keyframe, TracksMsg
+from common.wire.control import sign_message
+from common.wire.messages import FrameAck, Keyframe, TracksMsg
 from edge.agent import EdgeAgent
 from edge.cache import ModelCache
 from edge.config import EdgeConfig, LogConfig, SourceConfig, TrackingConfig
@@ -330,6 +331,13 @@ def test_keyframes_are_uplinked_at_the_configured_rate_and_resent_until_acked(
     ):
         assert agent.wait(10)
         assert wait_until(lambda: resent_all(trainer, 6), 10)
+        # Acks the edge cannot attribute to a trusted trainer key lose no frame.
+        forged = FrameAck(robot=ROBOT, boot=agent.boot, seqs=tuple(range(6))).encode()
+        trainer.session.put(keys.robot_acks(ROBOT), sign_message(forged, signing_keys.rogue))
+        trainer.session.put(keys.robot_acks(ROBOT), forged)  # a bare one
+        assert wait_until(lambda: agent.stats().drops.get("untrusted_ack") == 1, 5)
+        assert wait_until(lambda: agent.stats().drops.get("garbage_ack") == 1, 5)
+        assert agent.stats().outbox_pending == 6
         trainer.ack("another-boot", (0, 1, 2))
         trainer.ack(agent.boot, tuple(range(6)))
         assert wait_until(lambda: agent.stats().outbox_pending == 0, 5)

@@ -9,18 +9,19 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
 import zenoh
 
 from common.perception.weights import ScanGeometry
 from common.sim.scenarios import budget_robot
 from common.wire import bus, keys
-from common.wire.control import sign_announce, sign_rotation
-from common.wire.messages import SignedMessage, WeightsBundle
-from common.wire.signing import load_private_key, write_keypair
+from common.wire.control import AuthError, open_signed, sign_announce, sign_rotation
+from common.wire.messages import Keyframe, ModelEvent, SignedMessage, WeightsBundle
+from common.wire.signing import load_private_key, load_public_key, trust_map, write_keypair
 from edge.agent import EdgeAgent
 from edge.control_state import CONTROL_FILE, ControlState
 from edge.main import open_source
-from tests.edge.stub_trainer import CHANNEL, Keys, StubTrainer, edge_config
+from tests.edge.stub_trainer import CHANNEL, ROBOT, Keys, StubTrainer, edge_config
 from tests.edge.tiny_models import tiny_model
 from tests.hermetic import ZenohLink, wait_until
 
@@ -167,3 +168,27 @@ def test_the_edges_control_memory_survives_a_restart_and_a_corrupt_file(tmp_path
     (tmp_path / CONTROL_FILE).write_bytes(b"{torn")
     fresh = ControlState.load(tmp_path)
     assert (fresh.activations, fresh.rotations) == ({}, [])
+
+
+def test_an_edge_with_a_key_signs_its_keyframes_and_events(
+    tmp_path: Path, zenoh_link: ZenohLink, trainer: StubTrainer, signing_keys: Keys
+) -> None:
+    robot_key, robot_pub = write_keypair(tmp_path / "robot", ROBOT)
+    trusted = trust_map([load_public_key(robot_pub)])
+    raw: list[tuple[str, bytes]] = []
+    for key in (keys.robot_frames(ROBOT), keys.robot_events(ROBOT)):
+        trainer.session.declare_subscriber(
+            key, lambda s: raw.append((str(s.key_expr), s.payload.to_bytes()))
+        )
+    config = edge_config(tmp_path, zenoh_link, signing_keys, signing_key=robot_key)
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source),
+    ):
+        assert wait_until(lambda: bool(trainer.keyframes) and bool(trainer.events), 20)
+    frames = [Keyframe.decode(open_signed(p, trusted)) for k, p in raw if k.endswith("/frames")]
+    events = [ModelEvent.decode(open_signed(p, trusted)) for k, p in raw if k.endswith("/events")]
+    assert frames and events and {f.robot for f in frames} == {e.robot for e in events} == {ROBOT}
+    with pytest.raises(AuthError):  # and only its key's signature holds
+        open_signed(raw[0][1], trust_map([signing_keys.rogue.public_key()]))

@@ -421,6 +421,8 @@ def test_a_worse_version_is_refused_on_probation_and_the_trainer_marks_it(
         data_dir=tmp_path / "trainer",
         signing_key=private,
         operator_keys=(operator_public,),
+        unsigned_robots=(ROBOT,),
+        truth_robots=(ROBOT,),
         init_model=SHIPPED,
         zenoh=client,
         device="cpu",
@@ -484,4 +486,4 @@ def test_a_worse_version_is_refused_on_probation_and_the_trainer_marks_it(
     assert [(e.robot, e.to_version, e.by) for e in marks] == [(ROBOT, 2, f"robot {ROBOT}")]
     assert "probation_refused: AP0.5" in marks[0].reason
     assert f"{ROBOT} refused version 2 (by robot {ROBOT}): probation_refused" in shown
-    assert "not authenticated" in shown
+    assert "their own reports" in shown

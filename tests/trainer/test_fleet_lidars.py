@@ -124,6 +124,8 @@ def test_a_mixed_fleet_trains_the_channels_lidar_and_the_other_lidar_refuses_the
         channels=(CHANNEL,),  # no channel_robots: every robot's keyframes come to the channel
         data_dir=tmp_path / "trainer",
         signing_key=private,
+        unsigned_robots=("*",),
+        truth_robots=(WIDE, BUDGET),  # simulated: their truth validates
         init_model=INIT_MODEL,  # a generic seed: no scan_geometry
         zenoh=link,
         rounds=ROUNDS,

@@ -462,7 +462,7 @@ def test_a_robots_refusal_is_a_mark_that_changes_nothing_that_runs(
     reply = ModelRegistry({CHANNEL: seeded}, "t").reply(CHANNEL)
     shown = format_reply(reply, "show", 2)
     assert "r7 refused version 2 (by edge r7): probation: -0.19" in shown
-    assert "r8 refused version 2" in shown and "not authenticated" in shown
+    assert "r8 refused version 2" in shown and "their own reports" in shown
     assert "refused" not in format_reply(reply, "show", 1)
     assert "r7 refused version 2" in format_reply(reply, "list")
 
@@ -682,3 +682,21 @@ def test_after_a_key_rotation_older_versions_are_re_signed_and_unknown_ones_neve
     assert stranger.resign_older() == []
     with pytest.raises(RegistryOpError, match="failed verification"):
         stranger.verify(1)
+
+
+def test_retention_keeps_the_newest_the_active_pinned_staged_and_last_known_good_versions(
+    seeded: ChannelRegistry, models: list[Path]
+) -> None:
+    for _ in range(7):
+        add(seeded, models[1])  # versions 2..8
+    seeded.activate(3, by="t", reason="a round")
+    seeded.activate(4, by="t", reason="a round")  # 3 is now the last known good
+    seeded.pin("r1", 2, by="bob", reason="trial")
+    seeded.stage(8, ["r2"], by="t", reason="round from 4")
+    assert seeded.kept_versions(keep=1) == {2, 3, 4, 8}
+    assert seeded.prune_versions(keep=1) == [1, 5, 6, 7]
+    assert seeded.versions() == [2, 3, 4, 8]
+    seeded.verify(3)  # a kept one is whole
+    with pytest.raises(RegistryOpError, match="no version 5"):
+        seeded.rollback(5, by="alice", reason="")
+    assert [e.to_version for e in seeded.audit()][:1] == [1]  # history still names it

@@ -4,6 +4,7 @@ requests answered with errors, a restart mid-round, offline replay."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -22,7 +23,7 @@ from common.shutdown import EXIT_WORKER_DIED
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
 from common.wire import bus, keys
-from common.wire.control import sign_request
+from common.wire.control import AuthError, open_signed, sign_message, sign_request, unsigned_body
 from common.wire.messages import (
     Announce,
     AuditEntry,
@@ -41,6 +42,7 @@ from common.wire.signing import (
     key_id,
     load_private_key,
     load_public_key,
+    trust_map,
     verify_manifest,
     write_keypair,
 )
@@ -90,6 +92,8 @@ def make_config(data_dir: Path, port: int, rounds: RoundConfig = ROUNDS) -> Trai
         data_dir=data_dir,
         signing_key=private,
         operator_keys=(alice,),
+        unsigned_robots=("*",),  # the robots' own signatures: test_robots_...
+        truth_robots=(ROBOT,),
         init_model=INIT_MODEL,
         zenoh=hermetic(listen=(endpoint(port),)),
         rounds=rounds,
@@ -121,7 +125,7 @@ class Client:
 
     def on_ack(self, sample: zenoh.Sample) -> None:
         with self.lock:
-            self.acked.update(FrameAck.decode(sample.payload.to_bytes()).seqs)
+            self.acked.update(FrameAck.decode(unsigned_body(sample.payload.to_bytes())).seqs)
 
     def latest(self) -> Announce | None:
         with self.lock:
@@ -411,6 +415,56 @@ def test_a_worker_thread_that_dies_ends_the_service_with_exit_3(
     died = [orjson.loads(m.data)["payload"] for m in iter_messages(log) if b"worker_died" in m.data]
     assert [d["thread"] for d in died] == ["trainer-events"]
     assert "Input/output error" in died[0]["error"]
+
+
+def test_robots_count_only_as_configured_and_acks_carry_the_trainers_signature(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    port = free_port()
+    signed_pub = write_keypair(tmp_path / "robots", "r2")[1]
+    r2 = load_private_key(tmp_path / "robots" / "r2.key")
+    impostor = Ed25519PrivateKey.generate()
+    config = make_config(tmp_path / "trainer", port).model_copy(
+        update={
+            "robot_keys": {"r2": signed_pub},  # r2 signs
+            "unsigned_robots": (ROBOT,),  # r1's transport vouches for it
+            "truth_robots": (),  # and neither is simulated: truth is dropped
+            "max_frame_bytes": 64 * 1024,
+        }
+    )
+    trainer_pub = load_public_key(config.key_path.with_suffix(".pub"))
+    acks: list[bytes] = []
+    with TrainerService(config) as service, client_session(port) as session:
+        connect(session)
+        for robot in ("r1", "r2"):
+            session.declare_subscriber(
+                keys.robot_acks(robot), lambda s: acks.append(s.payload.to_bytes())
+            )
+
+        def frame(robot: str, seq: int) -> Keyframe:
+            return dataclasses.replace(keyframes[seq], robot=robot, boot="b", seq=seq)
+
+        def put_frame(robot: str, payload: bytes) -> None:
+            bus.put(session, keys.robot_frames(robot), payload, Keyframe.ENCODING, bulk=True)
+
+        put_frame("r1", frame("r1", 0).encode())  # bare, vouched for
+        put_frame("r2", sign_message(frame("r2", 1).encode(), r2))  # signed by its key
+        put_frame("r2", frame("r2", 2).encode())  # bare, but r2 must sign
+        put_frame("r2", sign_message(frame("r2", 3).encode(), impostor))  # another key
+        put_frame("r3", frame("r3", 4).encode())  # nobody vouches for r3
+        put_frame("r1", b"\0" * (65 * 1024))  # over max_frame_bytes
+        drops = service.drops.counts
+        expected = {"untrusted_frame": 3, "oversized_frame": 1, "truth_ignored": 2}
+        assert wait_until(lambda: all(drops().get(k) == n for k, n in expected.items()), 10.0)
+        assert wait_until(lambda: service.stats()["spooled"] == 2, 5.0)
+        assert wait_until(lambda: len(acks) >= 2, 5.0)
+        assert all(
+            read.frame.truth is None for p in service.spool.files() for read in read_spool_file(p)
+        )
+        for ack in acks:  # signed by the trainer's key: an edge can attribute it
+            FrameAck.decode(open_signed(ack, trust_map([trainer_pub])))
+        with pytest.raises(AuthError):
+            open_signed(acks[0], trust_map([impostor.public_key()]))
 
 
 def test_a_restart_mid_round_keeps_every_frame_and_version(

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -12,6 +14,7 @@ import pytest
 
 from common.data.dataset import DatasetWriter
 from common.data.frame import Frame
+from common.data.retention import RetentionConfig
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
 from common.wire.messages import Keyframe
@@ -26,6 +29,7 @@ from trainer.spool import (
 )
 
 ROBOT = "r1"
+DAY = 86400.0
 
 
 @pytest.fixture(scope="module")
@@ -227,3 +231,26 @@ def test_replay_reads_spool_files_and_plain_datasets(
                 writer.write_truth(keyframe.frame.truth)
     replayed = load_frames(tmp_path / "rec.mcap")
     assert [(f.robot, f.boot, f.seq) for f in replayed] == [("replay", "rec", s) for s in range(4)]
+
+
+def test_retention_removes_the_oldest_finished_files_never_the_one_being_written(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    spool = Spool(tmp_path)
+    for boot, seqs in (("boot-a", (0, 1)), ("boot-b", (2, 3, 4)), ("boot-c", (5,))):
+        for seq in seqs:  # a new boot finishes the file of the boot before
+            spool.add(Keyframe(ROBOT, boot, seq, keyframes[seq].rig, keyframes[seq].frame))
+    spool.sync()
+    finished = sorted(p for p in spool.files() if p.suffix == ".mcap")
+    assert len(finished) == 2 and len(spool) == 6
+    now = time.time()
+    for age, path in zip((3 * DAY, 2 * DAY), finished, strict=True):
+        os.utime(path, (now - age, now - age))
+    writing = next(p for p in spool.files() if p.suffix == ".part")
+    os.utime(writing, (now - 9 * DAY, now - 9 * DAY))  # old, but still being written
+    assert spool.prune(RetentionConfig(max_bytes=None, max_age_s=2.5 * DAY), now) == [finished[0]]
+    assert len(spool) == 4 and writing.exists()
+    assert spool.prune(RetentionConfig(max_bytes=1, max_age_s=None), now) == [finished[1]]
+    assert spool.files() == [writing] and len(spool) == 1
+    assert [f.seq for f in spool.frames()] == [0, 1, 2, 3, 4, 5]  # rounds keep what they had
+    spool.close()

@@ -6,8 +6,8 @@ DR-SPAAM starts from the shipped DROW3's layers (the two share their convolution
 heads; the attention starts fresh) and fine-tunes on the same pseudo-labels; each student
 width trains on them distilled from the adapted DROW3 (``trainer.distillation``), starting
 from the shipped student where its width is the shipped one's (16, as a student channel
-starts from it) and from scratch otherwise: ``student_config`` is the one place that
-decides how.
+starts from it; gently: lr 3e-5, no mixup) and from scratch otherwise: ``student_config``
+is the one place that decides how.
 
 Every model lands in ``CACHE/<role>-<key>/model`` where ``key`` hashes the training
 config, the data's description and the code that trains and simulates
@@ -134,17 +134,23 @@ def shipped_student(width: int) -> Path | None:
 
 def student_config(width: int, teacher: Path | None, steps: int, frames: int) -> TrainConfig:
     """A student of ``width`` on the round's pseudo-labels, distilled from ``teacher``
-    (``None``: the pseudo-labels alone): from the shipped student of that width with the
-    demo's round recipe (deploy/demo-trainer.yaml: every beam, BCE with mixup, lr 1e-3
-    decaying to 1e-5), otherwise from scratch on the release's schedule. The one place the
-    students are made."""
+    (``None``: the pseudo-labels alone): from the shipped student of that width (every
+    beam, BCE, lr 3e-5 decaying to 1e-5, no mixup), otherwise from scratch on the release's
+    schedule. The one place the students are made.
+
+    Not the demo's round recipe (lr 1e-3 with mixup, deploy/demo-trainer.yaml): that one
+    gains on the demo's hundreds of places, but on this round's six places the weights
+    overfit and lose what the shipped student knew; most of what a round gives the student
+    on a new LiDAR is its BatchNorm statistics, which adapt at any lr (README, "The curve":
+    14.3 held-out AP0.5 with the demo's recipe, 19.5 with this one).
+    """
     init = shipped_student(width)
     if init is not None:
         schedule = TrainSchedule.online_finetune().model_copy(
-            update={"lr0": 1e-3, "lr1": 1e-5, "epochs": passes(steps, frames, BATCH)}
+            update={"lr0": 3e-5, "lr1": 1e-5, "epochs": passes(steps, frames, BATCH)}
         )
         return finetune_config(
-            "student", schedule, init, TRAIN_SEED + 3, steps, mixup=True, teacher=teacher
+            "student", schedule, init, TRAIN_SEED + 3, steps, mixup=False, teacher=teacher
         ).model_copy(update={"arch": ArchConfig.of("student", width=width)})
     return TrainConfig(
         arch=ArchConfig.of("student", width=width),

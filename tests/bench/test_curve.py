@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from bench.curve import Point, Spec, format_table, variant_specs, width_dir
-from bench.curve_models import cache_key, student_config
+from bench.curve_models import SHIPPED_STUDENT, cache_key, student_config
+from trainer.train import resolve_schedule
 
 
 def test_student_arguments_are_width_and_directory() -> None:
@@ -58,3 +59,17 @@ def test_the_cache_key_follows_config_data_and_code() -> None:
     assert key != cache_key(student_config(16, Path("teacher"), 10, 80), {"places": 2}, "code")
     assert key != cache_key(config, {"places": 3}, "code")
     assert key != cache_key(config, {"places": 2}, "other code")
+
+
+def test_the_shipped_width_student_fine_tunes_gently_and_other_widths_start_from_scratch() -> None:
+    shipped = student_config(16, Path("teacher"), steps=300, frames=360)
+    schedule = resolve_schedule(shipped)
+    assert (shipped.init, shipped.teacher, shipped.max_steps) == (
+        SHIPPED_STUDENT,
+        Path("teacher"),
+        300,
+    )
+    # The demo's lr 1e-3 with mixup lost 5 AP0.5 on this round's six places (README).
+    assert schedule.mixup is None and schedule.lr0 == pytest.approx(3e-5)
+    assert schedule.learning_rate(schedule.epochs) == pytest.approx(1e-5)
+    assert student_config(8, Path("teacher"), steps=300, frames=360).init is None

@@ -1,6 +1,10 @@
 """The student's speed against DROW3 fast fp32 on ONE core, the whole pipeline (issue 14).
 
     .venv/bin/python -m bench.student_speed [--scans 40] [--widths 8 16 32] [--student DIR]
+        [--drow3 DIR]
+
+A directory holding an int8 file (``rangeteach models export-onnx DIR --int8``) adds its
+``onnx-int8`` row, so int8's speed is measured on the CPU at hand (VNNI or not).
 
 Every variant is a ``common.perception.detector.Detector`` fed the same simulated
 jrdb-like 1091-beam 360-degree scans (padding, beam order, cutouts where the network takes
@@ -32,6 +36,7 @@ import torch
 from bench.timing import WARMUP_SCANS, Variant, random_model, run_interleaved
 from common.machine import cpu_features
 from common.perception.detector import Detector, load_model
+from common.perception.int8 import INT8_FILE
 from common.perception.models import ArchConfig
 from common.sim.scenarios import jrdb_like
 from common.sim.simulation import simulate_frames
@@ -40,17 +45,22 @@ SHIPPED_DROW3 = Path("models/drow3-drow-like/model")
 
 
 def variants(args: argparse.Namespace) -> list[Variant]:
-    if SHIPPED_DROW3.exists():
-        drow3 = Detector(load_model(SHIPPED_DROW3, precision="fp32"))
+    drow3_dir = args.drow3 or SHIPPED_DROW3
+    if drow3_dir.exists():
+        drow3 = Detector(load_model(drow3_dir, precision="fp32"))
     else:
         drow3 = random_model(ArchConfig.of("drow3"), "fp32")
     found = [Variant("DROW3 fast fp32", drow3)]
+    if (drow3_dir / INT8_FILE).exists():  # rangeteach models export-onnx DIR --int8
+        quantised = Detector(load_model(drow3_dir, precision="onnx-int8"))
+        found.append(Variant("DROW3 onnx-int8", quantised))
     for width in args.widths:
         arch = ArchConfig.of("student", width=width)
         for precision in ("fp32", "onnx"):
             found.append(Variant(f"student w{width} {precision}", random_model(arch, precision)))
     if args.student is not None:
-        for precision in ("fp32", "onnx"):
+        int8 = ("onnx-int8",) if (args.student / INT8_FILE).exists() else ()
+        for precision in ("fp32", "onnx", *int8):
             model = load_model(args.student, precision=precision)  # type: ignore[arg-type]
             found.append(Variant(f"student {args.student} {precision}", Detector(model)))
     return found
@@ -78,6 +88,7 @@ def main() -> None:
     parser.add_argument("--scans", type=int, default=40, help="timed scans per variant")
     parser.add_argument("--widths", type=int, nargs="*", default=[8, 16, 32])
     parser.add_argument("--student", type=Path, help="a trained student's weights directory")
+    parser.add_argument("--drow3", type=Path, help=f"DROW3's weights directory ({SHIPPED_DROW3})")
     parser.add_argument("--seed", type=int, default=1, help="simulated sequence (seed 0: empty)")
     args = parser.parse_args()
     torch.set_num_threads(1)

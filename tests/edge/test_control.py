@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -19,6 +20,7 @@ from common.wire.control import AuthError, open_signed, sign_announce, sign_rota
 from common.wire.messages import Keyframe, ModelEvent, SignedMessage, WeightsBundle
 from common.wire.signing import load_private_key, load_public_key, trust_map, write_keypair
 from edge.agent import EdgeAgent
+from edge.config import EdgeConfig
 from edge.control_state import CONTROL_FILE, ControlState
 from edge.main import open_source
 from tests.edge.stub_trainer import CHANNEL, ROBOT, Keys, StubTrainer, edge_config
@@ -26,6 +28,17 @@ from tests.edge.tiny_models import tiny_model
 from tests.hermetic import ZenohLink, wait_until
 
 LIDAR = ScanGeometry.of_lidar(budget_robot().rig.lidar)
+
+
+@contextmanager
+def running(config: EdgeConfig) -> Iterator[EdgeAgent]:
+    """An edge agent on its own source and session, closed with them."""
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source) as agent,
+    ):
+        yield agent
 
 
 def runs(agent: EdgeAgent, version: int) -> bool:
@@ -55,11 +68,7 @@ def test_only_the_trainers_fresh_signed_announcements_steer_the_edge(
     trainer.serve(1, v1)
     trainer.serve(2, v2)
     config = edge_config(tmp_path, zenoh_link, signing_keys)
-    with (
-        open_source(config.source) as source,
-        bus.open_session(config.zenoh) as session,
-        EdgeAgent(config, session, source) as agent,
-    ):
+    with running(config) as agent:
         trainer.announce(1, v1.sha256)
         assert wait_until(lambda: runs(agent, 1), 20)
         assert trainer.state is not None
@@ -95,11 +104,7 @@ def test_a_rogue_weights_replier_cannot_get_a_genuine_version_refused(
     # The rogue answers first and alone: its bytes are not v1's, so v1 is fetched again.
     config = edge_config(tmp_path, zenoh_link, signing_keys)
     rogue = trainer.session.declare_queryable(keys.model_weights(CHANNEL, 1), rogue_reply)
-    with (
-        open_source(config.source) as source,
-        bus.open_session(config.zenoh) as session,
-        EdgeAgent(config, session, source) as agent,
-    ):
+    with running(config) as agent:
         trainer.announce(1, v1.sha256)
         assert wait_until(lambda: bool(trainer.events_of("fetch_failed")), 10)
         # Then the trainer serves v1 beside the rogue: the genuine reply wins.
@@ -120,11 +125,7 @@ def test_a_key_rotation_and_the_highest_activation_survive_a_restart(
     trainer.serve(1, v1)
     trainer.serve(2, v2)
     config = edge_config(tmp_path, zenoh_link, signing_keys)  # trusts the old key only
-    with (
-        open_source(config.source) as source,
-        bus.open_session(config.zenoh) as session,
-        EdgeAgent(config, session, source) as agent,
-    ):
+    with running(config) as agent:
         trainer.announce(1, v1.sha256)
         assert wait_until(lambda: runs(agent, 1), 20)
         old_announce = trainer.signed_state()
@@ -137,11 +138,7 @@ def test_a_key_rotation_and_the_highest_activation_survive_a_restart(
     # Restarted, and the trainer is quiet: the edge still trusts the new key and no more the
     # old one, and remembers the activation it acted on.
     trainer.chain = ()
-    with (
-        open_source(config.source) as source,
-        bus.open_session(config.zenoh) as session,
-        EdgeAgent(config, session, source) as agent,
-    ):
+    with running(config) as agent:
         assert wait_until(lambda: runs(agent, 2), 20)
         trainer.session.put(keys.model_announce(CHANNEL), old_announce)  # the old key's
         assert wait_until(lambda: dropped(agent, "untrusted_announce") >= 1, 10)
@@ -181,11 +178,7 @@ def test_an_edge_with_a_key_signs_its_keyframes_and_events(
             key, lambda s: raw.append((str(s.key_expr), s.payload.to_bytes()))
         )
     config = edge_config(tmp_path, zenoh_link, signing_keys, signing_key=robot_key)
-    with (
-        open_source(config.source) as source,
-        bus.open_session(config.zenoh) as session,
-        EdgeAgent(config, session, source),
-    ):
+    with running(config):
         assert wait_until(lambda: bool(trainer.keyframes) and bool(trainer.events), 20)
     frames = [Keyframe.decode(open_signed(p, trusted)) for k, p in raw if k.endswith("/frames")]
     events = [ModelEvent.decode(open_signed(p, trusted)) for k, p in raw if k.endswith("/events")]

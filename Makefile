@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint imports typecheck pytest fuzz bench-fleet bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe experiment-small clean
+.PHONY: demo test lint imports typecheck pytest faults fuzz bench-fleet bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,9 @@ typecheck: $(STAMP)
 
 pytest: $(STAMP)
 	$(BIN)/pytest -W error
+
+faults: $(STAMP)
+	$(BIN)/pytest -W error -m faults
 
 # The decoders' property tests with 100x the inputs CI tries, new ones each run.
 fuzz: $(STAMP)

@@ -59,7 +59,7 @@ from common.perception.weights import (
     WEIGHTS_FILE,
     Manifest,
     WeightsError,
-    load_weights_bytes,
+    network_of,
     read_manifest,
     verify_onnx,
 )
@@ -193,7 +193,7 @@ def verify_weights(
     problem = _not_the_announced(manifest, weights_bytes, onnx, sha256, registry)
     if problem is not None:
         raise NotGenuineError(problem)
-    _, manifest = load_weights_bytes(manifest_bytes, weights_bytes, expected_sha256=sha256)
+    network_of(manifest, weights_bytes)  # the weights fit the architecture the manifest names
     problem = compatibility_problem(manifest, lidar, running)
     if problem is not None:
         raise WeightsError(f"incompatible: {problem}")

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from common.data.retention import RetentionConfig, expired, remove, stat_files
+from common.data.retention import RetentionConfig, prune_segments
 from common.data.runlog import RunLog
 from common.data.sensors import Rig
 from common.shutdown import Workers
@@ -128,9 +128,7 @@ class Recorder:
 
     def _prune(self, retention: RetentionConfig) -> None:
         """Old segments of this and earlier runs go, never the one being written."""
-        writing = self._log.current_path
-        segments = [p for p in self._log.directory.glob("*.mcap*") if p != writing]
-        remove(expired(stat_files(segments), retention, time.time()), "edge logs")
+        prune_segments(self._log.directory, self._log.current_path, retention, "edge logs")
 
     def _write(self, entry: _Entry) -> None:
         try:

@@ -82,7 +82,7 @@ from common.perception.weights import (
     parse_manifest,
     verify_onnx,
 )
-from common.wire.control import sign_announce
+from common.wire.control import sign_announce, sign_message
 from common.wire.messages import (
     Announce,
     AuditAction,
@@ -97,7 +97,13 @@ from common.wire.messages import (
     StagedVersion,
     VersionSummary,
 )
-from common.wire.signing import key_id, sign_manifest, verify_manifest
+from common.wire.signing import (
+    SignatureError,
+    key_id,
+    sign_manifest,
+    signer_of,
+    verify_manifest,
+)
 from trainer.rollout import FAILURES, FleetWatch, RolloutConfig, RolloutDecision, StagedRollout
 
 _log = logging.getLogger(__name__)
@@ -381,7 +387,7 @@ class ChannelRegistry:
         with self._lock:
             for version in self.versions():
                 manifest = self.manifest(version)
-                if manifest.signature is None or manifest.signature.split(":")[1] == current:
+                if manifest.signature is None or _signer(manifest.signature) == current:
                     continue
                 try:
                     self.verify(version)  # an older key's signature must hold to be vouched for
@@ -773,6 +779,14 @@ class ChannelRegistry:
         _fsync_directory(self._versions_dir)
 
 
+def _signer(signature: str) -> str | None:
+    """The key id ``signature`` names; None if it is malformed (verification says why)."""
+    try:
+        return signer_of(signature)
+    except SignatureError:
+        return None
+
+
 def _registry_stamp(manifest: Manifest) -> tuple[object, object]:
     stamp = manifest.training.get("registry")
     if not isinstance(stamp, dict):
@@ -875,6 +889,7 @@ class ModelRegistry:
         clock: Callable[[], float] = time.monotonic,
         announce_ttl_s: float = 300.0,
         key_rotations: Sequence[bytes] = (),
+        key: Ed25519PrivateKey | None = None,
     ) -> None:
         self._channels = dict(channels)
         self.trainer = check_name(trainer, "trainer")
@@ -882,6 +897,7 @@ class ModelRegistry:
         self._watch = FleetWatch(clock)
         self._announce_ttl_s = announce_ttl_s
         self._key_rotations = tuple(key_rotations)
+        self._key = key  # the trainer's, as its channels sign with it
 
     @property
     def channels(self) -> list[str]:
@@ -900,6 +916,12 @@ class ModelRegistry:
 
     def announce(self, channel: str) -> Announce:
         return self.channel(channel).announce(self.trainer, ttl_s=self._announce_ttl_s)
+
+    def sign(self, body: bytes) -> bytes:
+        """``body`` signed with the trainer's key (an ack), as an encoded ``SignedMessage``."""
+        if self._key is None:
+            raise RegistryOpError("this registry was opened without the trainer's key")
+        return sign_message(body, self._key)
 
     def signed_announce(self, channel: str) -> SignedMessage:
         """What goes on the wire: the announcement inside the trainer's signature."""

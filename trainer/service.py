@@ -44,10 +44,9 @@ from typing import Any, Literal, Self
 
 import orjson
 import zenoh
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from pydantic import TypeAdapter
 
-from common.data.retention import expired, remove, stat_files
+from common.data.retention import prune_segments
 from common.data.runlog import RunLog
 from common.perception.weights import ScanGeometry
 from common.shutdown import WorkerDeath, Workers
@@ -59,7 +58,6 @@ from common.wire.control import (
     RobotTrust,
     check_rotation_chain,
     load_operator_keys,
-    sign_message,
 )
 from common.wire.inbox import BoundedQueue, DropCounter, RateLimit
 from common.wire.messages import (
@@ -139,6 +137,7 @@ def open_registry(
         clock=clock,
         announce_ttl_s=config.announce_ttl_s,
         key_rotations=rotations,
+        key=key,
     )
 
 
@@ -207,7 +206,6 @@ class TrainerService:
             config.unsigned_robots,
         )
         self._frame_rate = RateLimit(config.max_frames_per_s, config.frame_burst)
-        self._key: Ed25519PrivateKey | None = None  # the trainer's: signs acks
         self._spool: Spool | None = None
         self._events: RunLog | None = None
         self._rounds: dict[str, _ChannelRounds] = {}
@@ -232,7 +230,6 @@ class TrainerService:
         self._stop.clear()
         _log.info("trainer-service %s config: %s", config.name, config.model_dump_json())
         self._registry = open_registry(config, clock=self._clock)
-        self._key = load_private_key(config.key_path)
         if not self._robots.trusts_anyone:
             _log.warning("no robot is trusted (robot_keys, unsigned_robots): no keyframe counts")
         self._spool = Spool(config.spool_dir, config.spool)
@@ -446,10 +443,8 @@ class TrainerService:
         """Old spool and log files and old versions go (``TrainerRetention``)."""
         retention = self.config.retention
         self.spool.prune(retention.spool)
-        events = self._events
-        writing = None if events is None else events.current_path
-        logs = [p for p in self.config.log_dir.glob("*.mcap*") if p != writing]
-        remove(expired(stat_files(logs), retention.logs, time.time()), "trainer logs")
+        writing = None if self._events is None else self._events.current_path
+        prune_segments(self.config.log_dir, writing, retention.logs, "trainer logs")
         for channel in self.config.channels:
             try:
                 self.registry.channel(channel).prune_versions(retention.keep_versions)
@@ -549,10 +544,10 @@ class TrainerService:
             durable = tuple(s for s in seqs if self.spool.durable((robot, boot, s)))
             for seq in (s for s in seqs if s not in durable):
                 self.drops.drop("spool_failed", f"{robot}/{boot} keyframe {seq} is not on disk")
-            if durable and session is not None and self._key is not None:
+            if durable and session is not None:
                 # Signed, so that an edge drops only acks it can attribute to a trainer.
                 ack = FrameAck(robot=robot, boot=boot, seqs=durable).encode()
-                signed = sign_message(ack, self._key)
+                signed = self.registry.sign(ack)
                 put(session, keys.robot_acks(robot), signed, SignedMessage.ENCODING)
 
     # ------------------------------------------------------------ rounds

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +60,15 @@ def stat_files(paths: Iterable[Path]) -> list[FileStat]:
             continue
         found.append(FileStat(Path(path), st.st_size, st.st_mtime))
     return found
+
+
+def prune_segments(
+    directory: Path, writing: Path | None, config: RetentionConfig, what: str
+) -> list[Path]:
+    """Remove the oldest MCAP segments of a log ``directory`` beyond ``config``'s limits,
+    never ``writing`` (the one open); the paths removed."""
+    segments = [p for p in directory.glob("*.mcap*") if p != writing]
+    return remove(expired(stat_files(segments), config, time.time()), what)
 
 
 def remove(files: Iterable[FileStat], what: str) -> list[Path]:

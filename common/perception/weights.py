@@ -237,11 +237,17 @@ def load_weights_bytes(
         )
     if expected_sha256 is not None and actual != expected_sha256.lower():
         raise WeightsError(f"weights sha256 {actual} is not the expected {expected_sha256}")
+    return network_of(manifest, weights_bytes), manifest
+
+
+def network_of(manifest: Manifest, weights_bytes: bytes) -> Network:
+    """The network ``manifest`` describes with the weights of ``weights_bytes``, which the
+    caller has checked against the manifest's sha256; WeightsError if they do not fit."""
     try:
         state = safetensors_load(weights_bytes)
     except SafetensorError as exc:
         raise WeightsError(f"unreadable safetensors data: {exc}") from exc
-    return _network(manifest.arch, state), manifest
+    return _network(manifest.arch, state)
 
 
 def verify_onnx(manifest: Manifest, data: bytes) -> None:

@@ -43,6 +43,7 @@ from common.wire.signing import (
     public_key_from_raw,
     raw_public_key,
     sign_bytes,
+    signer_of,
     verify_bytes,
 )
 
@@ -114,6 +115,7 @@ class RequestGuard:
         max_nonces: int = DEFAULT_MAX_NONCES,
     ) -> None:
         self._operators = dict(operators)
+        self._keys = {key: operator.key for key, operator in operators.items()}
         self._max_age_ns = int(max_age_s * NANOS)
         self._clock_ns = clock_ns
         self._max_nonces = max_nonces
@@ -136,11 +138,7 @@ class RequestGuard:
                 "(rangeteach models ... --key KEY)"
             )
         try:
-            signer = verify_bytes(
-                request.signature,
-                request.signed_payload(channel),
-                {k: o.key for k, o in self._operators.items()},
-            )
+            signer = verify_bytes(request.signature, request.signed_payload(channel), self._keys)
         except SignatureError as err:
             raise AuthError(f"operator signature: {err}") from None
         self._check_fresh(request.nonce, request.stamp_ns)
@@ -176,12 +174,16 @@ class RequestGuard:
 # ---------------------------------------------------------------- trainer's announcements
 
 
+def signed(body: bytes, key: Ed25519PrivateKey, chain: Sequence[bytes] = ()) -> SignedMessage:
+    """``body`` with ``key``'s signature over exactly its bytes (and a rotation ``chain``)."""
+    return SignedMessage(body, sign_bytes(body, key), tuple(chain))
+
+
 def sign_announce(
     announce: Announce, key: Ed25519PrivateKey, chain: Sequence[bytes] = ()
 ) -> SignedMessage:
     """What the trainer puts on ``rt/models/{channel}/announce``."""
-    body = announce.encode()
-    return SignedMessage(body, sign_bytes(body, key), tuple(chain))
+    return signed(announce.encode(), key, chain)
 
 
 def sign_rotation(
@@ -194,8 +196,7 @@ def sign_rotation(
         stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
         reason=reason,
     )
-    body = rotation.encode()
-    return SignedMessage(body, sign_bytes(body, old)).encode()
+    return signed(rotation.encode(), old).encode()
 
 
 def _rotation_link(link: bytes, trusted: Mapping[str, Ed25519PublicKey]) -> KeyRotation | None:
@@ -203,18 +204,13 @@ def _rotation_link(link: bytes, trusted: Mapping[str, Ed25519PublicKey]) -> KeyR
     (a link this edge is past or never trusted); AuthError if it is forged or garbage."""
     try:
         message = SignedMessage.decode(link)
-        verify_bytes(message.signature, message.body, trusted)
-    except MessageError as err:
-        raise AuthError(f"key rotation: {err}") from None
-    except SignatureError as err:
-        if "unknown key" in str(err):
+        signer = signer_of(message.signature)
+        if signer not in trusted:
             return None
-        raise AuthError(f"key rotation: {err}") from None
-    try:
+        verify_bytes(message.signature, message.body, trusted)
         rotation = KeyRotation.decode(message.body)
-    except MessageError as err:
+    except (MessageError, SignatureError) as err:
         raise AuthError(f"key rotation: {err}") from None
-    signer = message.signature.split(":")[1]
     if rotation.old_key != signer:
         raise AuthError(f"key rotation of {rotation.old_key} signed by {signer}")
     return rotation
@@ -234,7 +230,7 @@ class TrainerTrust:
     @property
     def keys(self) -> tuple[Ed25519PublicKey, ...]:
         """The keys whose signatures count now (announcements and weights manifests)."""
-        return tuple(k for i, k in self._keys.items() if i not in self._retired)
+        return tuple(self._current().values())
 
     @property
     def rotations(self) -> tuple[bytes, ...]:
@@ -298,8 +294,9 @@ def check_rotation_chain(
 
 
 def sign_message(body: bytes, key: Ed25519PrivateKey) -> bytes:
-    """``body`` in a ``SignedMessage`` of ``key``: a robot's keyframe or event, an ack."""
-    return SignedMessage(body, sign_bytes(body, key)).encode()
+    """``body`` in an encoded ``SignedMessage`` of ``key``: a robot's keyframe or event, an
+    ack."""
+    return signed(body, key).encode()
 
 
 def unsigned_body(payload: bytes) -> bytes:

@@ -138,6 +138,12 @@ def sign_bytes(payload: bytes, key: Ed25519PrivateKey) -> str:
     return f"{SCHEME}:{key_id(key.public_key())}:{signature}"
 
 
+def signer_of(signature: str) -> str:
+    """The key id a signature names (not yet a proof of anything); SignatureError if
+    malformed."""
+    return _parse_signature(signature)[1]
+
+
 def verify_bytes(
     signature: str | None, payload: bytes, trusted: Mapping[str, Ed25519PublicKey]
 ) -> str:

@@ -6,15 +6,10 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
-import orjson
 import pytest
 import zenoh
 
@@ -22,63 +17,13 @@ from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
 from common.wire import bus, keys
 from common.wire.control import unsigned_body
-from common.wire.messages import Announce, FrameAck, Keyframe, SignedMessage
-from common.wire.signing import write_keypair
+from common.wire.messages import FrameAck, Keyframe
 from tests.hermetic import endpoint, free_port, hermetic, wait_until
+from tests.services import announced, service_process, trainer_yaml
 from trainer.spool import read_spool_file
 
 ROBOT = "r1"
 CHANNEL = "ward"
-INIT_MODEL = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"
-REPO = Path(__file__).resolve().parents[2]
-
-
-def trainer_yaml(data_dir: Path, port: int) -> Path:
-    key, _ = write_keypair(data_dir / "keys", "trainer")
-    config = {
-        "name": "t1",
-        "channels": [CHANNEL],
-        "data_dir": str(data_dir),
-        "signing_key": str(key),
-        "init_model": str(INIT_MODEL),
-        "unsigned_robots": [ROBOT],
-        "device": "cpu",
-        "ack_interval_s": 0.05,
-        "announce_interval_s": 0.5,
-        "rounds": {"min_new_frames": 10**9, "min_frames": 10**9},
-        "zenoh": {
-            "mode": "peer",
-            "listen": [endpoint(port)],
-            "multicast_scouting": False,
-            "gossip_scouting": False,
-        },
-    }
-    path = data_dir / "trainer.yaml"
-    path.write_bytes(orjson.dumps(config))  # JSON is YAML
-    return path
-
-
-@contextmanager
-def trainer_process(config: Path) -> Iterator[subprocess.Popen[bytes]]:
-    process = subprocess.Popen(
-        [sys.executable, "-m", "trainer.service_main", "--config", str(config)],
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        yield process
-    finally:
-        if process.poll() is None:
-            process.kill()
-        process.wait(timeout=30)
-
-
-def announced(session: zenoh.Session) -> Announce | None:
-    for reply in session.get(keys.model_announce(CHANNEL), timeout=1.0):
-        if reply.ok is not None:
-            return Announce.decode(SignedMessage.decode(reply.ok.payload.to_bytes()).body)
-    return None
 
 
 @pytest.mark.faults
@@ -88,7 +33,7 @@ def test_a_trainer_killed_mid_ingest_loses_no_acknowledged_frame_and_starts_agai
     preset = drow_like()
     frames = simulate_frames(preset, seed=5, seconds=12.0)
     port = free_port()
-    config = trainer_yaml(tmp_path / "trainer", port)
+    config = trainer_yaml(tmp_path / "trainer", port, channel=CHANNEL, robots=(ROBOT,))
     acked: set[int] = set()
     lock = threading.Lock()
 
@@ -98,11 +43,12 @@ def test_a_trainer_killed_mid_ingest_loses_no_acknowledged_frame_and_starts_agai
             acked.update(ack.seqs)
 
     with (
-        trainer_process(config) as trainer,
+        service_process("trainer.service_main", config) as trainer,
         bus.open_session(hermetic(connect=(endpoint(port),))) as session,
     ):
         session.declare_subscriber(keys.robot_acks(ROBOT), on_ack)
-        assert wait_until(lambda: announced(session) is not None, 60.0), "trainer never came up"
+        up = wait_until(lambda: announced(session, CHANNEL) is not None, 60.0)
+        assert up, "trainer never came up"
         sent = 0
         for seq, frame in enumerate(frames):  # a robot's 15 Hz, a little faster
             keyframe = Keyframe(ROBOT, "boot1", seq, preset.rig, frame).encode()
@@ -124,9 +70,9 @@ def test_a_trainer_killed_mid_ingest_loses_no_acknowledged_frame_and_starts_agai
     assert acked_before_kill <= on_disk  # an ack always meant: on disk
 
     with (
-        trainer_process(config),
+        service_process("trainer.service_main", config),
         bus.open_session(hermetic(connect=(endpoint(port),))) as session,
     ):
-        assert wait_until(lambda: announced(session) is not None, 60.0)
-        state = announced(session)
+        assert wait_until(lambda: announced(session, CHANNEL) is not None, 60.0)
+        state = announced(session, CHANNEL)
         assert state is not None and (state.active, state.activation) == (1, 1)

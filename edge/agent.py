@@ -24,8 +24,8 @@ Threads, and why each exists:
 - the follower's worker (``edge.follower``): announcements, fetch, verification, loading.
 - the recorder (``edge.recorder``): the MCAP run log, whose fsyncs nobody else waits for.
 
-Zenoh callbacks only enqueue raw payloads; workers decode them. The source, detect, uplink
-and recorder threads are ``common.shutdown.Workers``: one that raises stops the agent
+Zenoh callbacks only enqueue raw payloads; workers decode them. The source, detect, uplink,
+follower and recorder threads are ``common.shutdown.Workers``: one that raises stops the agent
 (``died``), and ``edge-agent`` exits with ``EXIT_WORKER_DIED`` so that it is restarted.
 """
 
@@ -225,6 +225,7 @@ class EdgeAgent:
             handoff=self._handoff.put,
             emit=self._emit,
             drops=self._drops,
+            workers=self._workers,
         )
         self._running: RunningModel | None = None
         self._detector: Detector | None = None
@@ -323,7 +324,8 @@ class EdgeAgent:
         for thread in self._threads:
             if thread.is_alive():
                 thread.join()
-        for problem in self._outbox.persist():  # what the source added as the uplink stopped
+        # What the source added as the uplink stopped.
+        for problem in self._outbox.persist(now_or_never=True):
             self._drops.drop("outbox_store_failed", problem)
         self._follower.close()
         for declared in self._declared:

@@ -12,12 +12,13 @@ bytes before anything parses them, then that the signed manifest is of the annou
 weights, channel and version, the sha256 of the weights and of the ONNX file it names, and
 only then compatibility with this LiDAR and with the running model: bytes that are not the
 announced version's are a rogue replier's, fetched again later, never a refusal of the
-version), stores it in the cache (the
-ONNX file, where the bundle carries one, beside the weights with its ``onnx.json``, so that
-``precision: onnx`` runs it without exporting), loads it beside the running model and
-hands it to the agent, which
-swaps it in between two scans and reports back. Only then is it committed as the version
-to start from. Every outcome is a ``ModelEvent``; refused weights never reach the detector.
+version), stores it in the cache (the ONNX file, where the bundle carries one, beside the
+weights with its ``onnx.json``, so that ``precision: onnx`` runs it without exporting; a
+disk that refuses the store, full or failing, is a failed fetch with its backoff), loads it
+beside the running model and hands it to the agent, which swaps it in between two scans
+and reports back. Only then is it committed as the version to start from (a commit the
+disk refuses is tried again at the next announcement). Every outcome is a ``ModelEvent``;
+refused weights never reach the detector.
 None of this runs on the scan loop or in a Zenoh callback.
 
 How a version starts (``edge.probation.admission``): a version a round published goes on
@@ -63,6 +64,7 @@ from common.perception.weights import (
     read_manifest,
     verify_onnx,
 )
+from common.shutdown import Workers
 from common.wire import keys
 from common.wire.control import AuthError, TrainerTrust
 from common.wire.inbox import BoundedQueue, DropCounter
@@ -303,6 +305,7 @@ class ModelFollower:
         handoff: Callable[[Handover], None],
         emit: Callable[[ModelEvent], None],
         drops: DropCounter,
+        workers: Workers,
     ) -> None:
         self._session = session
         self._config = config
@@ -316,7 +319,7 @@ class ModelFollower:
         self._inbox: BoundedQueue[_Item] = BoundedQueue(INBOX_SIZE)
         self._stop = threading.Event()
         self._cancel = zenoh.CancellationToken()  # interrupts a get in flight on close
-        self._worker = threading.Thread(target=self._work, name="edge-follower", daemon=True)
+        self._worker = workers.thread(self._work, "edge-follower")
         self._running: RunningModel | None = None
         self._pending: RunningModel | None = None
         self._refused: set[tuple[int, str]] = set()  # weights that must never run here
@@ -324,6 +327,7 @@ class ModelFollower:
         self._held_back: set[tuple[int | None, str]] = set()
         self._passed: set[tuple[int | None, str]] = set()
         self._failures: dict[tuple[int, str], tuple[int, float]] = {}  # (count, retry at)
+        self._uncommitted: RunningModel | None = None  # runs, but its commit failed
         self._declared: list[zenoh.Subscriber[None]] = []
 
     @property
@@ -503,6 +507,7 @@ class ModelFollower:
     def _handle(self, item: _Item | None) -> None:
         match item:
             case _AnnouncePayload(data):
+                self._retry_commit()
                 announce = self._decode_announce(data, "announce")
                 if announce is not None:
                     self._follow(announce)
@@ -613,6 +618,16 @@ class ModelFollower:
         except (WeightsError, OnnxError) as err:  # OnnxError: precision onnx cannot run it
             self._refused.add(wanted)
             self.event("refused", version, sha256, str(err))
+            return
+        except OSError as err:  # the cache's disk is full or failing: the version is fine
+            self._drops.drop("cache_store_failed", f"v{version}: {err}")
+            retry_s = self._failed_fetch(wanted)
+            self.event(
+                "fetch_failed",
+                version,
+                sha256,
+                f"cannot store it: {err}; next try in {retry_s:.0f} s",
+            )
             return
         self._failures.pop(wanted, None)
         ready = time.monotonic()
@@ -739,8 +754,27 @@ class ModelFollower:
         self._running = model
         if self._pending is not None and self._pending.key == model.key:
             self._pending = None
-        if not watched and model.cached is not None:
+        if not watched:
+            self._commit(model)
+
+    def _commit(self, model: RunningModel) -> None:
+        """Start from ``model`` after a restart. Where the disk refuses (full, failing), the
+        older commitment stays and the next announcement tries again."""
+        self._uncommitted = None
+        if model.cached is None:
+            return
+        try:
             self._cache.commit(model.cached)
+        except OSError as err:
+            self._drops.drop("cache_commit_failed", f"{model.describe()}: {err}")
+            self._uncommitted = model
+
+    def _retry_commit(self) -> None:
+        model = self._uncommitted
+        if model is not None and self._running is model:
+            self._commit(model)
+        else:
+            self._uncommitted = None
 
     def _probation_started(
         self, model: RunningModel, beside: RunningModel, replaced: RunningModel | None
@@ -793,8 +827,7 @@ class ModelFollower:
     ) -> None:
         if restored is None:
             _log.info("%s passed its watch (%s): committed", model.describe(), reason)
-            if model.cached is not None:
-                self._cache.commit(model.cached)
+            self._commit(model)
             return
         self._held_back.add(model.key)
         self._passed.discard(model.key)  # good in shadow, not once it ran everything

@@ -11,11 +11,13 @@ boots had not got acknowledged, under their own boot and seq (the trainer may ho
 already and drops those as resends). A keyframe is written there before it is first sent
 and deleted once acknowledged or pushed out; the uplink thread does both, so the source
 thread never waits on the disk. The store holds at most the outbox's capacity. A disk that
-fails leaves the outbox in memory only (counted) and is tried again.
+fails (full, failing) leaves the outbox in memory only (counted) and is tried again after a
+backoff (0.5 s, doubling to 30 s), not for every keyframe on every turn of the uplink.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import threading
 import time
@@ -29,6 +31,8 @@ from common.atomicfile import replace_file
 from common.wire.messages import Keyframe, MessageError, RigCache
 
 FrameId = tuple[str, int]  # (boot, seq)
+STORE_RETRY_BASE_S = 0.5
+STORE_RETRY_MAX_S = 30.0
 _STORED = re.compile(r"([0-9]{12})\.rtkf")
 
 
@@ -146,6 +150,8 @@ class Outbox:
         self._cond = threading.Condition()
         self._entries: OrderedDict[FrameId, _Entry] = OrderedDict()  # oldest first
         self._unstore: list[int] = []  # stored entries acked or pushed out: files to delete
+        self._store_failures = 0  # failed persists in a row (the sender's only)
+        self._store_retry_at = -math.inf
         self.dropped = 0
         self.acked = 0
         for kept in sorted(stored):
@@ -183,14 +189,20 @@ class Outbox:
         with self._cond:
             return any(b == boot for b, _ in self._entries)
 
-    def persist(self) -> list[str]:
+    def persist(self, *, now_or_never: bool = False) -> list[str]:
         """Write the new keyframes to the store and delete those acknowledged or pushed out;
-        what failed (a keyframe that failed stays in memory and is tried again)."""
+        what failed. A keyframe that failed stays in memory; the writes stop at the first
+        failure and wait out a backoff (``now_or_never``: try anyway, the edge is stopping)."""
         store = self._store
         if store is None:
             return []
+        writing = now_or_never or self._clock() >= self._store_retry_at
         with self._cond:
-            new = [(k, e.order, e.payload) for k, e in self._entries.items() if not e.stored]
+            new = [
+                (k, e.order, e.payload)
+                for k, e in self._entries.items()
+                if writing and not e.stored
+            ]
             unstore, self._unstore = self._unstore, []
         problems = []
         for order in unstore:
@@ -203,9 +215,12 @@ class Outbox:
             try:
                 store.write(order, payload)
             except OSError as err:
-                problems.append(f"keyframe {key[0]}/{key[1]}: {err}")
-                continue
+                retry_s = self._back_off_store()
+                problems.append(f"keyframe {key[0]}/{key[1]}: {err}; next try in {retry_s:g} s")
+                break
             written.append((key, order))
+        if written and len(written) == len(new):
+            self._store_failures = 0
         with self._cond:
             for key, order in written:
                 entry = self._entries.get(key)
@@ -214,6 +229,12 @@ class Outbox:
                 else:
                     self._unstore.append(order)  # acked or pushed out while it was written
         return problems
+
+    def _back_off_store(self) -> float:
+        self._store_failures += 1
+        retry_s = min(STORE_RETRY_MAX_S, STORE_RETRY_BASE_S * 2 ** (self._store_failures - 1))
+        self._store_retry_at = self._clock() + retry_s
+        return retry_s
 
     def take_due(self) -> list[Outgoing]:
         """Keyframes to send now (new ones, and unacknowledged ones past the timeout)."""

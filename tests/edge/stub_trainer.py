@@ -48,6 +48,7 @@ class StubTrainer:
         self.bundles: dict[int, bytes] = {}
         self.state: Announce | None = None
         self.announce_queries = 0
+        self.weights_queries: list[int] = []  # the version each weights query asked for
         self.events: list[ModelEvent] = []
         self.detections: list[DetectionsMsg] = []
         self.keyframes: list[Keyframe] = []
@@ -99,6 +100,12 @@ class StubTrainer:
             self.session, keys.model_announce(CHANNEL), self.signed_state(), SignedMessage.ENCODING
         )
 
+    def heartbeat(self) -> None:
+        """Put the current state again, as trainer-service does every announce interval."""
+        bus.put(
+            self.session, keys.model_announce(CHANNEL), self.signed_state(), SignedMessage.ENCODING
+        )
+
     def signed_state(self) -> bytes:
         assert self.state is not None
         return sign_announce(self.state, self.key, self.chain).encode()
@@ -120,6 +127,7 @@ class StubTrainer:
     def _on_weights_query(self, query: zenoh.Query) -> None:
         with query:
             version = keys.version_of(str(query.key_expr))
+            self.weights_queries.append(version)
             if version in self.bundles:
                 query.reply(str(query.key_expr), self.bundles[version])
             else:

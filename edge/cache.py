@@ -139,6 +139,12 @@ class ModelCache:
             return
         shutil.rmtree(entry.directory, ignore_errors=True)
 
+    def remove_damaged(self, entry: CachedVersion) -> None:
+        """Remove a version whose files no longer verify, even the committed one: its
+        pointer then names nothing (``committed`` is None) until the version is stored again."""
+        _log.warning("cache: removing damaged version %d (%s)", entry.version, entry.sha256[:12])
+        shutil.rmtree(entry.directory, ignore_errors=True)
+
     def prune(self) -> None:
         committed = self.committed()
         keep = self.versions()[: self.keep]

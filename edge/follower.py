@@ -344,7 +344,9 @@ class ModelFollower:
         if committed is not None:
             try:
                 return self._load_cached(committed)
-            except (WeightsError, OnnxError, OSError) as err:
+            except (NotGenuineError, OSError) as err:
+                self._forget_damaged(committed, err)
+            except (WeightsError, OnnxError) as err:
                 self.event("refused", committed.version, committed.sha256, f"cached: {err}")
         if self._config.initial_model is not None:
             try:
@@ -373,6 +375,12 @@ class ModelFollower:
             origin="cache",
             cached=entry,
         )
+
+    def _forget_damaged(self, entry: CachedVersion, err: Exception) -> None:
+        """Cached files that no longer verify (a bad sector, an edit) are this disk's
+        fault, not the version's: removed, counted, and the version fetched again."""
+        self._drops.drop("cache_damaged", f"v{entry.version}: {err}")
+        self._cache.remove_damaged(entry)
 
     def _load_initial(self) -> RunningModel:
         """An operator's explicit weights directory: signed ones must verify, unsigned ones run."""
@@ -660,9 +668,8 @@ class ModelFollower:
         if cached is not None:
             try:
                 return self._load_cached(cached)
-            except NotGenuineError as err:
-                _log.warning("cached v%d no longer verifies (%s): fetching it again", version, err)
-                self._cache.discard(cached)
+            except (NotGenuineError, OSError) as err:
+                self._forget_damaged(cached, err)
         problems = []
         for bundle in self._fetch(version):
             try:

@@ -8,7 +8,8 @@ stamp_ns]], odometry: stamp_ns | null}``. A restarted trainer reads those record
 know which ``(robot, boot, seq)`` it holds, and rebuilds exactly the frames it received
 from the stamps they name (re-pairing boxes by time could pair them differently). Files a
 crash cut short (``.mcap.part``) are salvaged up to their last complete chunk; a frame lost
-with its chunk was never acknowledged, so the edge sends it again.
+with its chunk was never acknowledged, so the edge sends it again. A finished file whose bytes
+went bad on disk is read record by record, and only its damaged chunks are lost.
 
 A failed write or fsync (a full or failing disk) is a crash of that one file: the file is
 closed where it stands and left as a ``.part`` (``RunLog.close_unfinished``), and the frames
@@ -361,12 +362,21 @@ def _with_truth(boxes: CameraBoxes, truth: BoxTruth) -> CameraBoxes:
 
 
 def read_spool_file(path: Path) -> list[SpooledFrame]:
-    """The keyframes of one spool file, as received; undecodable messages are skipped."""
+    """The keyframes of one spool file, as received; undecodable messages are skipped, and
+    so are the chunks of a damaged file (a bad sector): the rest of its frames still count."""
+    try:
+        return _read_spool_file(path, skip_damaged=False)
+    except DatasetError as err:
+        _log.error("spool file %s is damaged (%s): reading its intact records", path, err)
+        return _read_spool_file(path, skip_damaged=True)
+
+
+def _read_spool_file(path: Path, *, skip_damaged: bool) -> list[SpooledFrame]:
     rig = open_dataset(path).rig
     parts = _SpoolFileParts(rig)
     frames: list[SpooledFrame] = []
     skipped = 0
-    for message in iter_messages(path):
+    for message in iter_messages(path, skip_damaged=skip_damaged):
         try:
             if message.topic != TOPIC_EVENTS:
                 parts.add(message.topic, message.data)

@@ -352,11 +352,18 @@ class McapLog:
             counts[self._summary.channels[channel_id].topic] += n
         return counts
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[LoggedMessage]:
-        """Messages (of ``topics``, or all) in log-time order, ties in file order."""
+    def messages(
+        self, topics: Iterable[str] | None = None, *, skip_damaged: bool = False
+    ) -> Iterator[LoggedMessage]:
+        """Messages (of ``topics``, or all) in log-time order, ties in file order.
+
+        ``skip_damaged``: walk the data section record by record and skip each record that
+        does not parse (a chunk whose bytes went bad on disk: its messages are lost, the
+        others are read), where the indexed read ends the whole file with a DatasetError.
+        """
         wanted = None if topics is None else frozenset(topics)
-        if self._reader is None:
-            yield from self._walked_messages(wanted)
+        if self._reader is None or skip_damaged:
+            yield from self._walked_messages(wanted, skip_damaged=skip_damaged)
             return
         query = None if wanted is None else sorted(wanted)
         with self._damage_is_an_error():
@@ -413,10 +420,13 @@ class McapLog:
             self._spans = _walk_data_section(self._file, self._size)
         return self._spans
 
-    def _record_batches(self, spans: list[_Span]) -> Iterator[tuple[list[McapRecord], int]]:
+    def _record_batches(
+        self, spans: list[_Span], *, skip_damaged: bool = False
+    ) -> Iterator[tuple[list[McapRecord], int]]:
         """Records of each span in file order, with the earliest log time of any later span.
 
-        Stops with a warning at the first record that does not parse (a torn chunk).
+        Stops with a warning at the first record that does not parse (a torn chunk), or
+        skips it with one (``skip_damaged``).
         """
         later_first = _NEVER
         release: list[int] = []  # (len(spans),) earliest log time in any later span
@@ -431,18 +441,27 @@ class McapLog:
             try:
                 records = _parse_span(self._read_body(span), span)
             except _DAMAGE as err:
+                how = "skipping" if skip_damaged else "stopping at"
                 _log.warning(
-                    "%s: stopping at damaged record at byte %d: %s", self.path, span.offset, err
+                    "%s: %s damaged record at byte %d: %s", self.path, how, span.offset, err
                 )
+                if skip_damaged:
+                    continue
                 return
             yield records, release_ns
 
-    def _walked_messages(self, topics: frozenset[str] | None) -> Iterator[LoggedMessage]:
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
+    def _walked_messages(
+        self, topics: frozenset[str] | None, *, skip_damaged: bool = False
+    ) -> Iterator[LoggedMessage]:
+        # A whole file's summary repeats every schema and channel: a damaged chunk that held
+        # them loses only its own messages.
+        summary = self._summary
+        schemas: dict[int, Schema] = {} if summary is None else dict(summary.schemas)
+        channels: dict[int, Channel] = {} if summary is None else dict(summary.channels)
         order = itertools.count()
         heap: list[tuple[int, int, LoggedMessage]] = []
-        for records, release_ns in self._record_batches(self._data_spans()):
+        batches = self._record_batches(self._data_spans(), skip_damaged=skip_damaged)
+        for records, release_ns in batches:
             for record in records:
                 if isinstance(record, Schema):
                     schemas[record.id] = record
@@ -532,11 +551,16 @@ def _channel_info(channel: Channel, schemas: Mapping[int, Schema]) -> ChannelInf
 
 
 def iter_messages(
-    path: str | os.PathLike[str], topics: Iterable[str] | None = None
+    path: str | os.PathLike[str],
+    topics: Iterable[str] | None = None,
+    *,
+    skip_damaged: bool = False,
 ) -> Iterator[LoggedMessage]:
     """(topic, schema_name, log_time_ns, data) in log-time order; salvages a cut file.
 
-    Salvaging logs a warning (it never raises); a file that is not MCAP raises DatasetError.
+    Salvaging logs a warning (it never raises); a file that is not MCAP raises DatasetError,
+    and so does a whole file whose records are damaged inside, unless ``skip_damaged``
+    (``McapLog.messages``).
     """
     with McapLog(path) as log:
         if log.salvaged:
@@ -546,7 +570,7 @@ def iter_messages(
                 log.path,
                 log.intact_bytes,
             )
-        yield from log.messages(topics)
+        yield from log.messages(topics, skip_damaged=skip_damaged)
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.data.dataset import DatasetWriter
+from common.data.dataset import DatasetError, DatasetWriter, open_dataset
 from common.data.frame import Frame
+from common.data.mcaplog import MAGIC, iter_messages
 from common.data.retention import RetentionConfig
 from common.sim.scenarios import drow_like
 from common.sim.simulation import simulate_frames
@@ -212,6 +213,48 @@ def test_memory_keeps_the_newest_frames_and_disk_keeps_all(
     assert [f.seq for f in spool.frames()] == [5, 6, 7]
     spool.close()
     assert sorted(f.seq for p in spool.files() for f in read_spool_file(p)) == list(range(8))
+
+
+def indexed_read_fails(path: Path) -> bool:
+    try:
+        list(iter_messages(path))
+    except DatasetError:
+        return True
+    return False
+
+
+def test_a_damaged_chunk_loses_only_its_own_frames(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    spool = Spool(tmp_path / "spool")
+    for keyframe in keyframes:
+        spool.add(keyframe)
+        spool.sync()  # a chunk each, as the acks of a slow robot make them
+    spool.close()
+    [path] = spool_files(tmp_path / "spool")
+    whole = path.read_bytes()
+    read_back, fatal_before, calibration_lost = [], [], 0
+    for at in range(len(MAGIC), len(whole) - len(MAGIC), 499):  # a bad byte here or there
+        damaged = bytearray(whole)
+        damaged[at] ^= 0xFF
+        path.write_bytes(bytes(damaged))
+        try:
+            read_back.append(len(read_spool_file(path)))
+        except DatasetError:
+            # The one record no frame decodes without: the file's rig.
+            with pytest.raises(DatasetError):
+                open_dataset(path)
+            calibration_lost += 1
+            continue
+        if indexed_read_fails(path):  # the whole file, before: every frame lost
+            fatal_before.append(bytes(damaged))
+    assert fatal_before  # the damage this test is about
+    assert min(read_back) >= len(keyframes) - 1 and max(read_back) == len(keyframes)
+    assert calibration_lost <= 3  # a few hundred bytes of the file's tens of kB
+    path.write_bytes(fatal_before[0])
+    restarted = Spool(tmp_path / "spool")  # as a restart finds the damaged file
+    assert len(restarted) >= len(keyframes) - 1
+    restarted.close()
 
 
 def test_replay_reads_spool_files_and_plain_datasets(

@@ -1,7 +1,8 @@
-"""The edge on a cache disk that refuses writes (full: ENOSPC): it keeps detecting with what
-runs, neither stores nor commits half a version, fetches again with backoff instead of on
-every heartbeat, and catches up once the disk has room again; its outbox stays in memory and
-tries the disk again with backoff."""
+"""The edge's disk faults. On a cache disk that refuses writes (full: ENOSPC) it keeps
+detecting with what runs, neither stores nor commits half a version, fetches again with
+backoff instead of on every heartbeat, and catches up once the disk has room again; its
+outbox stays in memory and tries the disk again with backoff. Damaged cached weights never
+run and are fetched again; the version is not refused for them."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import zenoh
 
-from common.perception.weights import ScanGeometry
+from common.perception.weights import WEIGHTS_FILE, ScanGeometry
 from common.sim.scenarios import budget_robot
 from common.wire import bus
 from edge.agent import EdgeAgent
@@ -177,3 +178,32 @@ def test_the_outbox_on_a_full_disk_keeps_keyframes_in_memory_and_backs_off(
     outbox.add("b1", 5, b"keyframe 5")
     assert outbox.persist() == [] and len(list(store.directory.iterdir())) == 6  # at once again
     assert len(outbox) == 6
+
+
+def test_damaged_cached_weights_never_run_and_the_version_is_fetched_again_not_refused(
+    tmp_path: Path, zenoh_link: ZenohLink, signing_keys: Keys
+) -> None:
+    v1, _ = two_versions(signing_keys)
+    config = edge_config(tmp_path, zenoh_link, signing_keys)
+    with (
+        zenoh.open(bus.zenoh_config(zenoh_link.listener)) as trainer_session,
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+    ):
+        trainer = StubTrainer(trainer_session, signing_keys.trainer)
+        trainer.serve(1, v1)
+        trainer.announce(1, v1.sha256)
+        with EdgeAgent(config, session, source):
+            assert wait_until(lambda: committed_version(config.cache_dir) == 1, 20)
+        [weights] = (config.cache_dir / "versions").glob(f"v1-*/{WEIGHTS_FILE}")
+        damaged = bytearray(weights.read_bytes())
+        damaged[len(damaged) // 2] ^= 0xFF  # a bad sector under the committed version
+        weights.write_bytes(bytes(damaged))
+
+        with EdgeAgent(config, session, source) as restarted:
+            assert restarted.stats().model_version is None  # not the damaged weights
+            assert restarted.stats().drops["cache_damaged"] == 1
+            assert wait_until(lambda: running_version(restarted) == 1, 20)
+        trainer.close()
+    assert weights.read_bytes() == v1.weights  # fetched and stored again
+    assert not trainer.events_of("refused")  # the disk's fault, not the version's

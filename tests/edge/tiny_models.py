@@ -117,3 +117,19 @@ def collapsed(network: DROW3) -> None:
     """Scores of about 1e-13 on every scan: a version that has stopped seeing people."""
     network.conv_cls.weight.zero_()
     _bias(network.conv_cls).fill_(-30.0)
+
+
+STUDENT = SHIPPED.parents[1] / "student-drow-like" / "model"
+
+
+def student(key: Ed25519PrivateKey, geometry: ScanGeometry, *, nudge: float = 0.0) -> TinyModel:
+    """The shipped student for ``geometry``, its weights nudged by ``nudge`` (other bytes: a
+    version of its own), signed with ``key``: a few ms a scan on one core, where a DROW3
+    takes about a hundred times that (tests that need many scans fast)."""
+    network, manifest = load_weights(STUDENT)
+    with torch.no_grad():
+        next(network.parameters()).add_(nudge)
+    fields = {name: getattr(manifest, name) for name in ModelInfo.model_fields}
+    payload = weights_to_bytes(network, ModelInfo(**{**fields, "scan_geometry": geometry}))
+    signed = sign_manifest(parse_manifest(payload.manifest), key)
+    return TinyModel(signed.model_dump_json(indent=2).encode(), payload.weights)

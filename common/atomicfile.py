@@ -23,6 +23,14 @@ def replace_file(path: Path, data: bytes) -> None:
         raise
 
 
+def remove_leftovers(path: Path) -> list[Path]:
+    """Remove the temporaries of ``replace_file(path, ...)`` that a crash left; the removed."""
+    found = sorted(Path(path).parent.glob(f".{Path(path).name}.*.tmp"))
+    for leftover in found:
+        leftover.unlink(missing_ok=True)
+    return found
+
+
 def write_new(path: Path, data: bytes, mode: int) -> None:
     """Create ``path`` with ``mode`` from the start (keys: never readable by others, even
     briefly) and fsync it; FileExistsError if anything is there (never followed or replaced)."""

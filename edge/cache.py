@@ -24,7 +24,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.atomicfile import replace_file
+from common.atomicfile import remove_leftovers, replace_file
 from common.perception.weights import MANIFEST_FILE, WEIGHTS_FILE, WeightsError, read_manifest
 
 _log = logging.getLogger("rangeteach.edge.cache")
@@ -56,6 +56,7 @@ class ModelCache:
         self._versions.mkdir(parents=True, exist_ok=True)
         for leftover in self._versions.glob(f"{_TMP_PREFIX}*"):
             shutil.rmtree(leftover, ignore_errors=True)  # a store cut short by a crash
+        remove_leftovers(self.directory / COMMITTED_FILE)  # a commit cut short by one
 
     def get(self, version: int, sha256: str) -> CachedVersion | None:
         """The cached directory of (version, sha256), if present and its manifest agrees."""

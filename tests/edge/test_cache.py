@@ -87,11 +87,15 @@ def test_a_broken_pointer_or_missing_version_means_nothing_committed(
     assert ModelCache(tmp_path).committed() is None
 
 
-def test_a_store_cut_short_leaves_no_version(tmp_path: Path, models: list[TinyModel]) -> None:
+def test_a_store_or_commit_cut_short_leaves_no_version_and_no_litter(
+    tmp_path: Path, models: list[TinyModel]
+) -> None:
     model = models[0]
     leftover = tmp_path / VERSIONS_DIR / ".incoming-v1-abc"
     leftover.mkdir(parents=True)
     (leftover / "model.safetensors").write_bytes(model.weights[:100])
+    half_commit = tmp_path / f".{COMMITTED_FILE}.x7k2.tmp"  # replace_file's, before its rename
+    half_commit.write_bytes(b'{"v": 1, "vers')
     cache = ModelCache(tmp_path)
-    assert not leftover.exists()
-    assert cache.versions() == []
+    assert not leftover.exists() and not half_commit.exists()
+    assert cache.versions() == [] and cache.committed() is None

@@ -32,7 +32,8 @@ log:
 # room), and what a restart finds there is sent first; outbox_dir (unset: CACHE_DIR/outbox)
 # moves them.
 outbox_size: 256
-ack_timeout_s: 5.0
+ack_timeout_s: 5.0                      # the first resend; each next one waits twice as long,
+resend_max_s: 60.0                      # up to this; a trainer that appears gets them all at once
 # A version a round published first runs in shadow beside the running one, then is
 # watched once it takes over; an operator's rollback or pin runs at once (README, "Probation
 # on the robot"). These are the defaults, for a robot detecting 3-20 scans/s.

@@ -303,6 +303,11 @@ class EdgeAgent:
                 keys.robot_acks(config.robot),
                 lambda sample: self._acks.put(sample.payload.to_bytes()),
             ),
+            # A trainer that appears (restarted, or the link back) gets the outbox at once,
+            # not after the backoff the keyframes reached while it was away.
+            self._session.liveliness().declare_subscriber(
+                keys.ALL_ALIVE_TRAINERS, self._on_trainer_liveliness
+            ),
         ]
         self._follower.start(model)
         for thread in self._threads:
@@ -407,7 +412,17 @@ class EdgeAgent:
                 len(stored),
                 ", ".join(boots),
             )
-        return Outbox(config.outbox_size, config.ack_timeout_s, store=store, stored=stored)
+        return Outbox(
+            config.outbox_size,
+            config.ack_timeout_s,
+            resend_max_s=config.resend_max_s,
+            store=store,
+            stored=stored,
+        )
+
+    def _on_trainer_liveliness(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._outbox.resend_now()
 
     def _on_worker_death(self, death: WorkerDeath) -> None:
         """The agent stops with its thread: a robot half running is worse than a restart."""

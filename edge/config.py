@@ -307,7 +307,15 @@ class EdgeConfig(BaseModel):
         description="where keyframes wait for their ack across restarts; None: "
         "CACHE_DIR/outbox (like the cache, this robot's own)",
     )
-    ack_timeout_s: float = Field(default=5.0, gt=0.0, description="resend unacked keyframes")
+    ack_timeout_s: float = Field(
+        default=5.0, gt=0.0, description="a keyframe not acknowledged is resent after this"
+    )
+    resend_max_s: float = Field(
+        default=60.0,
+        gt=0.0,
+        description="each resend of a keyframe waits twice as long as the last, up to this; "
+        "a trainer that appears gets every waiting keyframe at once",
+    )
     fetch: FetchConfig = FetchConfig()
     probation: ProbationConfig = ProbationConfig()
     tracking: TrackingConfig = TrackingConfig()

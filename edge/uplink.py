@@ -2,9 +2,11 @@
 
 ``KeyframeDecimator`` picks scans at ``keyframe_hz`` in sensor time. ``Outbox`` keeps
 each keyframe until the trainer acknowledges it (which it does only once the keyframe is
-on its disk) and resends it after a timeout; the trainer dedupes by ``(robot, boot,
-seq)``, so resending is always safe. The outbox is bounded: when the trainer is away for
-long, the oldest unacknowledged keyframes make room (counted).
+on its disk) and resends it after a timeout that doubles with each resend up to a limit,
+so that a trainer away for long is not sent the whole outbox every few seconds; a trainer
+that appears (``resend_now``) gets every waiting keyframe at once. The trainer dedupes by
+``(robot, boot, seq)``, so resending is always safe. The outbox is bounded: when the
+trainer is away for long, the oldest unacknowledged keyframes make room (counted).
 
 ``OutboxStore`` keeps the outbox on disk, so that a restarted edge sends what its earlier
 boots had not got acknowledged, under their own boot and seq (the trainer may hold some
@@ -116,8 +118,9 @@ class _Entry:
     payload: bytes
     order: int  # in the store, across restarts
     stored: bool = False
-    sent_at: float | None = None  # monotonic s of the last send; None: never sent
+    sent_at: float | None = None  # monotonic s of the last send; None: due now
     sends: int = 0
+    unanswered: int = 0  # sends since it was last made due at once: its backoff
 
 
 @dataclass(frozen=True)
@@ -137,6 +140,7 @@ class Outbox:
         capacity: int,
         ack_timeout_s: float,
         *,
+        resend_max_s: float | None = None,
         store: OutboxStore | None = None,
         stored: Iterable[StoredKeyframe] = (),
         clock: Callable[[], float] = time.monotonic,
@@ -145,6 +149,9 @@ class Outbox:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self._capacity = capacity
         self._timeout = ack_timeout_s
+        self._resend_max = (
+            ack_timeout_s if resend_max_s is None else max(resend_max_s, ack_timeout_s)
+        )
         self._store = store
         self._clock = clock
         self._cond = threading.Condition()
@@ -242,10 +249,22 @@ class Outbox:
         with self._cond:
             due: list[Outgoing] = []
             for (boot, seq), entry in self._entries.items():
-                if entry.sent_at is None or now - entry.sent_at >= self._timeout:
+                if entry.sent_at is None or now - entry.sent_at >= self._wait_s(entry):
                     due.append(Outgoing(boot, seq, entry.payload, resend=entry.sends > 0))
                     entry.sent_at, entry.sends = now, entry.sends + 1
+                    entry.unanswered += 1
             return due
+
+    def resend_now(self) -> None:
+        """Make every waiting keyframe due, its backoff restarted (a trainer appeared)."""
+        with self._cond:
+            for entry in self._entries.values():
+                entry.sent_at, entry.unanswered = None, 0
+            self._cond.notify()
+
+    def _wait_s(self, entry: _Entry) -> float:
+        """How long after its last send ``entry`` is resent: the timeout, doubled per send."""
+        return min(self._resend_max, self._timeout * 2 ** max(entry.unanswered - 1, 0))
 
     def wait(self, timeout: float) -> None:
         """Sleep until a keyframe is added, the oldest resend is due, or ``timeout`` s."""
@@ -268,7 +287,7 @@ class Outbox:
     def _next_due_in(self) -> float:
         now = self._clock()
         waits = [
-            0.0 if e.sent_at is None else e.sent_at + self._timeout - now
+            0.0 if e.sent_at is None else e.sent_at + self._wait_s(e) - now
             for e in self._entries.values()
         ]
         return max(0.0, min(waits, default=self._timeout))

@@ -43,6 +43,7 @@ from edge.config import EdgeConfig, LogConfig, SourceConfig, TrackingConfig
 from edge.main import open_source, resolve_config, run
 from edge.sources import SimSource, Source, SourceFrame
 from edge.uplink import KeyframeDecimator, Outbox, OutboxStore
+from tests.clock import ManualClock
 from tests.edge.stub_trainer import CHANNEL, ROBOT, Keys, StubTrainer, edge_config
 from tests.edge.tiny_models import TinyModel, tiny_model
 from tests.hermetic import ZenohLink, endpoint, hermetic, wait_until
@@ -598,3 +599,19 @@ def test_a_full_outbox_makes_room_by_dropping_the_oldest() -> None:
     now[0] = 1.0
     assert [(o.seq, o.resend) for o in outbox.take_due()] == [(1, True), (2, True)]
     assert outbox.ack("b", [2, 2, 7]) == 1 and len(outbox) == 1
+
+
+def test_resends_back_off_while_nobody_acks_and_start_over_when_a_trainer_appears() -> None:
+    clock = ManualClock(0.0)
+    outbox = Outbox(4, ack_timeout_s=1.0, resend_max_s=4.0, clock=clock)
+    outbox.add("b", 0, b"a")
+    sent_at = []
+    for _ in range(61):  # 15 s, looking every 0.25 s
+        if outbox.take_due():
+            sent_at.append(clock())
+        clock.advance(0.25)
+    assert sent_at == [0.0, 1.0, 3.0, 7.0, 11.0, 15.0]  # 1, 2, 4, then the 4 s limit
+    outbox.resend_now()  # a trainer appeared
+    assert [o.resend for o in outbox.take_due()] == [True]
+    clock.advance(1.0)
+    assert len(outbox.take_due()) == 1  # the timeout again, not the limit

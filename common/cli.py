@@ -42,6 +42,16 @@ from common.wire import cli as wire_cli
 
 Register = Callable[[Any], None]  # adds a command to argparse sub-parsers
 
+# The optional dependencies, by the extra of pyproject.toml that installs each: a robot's
+# base install (rangeteach[edge]) has none of them.
+EXTRA_OF = {
+    "tqdm": "trainer",
+    "matplotlib": "trainer",
+    "motmetrics": "trainer",
+    "onnx": "onnx",
+    "onnxruntime": "onnx",
+}
+
 MODELS_DESCRIPTION = """\
 ``rangeteach models``: detector weights in the project's format.
 
@@ -78,8 +88,32 @@ def commands() -> dict[str, Register]:
     for ep in entry_points(group="rangeteach.commands"):
         if ep.name in found:
             raise RuntimeError(f"two packages register `rangeteach {ep.name}`")
-        found[ep.name] = ep.load()
+        try:
+            found[ep.name] = ep.load()
+        except ModuleNotFoundError as err:  # an install without the package's extra
+            found[ep.name] = partial(register_unavailable, ep.name, needs_extra(err))
     return found
+
+
+def needs_extra(err: ModuleNotFoundError) -> str:
+    """What to install for the module ``err`` did not find."""
+    module = (err.name or "?").split(".")[0]
+    return f"needs {module}: pip install 'rangeteach[{EXTRA_OF.get(module, 'dev')}]'"
+
+
+def register_unavailable(name: str, reason: str, subparsers: Any) -> None:
+    """``rangeteach NAME`` listed, and refused with what to install, on this install."""
+    # No option prefix: whatever follows the command is taken, whatever it looks like.
+    parser = subparsers.add_parser(
+        name, help=f"(not installed: {reason})", add_help=False, prefix_chars="\0"
+    )
+    parser.add_argument("rest", nargs="*")
+    parser.set_defaults(run=partial(_refuse, reason))
+
+
+def _refuse(reason: str, args: argparse.Namespace) -> int:
+    print(f"rangeteach {args.command}: {reason}", file=sys.stderr)
+    return 2
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -103,6 +137,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         code: int = args.run(args)
     except KeyboardInterrupt:
         return 130
+    except ModuleNotFoundError as exc:  # a command's optional part (a plot) on a slim install
+        print(f"rangeteach {args.command}: {needs_extra(exc)}", file=sys.stderr)
+        return 2
     except (ValueError, OSError, DatasetError) as exc:
         # Bad configs, files and data are the user's to fix: say what, not where in the code.
         logging.getLogger("rangeteach").debug("failed", exc_info=True)

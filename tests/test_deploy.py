@@ -154,6 +154,8 @@ def test_a_container_recipe_copies_what_exists_and_pins_torch_as_the_makefile(
     ignored = (REPO / ".dockerignore").read_text().split()
     assert ".venv" in ignored and ".git" in ignored  # the context stays the sources
     assert f"ARG TORCH_VERSION={makefile_torch_pin()}" in text
+    role = "edge" if "edge-agent" in text else "trainer"
+    assert f'".[{role},onnx]"' in text  # the role's own extra, nothing more
     [entrypoint] = [args for op, args in instructions if op == "ENTRYPOINT"]
     [program] = yaml.safe_load(entrypoint)
     assert Path(program).name in {"edge-agent", "trainer-service"}

@@ -41,7 +41,6 @@ from common.perception.evaluation import (
     stack_detections,
     stack_truth,
 )
-from common.perception.evaluation_plot import plot_pr
 from common.perception.int8 import INT8_FILE, INT8_INFO_FILE, Int8Info, Int8Recipe, write_int8
 from common.perception.models.checkpoints import (
     RELEASE_ARCH_NAMES,
@@ -160,6 +159,9 @@ def _run_eval(args: argparse.Namespace) -> int:
     log.info("evaluated %d frames in %.1f s", frames, time.perf_counter() - started)
     print(json.dumps({"model": model.version, "frames": frames, **summary(curves, bands)}))
     if args.plot is not None:
+        # Plotting needs matplotlib, an extra (rangeteach[trainer] or [sim]).
+        from common.perception.evaluation_plot import plot_pr
+
         plot_pr(curves, args.plot, title=f"{args.model.name} on {len(args.data)} file(s)")
     return 0
 

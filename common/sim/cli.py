@@ -19,7 +19,6 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import deep_merge, load_config
 from common.data.frame import Frame
-from common.data.frame_plot import plot_frame
 from common.sim import export
 from common.sim.export import write_sequence
 from common.sim.scenarios import PRESET_NAMES, Preset, PresetName, preset
@@ -105,6 +104,8 @@ def _plot_busiest(records: list[Record], resolved: Preset, path: Path) -> None:
     frame = max(frames, key=_busyness)
     t = (frame.scan.stamp_ns - frames[0].scan.stamp_ns) / 1e9
     title = f"{resolved.name}: scan at t = {t:.2f} s"
+    from common.data.frame_plot import plot_frame  # matplotlib: the [sim] extra
+
     plot_frame(frame, resolved.rig, path, title=title)
     log.info("drew %s", path)
 

@@ -27,7 +27,7 @@ COPY deploy deploy
 COPY models /opt/rangeteach/models
 RUN /opt/rangeteach/bin/pip install --no-cache-dir --index-url "${TORCH_INDEX}" \
         "torch==${TORCH_VERSION}" \
-    && /opt/rangeteach/bin/pip install --no-cache-dir ".[onnx]"
+    && /opt/rangeteach/bin/pip install --no-cache-dir ".[edge,onnx]"
 
 ENV RANGETEACH_EDGE_CACHE_DIR=/var/lib/rangeteach/edge/models \
     RANGETEACH_EDGE_LOG__DIRECTORY=/var/lib/rangeteach/edge/logs \

@@ -23,7 +23,7 @@ COPY demo demo
 COPY deploy deploy
 COPY models /opt/rangeteach/models
 RUN /opt/rangeteach/bin/pip install --no-cache-dir "torch==${TORCH_VERSION}" \
-    && /opt/rangeteach/bin/pip install --no-cache-dir ".[onnx]"
+    && /opt/rangeteach/bin/pip install --no-cache-dir ".[trainer,onnx]"
 
 ENV RANGETEACH_TRAINER_DATA_DIR=/var/lib/rangeteach/trainer \
     RANGETEACH_TRAINER_INIT_MODEL=/opt/rangeteach/models/drow3-drow-like/model \

@@ -23,7 +23,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import motmetrics
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -83,6 +82,8 @@ def scored_frame(frame: FrameTracks, radius: float = RADIUS_M) -> FrameTracks:
 
 def clear_mot(frames: Sequence[FrameTracks], radius: float = RADIUS_M) -> dict[str, float]:
     """MOTA, MOTP (m), ID switches, IDF1 and their counts over scored frames, by motmetrics."""
+    import motmetrics  # an extra (rangeteach[trainer]): only this function needs it
+
     accumulator = motmetrics.MOTAccumulator(auto_id=True)
     for frame in frames:
         d = distances(frame.truth_xy, frame.track_xy)  # (G, H)

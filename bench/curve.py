@@ -41,12 +41,8 @@ from bench.timing import WARMUP_SCANS, Variant, rates, run_interleaved
 from common.data.frame import Frame, Scan
 from common.figures import save_figure
 from common.machine import cpu_features
-from common.perception.cli import (
-    CALIBRATION_SCANS,
-    CALIBRATION_SEED,
-    evaluate_streams,
-    quantize_directory,
-)
+from common.perception.calibration import quantize_directory
+from common.perception.cli import CALIBRATION_SCANS, CALIBRATION_SEED, evaluate_streams
 from common.perception.detector import Detector, Precision, load_model
 from common.perception.int8 import INT8_FILE, Int8Recipe
 from common.perception.onnx_backend import write_onnx

@@ -20,6 +20,7 @@ trusted_keys: [var/keys/trainer.pub]   # the trainer's public signing key
 signing_key: null                      # this robot's key (edge-agent --generate-key DIR): signs keyframes and events
 initial_model: null                    # e.g. models/drow3-drow-like, used only if nothing is cached
 precision: auto                        # fp32, bf16, onnx, onnx-int8 (a directory quantised with models export-onnx --int8)
+int8_calibration_scans: 32             # onnx-int8: a channel version is quantised here on this many of the LiDAR's latest scans
 detector_duty: 1.0                     # the detector's busy share of its loop; 0.5 leaves half a core to the robot
 log:
   directory: var/edge/logs

@@ -46,7 +46,7 @@ import numpy as np
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from common.data.frame import Frame
+from common.data.frame import Frame, Scan
 from common.data.runlog import RunLog
 from common.data.sensors import LidarSpec, Rig
 from common.perception.detector import Detector, ScanDetections, ScanError, check_scan
@@ -199,6 +199,9 @@ class EdgeAgent:
         self._drops = DropCounter(f"edge {config.robot}")
         self._workers = Workers(_log, self._on_worker_death)
         self._latest: LatestSlot[_TakenScan] = LatestSlot()
+        # The LiDAR's latest scans: what an int8 version is calibrated on here.
+        self._recent_scans: deque[Scan] = deque(maxlen=config.int8_calibration_scans)
+        self._recent_scans_lock = threading.Lock()
         self._handoff: LatestSlot[Handover] = LatestSlot()
         self._acks: BoundedQueue[bytes] = BoundedQueue(ACK_INBOX_SIZE)
         self._outbox = self._open_outbox()
@@ -226,6 +229,7 @@ class EdgeAgent:
             emit=self._emit,
             drops=self._drops,
             workers=self._workers,
+            calibration_scans=self._calibration_scans,
         )
         self._running: RunningModel | None = None
         self._detector: Detector | None = None
@@ -420,6 +424,10 @@ class EdgeAgent:
             stored=stored,
         )
 
+    def _calibration_scans(self) -> list[Scan]:
+        with self._recent_scans_lock:
+            return list(self._recent_scans)
+
     def _on_trainer_liveliness(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             self._outbox.resend_now()
@@ -448,6 +456,9 @@ class EdgeAgent:
         self._latest.put(_TakenScan(item, time.perf_counter()))
         self._frames_read += 1
         frame = item.frame
+        if self.config.precision == "onnx-int8":
+            with self._recent_scans_lock:
+                self._recent_scans.append(frame.scan)
         self._rig = item.rig
         self._last_sensor_ns = frame.scan.stamp_ns
         self._publish_frame(frame)

@@ -289,6 +289,13 @@ class EdgeConfig(BaseModel):
         default=None, description="weights directory to start from when nothing is cached"
     )
     precision: Precision = "auto"
+    int8_calibration_scans: int = Field(
+        default=32,
+        ge=1,
+        le=1024,
+        description="precision onnx-int8: a channel version without an int8 file is quantised "
+        "here, calibrated on this many of the LiDAR's latest scans",
+    )
     device: str = "cpu"
     detector_duty: float = Field(
         default=1.0,

@@ -51,8 +51,11 @@ from typing import Literal
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
+from common.data.frame import Scan
 from common.data.sensors import LidarSpec
+from common.perception.calibration import quantize_directory
 from common.perception.detector import FULL_CIRCLE_TOLERANCE, LoadedModel, load_model
+from common.perception.int8 import Int8Recipe, read_int8
 from common.perception.models.checkpoints import DRSPAAMParams
 from common.perception.onnx_backend import OnnxError, onnx_files
 from common.perception.weights import (
@@ -306,8 +309,10 @@ class ModelFollower:
         emit: Callable[[ModelEvent], None],
         drops: DropCounter,
         workers: Workers,
+        calibration_scans: Callable[[], list[Scan]] = list,
     ) -> None:
         self._session = session
+        self._calibration_scans = calibration_scans
         self._config = config
         self._cache = cache
         self._control = ControlState.load(cache.directory)
@@ -346,6 +351,8 @@ class ModelFollower:
                 return self._load_cached(committed)
             except (NotGenuineError, OSError) as err:
                 self._forget_damaged(committed, err)
+            except FetchError as err:  # not yet: int8 calibration needs scans
+                _log.warning("cached v%d waits for the channel: %s", committed.version, err)
             except (WeightsError, OnnxError) as err:
                 self.event("refused", committed.version, committed.sha256, f"cached: {err}")
         if self._config.initial_model is not None:
@@ -367,6 +374,7 @@ class ModelFollower:
             running=None if self._running is None else self._running.manifest,
             registry=(self._config.channel, entry.version),
         )
+        self._ensure_int8(entry.directory, manifest)
         return RunningModel(
             loaded=self._load(entry.directory, f"v{entry.version}", entry.sha256),
             manifest=manifest,
@@ -375,6 +383,30 @@ class ModelFollower:
             origin="cache",
             cached=entry,
         )
+
+    def _ensure_int8(self, directory: Path, manifest: Manifest) -> None:
+        """For ``precision: onnx-int8``, a channel version's int8 file: the bundle carries
+        the fp32 ONNX file only, so the edge quantises it once, calibrated on its own
+        LiDAR's latest scans (the best calibration there is), and keeps it in the cache.
+        FetchError (tried again with backoff) while too few scans have come in."""
+        if self._config.precision != "onnx-int8":
+            return
+        try:
+            read_int8(directory, manifest)
+            return
+        except OnnxError:
+            pass  # none yet, or not of these weights: made again
+        scans = self._calibration_scans()
+        wanted = self._config.int8_calibration_scans
+        if len(scans) < wanted:
+            raise FetchError(
+                f"int8 calibration needs {wanted} scans of this LiDAR, has {len(scans)}"
+            )
+        where = f"the latest {len(scans)} scans of {self._config.robot}"
+        recipe = Int8Recipe(calibration=where, scans=len(scans))
+        started = time.monotonic()
+        quantize_directory(directory, scans, recipe)
+        _log.info("%s: int8 file made in %.1f s", directory.name, time.monotonic() - started)
 
     def _forget_damaged(self, entry: CachedVersion, err: Exception) -> None:
         """Cached files that no longer verify (a bad sector, an edit) are this disk's
@@ -696,6 +728,7 @@ class ModelFollower:
         extra = {} if bundle.onnx is None else onnx_files(manifest, bundle.onnx)
         entry = self._cache.store(version, sha256, bundle.manifest, bundle.weights, extra)
         try:
+            self._ensure_int8(entry.directory, manifest)
             loaded = self._load(entry.directory, f"v{version}", sha256)
         except (WeightsError, OnnxError):
             self._cache.discard(entry)

@@ -23,14 +23,13 @@ import numpy as np
 from common.data.frame import Frame, GroundTruth, Scan
 from common.data.recording import read_recording
 from common.data.ros.topics import TopicMapping, add_topic_arguments, mapping_from_args
+from common.perception.calibration import quantize_directory
 from common.perception.cutout import CutoutParams
 from common.perception.detector import (
     Detector,
     LoadedModel,
     Precision,
     load_model,
-    model_input,
-    network_view,
 )
 from common.perception.evaluation import (
     REPORT_RADII,
@@ -41,7 +40,7 @@ from common.perception.evaluation import (
     stack_detections,
     stack_truth,
 )
-from common.perception.int8 import INT8_FILE, INT8_INFO_FILE, Int8Info, Int8Recipe, write_int8
+from common.perception.int8 import INT8_FILE, INT8_INFO_FILE, Int8Recipe
 from common.perception.models.checkpoints import (
     RELEASE_ARCH_NAMES,
     ArchConfig,
@@ -55,7 +54,6 @@ from common.perception.weights import (
     Manifest,
     ModelInfo,
     ScanGeometry,
-    read_manifest,
     save_weights,
 )
 
@@ -269,7 +267,6 @@ def register_import_reference(actions: Any) -> None:
 ScanSource = Callable[[int, int], Sequence[Scan]]
 CALIBRATION_SCANS = 32
 CALIBRATION_SEED = 5  # places no bench or test holds out
-CUTOUTS_PER_CALIBRATION_SCAN = 64
 
 
 def register_export_onnx(actions: Any, simulated: ScanSource | None = None) -> None:
@@ -334,20 +331,6 @@ def recorded_scans(files: Sequence[Path], count: int) -> tuple[list[Scan], str]:
         raise ValueError(f"no scans in {', '.join(map(str, files))}")
     picked = np.linspace(0, len(scans) - 1, min(count, len(scans))).round().astype(int)
     return [scans[i] for i in picked], f"{len(picked)} scans of {', '.join(p.name for p in files)}"
-
-
-def quantize_directory(directory: Path, scans: Sequence[Scan], recipe: Int8Recipe) -> Int8Info:
-    """Write ``directory``'s int8 file (its ``model.onnx`` must exist), calibrated on what the
-    facade feeds the network for ``scans`` (DROW3: a sample of each scan's cutouts)."""
-    manifest = read_manifest(directory)
-    if recipe.beams_per_scan is None and manifest.arch.network_input == "cutouts":
-        recipe = recipe.model_copy(update={"beams_per_scan": CUTOUTS_PER_CALIBRATION_SCAN})
-    p = manifest.cutout
-    inputs = []
-    for scan in scans:
-        ranges, phi, _ = network_view(scan, manifest.beam_order, p.padding_val)
-        inputs.append(model_input(ranges, phi, p, manifest.arch.network_input).numpy())
-    return write_int8(directory, manifest, inputs, recipe)
 
 
 def _arch_from_args(args: argparse.Namespace) -> ArchConfig:

@@ -17,7 +17,7 @@ explicitly quantised model, and torch.ao.quantization is deprecated in torch 2.x
 favour of the separate torchao package (not a dependency here).
 
 Calibration inputs are whatever the facade feeds the network for some scans (the caller
-makes them: ``common.perception.cli.quantize_directory``), DROW3's cutouts subsampled
+makes them: ``common.perception.calibration.quantize_directory``), DROW3's cutouts subsampled
 per scan (its cutouts are independent, and ONNX Runtime's calibrator keeps every
 intermediate tensor of every input in memory: ~150 MB per 1091-beam scan).
 
@@ -26,7 +26,8 @@ the weights, of the fp32 ONNX file it came from and of itself, and the recipe);
 ``read_int8`` returns the file only when the hashes match, so a stale or damaged int8
 file is an ``OnnxError``, never a silently different model. There is no in-memory
 fallback as for ``precision: onnx``: quantising needs calibration scans the facade does
-not have.
+not have. The edge has them, and quantises a channel version with its own LiDAR's latest
+scans (``edge.follower``, ``common.perception.calibration``).
 """
 
 from __future__ import annotations

@@ -27,6 +27,7 @@ from common.data.dataset import read_frames
 from common.data.mcaplog import McapLog
 from common.data.runlog import TOPIC_DETECTIONS, TOPIC_EVENTS, TOPIC_TRACKS
 from common.data.sensors import Rig
+from common.perception.int8 import INT8_FILE, INT8_INFO_FILE, Int8Info, quantised_ops, read_int8
 from common.perception.onnx_backend import read_onnx
 from common.perception.tracking.tracker import TrackerParams
 from common.perception.weights import ScanGeometry, read_manifest
@@ -316,6 +317,48 @@ def test_the_onnx_file_travels_signed_and_runs_and_a_tampered_one_never_runs(
     assert (entry.version, entry.sha256) == (1, good.sha256)
     # The file that ran is the one that travelled, beside the weights with its onnx.json.
     assert read_onnx(entry.directory, read_manifest(entry.directory)) == good.onnx
+
+
+def test_an_int8_edge_quantises_a_channel_version_on_its_own_scans_once(
+    tmp_path: Path, zenoh_link: ZenohLink, trainer: StubTrainer, signing_keys: Keys
+) -> None:
+    robots_lidar = ScanGeometry.of_lidar(budget_robot().rig.lidar)
+    v1 = tiny_model(1, signing_keys.trainer, geometry=robots_lidar, onnx=True)  # no int8 file
+    trainer.serve(1, v1)
+    config = edge_config(
+        tmp_path, zenoh_link, signing_keys, precision="onnx-int8", int8_calibration_scans=4
+    )
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source) as agent,
+    ):
+        # Announced before the scans came in, it waits for them (the trainer's heartbeats
+        # bring the next try), then runs quantised.
+        trainer.announce(1, v1.sha256)
+
+        def quantised_and_running() -> bool:
+            trainer.heartbeat()
+            return versions_seen(trainer, 1) >= 3
+
+        assert wait_until(quantised_and_running, 60)
+        assert agent.stats().model_version == 1
+    [entry] = ModelCache(config.cache_dir).versions()
+    info = Int8Info.model_validate_json((entry.directory / INT8_INFO_FILE).read_bytes())
+    assert info.recipe.calibration == "the latest 4 scans of r1" and info.recipe.scans == 4
+    int8 = read_int8(entry.directory, read_manifest(entry.directory))
+    assert quantised_ops(int8).get("QuantizeLinear", 0) > 0  # a QDQ file, not the fp32 one
+    made = (entry.directory / INT8_FILE).stat().st_mtime_ns
+    assert not trainer.events_of("refused")
+
+    # A restart runs the cached version's int8 file at once, as it was made.
+    with (
+        open_source(config.source) as source,
+        bus.open_session(config.zenoh) as session,
+        EdgeAgent(config, session, source) as restarted,
+    ):
+        assert restarted.stats().model_version == 1
+    assert (entry.directory / INT8_FILE).stat().st_mtime_ns == made
 
 
 def test_keyframes_are_uplinked_at_the_configured_rate_and_resent_until_acked(

@@ -9,6 +9,7 @@
     rangeteach models list|show|rollback|pin|unpin  common/wire/cli.py
     rangeteach models promote|halt|new-key          common/wire/cli.py
     rangeteach pki init|issue|router-config         common/wire/cli.py
+    rangeteach status                               common/wire/cli.py
     rangeteach train, rangeteach pseudo-labels      trainer/cli.py
     rangeteach experiment paper                     experiments/cli.py
     rangeteach demo                                 demo/cli.py
@@ -73,6 +74,7 @@ def commands() -> dict[str, Register]:
         "eval-tracks": tracking_cli.register,
         "models": register_models,
         "pki": wire_cli.register_pki,
+        "status": wire_cli.register_status,
         "sim": partial(sim_cli.register, actions=(sim_ros2_cli.register_serve,)),
     }
     for ep in entry_points(group="rangeteach.commands"):

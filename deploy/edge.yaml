@@ -81,3 +81,13 @@ tracking:
     box_margin_px: 10.0      # ...widened by 10 px...
     box_height_ratio: 2.0    # ...and about as tall (x/÷ 2) as a person there ever held it
   suppress_static: false     # true: flagged tracks left out of ROS 2 and the log
+
+# Prometheus metrics (rangeteach_edge_*) on http://HOST:PORT/metrics and a health check on
+# /healthz (200 ok, or 503 with the reasons: a worker thread died, the source is exhausted,
+# the detector loop stopped turning for stuck_after_s). Off by default (null: a library
+# default must not take a port; several agents may share a host); here on loopback, since
+# the endpoint is unauthenticated: a scraper on the robot, or a port opened on purpose
+# (0.0.0.0:9464 on a closed network). README "Metrics, health and fleet status".
+metrics:
+  listen: "127.0.0.1:9464"
+  stuck_after_s: 60.0

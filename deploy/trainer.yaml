@@ -69,3 +69,6 @@ announce_interval_s: 2.0
 progress_interval_s: 2.0               # RoundProgress on rt/models/{channel}/progress while training
 ack_interval_s: 0.2
 sim_truth: false                       # true only beside `rangeteach sim serve --truth-robot`: never on a real fleet
+metrics:                               # Prometheus rangeteach_trainer_* on /metrics, and /healthz (README "Metrics, health and fleet status")
+  listen: "127.0.0.1:9465"             # off by default (null); loopback here: unauthenticated. 9465: beside an edge's 9464
+  stuck_after_s: 60.0                  # /healthz is 503 once the ingest has not turned for this long (a hung spool disk)

@@ -23,6 +23,11 @@ Threads, and why each exists:
   those the trainer has not acknowledged; applies acknowledgements, of earlier boots too.
 - the follower's worker (``edge.follower``): announcements, fetch, verification, loading.
 - the recorder (``edge.recorder``): the MCAP run log, whose fsyncs nobody else waits for.
+- the metrics endpoint (``common.metrics_server``, when ``metrics.listen`` is set): serves
+  ``/metrics`` (``edge.metrics``, read from the counters at scrape time) and ``/healthz``.
+
+``rangeteach status`` queries ``rt/status/robots/{robot}``; the uplink thread answers
+between two turns with a ``ServiceStatus`` (the callback only enqueues the query).
 
 Zenoh callbacks only enqueue raw payloads; workers decode them. The source, detect, uplink,
 follower and recorder threads are ``common.shutdown.Workers``: one that raises stops the agent
@@ -35,7 +40,7 @@ import logging
 import secrets
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +54,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from common.data.frame import Frame
 from common.data.runlog import RunLog
 from common.data.sensors import LidarSpec, Rig
+from common.metrics_server import MetricsServer
 from common.perception.detector import Detector, ScanDetections, ScanError, check_scan
 from common.perception.pseudo_labels import ConvergenceError, pseudo_truth
 from common.perception.tracking.tracker import TrackingError
@@ -65,6 +71,7 @@ from common.wire.messages import (
     MessageError,
     ModelEvent,
     ScanMsg,
+    ServiceStatus,
     SignedMessage,
     TracksMsg,
 )
@@ -73,6 +80,13 @@ from common.wire.signing import load_private_key, load_public_key, trust_map
 from edge.cache import ModelCache
 from edge.config import EdgeConfig
 from edge.follower import Handover, ModelFollower, RunningModel
+from edge.metrics import (
+    DetectorTimings,
+    EdgeCollector,
+    edge_problems,
+    edge_registry,
+    edge_status,
+)
 from edge.probation import (
     DetectionStats,
     ShadowEvidence,
@@ -94,6 +108,7 @@ _log = logging.getLogger("rangeteach.edge")
 
 READ_TIMEOUT_S = 0.1  # how often idle threads look at the stop flag
 ACK_INBOX_SIZE = 256
+STATUS_INBOX_SIZE = 16  # status queries waiting for the uplink thread; more go unanswered
 TIMING_WINDOW = 1000  # scans over which loop timings are summarised
 
 
@@ -168,6 +183,7 @@ class EdgeStats:
     rested_s: float  # the detector loop's rests (``detector_duty``)
     drops: dict[str, int] = field(default_factory=dict)  # garbage and other drops by reason
     worker_deaths: dict[str, int] = field(default_factory=dict)  # threads that raised, by name
+    model_events: dict[str, int] = field(default_factory=dict)  # ModelEvents sent, by kind
 
 
 def load_trusted_keys(paths: Sequence[Path]) -> list[Ed25519PublicKey]:
@@ -201,6 +217,7 @@ class EdgeAgent:
         self._latest: LatestSlot[_TakenScan] = LatestSlot()
         self._handoff: LatestSlot[Handover] = LatestSlot()
         self._acks: BoundedQueue[bytes] = BoundedQueue(ACK_INBOX_SIZE)
+        self._status_queries: BoundedQueue[zenoh.Query] = BoundedQueue(STATUS_INBOX_SIZE)
         self._outbox = self._open_outbox()
         self._decimator = KeyframeDecimator(config.keyframe_hz)
         self._recorder: Recorder | None = None
@@ -237,7 +254,17 @@ class EdgeAgent:
         self._last_sensor_ns = 0
         self._last_boxes: dict[str, int] = {}
         self._keyframe_seq = 0
-        self._declared: list[zenoh.Subscriber[None] | zenoh.LivelinessToken] = []
+        self._declared: list[
+            zenoh.Subscriber[None] | zenoh.Queryable[None] | zenoh.LivelinessToken
+        ] = []
+        self._metrics: MetricsServer | None = None
+        self._timings = DetectorTimings()
+        self._started = time.monotonic()
+        self._started_s = time.time()
+        self._detect_turn = time.monotonic()  # when the detector loop last turned
+        # Written by the follower's and the detect thread (``_emit``).
+        self._events_lock = threading.Lock()
+        self._model_events: Counter[str] = Counter()
         self._threads = [
             self._workers.thread(self._read_source, "edge-source"),
             self._workers.thread(self._detect_loop, "edge-detect"),
@@ -286,6 +313,8 @@ class EdgeAgent:
         """Start from the cached or initial model, then follow the channel."""
         config = self.config
         _log.info("edge %s (boot %s) on channel %r", config.robot, self.boot, config.channel)
+        self._started, self._started_s = time.monotonic(), time.time()
+        self._metrics = self._open_metrics()  # first: a port taken is a start that failed
         self._recorder = self._open_recorder()
         if self._ros_node is not None:
             self._ros_outputs = RosOutputs(
@@ -303,6 +332,7 @@ class EdgeAgent:
                 keys.robot_acks(config.robot),
                 lambda sample: self._acks.put(sample.payload.to_bytes()),
             ),
+            self._session.declare_queryable(keys.status_robot(config.robot), self._on_status_query),
             # A trainer that appears (restarted, or the link back) gets the outbox at once,
             # not after the backoff the keyframes reached while it was away.
             self._session.liveliness().declare_subscriber(
@@ -336,9 +366,14 @@ class EdgeAgent:
         for declared in self._declared:
             declared.undeclare()  # type: ignore[no-untyped-call]  # unannotated in zenoh 1.10
         self._declared = []
+        for query in self._status_queries.drain():
+            query.drop()  # type: ignore[no-untyped-call]  # the asker hears at once
         if self._recorder is not None:
             self._recorder.close()
         _log.info("edge %s stopped: %s", self.config.robot, self.stats())
+        if self._metrics is not None:
+            self._metrics.close()
+            self._metrics = None
 
     def stats(self) -> EdgeStats:
         model, probation, watch = self._running, self._probation, self._watch
@@ -373,7 +408,38 @@ class EdgeAgent:
             drops=self._drops.counts()
             | {f"source_{reason}": n for reason, n in self._source.counts().items()},
             worker_deaths=self._workers.counts(),
+            model_events=self._model_event_counts(),
         )
+
+    def _model_event_counts(self) -> dict[str, int]:
+        with self._events_lock:
+            return dict(self._model_events)
+
+    def health(self) -> list[str]:
+        """What makes this agent unhealthy now (``/healthz``); none: healthy."""
+        return edge_problems(
+            deaths={d.thread: repr(d.error) for d in self._workers.deaths},
+            stopping=self._stop.is_set(),
+            source_done=self._finished.is_set() and not self.died,
+            detect_idle_s=time.monotonic() - self._detect_turn,
+            stuck_after_s=self.config.metrics.stuck_after_s,
+        )
+
+    def status(self) -> ServiceStatus:
+        """What ``rangeteach status`` shows of this robot."""
+        return edge_status(
+            self.stats(),
+            robot=self.config.robot,
+            channel=self.config.channel,
+            uptime_s=time.monotonic() - self._started,
+            problems=self.health(),
+            stamp_ns=time.time_ns(),
+        )
+
+    @property
+    def metrics_address(self) -> str | None:
+        """HOST:PORT of ``/metrics`` and ``/healthz`` (None: ``metrics.listen`` is off)."""
+        return None if self._metrics is None else self._metrics.address
 
     @property
     def log_segments(self) -> list[Path]:
@@ -393,6 +459,15 @@ class EdgeAgent:
             flush_interval_s=log.flush_interval_s,
         )
         return Recorder(run_log, self._drops, self._workers, self.config.log.retention)
+
+    def _open_metrics(self) -> MetricsServer | None:
+        listen = self.config.metrics.listen
+        if listen is None:
+            return None
+        config = self.config
+        info = {"robot": config.robot, "channel": config.channel, "boot": self.boot}
+        collector = EdgeCollector(self.stats, self._timings, info, self._started_s)
+        return MetricsServer(listen, edge_registry(collector), self.health)
 
     def _lidar(self) -> LidarSpec:
         return self._rig.lidar
@@ -423,6 +498,22 @@ class EdgeAgent:
     def _on_trainer_liveliness(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             self._outbox.resend_now()
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        if not self._status_queries.put(query):
+            self._drops.drop("status_queries_full", "status asked faster than answered")
+
+    def _answer_status_queries(self) -> None:
+        for query in self._status_queries.drain():
+            with query:
+                try:
+                    query.reply(
+                        keys.status_robot(self.config.robot),
+                        self.status().encode(),
+                        encoding=bus.encoding(ServiceStatus.ENCODING),
+                    )
+                except (MessageError, zenoh.ZError) as err:
+                    self._drops.drop("status_reply_failed", str(err))
 
     def _on_worker_death(self, death: WorkerDeath) -> None:
         """The agent stops with its thread: a robot half running is worse than a restart."""
@@ -487,6 +578,7 @@ class EdgeAgent:
     def _detect_loop(self) -> None:
         try:
             while not self._stop.is_set():
+                self._detect_turn = time.monotonic()
                 taken = self._latest.take(timeout=READ_TIMEOUT_S)
                 if taken is not None:
                     began, shadow_before = time.perf_counter(), self._shadow_total_s
@@ -557,6 +649,7 @@ class EdgeAgent:
         self._output(detections, model, scan.frame_id, latency_s=returned - taken.arrived)
         self._recent.add(detections.scores)
         done = time.perf_counter()
+        self._timings.observe(returned - called, returned - taken.arrived)
         self._detector_ms.append(1e3 * (returned - called))
         self._overhead_ms.append(1e3 * ((called - started) + (done - returned)))
         return detections
@@ -814,6 +907,7 @@ class EdgeAgent:
     def _uplink_loop(self) -> None:
         key = keys.robot_frames(self.config.robot)
         while not self._stop.is_set():
+            self._answer_status_queries()
             for data in self._acks.drain():
                 self._apply_ack(data)
             for problem in self._outbox.persist():  # on disk before it is first sent
@@ -872,6 +966,8 @@ class EdgeAgent:
 
     def _emit(self, event: ModelEvent) -> None:
         """A model event on the bus and, at the current sensor time, in the run log."""
+        with self._events_lock:
+            self._model_events[event.kind] += 1
         self._publish(keys.robot_events(self.config.robot), event, "event")
         if self._recorder is not None:
             payload = {

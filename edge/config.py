@@ -16,6 +16,7 @@ from common.data.retention import GIB, RetentionConfig
 from common.data.ros.messages import RosDistro
 from common.data.ros.scans import PERSON_CLASSES
 from common.data.ros.topics import TopicMapping
+from common.metrics_server import MetricsConfig
 from common.perception.detector import Precision
 from common.perception.tracking.static import StaticParams
 from common.perception.tracking.tracker import TrackerParams
@@ -320,6 +321,11 @@ class EdgeConfig(BaseModel):
     probation: ProbationConfig = ProbationConfig()
     tracking: TrackingConfig = TrackingConfig()
     stats_interval_s: float = Field(default=30.0, gt=0.0)
+    metrics: MetricsConfig = Field(
+        default=MetricsConfig(),
+        description="Prometheus /metrics and /healthz over HTTP (common.metrics_server); "
+        "off by default: deploy/edge.yaml puts it on 127.0.0.1:9464",
+    )
 
     @property
     def outbox_path(self) -> Path:

@@ -32,6 +32,7 @@ from typing import Literal, Protocol
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.wire.messages import (
+    REFUSAL_KINDS,
     AuditEntry,
     EventKind,
     ModelEvent,
@@ -41,9 +42,7 @@ from common.wire.messages import (
 
 # What a canary reports that says which version it runs now, and what says it failed one.
 RUNS: frozenset[EventKind] = frozenset({"started", "activated", "running"})
-FAILURES: frozenset[EventKind] = frozenset(
-    {"probation_refused", "refused", "fallback", "rolled_back_collapse"}
-)
+FAILURES: frozenset[EventKind] = REFUSAL_KINDS
 
 
 class RolloutConfig(BaseModel):

@@ -12,6 +12,10 @@ training:
 - announcer: puts every channel's signed Announce at once on any change and every
   ``announce_interval_s`` (heartbeat; a restarted trainer republishes at start).
 - queries: answers announce, weights and registry queries from the inbox.
+- the metrics endpoint (``common.metrics_server``, when ``metrics.listen`` is set):
+  ``/metrics`` (``trainer.metrics``, read at scrape time) and ``/healthz`` (a dead worker,
+  an ingest that stopped turning). The queries thread also answers ``rangeteach status``
+  on ``rt/status/trainers/{name}`` with a ``ServiceStatus``.
 - events: reads the robots' ModelEvents and liveliness, marks each refusal (a version a
   robot refused or rolled back) in its channel's audit log, and promotes or halts a staged
   rollout when its canary robots' health calls for it (``trainer.rollout``). Robots are not
@@ -48,6 +52,7 @@ from pydantic import TypeAdapter
 
 from common.data.retention import prune_segments
 from common.data.runlog import RunLog
+from common.metrics_server import MetricsServer
 from common.perception.weights import ScanGeometry
 from common.shutdown import WorkerDeath, Workers
 from common.wire import keys
@@ -72,12 +77,22 @@ from common.wire.messages import (
     RegistryRequest,
     RigCache,
     RoundProgress,
+    ServiceStatus,
     SignedMessage,
     SimTruthMsg,
     WeightsBundle,
 )
 from common.wire.signing import load_private_key, load_public_key
 from trainer.lidars import report_selection, select_lidar
+from trainer.metrics import (
+    ChannelVersions,
+    FinishedRound,
+    TrainerCollector,
+    TrainerReadings,
+    trainer_problems,
+    trainer_registry,
+    trainer_status,
+)
 from trainer.registry import ChannelRegistry, ModelRegistry, RegistryOpError
 from trainer.rounds import (
     ChannelTrainer,
@@ -93,7 +108,7 @@ from trainer.spool import Spool
 
 _log = logging.getLogger(__name__)
 
-QueryKind = Literal["announce", "weights", "registry"]
+QueryKind = Literal["announce", "weights", "registry", "status"]
 _AUDIT = TypeAdapter(AuditEntry)
 _JOIN_TIMEOUT_S = 30.0
 
@@ -192,7 +207,14 @@ class TrainerService:
         self.sim_truth = SimTruthJoin()
         self._lock = threading.Lock()
         self._results: list[RoundResult] = []
-        self._received: Counter[str] = Counter()
+        self._received: Counter[str] = Counter()  # newly spooled, by robot
+        self._acked: Counter[str] = Counter()  # by robot
+        self._refusals: Counter[str] = Counter()  # marked in the audit log, by channel
+        self._round_errors: Counter[str] = Counter()  # rounds that raised, by channel
+        self._frames_taken = 0  # by the ingest, from its inbox
+        self._ingest_turn = time.monotonic()  # when the ingest loop last turned
+        self._started, self._started_s = time.monotonic(), time.time()
+        self._metrics: MetricsServer | None = None
         self._round_channel: str | None = None
         self._threads: list[threading.Thread] = []
         self._declared: list[Any] = []
@@ -229,6 +251,8 @@ class TrainerService:
         config = self.config
         self._stop.clear()
         _log.info("trainer-service %s config: %s", config.name, config.model_dump_json())
+        self._started, self._started_s = time.monotonic(), time.time()
+        self._ingest_turn = time.monotonic()
         self._registry = open_registry(config, clock=self._clock)
         if not self._robots.trusts_anyone:
             _log.warning("no robot is trusted (robot_keys, unsigned_robots): no keyframe counts")
@@ -243,12 +267,14 @@ class TrainerService:
         )
         self._rounds = {channel: self._channel_rounds(channel) for channel in config.channels}
         try:
+            self._metrics = self._open_metrics()  # a port taken is a start that failed
             self._session = open_session(config.zenoh)
             self._declare(self._session)
         except BaseException:
             if self._session is not None:
                 self._session.close()  # type: ignore[no-untyped-call]  # unannotated in zenoh
                 self._session = None
+            self._close_metrics()
             self._close_files()
             raise
         identity = session_identity(self._session)
@@ -290,6 +316,20 @@ class TrainerService:
         self._session.close()  # type: ignore[no-untyped-call]  # unannotated in zenoh 1.10
         self._session = None
         self._close_files()
+        self._close_metrics()
+
+    def _open_metrics(self) -> MetricsServer | None:
+        listen = self.config.metrics.listen
+        if listen is None:
+            return None
+        info = {"trainer": self.config.name, "channels": ",".join(self.config.channels)}
+        collector = TrainerCollector(self.readings, info, self._started_s)
+        return MetricsServer(listen, trainer_registry(collector), self.health)
+
+    def _close_metrics(self) -> None:
+        if self._metrics is not None:
+            self._metrics.close()
+            self._metrics = None
 
     def _close_files(self) -> None:
         if self._spool is not None:
@@ -329,6 +369,9 @@ class TrainerService:
             session.declare_queryable(keys.ALL_ANNOUNCES, enqueue_query("announce")),
             session.declare_queryable(keys.ALL_WEIGHTS, enqueue_query("weights")),
             session.declare_queryable(keys.ALL_REGISTRIES, enqueue_query("registry")),
+            session.declare_queryable(
+                keys.status_trainer(self.config.name), enqueue_query("status")
+            ),
             session.liveliness().declare_token(keys.alive_trainer(self.config.name)),
         ]
         if self.config.sim_truth:
@@ -386,6 +429,62 @@ class TrainerService:
             stats["sim_truth"] = {"attached": join.attached, "missing": join.missing}
         return stats
 
+    def readings(self) -> TrainerReadings:
+        """A snapshot of every counter the metrics and ``rangeteach status`` show."""
+        registry, spool = self.registry, self.spool
+        versions = {}
+        for channel in self.config.channels:
+            state = registry.channel(channel).state
+            staged = None if state.staged is None else state.staged.version
+            versions[channel] = ChannelVersions(state.active, staged)
+        rounds = [FinishedRound(r.channel, r.outcome, r.seconds) for r in self.results]
+        with self._lock:
+            return TrainerReadings(
+                frames_received=self._frames_taken,
+                spooled=dict(self._received),
+                acked=dict(self._acked),
+                spool_frames=len(spool),
+                duplicates=spool.duplicates,
+                drops=self.drops.counts(),
+                rounds=rounds,
+                round_errors=dict(self._round_errors),
+                round_channel=self._round_channel,
+                refusals=dict(self._refusals),
+                versions=versions,
+                inboxes={
+                    "frames": len(self._frames_in),
+                    "queries": len(self._queries),
+                    "events": len(self._robot_events),
+                },
+                other_lidar={c: dict(r.other_lidar) for c, r in self._rounds.items()},
+                worker_deaths=self._workers.counts(),
+            )
+
+    def health(self) -> list[str]:
+        """What makes this service unhealthy now (``/healthz``); none: healthy."""
+        return trainer_problems(
+            deaths={d.thread: repr(d.error) for d in self._workers.deaths},
+            stopping=self._stop.is_set(),
+            ingest_idle_s=time.monotonic() - self._ingest_turn,
+            waiting_frames=len(self._frames_in),
+            stuck_after_s=self.config.metrics.stuck_after_s,
+        )
+
+    def status(self) -> ServiceStatus:
+        """What ``rangeteach status`` shows of this trainer."""
+        return trainer_status(
+            self.readings(),
+            name=self.config.name,
+            uptime_s=time.monotonic() - self._started,
+            problems=self.health(),
+            stamp_ns=time.time_ns(),
+        )
+
+    @property
+    def metrics_address(self) -> str | None:
+        """HOST:PORT of ``/metrics`` and ``/healthz`` (None: ``metrics.listen`` is off)."""
+        return None if self._metrics is None else self._metrics.address
+
     # ------------------------------------------------------------ callbacks (never block)
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
@@ -417,10 +516,12 @@ class TrainerService:
         last_flush = time.monotonic()
         last_stats = last_kept = time.monotonic()
         while True:
+            self._ingest_turn = time.monotonic()
             stopping = self._stop.is_set()
             wait = max(0.0, self.config.ack_interval_s - (time.monotonic() - last_flush))
             item = self._frames_in.get(timeout=0.0 if stopping else wait)
             if item is not None:
+                self._frames_taken += 1
                 self._ingest(*item, rigs, pending)
             now = time.monotonic()
             if pending and (item is None or now - last_flush >= self.config.ack_interval_s):
@@ -549,6 +650,8 @@ class TrainerService:
                 ack = FrameAck(robot=robot, boot=boot, seqs=durable).encode()
                 signed = self.registry.sign(ack)
                 put(session, keys.robot_acks(robot), signed, SignedMessage.ENCODING)
+                with self._lock:
+                    self._acked[robot] += len(durable)
 
     # ------------------------------------------------------------ rounds
 
@@ -626,6 +729,8 @@ class TrainerService:
         except Exception as err:  # a round must never take the service down
             _log.exception("%s: round failed", channel)
             self._event("round_failed", {"channel": channel, "reason": repr(err)})
+            with self._lock:
+                self._round_errors[channel] += 1
             return
         finally:
             with self._lock:
@@ -699,6 +804,13 @@ class TrainerService:
                     )
 
     def _answer(self, kind: QueryKind, query: zenoh.Query) -> None:
+        if kind == "status":
+            query.reply(
+                keys.status_trainer(self.config.name),
+                self.status().encode(),
+                encoding=encoding(ServiceStatus.ENCODING),
+            )
+            return
         key = str(query.key_expr)
         channel = keys.channel_of(key)
         if kind == "announce":
@@ -788,6 +900,8 @@ class TrainerService:
             self.drops.drop("refusal_not_ours", str(err))
             return
         if entry is not None:
+            with self._lock:
+                self._refusals[str(event.channel)] += 1  # a marked refusal names its channel
             self._event(
                 "refusal", {"channel": event.channel, **_AUDIT.dump_python(entry, mode="json")}
             )

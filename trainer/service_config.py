@@ -13,6 +13,7 @@ from typing import Annotated, Self
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.data.retention import RetentionConfig
+from common.metrics_server import MetricsConfig
 from common.wire.bus import ZenohSettings
 from common.wire.messages import ChannelName, RobotName, TrainerName
 from trainer.rollout import RolloutConfig
@@ -149,6 +150,11 @@ class TrainerServiceConfig(BaseModel):
         default=256, ge=1, description="robots' model events queued to be read; more drop"
     )
     stats_interval_s: float = Field(default=30.0, gt=0.0)
+    metrics: MetricsConfig = Field(
+        default=MetricsConfig(),
+        description="Prometheus /metrics and /healthz over HTTP (common.metrics_server); "
+        "off by default: deploy/trainer.yaml puts it on 127.0.0.1:9465",
+    )
     sim_truth: bool = Field(
         default=False,
         description="join rt/sim/{robot}/truth to keyframes (trainer.sim_truth): the "

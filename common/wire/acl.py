@@ -12,7 +12,9 @@ builds the rules from the fleet's names, one set per party, with every key expre
 - a **trainer** serves ``rt/models/**`` (announcements, weights, registry, progress), puts
   acks to the robots and subscribes to their frames, events and liveliness;
 - an **operator** queries and watches ``rt/models/**`` and the robots' events, and serves
-  and puts nothing.
+  and puts nothing;
+- each robot and trainer answers ``rangeteach status`` on its own ``rt/status/...`` key
+  only, and only operators ask ``rt/status/**``.
 
 "Ingress" is what a party sends the router, "egress" what the router passes on to it (a
 robot receives announcements, acks and replies; the declarations it needs to know whom it
@@ -64,6 +66,17 @@ def robot_rules(robot: str) -> list[dict[str, Any]]:
         _rule(f"{p}-sees", ["liveliness_token"], "egress", trainers),
         _rule(f"{p}-readers", ["declare_subscriber"], "egress", [own]),
         _rule(f"{p}-servers", ["declare_queryable"], "egress", models),
+        *_status_rules(p, keys.status_robot(robot)),
+    ]
+
+
+def _status_rules(p: str, own_status: str) -> list[dict[str, Any]]:
+    """A service answers status queries on its own status key. It is passed the queries of
+    all of ``rt/status/**``: a query of ``rangeteach status`` is of the whole subtree, and a
+    rule grants only what its key expression includes."""
+    return [
+        _rule(f"{p}-status", ["declare_queryable", "reply"], "ingress", [own_status]),
+        _rule(f"{p}-status-asked", ["query"], "egress", [keys.ALL_STATUS]),
     ]
 
 
@@ -88,16 +101,18 @@ def trainer_rules(trainer: str) -> list[dict[str, Any]]:
         _rule(f"{p}-asked", ["query"], "egress", models),
         _rule(f"{p}-sees", ["liveliness_token"], "egress", alive),
         _rule(f"{p}-readers", ["declare_subscriber"], "egress", [*models, keys.ALL_ACKS]),
+        *_status_rules(p, keys.status_trainer(trainer)),
     ]
 
 
 def operator_rules(operator: str) -> list[dict[str, Any]]:
     models = [keys.ALL_MODELS]
+    asked = [*models, keys.ALL_STATUS]
     watched = [*models, keys.ALL_EVENTS]
     alive = [keys.ALL_ALIVE]
     p = f"operator-{operator}"
     return [
-        _rule(f"{p}-asks", ["query"], "ingress", models),
+        _rule(f"{p}-asks", ["query"], "ingress", asked),
         _rule(f"{p}-listens", ["declare_subscriber"], "ingress", watched),
         _rule(
             f"{p}-watches",
@@ -105,10 +120,10 @@ def operator_rules(operator: str) -> list[dict[str, Any]]:
             "ingress",
             alive,
         ),
-        _rule(f"{p}-answered", ["reply"], "egress", models),
+        _rule(f"{p}-answered", ["reply"], "egress", asked),
         _rule(f"{p}-hears", ["put"], "egress", watched),
         _rule(f"{p}-sees", ["liveliness_token"], "egress", alive),
-        _rule(f"{p}-servers", ["declare_queryable"], "egress", models),
+        _rule(f"{p}-servers", ["declare_queryable"], "egress", asked),
     ]
 
 

@@ -14,12 +14,16 @@ half the trainer must list in ``operator_keys``: the audit log names that key.
     rangeteach models rollback --channel site-a --version 3 --key ~/.rangeteach/alice.key \
         --reason "misses kids"
     rangeteach models halt --channel site-a --key ~/.rangeteach/alice.key --reason "r7 bumps"
+
+``rangeteach status --connect tcp/10.0.0.1:7447`` asks every live edge and trainer on
+``rt/status/**`` (every replier's answer) and prints the fleet as a table.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -28,15 +32,18 @@ import orjson
 import zenoh
 
 from common.atomicfile import write_new
+from common.wire import keys
 from common.wire.acl import access_control
 from common.wire.bus import TlsSettings, ZenohSettings, open_session, router_config
 from common.wire.control import sign_request
 from common.wire.messages import (
     MUTATIONS,
     AuditEntry,
+    MessageError,
     RegistryReply,
     RegistryRequest,
     RolloutSummary,
+    ServiceStatus,
     VersionSummary,
 )
 from common.wire.pki import CA_CERT, ROLES, init_ca, issue, party_files
@@ -206,6 +213,121 @@ def _run(args: argparse.Namespace) -> int:
         print(orjson.dumps(orjson.loads(reply.encode()), option=orjson.OPT_INDENT_2).decode())
     else:
         print(format_reply(reply, args.registry_op, args.version))
+    return 0
+
+
+# ---------------------------------------------------------------- status
+
+ROLE_ORDER = {"trainer": 0, "edge": 1}
+# What a row shows of each role: (rate counter, its unit, acked, queue waiting).
+ROW_COUNTERS = {
+    "edge": ("scans_detected", "scans/s", "keyframes_acked", "outbox_pending"),
+    "trainer": ("frames_spooled", "frames/s", "frames_acked", "inbox_frames"),
+}
+
+
+def query_status(session: zenoh.Session, timeout_s: float) -> tuple[list[ServiceStatus], list[str]]:
+    """Every live service's status (every replier's: no consolidation) and what could not
+    be read. A reply counts only if its key names the service its body claims to be."""
+    statuses: list[ServiceStatus] = []
+    unreadable: list[str] = []
+    replies = session.get(
+        keys.ALL_STATUS,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout_s,
+    )
+    for reply in replies:
+        sample = reply.ok
+        if sample is None:
+            unreadable.append("an error reply")
+            continue
+        key = str(sample.key_expr)
+        try:
+            role, name = keys.service_of_status(key)
+            status = ServiceStatus.decode(sample.payload.to_bytes())
+            if (status.role, status.name) != (role, name):
+                raise MessageError(f"claims to be {status.role} {status.name}")
+        except (ValueError, MessageError) as err:
+            unreadable.append(f"{_printable(key)}: {_printable(str(err))}")
+            continue
+        statuses.append(status)
+    return statuses, unreadable
+
+
+def format_status(statuses: list[ServiceStatus]) -> str:
+    """The fleet as a table, trainers first, and each unhealthy service's problems."""
+    ordered = sorted(statuses, key=lambda s: (ROLE_ORDER[s.role], s.name))
+    header = (
+        f"{'role':<8} {'name':<20} {'health':<7} {'uptime':>9}  {'versions':<24} "
+        f"{'rate':>16} {'acked':>7} {'queue':>6} {'drops':>6} {'refusals':>8}"
+    )
+    lines = [header]
+    for s in ordered:
+        rate_key, unit, acked, queue = ROW_COUNTERS[s.role]
+        c = s.counters
+        rate = c.get(rate_key, 0.0) / s.uptime_s if s.uptime_s > 0 else 0.0
+        versions = ", ".join(
+            f"{channel}:{'-' if v is None else v}" for channel, v in sorted(s.versions.items())
+        )
+        lines.append(
+            f"{s.role:<8} {s.name:<20} {'ok' if s.healthy else 'FAIL':<7} "
+            f"{_duration(s.uptime_s):>9}  {versions[:24]:<24} {f'{rate:.2f} {unit}':>16} "
+            f"{_count(c.get(acked)):>7} {_count(c.get(queue)):>6} {_count(c.get('drops')):>6} "
+            f"{_count(c.get('refusals')):>8}"
+        )
+    for s in ordered:
+        lines += [f"{s.role} {s.name}: {_printable(p)}" for p in s.problems]
+    return "\n".join(lines)
+
+
+def _duration(seconds: float) -> str:
+    whole = int(seconds)
+    hours, rest = divmod(whole, 3600)
+    return f"{hours}:{rest // 60:02d}:{rest % 60:02d}"
+
+
+def _count(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f}"
+
+
+def _printable(text: str) -> str:
+    """``text`` without control characters: a reply must not drive the terminal."""
+    return "".join(ch if ch.isprintable() else "?" for ch in text)
+
+
+def register_status(subparsers: Any) -> None:
+    """``rangeteach status``: every live service's stats over Zenoh, as a table."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "status", help="ask every live edge and trainer for its status (a Zenoh query)"
+    )
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--connect", metavar="ENDPOINT", help="e.g. tcp/10.0.0.1:7447")
+    where.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 file")
+    parser.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for replies")
+    parser.add_argument("--json", action="store_true", help="print the replies as JSON")
+    parser.set_defaults(run=_status)
+
+
+def _status(args: argparse.Namespace) -> int:
+    try:
+        session = open_session(zenoh_settings(args.connect, args.zenoh_config))
+    except zenoh.ZError as err:
+        raise ConnectionError(f"cannot join zenoh: {err}") from err
+    with session:
+        statuses, unreadable = query_status(session, args.timeout)
+    for problem in unreadable:
+        print(f"unreadable status reply: {problem}", file=sys.stderr)
+    if not statuses:
+        print(
+            f"no service answered on {keys.ALL_STATUS} within {args.timeout:g} s", file=sys.stderr
+        )
+        return 1
+    if args.json:
+        replies = [orjson.loads(s.encode()) for s in statuses]
+        print(orjson.dumps(replies, option=orjson.OPT_INDENT_2).decode())
+    else:
+        print(format_status(statuses))
     return 0
 
 

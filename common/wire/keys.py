@@ -16,6 +16,8 @@ Tree (``{robot}``, ``{camera}``, ``{channel}``, ``{name}`` are checked names)::
     rt/alive/robots/{robot}              liveliness token of an edge
     rt/alive/trainers/{name}             liveliness token of a trainer
     rt/sim/{robot}/truth                 SimTruthMsg, the simulated robot's ground truth
+    rt/status/robots/{robot}             queryable of an edge, ServiceStatus (rangeteach status)
+    rt/status/trainers/{name}            queryable of a trainer, ServiceStatus
 
 A ROS 2 robot's topics over rmw_zenoh (``ros2_*`` below; ``../shared/notes/ros2.md``)::
 
@@ -38,6 +40,7 @@ _ROBOTS = f"{ROOT}/robots"
 _MODELS = f"{ROOT}/models"
 _ALIVE = f"{ROOT}/alive"
 _SIM = f"{ROOT}/sim"
+_STATUS = f"{ROOT}/status"
 
 # Whole subtrees, for a router's access control (common.wire.acl).
 ALL_ROBOTS = f"{_ROBOTS}/**"
@@ -54,6 +57,7 @@ ALL_ALIVE = f"{_ALIVE}/**"
 ALL_ALIVE_ROBOTS = f"{_ALIVE}/robots/*"
 ALL_ALIVE_TRAINERS = f"{_ALIVE}/trainers/*"
 ALL_SIM_TRUTH = f"{_SIM}/*/truth"
+ALL_STATUS = f"{_STATUS}/**"
 
 
 def robot_subtree(robot: str) -> str:
@@ -155,6 +159,25 @@ def robot_of_alive(key: str) -> str:
 
 def alive_trainer(name: str) -> str:
     return f"{_ALIVE}/trainers/{check_name(name, 'trainer')}"
+
+
+def status_robot(robot: str) -> str:
+    """Where an edge answers ``rangeteach status``."""
+    return f"{_STATUS}/robots/{check_name(robot, 'robot')}"
+
+
+def status_trainer(name: str) -> str:
+    """Where a trainer answers ``rangeteach status``."""
+    return f"{_STATUS}/trainers/{check_name(name, 'trainer')}"
+
+
+def service_of_status(key: str) -> tuple[str, str]:
+    """``("edge", robot)`` or ``("trainer", name)`` of a status key; ValueError otherwise."""
+    parts = str(key).split("/")
+    roles = {"robots": "edge", "trainers": "trainer"}
+    if len(parts) != 4 or "/".join(parts[:2]) != _STATUS or parts[2] not in roles:
+        raise ValueError(f"{key!r} is not a status key ({_STATUS}/robots|trainers/{{name}})")
+    return roles[parts[2]], check_name(parts[3], parts[2][:-1])
 
 
 def _robot(robot: str) -> str:

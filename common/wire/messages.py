@@ -813,6 +813,11 @@ _EVENT_KINDS_V2 = _EVENT_KINDS_V1 | {
     "probation_refused",
     "rolled_back_collapse",
 }
+# What a robot reports when it will not run a version (the trainer marks them in the audit
+# log, a staged rollout counts them as failures, the edge's metrics count them).
+REFUSAL_KINDS: frozenset[EventKind] = frozenset(
+    {"probation_refused", "refused", "fallback", "rolled_back_collapse"}
+)
 MAX_FIGURES = 32
 FigureName = Annotated[str, StringConstraints(min_length=1, max_length=64)]
 
@@ -883,6 +888,56 @@ class RoundProgress(_JsonMessage):
     @property
     def finished(self) -> bool:
         return self.phase in ROUND_OUTCOMES
+
+
+# ---------------------------------------------------------------- status
+
+ServiceRole = Literal["edge", "trainer"]
+MAX_STATUS_BYTES = 64 * 1024
+MAX_STATUS_CHANNELS = 64
+MAX_STATUS_COUNTERS = 64
+MAX_STATUS_PROBLEMS = 8
+ServiceName = Annotated[str, _name("service")]
+StatusText = Annotated[str, AfterValidator(lambda text: text[:200])]
+
+
+@pydantic_dataclass(frozen=True, config=_STRICT_JSON)
+class ServiceStatus(_JsonMessage):
+    """A service -> whoever asks ``rt/status/...`` (``rangeteach status``): what it runs,
+    its health and a few counters.
+
+    Unauthenticated and for display only: no receiver acts on it. ``versions``: the edge's
+    channel and the version it runs (None: none yet), a trainer's channels and their active
+    versions. ``counters`` by name (``EdgeStats``' and the trainer's stats' names), since
+    the service started ``uptime_s`` ago. Every part is bounded, and so is the whole
+    (``MAX_STATUS_BYTES``), so a reply can neither flood the asker nor its terminal.
+    """
+
+    ENCODING: ClassVar[str] = _encoding(_JSON, "ServiceStatus")
+
+    role: ServiceRole
+    name: ServiceName
+    stamp_ns: Stamp
+    uptime_s: Annotated[FiniteFloat, Field(ge=0.0)]
+    healthy: bool
+    problems: Annotated[tuple[StatusText, ...], Field(max_length=MAX_STATUS_PROBLEMS)] = ()
+    versions: Annotated[
+        Mapping[ChannelName, Version | None], Field(max_length=MAX_STATUS_CHANNELS)
+    ] = dataclasses.field(default_factory=dict)
+    counters: Annotated[Mapping[FigureName, FiniteFloat], Field(max_length=MAX_STATUS_COUNTERS)] = (
+        dataclasses.field(default_factory=dict)
+    )
+
+    def encode(self) -> bytes:
+        data = super().encode()
+        _check_size("ServiceStatus", len(data), MAX_STATUS_BYTES)
+        return data
+
+    @classmethod
+    def decode(cls, data: bytes) -> Self:
+        with _decoding(cls.__name__):
+            _check_size("ServiceStatus", len(_as_bytes(data)), MAX_STATUS_BYTES)
+        return super().decode(data)
 
 
 # ---------------------------------------------------------------- weights

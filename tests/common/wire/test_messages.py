@@ -25,6 +25,8 @@ from common.wire.messages import (
     MAX_CHAIN_LINKS,
     MAX_MANIFEST_BYTES,
     MAX_SIGNED_BODY_BYTES,
+    MAX_STATUS_BYTES,
+    MAX_STATUS_COUNTERS,
     MAX_WEIGHTS_BYTES,
     Announce,
     AuditEntry,
@@ -43,6 +45,7 @@ from common.wire.messages import (
     RolloutSummary,
     RoundProgress,
     ScanMsg,
+    ServiceStatus,
     SignedMessage,
     SimTruthMsg,
     StagedVersion,
@@ -400,7 +403,42 @@ def control_messages() -> list[object]:
         RegistryReply("site-a", 2, {}, [summary(2)], None, {"format_version": 1, "x": [1.5]}),
         RegistryReply("site-a", 2, {}, [summary(2)], [audit, stage], staged=rollout_summary()),
         RegistryError("unknown version 9 on channel site-a"),
+        edge_status(),
+        ServiceStatus("trainer", "gpu0", 9, 0.0, False, ("thread trainer-ingest died: OSError",)),
     ]
+
+
+def edge_status() -> ServiceStatus:
+    return ServiceStatus(
+        role="edge",
+        name="r1",
+        stamp_ns=10**18,
+        uptime_s=12.5,
+        healthy=True,
+        versions={"site-a": 3, "other": None},
+        counters={"scans_detected": 150.0, "outbox_pending": 2.0, "detector_ms_p50": 1.25},
+    )
+
+
+def test_a_service_status_is_bounded_in_every_part_and_as_a_whole() -> None:
+    valid = orjson.loads(edge_status().encode())
+    too_many = {f"c{i}": 1.0 for i in range(MAX_STATUS_COUNTERS + 1)}
+    for bad, reason in (
+        ({"counters": too_many}, "counters"),
+        ({"counters": {"x": "NaN"}}, "counters"),
+        ({"problems": ["p"] * 9}, "problems"),
+        ({"versions": {"a/*": 1}}, "versions"),
+        ({"name": "r1/*"}, "name"),
+        ({"role": "router"}, "role"),
+        ({"uptime_s": -1.0}, "uptime_s"),
+    ):
+        with pytest.raises(MessageError, match=reason):
+            ServiceStatus.decode(orjson.dumps({**valid, **bad}))
+    with pytest.raises(MessageError, match="exceeds the limit"):
+        ServiceStatus.decode(orjson.dumps(valid) + b" " * MAX_STATUS_BYTES)
+    # A long problem is cut, not refused: a long exception text still reports the failure.
+    long = dataclasses.replace(edge_status(), healthy=False, problems=("x" * 5000,))
+    assert ServiceStatus.decode(long.encode()).problems == ("x" * 200,)
 
 
 @pytest.mark.parametrize("message", control_messages(), ids=lambda m: type(m).__name__)

@@ -138,6 +138,31 @@ def test_each_party_reaches_what_its_role_allows_and_nothing_more(site: Site) ->
         assert list(r1.get(registry, timeout=2.0)) == []  # robots never reach the registry
 
 
+def test_each_service_answers_status_on_its_own_key_and_only_operators_ask(site: Site) -> None:
+    with (
+        bus.open_session(site.settings("trainer", "gpu0")) as trainer,
+        bus.open_session(site.settings("operator", "al")) as operator,
+        bus.open_session(site.settings("robot", "r1")) as r1,
+    ):
+        mine, theirs = keys.status_robot("r1"), keys.status_trainer("gpu0")
+        trainer.declare_queryable(theirs, lambda q: q.reply(theirs, b"trainer"))
+        r1.declare_queryable(mine, lambda q: q.reply(mine, b"robot"))
+        r1.declare_queryable(theirs, lambda q: q.reply(theirs, b"rogue"))  # speaks for gpu0
+
+        def answers() -> list[tuple[str, bytes]]:
+            replies = operator.get(
+                keys.ALL_STATUS, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0
+            )
+            return sorted(
+                (str(r.ok.key_expr), r.ok.payload.to_bytes()) for r in replies if r.ok is not None
+            )
+
+        assert wait_until(lambda: answers() == [(mine, b"robot"), (theirs, b"trainer")], 10.0)
+        # A robot cannot ask: it hears only its own session's queryables, never the router's.
+        heard = [r.ok.payload.to_bytes() for r in r1.get(keys.ALL_STATUS, timeout=2.0) if r.ok]
+        assert sorted(heard) == [b"robot", b"rogue"]
+
+
 def test_a_certificate_of_another_ca_is_not_let_in(site: Site, tmp_path: Path) -> None:
     init_ca(tmp_path, "elsewhere")
     issue(tmp_path, "robot", "r1")

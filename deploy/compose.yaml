@@ -49,6 +49,11 @@ services:
       - keys:/var/lib/rangeteach/keys:ro
       - trainer:/var/lib/rangeteach/trainer
     restart: on-failure
+    healthcheck:   # /healthz of deploy/trainer.yaml's metrics (loopback, inside the container)
+      test: ["CMD", "/opt/rangeteach/bin/python", "-c",
+             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9465/healthz')"]
+      interval: 30s
+      start_period: 120s
     # deploy:
     #   resources:
     #     reservations:
@@ -77,6 +82,11 @@ services:
       - keys:/var/lib/rangeteach/keys:ro
       - robot:/var/lib/rangeteach/edge
     restart: on-failure
+    healthcheck:   # /healthz of deploy/edge.yaml's metrics
+      test: ["CMD", "/opt/rangeteach/bin/python", "-c",
+             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9464/healthz')"]
+      interval: 30s
+      start_period: 60s
 
 volumes:
   keys:

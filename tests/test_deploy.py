@@ -197,6 +197,8 @@ def test_the_compose_files_services_take_their_commands_and_mounts() -> None:
             config = service_config(program, argv, service.get("environment", {}))
         assert config.zenoh.connect == ("tcp/router:7447",)
         assert config.zenoh.config_file == Path("deploy/zenoh-client.json5")
+        [probe] = [a for a in service["healthcheck"]["test"] if "healthz" in a]
+        assert f"http://{config.metrics.listen}/healthz" in probe  # where it serves
     for service in services.values():
         for volume in service.get("volumes", []):
             source = volume.split(":")[0]

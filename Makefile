@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint imports typecheck pytest faults fuzz bench-fleet bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe experiment-small clean
+.PHONY: demo test lint imports typecheck pytest faults fuzz locks bench-fleet bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,18 @@ faults: $(STAMP)
 fuzz: $(STAMP)
 	RANGETEACH_FUZZ_EXAMPLES=20000 $(BIN)/pytest -W error -p no:logging tests/common/wire/test_fuzz.py \
 		--hypothesis-show-statistics -q
+
+# Hashed lock files per role (uv pip compile, from PyPI): the edge's for every platform
+# without torch (a robot installs torch's CPU build from torch's index first), the
+# trainer's for x86_64 Linux with torch's CUDA build at the pin above.
+LOCK := $(BIN)/uv pip compile pyproject.toml --python-version 3.11 --generate-hashes \
+	--custom-compile-command "make locks"
+locks: $(STAMP)
+	$(BIN)/python -m pip install -q uv
+	$(LOCK) --extra edge --extra onnx --universal --override deploy/locks/without-torch.txt \
+		-o deploy/locks/edge.txt
+	$(LOCK) --extra trainer --extra onnx --python-platform x86_64-unknown-linux-gnu \
+		--constraint deploy/locks/torch.txt -o deploy/locks/trainer.txt
 
 bench-fleet: $(STAMP)
 	$(BIN)/python -m bench.fleet_load --robots 1 2 4 8 16 --seconds 20

@@ -9,12 +9,15 @@ import re
 import shlex
 import shutil
 import subprocess
+import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
 
 from common.config import load_config
 from edge import main as edge_main
@@ -153,9 +156,11 @@ def test_a_container_recipe_copies_what_exists_and_pins_torch_as_the_makefile(
     assert copied and all((REPO / source).exists() for source in copied), copied
     ignored = (REPO / ".dockerignore").read_text().split()
     assert ".venv" in ignored and ".git" in ignored  # the context stays the sources
-    assert f"ARG TORCH_VERSION={makefile_torch_pin()}" in text
     role = "edge" if "edge-agent" in text else "trainer"
-    assert f'".[{role},onnx]"' in text  # the role's own extra, nothing more
+    assert f'--no-deps ".[{role},onnx]"' in text  # the role's own extra, nothing more
+    assert f"--require-hashes -r deploy/locks/{role}.txt" in text  # what it depends on
+    if role == "edge":  # torch from its CPU index, at the Makefile's pin
+        assert f"ARG TORCH_VERSION={makefile_torch_pin()}" in text
     [entrypoint] = [args for op, args in instructions if op == "ENTRYPOINT"]
     [program] = yaml.safe_load(entrypoint)
     assert Path(program).name in {"edge-agent", "trainer-service"}
@@ -204,3 +209,46 @@ def test_the_compose_files_services_take_their_commands_and_mounts() -> None:
             source = volume.split(":")[0]
             if source.startswith("."):
                 assert (DEPLOY / source).is_file(), source
+
+
+def locked_pins(lock: Path) -> dict[str, tuple[str, str]]:
+    """name -> (version, marker) of each package a uv lock file pins, hashes checked."""
+    pins: dict[str, tuple[str, str]] = {}
+    for block in re.split(r"\n(?=[A-Za-z0-9])", lock.read_text()):
+        head = block.split("\\")[0].strip()
+        if head.startswith("#") or "==" not in head:
+            continue
+        assert "--hash=sha256:" in block, head  # pip install --require-hashes takes it
+        requirement = Requirement(head)
+        [(_, version)] = [(s.operator, s.version) for s in requirement.specifier]
+        pins[canonicalize_name(requirement.name)] = (version, str(requirement.marker or ""))
+    return pins
+
+
+def role_requirements(extras: tuple[str, ...]) -> list[Requirement]:
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    wanted = [*project["dependencies"]]
+    for extra in extras:
+        wanted += project["optional-dependencies"][extra]
+    return [Requirement(r) for r in wanted]
+
+
+@pytest.mark.parametrize("role", ["edge", "trainer"])
+def test_a_roles_lock_pins_what_pyproject_asks_and_torch_as_the_makefile(role: str) -> None:
+    pins = locked_pins(DEPLOY / "locks" / f"{role}.txt")
+    for requirement in role_requirements((role, "onnx")):
+        name = canonicalize_name(requirement.name)
+        version, marker = pins[name]
+        if name == "torch":
+            continue
+        assert requirement.specifier.contains(version), (name, version, requirement)
+        assert marker == "" or "never" not in marker, name
+    torch_version, torch_marker = pins["torch"]
+    if role == "edge":  # installed from torch's CPU index, outside the lock
+        assert torch_marker == 'sys_platform == "never"'
+        assert not {"matplotlib", "tqdm", "motmetrics", "pandas"} & set(pins)
+    else:
+        assert (torch_version, torch_marker) == (makefile_torch_pin(), "")
+    assert (DEPLOY / "locks" / "torch.txt").read_text().split()[
+        -1
+    ] == f"torch=={makefile_torch_pin()}"

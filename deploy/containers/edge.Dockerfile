@@ -25,9 +25,11 @@ COPY experiments experiments
 COPY demo demo
 COPY deploy deploy
 COPY models /opt/rangeteach/models
+# torch from its CPU index, then every other package pinned and hashed (make locks).
 RUN /opt/rangeteach/bin/pip install --no-cache-dir --index-url "${TORCH_INDEX}" \
         "torch==${TORCH_VERSION}" \
-    && /opt/rangeteach/bin/pip install --no-cache-dir ".[edge,onnx]"
+    && /opt/rangeteach/bin/pip install --no-cache-dir --require-hashes -r deploy/locks/edge.txt \
+    && /opt/rangeteach/bin/pip install --no-cache-dir --no-deps ".[edge,onnx]"
 
 ENV RANGETEACH_EDGE_CACHE_DIR=/var/lib/rangeteach/edge/models \
     RANGETEACH_EDGE_LOG__DIRECTORY=/var/lib/rangeteach/edge/logs \

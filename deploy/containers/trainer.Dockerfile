@@ -4,9 +4,6 @@
 #   docker build -f deploy/containers/trainer.Dockerfile -t rangeteach-trainer .
 FROM python:3.11-slim-bookworm
 
-# The same pin as the Makefile's: a CUDA build here, a CPU one where the registry has that.
-ARG TORCH_VERSION=2.13.0
-
 # Named volumes mounted on these directories start with their owner: the service's user.
 RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/rangeteach rangeteach \
     && mkdir -p /var/lib/rangeteach/keys /var/lib/rangeteach/trainer /var/lib/rangeteach/cache \
@@ -22,8 +19,9 @@ COPY experiments experiments
 COPY demo demo
 COPY deploy deploy
 COPY models /opt/rangeteach/models
-RUN /opt/rangeteach/bin/pip install --no-cache-dir "torch==${TORCH_VERSION}" \
-    && /opt/rangeteach/bin/pip install --no-cache-dir ".[trainer,onnx]"
+# Every package pinned and hashed (make locks), torch at the Makefile's pin (its CUDA build).
+RUN /opt/rangeteach/bin/pip install --no-cache-dir --require-hashes -r deploy/locks/trainer.txt \
+    && /opt/rangeteach/bin/pip install --no-cache-dir --no-deps ".[trainer,onnx]"
 
 ENV RANGETEACH_TRAINER_DATA_DIR=/var/lib/rangeteach/trainer \
     RANGETEACH_TRAINER_INIT_MODEL=/opt/rangeteach/models/drow3-drow-like/model \

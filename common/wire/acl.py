@@ -18,13 +18,25 @@ builds the rules from the fleet's names, one set per party, with every key expre
 
 "Ingress" is what a party sends the router, "egress" what the router passes on to it (a
 robot receives announcements, acks and replies; the declarations it needs to know whom it
-talks to). A robot's ROS 2 topics stay on the robot: this router carries rangeteach's keys
-only.
+talks to).
+
+Routers in a chain (robots on a site router, the trainers and remote operators on a cloud
+router, the site router connected to the cloud one): the link from another router is the
+subject of that router's certificate (``router.cloud``, ``router.site-a``), and it is
+granted exactly the rules of the parties it speaks for (``via``): the site router lets the
+cloud link do what its trainers and operators may, the cloud router lets a site's link do
+what that site's robots may. So one site's router cannot speak for another site's robots,
+and each robot is still held to its own keys by the router it connects to. A router link
+is also told of every subscription here (``router_rules``): a trainer's subscription of
+all robots' frames must reach the site router for r1's frames to be sent up, and a
+declaration carries no data.
+
+A robot's ROS 2 topics stay on the robot: the routers carry rangeteach's keys only.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 from common.wire import keys
@@ -127,27 +139,60 @@ def operator_rules(operator: str) -> list[dict[str, Any]]:
     ]
 
 
+Party = tuple[Role, str]  # ("robot", "r7")
+
+
+def party_rules(role: Role, name: str) -> list[dict[str, Any]]:
+    """What a party of ``role`` may do (a router only through the parties it speaks for)."""
+    if role == "robot":
+        return robot_rules(name)
+    if role == "trainer":
+        return trainer_rules(name)
+    if role == "operator":
+        return operator_rules(name)
+    raise ValueError(f"a {role} has no rules of its own: give the parties it speaks for")
+
+
+def router_rules(router: str) -> list[dict[str, Any]]:
+    """What another router's link is told beyond its parties' rules: this router's
+    subscriptions, so that it forwards what they match (data stays under the parties')."""
+    interests = [f"{keys.ROOT}/**"]
+    return [_rule(f"router-{router}-told", ["declare_subscriber"], "egress", interests)]
+
+
 def access_control(
-    robots: Sequence[str], trainers: Sequence[str], operators: Sequence[str]
+    robots: Sequence[str],
+    trainers: Sequence[str],
+    operators: Sequence[str],
+    via: Mapping[str, Sequence[Party]] | None = None,
 ) -> dict[str, Any]:
-    """Zenoh's ``access_control`` section for a router of this fleet (deny by default)."""
-    parties: list[tuple[Role, str, list[dict[str, Any]]]] = [
-        *(("robot", r, robot_rules(r)) for r in robots),
-        *(("trainer", t, trainer_rules(t)) for t in trainers),
-        *(("operator", o, operator_rules(o)) for o in operators),
+    """Zenoh's ``access_control`` section for a router of this fleet (deny by default):
+    the parties that connect to it, and ``via``: each other router whose link speaks for
+    the parties behind it."""
+    direct: list[Party] = [
+        *(("robot", r) for r in robots),
+        *(("trainer", t) for t in trainers),
+        *(("operator", o) for o in operators),
     ]
-    rules: list[dict[str, Any]] = []
+    speakers: list[tuple[Role, str, list[Party]]] = [
+        *((role, name, [(role, name)]) for role, name in direct),
+        *(("router", router, list(behind)) for router, behind in (via or {}).items()),
+    ]
+    rules: dict[str, dict[str, Any]] = {}  # by id: a party behind a router and also direct
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    for role, name, granted in parties:
+    for role, name, parties in speakers:
+        granted = [rule for party in parties for rule in party_rules(*party)]
+        if role == "router":
+            granted += router_rules(name)
+        rules.update((rule["id"], rule) for rule in granted)
         subject = f"{role}-{name}"
-        rules.extend(granted)
         subjects.append({"id": subject, "cert_common_names": [common_name(role, name)]})
         policies.append({"rules": [r["id"] for r in granted], "subjects": [subject]})
     return {
         "enabled": True,
         "default_permission": "deny",
-        "rules": rules,
+        "rules": list(rules.values()),
         "subjects": subjects,
         "policies": policies,
     }

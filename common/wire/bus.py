@@ -88,13 +88,18 @@ def tls_section(tls: TlsSettings) -> dict[str, object]:
 
 
 def router_config(
-    listen: Sequence[str], tls: TlsSettings, access_control: Mapping[str, object]
+    listen: Sequence[str],
+    tls: TlsSettings,
+    access_control: Mapping[str, object],
+    connect: Sequence[str] = (),
 ) -> dict[str, object]:
     """A whole router config (``zenohd -c``): TLS only, mutual, no scouting, and the fleet's
-    access control (``common.wire.acl``)."""
+    access control (``common.wire.acl``); ``connect``: the routers it links to (a site
+    router's cloud router), which it retries in the background."""
     return {
         "mode": "router",
         "listen": {"endpoints": list(listen)},
+        **({"connect": {"endpoints": list(connect)}} if connect else {}),
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"link": {"tls": tls_section(tls)}},
         "access_control": dict(access_control),

@@ -33,7 +33,7 @@ import zenoh
 
 from common.atomicfile import write_new
 from common.wire import keys
-from common.wire.acl import access_control
+from common.wire.acl import Party, access_control
 from common.wire.bus import TlsSettings, ZenohSettings, open_session, router_config
 from common.wire.control import sign_request
 from common.wire.messages import (
@@ -362,7 +362,21 @@ def register_pki(subparsers: Any) -> None:
     router.add_argument("--name", required=True, help="the router's certificate name")
     router.add_argument("--listen", nargs="+", required=True, help="e.g. tls/0.0.0.0:7447")
     for role in ("robots", "trainers", "operators"):
-        router.add_argument(f"--{role}", nargs="*", default=(), help=f"the fleet's {role}")
+        router.add_argument(
+            f"--{role}", nargs="*", default=(), help=f"the {role} that connect to this router"
+        )
+    router.add_argument(
+        "--connect", nargs="+", default=(), help="routers to link to, e.g. tls/cloud:7447"
+    )
+    router.add_argument(
+        "--via",
+        action="append",
+        type=via_party,
+        default=[],
+        metavar="ROUTER=ROLE.NAME,...",
+        help="another router's link and the parties it speaks for (repeat): on a site router "
+        "the cloud router's trainers and operators, on the cloud router a site's robots",
+    )
     router.add_argument("--out", type=Path, required=True, help="the JSON5 file for zenohd -c")
     router.set_defaults(run=_pki_router_config)
 
@@ -379,11 +393,27 @@ def _pki_issue(args: argparse.Namespace) -> int:
     return 0
 
 
+def via_party(text: str) -> tuple[str, list[Party]]:
+    """``cloud=trainer.gpu0,operator.al`` -> ("cloud", [("trainer", "gpu0"), ...])."""
+    router, sep, listed = text.partition("=")
+    if not sep or not router or not listed:
+        raise argparse.ArgumentTypeError(f"{text!r}: use ROUTER=ROLE.NAME[,ROLE.NAME...]")
+    parties: list[Party] = []
+    for item in listed.split(","):
+        role, dot, name = item.strip().partition(".")
+        if not dot or role not in ("robot", "trainer", "operator") or not name:
+            raise argparse.ArgumentTypeError(
+                f"{item!r}: a party is robot.NAME, trainer.NAME or operator.NAME"
+            )
+        parties.append((role, name))  # type: ignore[arg-type]  # checked just above
+    return router, parties
+
+
 def _pki_router_config(args: argparse.Namespace) -> int:
     certificate, key = party_files(args.dir, "router", args.name)
     tls = TlsSettings(root_ca=args.dir / CA_CERT, certificate=certificate, private_key=key)
-    rules = access_control(args.robots, args.trainers, args.operators)
-    config = router_config(args.listen, tls, rules)
+    rules = access_control(args.robots, args.trainers, args.operators, dict(args.via))
+    config = router_config(args.listen, tls, rules, connect=args.connect)
     write_new(args.out, json.dumps(config, indent=2).encode() + b"\n", 0o644)
     print(f"wrote {args.out}: zenohd -c {args.out}")
     return 0

@@ -181,6 +181,71 @@ def test_the_deploy_tls_configs_are_what_the_commands_make_and_load() -> None:
     fleet = access_control(["r1", "r2"], ["gpu0"], ["alice"])
     expected = router_config(["tls/0.0.0.0:7447"], tls, fleet)
     assert json.loads((deploy / "zenoh-router-tls.json5").read_text()) == expected
+    cloud_tls = TlsSettings(
+        root_ca=Path("var/pki/ca.pem"),
+        certificate=Path("var/pki/router.cloud.pem"),
+        private_key=Path("var/pki/router.cloud.key"),
+    )
+    site_a = [("robot", "r1"), ("robot", "r2")]
+    cloud = access_control([], ["gpu0"], ["alice"], {"site-a": site_a})  # type: ignore[dict-item]
+    expected = router_config(["tls/0.0.0.0:7447"], cloud_tls, cloud)
+    assert json.loads((deploy / "zenoh-router-cloud-tls.json5").read_text()) == expected
     client = zenoh.Config.from_file(str(deploy / "zenoh-client-tls.json5"))
     assert json.loads(client.get_json("transport/link/tls/enable_mtls")) is True
     assert "ROUTER_HOST" in client.get_json("connect/endpoints")
+
+
+def router_json5(pki: Path, name: str, listen: str, *fleet: str) -> Path:
+    """``rangeteach pki router-config`` for router ``name`` (its certificate issued here)."""
+    issue(pki, "router", name, hosts=("127.0.0.1",))
+    out = pki / f"{name}.json5"
+    argv = ["pki", "router-config", "--dir", str(pki), "--name", name, "--listen", listen]
+    assert main([*argv, *fleet, "--out", str(out)]) == 0
+    return out
+
+
+def test_a_site_router_links_to_a_cloud_router_that_lets_each_site_speak_for_its_robots(
+    tmp_path: Path,
+) -> None:
+    pki = tmp_path / "pki"
+    init_ca(pki, "fleet")
+    for role, name in (("trainer", "gpu0"), ("robot", "r1"), ("router", "site-b")):
+        issue(pki, role, name)  # type: ignore[arg-type]
+    cloud_at, site_at = (endpoint(free_port()).replace("tcp/", "tls/") for _ in range(2))
+    cloud = router_json5(
+        pki, "cloud", cloud_at, "--trainers", "gpu0",
+        "--via", "site-a=robot.r1", "--via", "site-b=robot.r3",
+    )  # fmt: skip
+    site_a = router_json5(
+        pki, "site-a", site_at, "--robots", "r1",
+        "--via", "cloud=trainer.gpu0", "--connect", cloud_at,
+    )  # fmt: skip
+    at_cloud, at_site = Site(pki, cloud_at), Site(pki, site_at)
+    heard, robot_heard = Heard(), Heard()
+    announce, weights = keys.model_announce(CHANNEL), keys.model_weights(CHANNEL, 1)
+    own, other_site = keys.robot_frames("r1"), keys.robot_frames("r3")
+    with (
+        zenoh.open(zenoh.Config.from_file(str(cloud))),
+        zenoh.open(zenoh.Config.from_file(str(site_a))),
+        bus.open_session(at_cloud.settings("trainer", "gpu0")) as trainer,
+        bus.open_session(at_site.settings("robot", "r1")) as r1,
+        # A site router that went rogue, on the cloud router with its own certificate.
+        bus.open_session(at_cloud.settings("router", "site-b")) as rogue,
+    ):
+        trainer.declare_subscriber(keys.ALL_FRAMES, heard.on_sample)
+        trainer.declare_queryable(weights, lambda q: q.reply(weights, b"genuine"))
+        r1.declare_subscriber(keys.ALL_ANNOUNCES, robot_heard.on_sample)
+
+        def linked() -> bool:
+            r1.put(own, b"frame")
+            trainer.put(announce, b"state")
+            rogue.put(other_site, b"its own robot's")
+            return heard.has(own) and robot_heard.has(announce) and heard.has(other_site)
+
+        assert wait_until(linked, 20.0)  # robot -> site -> cloud -> trainer, and back
+        answers = [r.ok.payload.to_bytes() for r in r1.get(weights, timeout=5.0) if r.ok]
+        assert answers == [b"genuine"]
+        rogue.put(own, b"forged by site-b")  # site-b speaks for r3 only
+        rogue.put(other_site, b"after")
+        assert wait_until(lambda: heard.has(other_site, b"after"), 5.0)
+        assert not heard.has(own, b"forged by site-b")

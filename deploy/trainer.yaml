@@ -2,8 +2,8 @@
 # trainer/service_config.py (TrainerServiceConfig) and trainer/rounds.py (RoundConfig).
 # Environment variables override this file (RANGETEACH_TRAINER_DEVICE=cuda,
 # RANGETEACH_TRAINER_ROUNDS__MAX_STEPS=200), flags override both.
-name: trainer
-channels: [jrdb-like]
+name: trainer                          # unique in the fleet: its tokens, status key and TLS certificate
+channels: [jrdb-like]                  # this trainer's own: a channel another live trainer serves is refused
 channel_robots: {}                     # channel -> [robots]; a channel not listed takes all of its LiDAR
 data_dir: var/trainer                  # registry/, spool/, logs/, rounds/
 signing_key: var/keys/trainer.key      # create with: trainer-service --generate-key var/keys
@@ -66,6 +66,7 @@ rollout:                               # staged rollout (trainer/rollout.py): of
   halt_failures: 1                     # canaries' refusals or rollbacks of it that halt it (they go back to the active one)
 channel_rollout: {}                    # channel -> its own rollout settings, in place of the above
 announce_interval_s: 2.0
+owner_query_timeout_s: 3.0             # at start, the wait for other trainers' rt/alive/channels/* tokens
 progress_interval_s: 2.0               # RoundProgress on rt/models/{channel}/progress while training
 ack_interval_s: 0.2
 sim_truth: false                       # true only beside `rangeteach sim serve --truth-robot`: never on a real fleet

@@ -904,11 +904,17 @@ class ModelRegistry:
         return sorted(self._channels)
 
     def channel(self, name: str) -> ChannelRegistry:
-        if name not in self._channels:
+        registry = self._channels.get(name)  # one read: release() may swap the dict
+        if registry is None:
             raise RegistryOpError(
                 f"unknown channel {name!r}: this trainer serves {', '.join(self.channels)}"
             )
-        return self._channels[name]
+        return registry
+
+    def release(self, channel: str) -> None:
+        """Stop serving ``channel`` (another trainer owns it: trainer.ownership); its files
+        stay on disk. A new dict, so that threads iterating the old one are unaffected."""
+        self._channels = {name: r for name, r in self._channels.items() if name != channel}
 
     def rollout(self, channel: str) -> RolloutConfig:
         """The channel's staged rollout settings (off unless configured)."""
@@ -1028,6 +1034,7 @@ class ModelRegistry:
             manifest=manifest,
             note=note,
             staged=self._watch.summary(channel, registry, self.rollout(channel)),
+            trainer=self.trainer,
         )
 
 

@@ -11,12 +11,16 @@ training:
   its RoundProgress is put on ``rt/models/{channel}/progress``.
 - announcer: puts every channel's signed Announce at once on any change and every
   ``announce_interval_s`` (heartbeat; a restarted trainer republishes at start).
-- queries: answers announce, weights and registry queries from the inbox.
+- queries: answers announce, weights and registry queries from the inbox. Those queryables
+  and a token ``rt/alive/channels/{channel}/{name}`` are declared only for the channels this
+  trainer serves: those of its config that no other live trainer serves (``trainer.ownership``:
+  refused at start, or yielded to the smaller name when two claimed one at once).
 - the metrics endpoint (``common.metrics_server``, when ``metrics.listen`` is set):
   ``/metrics`` (``trainer.metrics``, read at scrape time) and ``/healthz`` (a dead worker,
   an ingest that stopped turning). The queries thread also answers ``rangeteach status``
   on ``rt/status/trainers/{name}`` with a ``ServiceStatus``.
-- events: reads the robots' ModelEvents and liveliness, marks each refusal (a version a
+- events: settles other trainers' claims on our channels (their tokens), reads the robots'
+  ModelEvents and liveliness, marks each refusal (a version a
   robot refused or rolled back) in its channel's audit log, and promotes or halts a staged
   rollout when its canary robots' health calls for it (``trainer.rollout``). Robots are not
   authenticated yet: a refusal is a mark for the operator and changes nothing that runs,
@@ -39,7 +43,7 @@ import logging
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -93,6 +97,13 @@ from trainer.metrics import (
     trainer_registry,
     trainer_status,
 )
+from trainer.ownership import (
+    ChannelConflictError,
+    ChannelOwnership,
+    conflict_problem,
+    owners_of,
+    refused_at_start,
+)
 from trainer.registry import ChannelRegistry, ModelRegistry, RegistryOpError
 from trainer.rounds import (
     ChannelTrainer,
@@ -114,11 +125,15 @@ _JOIN_TIMEOUT_S = 30.0
 
 
 def open_registry(
-    config: TrainerServiceConfig, *, clock: Callable[[], float] = time.monotonic
+    config: TrainerServiceConfig,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    channels: Sequence[str] | None = None,
 ) -> ModelRegistry:
-    """Every served channel's registry, each seeded from ``init_model`` if it has no
-    version; ValueError (RegistryOpError, SigningKeyError) with the fix if it cannot be.
-    ``clock`` times the canary robots' healthy minutes of staged rollouts."""
+    """The registry of each of ``channels`` (None: every configured one), each seeded from
+    ``init_model`` if it has no version; ValueError (RegistryOpError, SigningKeyError) with
+    the fix if it cannot be. ``clock`` times the canary robots' healthy minutes of staged
+    rollouts."""
     key_path = config.key_path
     if not key_path.exists():
         raise RegistryOpError(
@@ -132,8 +147,9 @@ def open_registry(
         check_rotation_chain(rotations, trusted, key.public_key())
     except AuthError as err:
         raise RegistryOpError(str(err)) from err
-    channels: dict[str, ChannelRegistry] = {}
-    for channel in config.channels:
+    served = config.channels if channels is None else tuple(channels)
+    registries: dict[str, ChannelRegistry] = {}
+    for channel in served:
         registry = ChannelRegistry(config.registry_dir, channel, key, trusted=trusted)
         registry.resign_older()
         if registry.state.active is None:
@@ -143,10 +159,10 @@ def open_registry(
                     f"channel {channel} has no version yet: give --init-model WEIGHTS_DIR"
                 )
             registry.seed(init_model, by=config.name)
-        channels[channel] = registry
-    rollouts = {channel: config.rollout_of(channel) for channel in config.channels}
+        registries[channel] = registry
+    rollouts = {channel: config.rollout_of(channel) for channel in served}
     return ModelRegistry(
-        channels,
+        registries,
         config.name,
         rollouts=rollouts,
         clock=clock,
@@ -203,6 +219,7 @@ class TrainerService:
         )
         self._robot_events: BoundedQueue[tuple[str, bytes]] = BoundedQueue(config.inbox_events)
         self._liveliness: BoundedQueue[tuple[str, bool]] = BoundedQueue(config.inbox_events)
+        self._owner_tokens: BoundedQueue[str] = BoundedQueue(config.inbox_events)
         self._truths_in: BoundedQueue[tuple[str, bytes]] = BoundedQueue(config.inbox_frames)
         self.sim_truth = SimTruthJoin()
         self._lock = threading.Lock()
@@ -218,6 +235,8 @@ class TrainerService:
         self._round_channel: str | None = None
         self._threads: list[threading.Thread] = []
         self._declared: list[Any] = []
+        self._channel_declared: dict[str, list[Any]] = {}  # what serves each channel
+        self._ownership = ChannelOwnership(config.name, config.channels, {})
         self._session: zenoh.Session | None = None
         self._registry: ModelRegistry | None = None
         self._guard = RequestGuard(
@@ -253,22 +272,26 @@ class TrainerService:
         _log.info("trainer-service %s config: %s", config.name, config.model_dump_json())
         self._started, self._started_s = time.monotonic(), time.time()
         self._ingest_turn = time.monotonic()
-        self._registry = open_registry(config, clock=self._clock)
         if not self._robots.trusts_anyone:
             _log.warning("no robot is trusted (robot_keys, unsigned_robots): no keyframe counts")
-        self._spool = Spool(config.spool_dir, config.spool)
-        self._events = RunLog(
-            config.log_dir,
-            config.name,
-            None,
-            max_bytes=config.log.max_bytes,
-            max_seconds=config.log.max_seconds,
-            flush_interval_s=config.log.flush_interval_s,
-        )
-        self._rounds = {channel: self._channel_rounds(channel) for channel in config.channels}
         try:
-            self._metrics = self._open_metrics()  # a port taken is a start that failed
             self._session = open_session(config.zenoh)
+            # Before the registry: a channel another trainer serves is neither seeded nor served.
+            self._ownership = self._claim_channels(self._session)
+            self._registry = open_registry(
+                config, clock=self._clock, channels=self._ownership.served()
+            )
+            self._spool = Spool(config.spool_dir, config.spool)
+            self._events = RunLog(
+                config.log_dir,
+                config.name,
+                None,
+                max_bytes=config.log.max_bytes,
+                max_seconds=config.log.max_seconds,
+                flush_interval_s=config.log.flush_interval_s,
+            )
+            self._rounds = {c: self._channel_rounds(c) for c in self._ownership.served()}
+            self._metrics = self._open_metrics()  # a port taken is a start that failed
             self._declare(self._session)
         except BaseException:
             if self._session is not None:
@@ -280,7 +303,9 @@ class TrainerService:
         identity = session_identity(self._session)
         _log.info("trainer-service %s zenoh identity: %s", config.name, identity)
         self._event("started", {"config": config.model_dump(mode="json"), "zenoh": identity})
-        for channel in config.channels:
+        for channel, other in self._ownership.refused().items():
+            self._event("channel_refused", {"channel": channel, "owner": other})
+        for channel in self._ownership.served():
             self._event("registry", orjson.loads(self.registry.announce(channel).encode()))
         workers: list[tuple[str, Callable[[], None]]] = [
             ("ingest", self._ingest_loop),
@@ -301,6 +326,8 @@ class TrainerService:
         self._stop.set()
         self._wake_rounds.set()
         self._announce_now.set()
+        for channel in list(self._channel_declared):
+            self._undeclare_channel(channel)
         for declared in reversed(self._declared):
             declared.undeclare()
         self._declared.clear()
@@ -366,17 +393,81 @@ class TrainerService:
             session.liveliness().declare_subscriber(
                 keys.ALL_ALIVE_ROBOTS, self._on_robot_liveliness, history=True
             ),
-            session.declare_queryable(keys.ALL_ANNOUNCES, enqueue_query("announce")),
-            session.declare_queryable(keys.ALL_WEIGHTS, enqueue_query("weights")),
-            session.declare_queryable(keys.ALL_REGISTRIES, enqueue_query("registry")),
+            # Other trainers' claims on our channels, those up now included (history).
+            session.liveliness().declare_subscriber(
+                keys.ALL_CHANNEL_OWNERS, self._on_owner_token, history=True
+            ),
             session.declare_queryable(
                 keys.status_trainer(self.config.name), enqueue_query("status")
             ),
-            session.liveliness().declare_token(keys.alive_trainer(self.config.name)),
         ]
+        # Only the owner of a channel answers for it: a query reaches nobody else.
+        for channel in self._ownership.served():
+            self._channel_declared[channel] = [
+                session.declare_queryable(keys.model_announce(channel), enqueue_query("announce")),
+                session.declare_queryable(
+                    keys.model_weights_all(channel), enqueue_query("weights")
+                ),
+                session.declare_queryable(keys.model_registry(channel), enqueue_query("registry")),
+                session.liveliness().declare_token(keys.channel_owner(channel, self.config.name)),
+            ]
+        # Last: an edge that sees it asks for announcements, which must be answered by then.
+        self._declared.append(
+            session.liveliness().declare_token(keys.alive_trainer(self.config.name))
+        )
         if self.config.sim_truth:
             _log.warning("taking the simulator's ground truth from %s", keys.ALL_SIM_TRUTH)
             self._declared.append(session.declare_subscriber(keys.ALL_SIM_TRUTH, self._on_truth))
+
+    # ------------------------------------------------------------ channel ownership
+
+    def _claim_channels(self, session: zenoh.Session) -> ChannelOwnership:
+        """The configured channels no other live trainer serves (``trainer.ownership``);
+        ChannelConflictError if there is none."""
+        config = self.config
+        replies = session.liveliness().get(
+            keys.ALL_CHANNEL_OWNERS, timeout=config.owner_query_timeout_s
+        )
+        tokens = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+        owners, garbage = owners_of(tokens)
+        for key in garbage:
+            self.drops.drop("garbage_liveliness", key)
+        refused = refused_at_start(config.channels, config.name, owners)
+        for channel, other in refused.items():
+            self.drops.drop("channel_owned_elsewhere", conflict_problem(channel, other))
+        if len(refused) == len(config.channels):
+            problems = "; ".join(conflict_problem(c, o) for c, o in sorted(refused.items()))
+            raise ChannelConflictError(f"trainer {config.name} has no channel to serve: {problems}")
+        return ChannelOwnership(config.name, config.channels, refused)
+
+    def _owner_claims(self) -> None:
+        """Settle each other trainer's token that appeared on a channel served here."""
+        for key in self._owner_tokens.drain():
+            try:
+                channel, other = keys.owner_of_channel_token(key)
+            except ValueError as err:
+                self.drops.drop("garbage_liveliness", str(err))
+                continue
+            claim = self._ownership.claimed(channel, other)
+            if claim == "keep":
+                self.drops.drop(
+                    "channel_claimed_elsewhere",
+                    f"trainer {other} also serves channel {channel}; {self.config.name} keeps "
+                    "it (the smaller name) and the other stops: fix the configs",
+                )
+            elif claim == "yield":
+                self._yield_channel(channel, other)
+
+    def _yield_channel(self, channel: str, other: str) -> None:
+        """Stop serving ``channel``: no queryable, token, announcement or round for it."""
+        self.drops.drop("channel_owned_elsewhere", conflict_problem(channel, other))
+        self._undeclare_channel(channel)
+        self.registry.release(channel)
+        self._event("channel_yielded", {"channel": channel, "owner": other})
+
+    def _undeclare_channel(self, channel: str) -> None:
+        for declared in reversed(self._channel_declared.pop(channel, [])):
+            declared.undeclare()
 
     # ------------------------------------------------------------ what tests and the CLI see
 
@@ -402,6 +493,16 @@ class TrainerService:
     def died(self) -> threading.Event:
         """Set once a worker thread raised: the service should stop (``service_main.run``)."""
         return self._workers.died
+
+    @property
+    def served_channels(self) -> tuple[str, ...]:
+        """The configured channels this trainer serves now (``trainer.ownership``)."""
+        return self._ownership.served()
+
+    @property
+    def refused_channels(self) -> dict[str, str]:
+        """Configured channels another live trainer serves: channel -> that trainer."""
+        return self._ownership.refused()
 
     @property
     def round_channel(self) -> str | None:
@@ -433,7 +534,7 @@ class TrainerService:
         """A snapshot of every counter the metrics and ``rangeteach status`` show."""
         registry, spool = self.registry, self.spool
         versions = {}
-        for channel in self.config.channels:
+        for channel in registry.channels:
             state = registry.channel(channel).state
             staged = None if state.staged is None else state.staged.version
             versions[channel] = ChannelVersions(state.active, staged)
@@ -462,13 +563,14 @@ class TrainerService:
 
     def health(self) -> list[str]:
         """What makes this service unhealthy now (``/healthz``); none: healthy."""
-        return trainer_problems(
+        problems = trainer_problems(
             deaths={d.thread: repr(d.error) for d in self._workers.deaths},
             stopping=self._stop.is_set(),
             ingest_idle_s=time.monotonic() - self._ingest_turn,
             waiting_frames=len(self._frames_in),
             stuck_after_s=self.config.metrics.stuck_after_s,
         )
+        return problems + self._ownership.problems()
 
     def status(self) -> ServiceStatus:
         """What ``rangeteach status`` shows of this trainer."""
@@ -503,6 +605,11 @@ class TrainerService:
         alive = sample.kind == zenoh.SampleKind.PUT
         if not self._liveliness.put((str(sample.key_expr), alive)):
             self.drops.drop("liveliness_full", "robots come and go faster than they are read")
+
+    def _on_owner_token(self, sample: zenoh.Sample) -> None:
+        # A token that goes hands nothing over (trainer.ownership): only arrivals matter.
+        if sample.kind == zenoh.SampleKind.PUT and not self._owner_tokens.put(str(sample.key_expr)):
+            self.drops.drop("liveliness_full", "channel owners come faster than they are read")
 
     def _enqueue_query(self, kind: QueryKind, query: zenoh.Query) -> None:
         if not self._queries.put((kind, query)):
@@ -546,7 +653,7 @@ class TrainerService:
         self.spool.prune(retention.spool)
         writing = None if self._events is None else self._events.current_path
         prune_segments(self.config.log_dir, writing, retention.logs, "trainer logs")
-        for channel in self.config.channels:
+        for channel in self.registry.channels:
             try:
                 self.registry.channel(channel).prune_versions(retention.keep_versions)
             except (OSError, RegistryOpError) as err:
@@ -680,7 +787,7 @@ class TrainerService:
             for channel in self.config.round_order():
                 if self._stop.is_set():
                     return
-                if self._due(channel):
+                if self._ownership.serves(channel) and self._due(channel):
                     try:
                         self._run_round(channel)
                     except RoundAbandonedError as err:
@@ -753,7 +860,7 @@ class TrainerService:
         session = self._session
         if session is None:
             return
-        for channel in self.config.channels:
+        for channel in self._ownership.served():
             try:
                 announce = self.registry.signed_announce(channel)
             except RegistryOpError as err:
@@ -852,6 +959,7 @@ class TrainerService:
 
     def _robot_event_loop(self) -> None:
         while not self._stop.is_set():
+            self._owner_claims()
             for key, alive in self._liveliness.drain():
                 self._robot_liveliness(key, alive)
             item = self._robot_events.get(timeout=0.2)

@@ -50,7 +50,8 @@ class TrainerRetention(BaseModel):
 
 
 class TrainerServiceConfig(BaseModel):
-    """The trainer service: one trainer serving one or more model channels."""
+    """The trainer service: one trainer serving one or more model channels (each channel in
+    one trainer's config: trainer.ownership refuses a channel another live trainer serves)."""
 
     model_config = _FROZEN
 
@@ -138,6 +139,12 @@ class TrainerServiceConfig(BaseModel):
     retention: TrainerRetention = TrainerRetention()
     log: EventLogConfig = EventLogConfig()
     announce_interval_s: float = Field(default=2.0, gt=0.0, description="heartbeat")
+    owner_query_timeout_s: float = Field(
+        default=3.0,
+        gt=0.0,
+        description="at start, how long to wait for the liveliness tokens of other trainers "
+        "that serve this trainer's channels (trainer.ownership): such a channel is not served",
+    )
     progress_interval_s: float = Field(
         default=2.0, gt=0.0, description="a training round's RoundProgress at most this often"
     )

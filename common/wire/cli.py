@@ -70,8 +70,9 @@ def zenoh_settings(connect: str | None, config_file: Path | None) -> ZenohSettin
 def format_reply(reply: RegistryReply, action: str, shown: int | None = None) -> str:
     """The channel as a table of versions, its staged rollout, its pins and its latest
     audit entries; for ``show``, the robots that refused the version shown."""
+    served_by = "" if reply.trainer is None else f" (trainer {reply.trainer})"
     lines = [
-        f"channel {reply.channel}: active version {reply.active}",
+        f"channel {reply.channel}: active version {reply.active}{served_by}",
         "",
         f"  {'version':>7} {'':1} {'parent':>6}  {'created (UTC)':<19} {'metric':<13} "
         f"{'value':>6} {'frames':>7}  {'robots':<20} sha256",

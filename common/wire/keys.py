@@ -15,6 +15,7 @@ Tree (``{robot}``, ``{camera}``, ``{channel}``, ``{name}`` are checked names)::
     rt/models/{channel}/progress         RoundProgress, where a fine-tuning round is
     rt/alive/robots/{robot}              liveliness token of an edge
     rt/alive/trainers/{name}             liveliness token of a trainer
+    rt/alive/channels/{channel}/{name}   liveliness token of the trainer that serves a channel
     rt/sim/{robot}/truth                 SimTruthMsg, the simulated robot's ground truth
     rt/status/robots/{robot}             queryable of an edge, ServiceStatus (rangeteach status)
     rt/status/trainers/{name}            queryable of a trainer, ServiceStatus
@@ -56,6 +57,7 @@ ALL_PROGRESS = f"{_MODELS}/*/progress"
 ALL_ALIVE = f"{_ALIVE}/**"
 ALL_ALIVE_ROBOTS = f"{_ALIVE}/robots/*"
 ALL_ALIVE_TRAINERS = f"{_ALIVE}/trainers/*"
+ALL_CHANNEL_OWNERS = f"{_ALIVE}/channels/*/*"
 ALL_SIM_TRUTH = f"{_SIM}/*/truth"
 ALL_STATUS = f"{_STATUS}/**"
 
@@ -159,6 +161,25 @@ def robot_of_alive(key: str) -> str:
 
 def alive_trainer(name: str) -> str:
     return f"{_ALIVE}/trainers/{check_name(name, 'trainer')}"
+
+
+def channel_owner(channel: str, trainer: str) -> str:
+    """The token a trainer declares for each channel it serves (trainer.ownership)."""
+    return f"{_ALIVE}/channels/{check_name(channel, 'channel')}/{check_name(trainer, 'trainer')}"
+
+
+def channel_owners(channel: str) -> str:
+    """Every trainer's token for ``channel``."""
+    return f"{_ALIVE}/channels/{check_name(channel, 'channel')}/*"
+
+
+def owner_of_channel_token(key: str) -> tuple[str, str]:
+    """``(channel, trainer)`` of an ``rt/alive/channels/{channel}/{trainer}`` key;
+    ValueError otherwise."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or "/".join(parts[:3]) != f"{_ALIVE}/channels":
+        raise ValueError(f"{key!r} is not a channel owner's token ({_ALIVE}/channels/{{c}}/{{t}})")
+    return check_name(parts[3], "channel"), check_name(parts[4], "trainer")
 
 
 def status_robot(robot: str) -> str:

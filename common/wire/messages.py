@@ -1231,10 +1231,13 @@ class RegistryReply(_JsonMessage):
 
     Version 3 added ``staged`` (the staged rollout, if any) and audit entries of staged
     rollouts (actions ``stage``, ``promote``, ``halt``, with ``robots``).
+
+    Version 4 added ``trainer``: the trainer that answered (the channel's owner), so that an
+    operator sees who serves a channel and notices two answering.
     """
 
-    VERSION: ClassVar[int] = 3
-    ADDED_IN: ClassVar[Mapping[str, int]] = {"staged": 3}
+    VERSION: ClassVar[int] = 4
+    ADDED_IN: ClassVar[Mapping[str, int]] = {"staged": 3, "trainer": 4}
     ENCODING: ClassVar[str] = _encoding(_JSON, "RegistryReply", VERSION)
 
     channel: ChannelName
@@ -1245,6 +1248,7 @@ class RegistryReply(_JsonMessage):
     manifest: Mapping[str, JsonValue] | None = None  # op=show: that version's manifest.json
     note: str = ""  # e.g. "version 3 is already active": a request that changed nothing
     staged: RolloutSummary | None = None
+    trainer: TrainerName | None = None  # None: a trainer of before version 4
 
     @classmethod
     def _check_version(cls, obj: Mapping[str, Any], version: int) -> None:

@@ -369,20 +369,31 @@ def test_a_robots_refusal_is_marked_in_the_audit_log_and_changes_nothing(
 @pytest.mark.parametrize(
     ("key", "expected"),
     [
-        (f"{keys.model_registry('nope')}?op=list", "unknown channel 'nope'"),
         (f"{keys.model_registry(CHANNEL)}?op=rollback;version=9", "must be signed"),
         (f"{keys.model_registry(CHANNEL)}?op=show;version=9", "no version 9"),
         (f"{keys.model_registry(CHANNEL)}?op=explode", "op"),
         (f"{keys.model_registry(CHANNEL)}?op=show;version=two", "not a non-negative integer"),
         (f"{keys.model_registry(CHANNEL)}?op=pin;version=1", "robot"),
         (keys.model_weights(CHANNEL, 9), "no version 9"),
-        (keys.model_announce("nope"), "unknown channel"),
     ],
 )
 def test_bad_requests_get_clear_error_replies(trained: Running, key: str, expected: str) -> None:
     [reply] = trained.client.get(key)
     assert reply.ok is None and reply.err is not None
     assert expected in RegistryError.decode(reply.err.payload.to_bytes()).error
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        f"{keys.model_registry('nope')}?op=list",
+        keys.model_announce("nope"),
+        "rt/models/nope/weights/1",
+    ],
+)
+def test_a_channel_served_elsewhere_is_not_answered_here(trained: Running, key: str) -> None:
+    # Only a channel's owner declares its queryables (trainer.ownership): no reply at all.
+    assert trained.client.get(key) == []
 
 
 def test_a_worker_thread_that_dies_ends_the_service_with_exit_3(

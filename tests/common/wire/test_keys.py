@@ -34,6 +34,9 @@ def test_model_and_alive_keys() -> None:
     assert keys.ALL_WEIGHTS == "rt/models/*/weights/*"
     assert keys.ALL_ALIVE_ROBOTS == "rt/alive/robots/*"
     assert keys.ALL_ALIVE_TRAINERS == "rt/alive/trainers/*"
+    assert keys.channel_owner("site-a", "gpu0") == "rt/alive/channels/site-a/gpu0"
+    assert keys.channel_owners("site-a") == "rt/alive/channels/site-a/*"
+    assert keys.ALL_CHANNEL_OWNERS == "rt/alive/channels/*/*"
 
 
 def test_names_are_read_back_from_keys() -> None:
@@ -43,6 +46,21 @@ def test_names_are_read_back_from_keys() -> None:
     assert keys.channel_of(keys.model_registry("line.A")) == "line.A"
     assert keys.version_of(keys.model_weights("line.A", 12)) == 12
     assert keys.robot_of_alive(keys.alive_robot("jr_2")) == "jr_2"
+    assert keys.owner_of_channel_token(keys.channel_owner("line.A", "gpu0")) == ("line.A", "gpu0")
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "rt/alive/channels/a",
+        "rt/alive/channels/a/t/x",
+        "rt/alive/trainers/t1",
+        "rt/alive/channels/*/t",
+    ],
+)
+def test_owner_of_channel_token_refuses_other_keys(key: str) -> None:
+    with pytest.raises(ValueError):
+        keys.owner_of_channel_token(key)
 
 
 @pytest.mark.parametrize(

@@ -402,6 +402,7 @@ def control_messages() -> list[object]:
         RegistryReply("site-a", 2, {"r2": 1}, [summary(1), summary(2)], [audit], None),
         RegistryReply("site-a", 2, {}, [summary(2)], None, {"format_version": 1, "x": [1.5]}),
         RegistryReply("site-a", 2, {}, [summary(2)], [audit, stage], staged=rollout_summary()),
+        RegistryReply("site-a", 2, {}, [summary(2)], trainer="gpu0"),
         RegistryError("unknown version 9 on channel site-a"),
         edge_status(),
         ServiceStatus("trainer", "gpu0", 9, 0.0, False, ("thread trainer-ingest died: OSError",)),
@@ -557,7 +558,7 @@ def test_a_registry_reply_of_version_2_still_reads_and_rollouts_need_version_3()
         "v": 2,
         "audit": audit,
     }
-    del v2["staged"]
+    del v2["staged"], v2["trainer"]
     old = RegistryReply.decode(orjson.dumps(v2))  # a trainer of the previous release
     assert old.audit is not None and [e.robots for e in old.audit] == [(), ()]
     assert old.staged is None
@@ -571,6 +572,16 @@ def test_a_registry_reply_of_version_2_still_reads_and_rollouts_need_version_3()
     ):
         with pytest.raises(MessageError, match="not in version 2"):
             RegistryReply.decode(orjson.dumps({**v2, **later}))
+
+
+def test_a_registry_reply_of_version_3_still_reads_without_its_trainer() -> None:
+    v3 = {**orjson.loads(RegistryReply("site-a", 2, {}, [summary(2)]).encode()), "v": 3}
+    del v3["trainer"]
+    assert RegistryReply.decode(orjson.dumps(v3)).trainer is None  # an older trainer's
+    with pytest.raises(MessageError, match="not in version 3"):
+        RegistryReply.decode(orjson.dumps({**v3, "trainer": "gpu0"}))
+    with pytest.raises(MessageError):
+        RegistryReply.decode(orjson.dumps({**v3, "v": 4, "trainer": "a/b"}))
 
 
 def test_weights_bundle_round_trip() -> None:

@@ -72,7 +72,7 @@ def test_list_shows_every_version_and_the_active_one(
     out = capsys.readouterr().out
     rows = [line.split() for line in out.splitlines() if line.strip()[:1].isdigit()]
     assert [(row[0], row[1]) for row in rows] == [("1", "*"), ("2", "1")]
-    assert f"channel {CHANNEL}: active version" in out
+    assert f"channel {CHANNEL}: active version 1 (trainer t9)" in out
     assert "audit" in out
 
 
@@ -129,8 +129,8 @@ def test_errors_are_clear_and_exit_non_zero(
         main(models(trainer, "rollback", "--version", "1"))
     assert "--key" in capsys.readouterr().err
     wrong = ["models", "list", "--channel", "elsewhere", "--connect", trainer.connect]
-    assert main(wrong) == 2
-    assert "unknown channel 'elsewhere'" in capsys.readouterr().err
+    assert main(wrong) == 2  # only a channel's owner answers for it
+    assert "no trainer answered on rt/models/elsewhere/registry" in capsys.readouterr().err
     nobody = ["models", "list", "--channel", CHANNEL, "--connect", endpoint(free_port())]
     assert main(nobody) == 2
     assert "cannot join zenoh" in capsys.readouterr().err

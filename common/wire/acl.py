@@ -10,7 +10,8 @@ builds the rules from the fleet's names, one set per party, with every key expre
   token, and subscribes and queries only the channels' announcements and weights (and its
   own acks), so it can neither speak for another robot nor serve or announce a model;
 - a **trainer** serves ``rt/models/**`` (announcements, weights, registry, progress), puts
-  acks to the robots and subscribes to their frames, events and liveliness;
+  acks to the robots, subscribes to their frames, events and liveliness, and declares its
+  own liveliness tokens: its name's and one per channel it owns (``trainer.ownership``);
 - an **operator** queries and watches ``rt/models/**`` and the robots' events, and serves
   and puts nothing;
 - each robot and trainer answers ``rangeteach status`` on its own ``rt/status/...`` key
@@ -102,7 +103,12 @@ def trainer_rules(trainer: str) -> list[dict[str, Any]]:
         _rule(f"{p}-puts", _PUT, "ingress", [*models, keys.ALL_ACKS]),
         _rule(f"{p}-serves", ["declare_queryable", "reply"], "ingress", models),
         _rule(f"{p}-listens", ["declare_subscriber"], "ingress", [*robots, *sim]),
-        _rule(f"{p}-token", ["liveliness_token"], "ingress", [keys.alive_trainer(trainer)]),
+        _rule(
+            f"{p}-token",
+            ["liveliness_token"],
+            "ingress",
+            [keys.alive_trainer(trainer), keys.channels_owned_by(trainer)],
+        ),
         _rule(
             f"{p}-watches",
             ["declare_liveliness_subscriber", "liveliness_query"],

@@ -173,6 +173,11 @@ def channel_owners(channel: str) -> str:
     return f"{_ALIVE}/channels/{check_name(channel, 'channel')}/*"
 
 
+def channels_owned_by(trainer: str) -> str:
+    """Every channel token of ``trainer`` (what a router lets it declare)."""
+    return f"{_ALIVE}/channels/*/{check_name(trainer, 'trainer')}"
+
+
 def owner_of_channel_token(key: str) -> tuple[str, str]:
     """``(channel, trainer)`` of an ``rt/alive/channels/{channel}/{trainer}`` key;
     ValueError otherwise."""

@@ -163,6 +163,30 @@ def test_each_service_answers_status_on_its_own_key_and_only_operators_ask(site:
         assert sorted(heard) == [b"robot", b"rogue"]
 
 
+def test_a_trainer_declares_its_own_channel_tokens_and_nobody_speaks_for_another(
+    site: Site,
+) -> None:
+    with (
+        bus.open_session(site.settings("trainer", "gpu0")) as trainer,
+        bus.open_session(site.settings("operator", "al")) as operator,
+        bus.open_session(site.settings("robot", "r1")) as r1,
+    ):
+        own = keys.channel_owner(CHANNEL, "gpu0")
+        tokens = [  # kept: a token is undeclared when it is dropped
+            trainer.liveliness().declare_token(keys.channel_owner("lobby", "gpu9")),  # another's
+            r1.liveliness().declare_token(keys.channel_owner("lobby", "r1")),  # not a trainer
+            trainer.liveliness().declare_token(own),
+        ]
+
+        def owners() -> list[str]:
+            replies = operator.liveliness().get(keys.ALL_CHANNEL_OWNERS, timeout=2.0)
+            return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+
+        assert wait_until(lambda: own in owners(), 10.0)
+        assert owners() == [own]  # declared before it, the others would be there too
+        assert len(tokens) == 3
+
+
 def test_a_certificate_of_another_ca_is_not_let_in(site: Site, tmp_path: Path) -> None:
     init_ca(tmp_path, "elsewhere")
     issue(tmp_path, "robot", "r1")

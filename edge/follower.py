@@ -51,6 +51,7 @@ from typing import Literal
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
+from common.backoff import doubling_wait
 from common.data.frame import Scan
 from common.data.sensors import LidarSpec
 from common.perception.calibration import quantize_directory
@@ -690,7 +691,7 @@ class ModelFollower:
     def _failed_fetch(self, wanted: tuple[int, str]) -> float:
         """Note a failed fetch; seconds until heartbeats may trigger the next one."""
         count = self._failures.get(wanted, (0, 0.0))[0] + 1
-        retry_s = min(FETCH_RETRY_MAX_S, FETCH_RETRY_BASE_S * 2 ** (count - 1))
+        retry_s = doubling_wait(FETCH_RETRY_BASE_S, count, FETCH_RETRY_MAX_S)
         self._failures[wanted] = (count, time.monotonic() + retry_s)
         return retry_s
 
@@ -742,7 +743,7 @@ class ModelFollower:
         key = keys.model_weights(self._config.channel, version)
         problem = "no reply"
         for attempt in range(fetch.retries + 1):
-            if attempt and self._stop.wait(fetch.backoff_s * 2 ** (attempt - 1)):
+            if attempt and self._stop.wait(doubling_wait(fetch.backoff_s, attempt)):
                 break
             try:
                 # Replies take the query's QoS (zenoh 1.10): weights travel blocking and

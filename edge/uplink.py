@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from common.atomicfile import replace_file
+from common.backoff import doubling_wait
 from common.wire.messages import Keyframe, MessageError, RigCache
 
 FrameId = tuple[str, int]  # (boot, seq)
@@ -205,11 +206,8 @@ class Outbox:
             return []
         writing = now_or_never or self._clock() >= self._store_retry_at
         with self._cond:
-            new = [
-                (k, e.order, e.payload)
-                for k, e in self._entries.items()
-                if writing and not e.stored
-            ]
+            items = self._entries.items() if writing else ()
+            new = [(k, e.order, e.payload) for k, e in items if not e.stored]
             unstore, self._unstore = self._unstore, []
         problems = []
         for order in unstore:
@@ -239,7 +237,7 @@ class Outbox:
 
     def _back_off_store(self) -> float:
         self._store_failures += 1
-        retry_s = min(STORE_RETRY_MAX_S, STORE_RETRY_BASE_S * 2 ** (self._store_failures - 1))
+        retry_s = doubling_wait(STORE_RETRY_BASE_S, self._store_failures, STORE_RETRY_MAX_S)
         self._store_retry_at = self._clock() + retry_s
         return retry_s
 
@@ -264,7 +262,7 @@ class Outbox:
 
     def _wait_s(self, entry: _Entry) -> float:
         """How long after its last send ``entry`` is resent: the timeout, doubled per send."""
-        return min(self._resend_max, self._timeout * 2 ** max(entry.unanswered - 1, 0))
+        return doubling_wait(self._timeout, max(entry.unanswered, 1), self._resend_max)
 
     def wait(self, timeout: float) -> None:
         """Sleep until a keyframe is added, the oldest resend is due, or ``timeout`` s."""

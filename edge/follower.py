@@ -603,7 +603,8 @@ class ModelFollower:
             replies = list(
                 self._session.get(
                     key,
-                    # Every trainer replies on the same key: keep all, not zenoh's latest one.
+                    # Every replier's answer, not zenoh's latest one: a replay or a rogue's
+                    # garbage must not hide the owner's.
                     consolidation=zenoh.ConsolidationMode.NONE,
                     timeout=ANNOUNCE_QUERY_TIMEOUT_S,
                     cancellation_token=self._cancel,

@@ -22,9 +22,9 @@ training:
 - events: settles other trainers' claims on our channels (their tokens), reads the robots'
   ModelEvents and liveliness, marks each refusal (a version a
   robot refused or rolled back) in its channel's audit log, and promotes or halts a staged
-  rollout when its canary robots' health calls for it (``trainer.rollout``). Robots are not
-  authenticated yet: a refusal is a mark for the operator and changes nothing that runs,
-  but a forged event could halt a rollout or hasten its promotion.
+  rollout when its canary robots' health calls for it (``trainer.rollout``). Only the events
+  of robots it trusts count (``common.wire.control.RobotTrust``): a forged one could halt a
+  rollout or hasten its promotion.
 
 Each is a ``common.shutdown.Workers`` thread: one that raises is logged with its traceback,
 counted (``worker_deaths`` in the stats, a ``worker_died`` event) and sets ``died``, and
@@ -442,21 +442,23 @@ class TrainerService:
 
     def _owner_claims(self) -> None:
         """Settle each other trainer's token that appeared on a channel served here."""
-        for key in self._owner_tokens.drain():
-            try:
-                channel, other = keys.owner_of_channel_token(key)
-            except ValueError as err:
-                self.drops.drop("garbage_liveliness", str(err))
-                continue
-            claim = self._ownership.claimed(channel, other)
-            if claim == "keep":
-                self.drops.drop(
-                    "channel_claimed_elsewhere",
-                    f"trainer {other} also serves channel {channel}; {self.config.name} keeps "
-                    "it (the smaller name) and the other stops: fix the configs",
-                )
-            elif claim == "yield":
-                self._yield_channel(channel, other)
+        owners, garbage = owners_of(self._owner_tokens.drain())
+        for key in garbage:
+            self.drops.drop("garbage_liveliness", key)
+        for channel, others in owners.items():
+            for other in sorted(others):
+                self._settle_claim(channel, other)
+
+    def _settle_claim(self, channel: str, other: str) -> None:
+        claim = self._ownership.claimed(channel, other)
+        if claim == "keep":
+            self.drops.drop(
+                "channel_claimed_elsewhere",
+                f"trainer {other} also serves channel {channel}; {self.config.name} keeps "
+                "it (the smaller name) and the other stops: fix the configs",
+            )
+        elif claim == "yield":
+            self._yield_channel(channel, other)
 
     def _yield_channel(self, channel: str, other: str) -> None:
         """Stop serving ``channel``: no queryable, token, announcement or round for it."""

@@ -37,7 +37,7 @@ A robot's ROS 2 topics stay on the robot: the routers carry rangeteach's keys on
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 from common.wire import keys
@@ -146,24 +146,23 @@ def operator_rules(operator: str) -> list[dict[str, Any]]:
 
 
 Party = tuple[Role, str]  # ("robot", "r7")
-
-
-def party_rules(role: Role, name: str) -> list[dict[str, Any]]:
-    """What a party of ``role`` may do (a router only through the parties it speaks for)."""
-    if role == "robot":
-        return robot_rules(name)
-    if role == "trainer":
-        return trainer_rules(name)
-    if role == "operator":
-        return operator_rules(name)
-    raise ValueError(f"a {role} has no rules of its own: give the parties it speaks for")
+# The roles with rules of their own; a router has only those of the parties it speaks for.
+PARTY_RULES: Mapping[str, Callable[[str], list[dict[str, Any]]]] = {
+    "robot": robot_rules,
+    "trainer": trainer_rules,
+    "operator": operator_rules,
+}
 
 
 def router_rules(router: str) -> list[dict[str, Any]]:
     """What another router's link is told beyond its parties' rules: this router's
     subscriptions, so that it forwards what they match (data stays under the parties')."""
-    interests = [f"{keys.ROOT}/**"]
+    interests = [keys.ALL_KEYS]
     return [_rule(f"router-{router}-told", ["declare_subscriber"], "egress", interests)]
+
+
+def _rules_of(parties: Sequence[Party]) -> list[dict[str, Any]]:
+    return [rule for role, name in parties for rule in PARTY_RULES[role](name)]
 
 
 def access_control(
@@ -175,22 +174,19 @@ def access_control(
     """Zenoh's ``access_control`` section for a router of this fleet (deny by default):
     the parties that connect to it, and ``via``: each other router whose link speaks for
     the parties behind it."""
-    direct: list[Party] = [
-        *(("robot", r) for r in robots),
-        *(("trainer", t) for t in trainers),
-        *(("operator", o) for o in operators),
-    ]
-    speakers: list[tuple[Role, str, list[Party]]] = [
-        *((role, name, [(role, name)]) for role, name in direct),
-        *(("router", router, list(behind)) for router, behind in (via or {}).items()),
+    speakers: list[tuple[Role, str, list[dict[str, Any]]]] = [
+        *(("robot", r, robot_rules(r)) for r in robots),
+        *(("trainer", t, trainer_rules(t)) for t in trainers),
+        *(("operator", o, operator_rules(o)) for o in operators),
+        *(
+            ("router", router, [*_rules_of(behind), *router_rules(router)])
+            for router, behind in (via or {}).items()
+        ),
     ]
     rules: dict[str, dict[str, Any]] = {}  # by id: a party behind a router and also direct
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    for role, name, parties in speakers:
-        granted = [rule for party in parties for rule in party_rules(*party)]
-        if role == "router":
-            granted += router_rules(name)
+    for role, name, granted in speakers:
         rules.update((rule["id"], rule) for rule in granted)
         subject = f"{role}-{name}"
         subjects.append({"id": subject, "cert_common_names": [common_name(role, name)]})

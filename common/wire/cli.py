@@ -33,7 +33,7 @@ import zenoh
 
 from common.atomicfile import write_new
 from common.wire import keys
-from common.wire.acl import Party, access_control
+from common.wire.acl import PARTY_RULES, Party, access_control
 from common.wire.bus import TlsSettings, ZenohSettings, open_session, router_config
 from common.wire.control import sign_request
 from common.wire.messages import (
@@ -402,7 +402,7 @@ def via_party(text: str) -> tuple[str, list[Party]]:
     parties: list[Party] = []
     for item in listed.split(","):
         role, dot, name = item.strip().partition(".")
-        if not dot or role not in ("robot", "trainer", "operator") or not name:
+        if not dot or role not in PARTY_RULES or not name:
             raise argparse.ArgumentTypeError(
                 f"{item!r}: a party is robot.NAME, trainer.NAME or operator.NAME"
             )

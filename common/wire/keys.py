@@ -36,10 +36,12 @@ from __future__ import annotations
 from common.names import check_name
 
 ROOT = "rt"
+ALL_KEYS = f"{ROOT}/**"  # everything rangeteach puts, serves and declares
 
 _ROBOTS = f"{ROOT}/robots"
 _MODELS = f"{ROOT}/models"
 _ALIVE = f"{ROOT}/alive"
+_CHANNEL_TOKENS = f"{_ALIVE}/channels"
 _SIM = f"{ROOT}/sim"
 _STATUS = f"{ROOT}/status"
 
@@ -57,7 +59,7 @@ ALL_PROGRESS = f"{_MODELS}/*/progress"
 ALL_ALIVE = f"{_ALIVE}/**"
 ALL_ALIVE_ROBOTS = f"{_ALIVE}/robots/*"
 ALL_ALIVE_TRAINERS = f"{_ALIVE}/trainers/*"
-ALL_CHANNEL_OWNERS = f"{_ALIVE}/channels/*/*"
+ALL_CHANNEL_OWNERS = f"{_CHANNEL_TOKENS}/*/*"
 ALL_SIM_TRUTH = f"{_SIM}/*/truth"
 ALL_STATUS = f"{_STATUS}/**"
 
@@ -165,25 +167,25 @@ def alive_trainer(name: str) -> str:
 
 def channel_owner(channel: str, trainer: str) -> str:
     """The token a trainer declares for each channel it serves (trainer.ownership)."""
-    return f"{_ALIVE}/channels/{check_name(channel, 'channel')}/{check_name(trainer, 'trainer')}"
+    return f"{_CHANNEL_TOKENS}/{check_name(channel, 'channel')}/{check_name(trainer, 'trainer')}"
 
 
 def channel_owners(channel: str) -> str:
     """Every trainer's token for ``channel``."""
-    return f"{_ALIVE}/channels/{check_name(channel, 'channel')}/*"
+    return f"{_CHANNEL_TOKENS}/{check_name(channel, 'channel')}/*"
 
 
 def channels_owned_by(trainer: str) -> str:
     """Every channel token of ``trainer`` (what a router lets it declare)."""
-    return f"{_ALIVE}/channels/*/{check_name(trainer, 'trainer')}"
+    return f"{_CHANNEL_TOKENS}/*/{check_name(trainer, 'trainer')}"
 
 
 def owner_of_channel_token(key: str) -> tuple[str, str]:
     """``(channel, trainer)`` of an ``rt/alive/channels/{channel}/{trainer}`` key;
     ValueError otherwise."""
     parts = str(key).split("/")
-    if len(parts) != 5 or "/".join(parts[:3]) != f"{_ALIVE}/channels":
-        raise ValueError(f"{key!r} is not a channel owner's token ({_ALIVE}/channels/{{c}}/{{t}})")
+    if len(parts) != 5 or "/".join(parts[:3]) != _CHANNEL_TOKENS:
+        raise ValueError(f"{key!r} is not a channel owner's token ({_CHANNEL_TOKENS}/{{c}}/{{t}})")
     return check_name(parts[3], "channel"), check_name(parts[4], "trainer")
 
 

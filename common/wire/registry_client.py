@@ -47,12 +47,11 @@ def query_registry(
 
 
 def _read(key: str, reply: zenoh.Reply) -> RegistryReply:
-    ok, err = reply.ok, reply.err
-    if ok is None:
-        text = "empty error reply" if err is None else _error_text(err.payload.to_bytes())
+    if reply.ok is None:
+        text = "empty error reply" if reply.err is None else _error_text(reply)
         raise RegistryQueryError(f"{key}: {text}")
     try:
-        return RegistryReply.decode(ok.payload.to_bytes())
+        return RegistryReply.decode(reply.ok.payload.to_bytes())
     except MessageError as bad:
         raise RegistryQueryError(f"{key}: unreadable reply: {bad}") from bad
 
@@ -60,9 +59,7 @@ def _read(key: str, reply: zenoh.Reply) -> RegistryReply:
 def _describe(reply: zenoh.Reply) -> str:
     """One replier, for the operator: its name and what it holds, or its error."""
     if reply.ok is None:
-        return "an error: " + (
-            "" if reply.err is None else _error_text(reply.err.payload.to_bytes())
-        )
+        return f"an error: {_error_text(reply)}"
     try:
         answer = RegistryReply.decode(reply.ok.payload.to_bytes())
     except MessageError:
@@ -71,7 +68,11 @@ def _describe(reply: zenoh.Reply) -> str:
     return f"{trainer}: active version {answer.active}"
 
 
-def _error_text(payload: bytes) -> str:
+def _error_text(reply: zenoh.Reply) -> str:
+    """What an error reply says ("" for none)."""
+    if reply.err is None:
+        return ""
+    payload = reply.err.payload.to_bytes()
     try:
         return RegistryError.decode(payload).error
     except MessageError:

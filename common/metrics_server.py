@@ -17,12 +17,19 @@ from __future__ import annotations
 import logging
 import socket
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from socketserver import ThreadingMixIn
 from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
 from prometheus_client import CollectorRegistry, make_wsgi_app
+from prometheus_client.metrics_core import (
+    CounterMetricFamily,
+    GaugeMetricFamily,
+    InfoMetricFamily,
+    Metric,
+)
+from prometheus_client.registry import Collector
 from pydantic import BaseModel, ConfigDict, Field
 
 _log = logging.getLogger(__name__)
@@ -136,3 +143,42 @@ class MetricsServer:
 def _text_headers(body: bytes) -> list[tuple[str, str]]:
     """A fresh list each time: wsgiref adds to the list it is given."""
     return [("Content-Type", "text/plain; charset=utf-8"), ("Content-Length", str(len(body)))]
+
+
+# ---------------------------------------------------------------- what both services share
+
+
+def own_registry(collector: Collector) -> CollectorRegistry:
+    """A service's own registry (never prometheus_client's global one)."""
+    registry = CollectorRegistry()
+    registry.register(collector)
+    return registry
+
+
+def identity_metrics(
+    prefix: str, what: str, info: Mapping[str, str], started_s: float
+) -> Iterator[Metric]:
+    """``{prefix}_info`` (who the service is: ``what`` says) and when it started."""
+    family = InfoMetricFamily(prefix, what)
+    family.add_metric([], dict(info))
+    yield family
+    yield GaugeMetricFamily(
+        f"{prefix}_start_time_seconds", "when the service started (unix time)", started_s
+    )
+
+
+def labelled_counter(name: str, help_text: str, label: str, counts: Mapping[str, int]) -> Metric:
+    """One counter family, a series per value of ``label``."""
+    counter = CounterMetricFamily(name, help_text, labels=[label])
+    for value, n in sorted(counts.items()):
+        counter.add_metric([value], n)
+    return counter
+
+
+def thread_problems(deaths: Mapping[str, str], stopping: bool) -> list[str]:
+    """The health problems of any service: its worker threads that died (thread -> error),
+    and a stop under way."""
+    problems = [f"thread {thread} died: {error}" for thread, error in sorted(deaths.items())]
+    if stopping:
+        problems.append("stopping")
+    return problems

@@ -54,7 +54,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from common.data.frame import Frame, Scan
 from common.data.runlog import RunLog
 from common.data.sensors import LidarSpec, Rig
-from common.metrics_server import MetricsServer
+from common.metrics_server import MetricsServer, own_registry
 from common.perception.detector import Detector, ScanDetections, ScanError, check_scan
 from common.perception.pseudo_labels import ConvergenceError, pseudo_truth
 from common.perception.tracking.tracker import TrackingError
@@ -84,7 +84,6 @@ from edge.metrics import (
     DetectorTimings,
     EdgeCollector,
     edge_problems,
-    edge_registry,
     edge_status,
 )
 from edge.probation import (
@@ -471,7 +470,7 @@ class EdgeAgent:
         config = self.config
         info = {"robot": config.robot, "channel": config.channel, "boot": self.boot}
         collector = EdgeCollector(self.stats, self._timings, info, self._started_s)
-        return MetricsServer(listen, edge_registry(collector), self.health)
+        return MetricsServer(listen, own_registry(collector), self.health)
 
     def _lidar(self) -> LidarSpec:
         return self._rig.lidar
@@ -657,11 +656,12 @@ class EdgeAgent:
         returned = time.perf_counter()
         self._confirm_trial(model, returned)
         self._scans_detected += 1
-        self._output(detections, model, scan.frame_id, latency_s=returned - taken.arrived)
+        latency_s, detector_s = returned - taken.arrived, returned - called
+        self._output(detections, model, scan.frame_id, latency_s=latency_s)
         self._recent.add(detections.scores)
         done = time.perf_counter()
-        self._timings.observe(returned - called, returned - taken.arrived)
-        self._detector_ms.append(1e3 * (returned - called))
+        self._timings.observe(detector_s, latency_s)
+        self._detector_ms.append(1e3 * detector_s)
         self._overhead_ms.append(1e3 * ((called - started) + (done - returned)))
         return detections
 

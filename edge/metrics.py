@@ -3,9 +3,9 @@
 The metrics are read from the agent's own counters (``EdgeStats``) when they are scraped
 (``EdgeCollector``), so that the hot loops count as they always did and a scrape costs
 them nothing; only the detector's timings are observed as they happen, into histograms
-(``DetectorTimings``: a lock and a bucket increment per scan, about a microsecond). Each
-agent has its own ``CollectorRegistry`` (``edge_registry``): several agents in one process
-(tests, ``bench.fleet_load``) never mix their counts.
+(``DetectorTimings``: two locks and bucket increments per scan, a few microseconds). Each
+agent has its own ``CollectorRegistry`` (``common.metrics_server.own_registry``): several
+agents in one process (tests, ``bench.fleet_load``) never mix their counts.
 
 Metric names (every one prefixed ``rangeteach_edge_``): see ``SIMPLE_COUNTERS`` and
 ``EdgeCollector.collect``; README "Metrics, health and fleet status" lists them.
@@ -16,14 +16,14 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING
 
-from prometheus_client import CollectorRegistry, Histogram
+from prometheus_client import Histogram
 from prometheus_client.metrics_core import (
     CounterMetricFamily,
     GaugeMetricFamily,
-    InfoMetricFamily,
     Metric,
 )
 
+from common.metrics_server import identity_metrics, labelled_counter, thread_problems
 from common.wire.messages import MAX_STATUS_PROBLEMS, REFUSAL_KINDS, ServiceStatus
 
 if TYPE_CHECKING:
@@ -83,7 +83,7 @@ class DetectorTimings:
         )
         self._latency = Histogram(
             f"{PREFIX}_detection_latency_seconds",
-            "from a scan's arrival from the source to its detections published",
+            "from a scan's arrival from the source to its detections, ready to publish",
             buckets=DETECTOR_BUCKETS_S,
             registry=None,
         )
@@ -114,11 +114,8 @@ class EdgeCollector:
 
     def collect(self) -> Iterator[Metric]:
         stats = self._stats()
-        info = InfoMetricFamily(PREFIX, "this robot's agent: robot, channel, boot")
-        info.add_metric([], self._info)
-        yield info
-        yield GaugeMetricFamily(
-            f"{PREFIX}_start_time_seconds", "when the agent started (unix time)", self._started_s
+        yield from identity_metrics(
+            PREFIX, "this robot's agent: robot, channel, boot", self._info, self._started_s
         )
         for field, name, help_text in SIMPLE_COUNTERS:
             yield CounterMetricFamily(f"{PREFIX}_{name}", help_text, float(getattr(stats, field)))
@@ -129,10 +126,10 @@ class EdgeCollector:
         )
         yield from _versions(stats)
         yield from _model_events(stats.model_events)
-        yield _labelled_counter(
+        yield labelled_counter(
             f"{PREFIX}_drops", "inputs and outputs dropped, by reason", "reason", stats.drops
         )
-        yield _labelled_counter(
+        yield labelled_counter(
             f"{PREFIX}_worker_deaths",
             "worker threads that raised, by thread",
             "thread",
@@ -163,30 +160,16 @@ def _versions(stats: EdgeStats) -> Iterator[Metric]:
 def _model_events(events: dict[str, int]) -> Iterator[Metric]:
     """Every model event by kind, and the refusals alone (each kind, 0 until one comes:
     a rate of a series that does not exist yet is no alert)."""
-    yield _labelled_counter(
+    yield labelled_counter(
         f"{PREFIX}_model_events", "model events sent (ModelEvent), by kind", "kind", events
     )
-    yield _labelled_counter(
+    yield labelled_counter(
         f"{PREFIX}_model_refusals",
         "versions this robot would not run or gave up: refused, fallback, "
         "probation_refused, rolled_back_collapse",
         "kind",
         {kind: events.get(kind, 0) for kind in sorted(REFUSAL_KINDS)},
     )
-
-
-def _labelled_counter(name: str, help_text: str, label: str, counts: dict[str, int]) -> Metric:
-    counter = CounterMetricFamily(name, help_text, labels=[label])
-    for value, n in sorted(counts.items()):
-        counter.add_metric([value], n)
-    return counter
-
-
-def edge_registry(collector: EdgeCollector) -> CollectorRegistry:
-    """The agent's own registry (never prometheus_client's global one)."""
-    registry = CollectorRegistry()
-    registry.register(collector)
-    return registry
 
 
 # ---------------------------------------------------------------- health and status
@@ -203,9 +186,7 @@ def edge_problems(
     """What makes the agent unhealthy now (none: healthy). ``deaths``: thread -> error;
     ``detect_idle_s``: since the detector loop last turned (it turns at least every 0.1 s
     and once per scan)."""
-    problems = [f"thread {thread} died: {error}" for thread, error in sorted(deaths.items())]
-    if stopping:
-        problems.append("stopping")
+    problems = thread_problems(deaths, stopping)
     if source_done:
         problems.append("the source is exhausted: nothing more to detect")
     elif detect_idle_s > stuck_after_s:

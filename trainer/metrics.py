@@ -4,7 +4,7 @@ Everything is read from the service when it is scraped (``TrainerCollector`` ove
 ``TrainerReadings`` snapshot): the ingest, round and event loops count as they always did
 and a scrape never waits on them. Round durations are a histogram built from the finished
 rounds then (a few per hour; ``round_histogram``). Each service has its own
-``CollectorRegistry`` (``trainer_registry``), never the process-global one.
+``CollectorRegistry`` (``common.metrics_server.own_registry``), never the process-global one.
 
 Metric names (every one prefixed ``rangeteach_trainer_``): README "Metrics, health and fleet
 status".
@@ -16,15 +16,14 @@ import bisect
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
-from prometheus_client import CollectorRegistry
 from prometheus_client.metrics_core import (
     CounterMetricFamily,
     GaugeMetricFamily,
     HistogramMetricFamily,
-    InfoMetricFamily,
     Metric,
 )
 
+from common.metrics_server import identity_metrics, labelled_counter, thread_problems
 from common.wire.messages import MAX_STATUS_PROBLEMS, ROUND_OUTCOMES, ServiceStatus
 
 PREFIX = "rangeteach_trainer"
@@ -124,21 +123,18 @@ class TrainerCollector:
 
     def collect(self) -> Iterator[Metric]:
         r = self._readings()
-        info = InfoMetricFamily(PREFIX, "this trainer: its name and channels")
-        info.add_metric([], self._info)
-        yield info
-        yield GaugeMetricFamily(
-            f"{PREFIX}_start_time_seconds", "when the service started (unix time)", self._started_s
+        yield from identity_metrics(
+            PREFIX, "this trainer: its name and channels", self._info, self._started_s
         )
         yield CounterMetricFamily(
             f"{PREFIX}_frames_received",
             "keyframe payloads the ingest took from its inbox (a full inbox's are drops)",
             r.frames_received,
         )
-        yield _by(
+        yield labelled_counter(
             f"{PREFIX}_frames_spooled", "keyframes newly spooled, by robot", "robot", r.spooled
         )
-        yield _by(
+        yield labelled_counter(
             f"{PREFIX}_frames_acked",
             "keyframes acknowledged once on disk, by robot",
             "robot",
@@ -150,7 +146,7 @@ class TrainerCollector:
         yield GaugeMetricFamily(
             f"{PREFIX}_spool_frames", "keyframes in the spool, earlier runs' too", r.spool_frames
         )
-        yield _by(f"{PREFIX}_drops", "inputs dropped, by reason", "reason", r.drops)
+        yield labelled_counter(f"{PREFIX}_drops", "inputs dropped, by reason", "reason", r.drops)
         channels = sorted(r.versions)
         yield round_outcomes(r.rounds, r.round_errors, channels)
         yield round_histogram(r.rounds)
@@ -161,7 +157,7 @@ class TrainerCollector:
             running.add_metric([channel], 1.0 if r.round_channel == channel else 0.0)
         yield running
         yield from _versions(r.versions)
-        yield _by(
+        yield labelled_counter(
             f"{PREFIX}_refusals",
             "robots' refusals marked in the audit log, by channel",
             "channel",
@@ -182,7 +178,7 @@ class TrainerCollector:
             for robot, n in sorted(robots.items()):
                 other.add_metric([channel, robot], n)
         yield other
-        yield _by(
+        yield labelled_counter(
             f"{PREFIX}_worker_deaths",
             "worker threads that raised, by thread",
             "thread",
@@ -208,20 +204,6 @@ def _versions(versions: Mapping[str, ChannelVersions]) -> Iterator[Metric]:
     yield staged
 
 
-def _by(name: str, help_text: str, label: str, counts: Mapping[str, int]) -> Metric:
-    counter = CounterMetricFamily(name, help_text, labels=[label])
-    for value, n in sorted(counts.items()):
-        counter.add_metric([value], n)
-    return counter
-
-
-def trainer_registry(collector: TrainerCollector) -> CollectorRegistry:
-    """The service's own registry (never prometheus_client's global one)."""
-    registry = CollectorRegistry()
-    registry.register(collector)
-    return registry
-
-
 # ---------------------------------------------------------------- health and status
 
 
@@ -236,9 +218,7 @@ def trainer_problems(
     """What makes the service unhealthy now (none: healthy). ``ingest_idle_s``: since the
     ingest loop last turned (at least every ``ack_interval_s`` and once per keyframe), so
     a long wait is a stuck spool (a hung disk), never an idle fleet."""
-    problems = [f"thread {thread} died: {error}" for thread, error in sorted(deaths.items())]
-    if stopping:
-        problems.append("stopping")
+    problems = thread_problems(deaths, stopping)
     if ingest_idle_s > stuck_after_s:
         problems.append(
             f"the ingest has not turned for {ingest_idle_s:.0f} s "

@@ -248,6 +248,12 @@ class ChannelRegistry:
         with self._lock:
             return self._state
 
+    @property
+    def last_state(self) -> RegistryState:
+        """``state`` without waiting for a change in progress (its disk writes): the state
+        before it, for a scrape."""
+        return self._state
+
     def versions(self) -> list[int]:
         """Every stored version, ascending."""
         return sorted(

@@ -56,7 +56,7 @@ from pydantic import TypeAdapter
 
 from common.data.retention import prune_segments
 from common.data.runlog import RunLog
-from common.metrics_server import MetricsServer
+from common.metrics_server import MetricsServer, own_registry
 from common.perception.weights import ScanGeometry
 from common.shutdown import WorkerDeath, Workers
 from common.wire import keys
@@ -94,7 +94,6 @@ from trainer.metrics import (
     TrainerCollector,
     TrainerReadings,
     trainer_problems,
-    trainer_registry,
     trainer_status,
 )
 from trainer.ownership import (
@@ -351,7 +350,7 @@ class TrainerService:
             return None
         info = {"trainer": self.config.name, "channels": ",".join(self.config.channels)}
         collector = TrainerCollector(self.readings, info, self._started_s)
-        return MetricsServer(listen, trainer_registry(collector), self.health)
+        return MetricsServer(listen, own_registry(collector), self.health)
 
     def _close_metrics(self) -> None:
         if self._metrics is not None:
@@ -537,16 +536,16 @@ class TrainerService:
         registry, spool = self.registry, self.spool
         versions = {}
         for channel in registry.channels:
-            state = registry.channel(channel).state
+            state = registry.channel(channel).last_state  # never waits on the registry's disk
             staged = None if state.staged is None else state.staged.version
             versions[channel] = ChannelVersions(state.active, staged)
-        rounds = [FinishedRound(r.channel, r.outcome, r.seconds) for r in self.results]
         with self._lock:
+            rounds = [FinishedRound(r.channel, r.outcome, r.seconds) for r in self._results]
             return TrainerReadings(
                 frames_received=self._frames_taken,
                 spooled=dict(self._received),
                 acked=dict(self._acked),
-                spool_frames=len(spool),
+                spool_frames=spool.held,  # never waits on the spool's fsyncs
                 duplicates=spool.duplicates,
                 drops=self.drops.counts(),
                 rounds=rounds,

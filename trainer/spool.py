@@ -145,6 +145,12 @@ class Spool:
         with self._lock:
             return self._held
 
+    @property
+    def held(self) -> int:
+        """``len(spool)`` without waiting for the lock, which writes and fsyncs hold: for a
+        scrape, which may show a count a moment old rather than wait on a hung disk."""
+        return self._held
+
     def holds(self, key: FrameKey) -> bool:
         robot, boot, seq = key
         with self._lock:

@@ -184,8 +184,8 @@ def edge_problems(
     stuck_after_s: float,
 ) -> list[str]:
     """What makes the agent unhealthy now (none: healthy). ``deaths``: thread -> error;
-    ``detect_idle_s``: since the detector loop last turned (it turns at least every 0.1 s
-    and once per scan)."""
+    ``detect_idle_s``: since the detector loop last turned (once per scan, and after each
+    wait of at most 0.1 s for one: a loop stuck in a detector call stops turning)."""
     problems = thread_problems(deaths, stopping)
     if source_done:
         problems.append("the source is exhausted: nothing more to detect")

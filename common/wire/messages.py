@@ -908,9 +908,11 @@ class ServiceStatus(_JsonMessage):
 
     Unauthenticated and for display only: no receiver acts on it. ``versions``: the edge's
     channel and the version it runs (None: none yet), a trainer's channels and their active
-    versions. ``counters`` by name (``EdgeStats``' and the trainer's stats' names), since
-    the service started ``uptime_s`` ago. Every part is bounded, and so is the whole
-    (``MAX_STATUS_BYTES``), so a reply can neither flood the asker nor its terminal.
+    versions. ``counters`` by name (``edge.metrics.edge_status``' and
+    ``trainer.metrics.trainer_status``' names: most are counters of the stats, ``drops``
+    and ``refusals`` their sums), since the service started ``uptime_s`` ago. Every part
+    is bounded, and so is the whole (``MAX_STATUS_BYTES``), so a reply can neither flood
+    the asker nor its terminal.
     """
 
     ENCODING: ClassVar[str] = _encoding(_JSON, "ServiceStatus")

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint imports typecheck pytest faults fuzz locks bench-fleet bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe experiment-small clean
+.PHONY: demo test lint imports typecheck pytest faults fuzz locks bench-fleet bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe bench-ddp gpu-check experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -74,6 +74,15 @@ bench-curve: $(STAMP)
 
 bench-round-recipe: $(STAMP)
 	$(BIN)/python -m bench.round_recipe
+
+# A round's training step as a torchrun job of 2 gloo processes against one process.
+bench-ddp: $(STAMP)
+	$(BIN)/python -m bench.ddp
+
+# On a box with CUDA: the job with nccl, a GPU per process (2, or 1 on a one-GPU box);
+# exits 1 unless it trains as one process does.
+gpu-check: $(STAMP)
+	$(BIN)/python -m bench.ddp --device cuda --check
 
 experiment-small: $(STAMP)
 	$(BIN)/rangeteach experiment paper --scale small

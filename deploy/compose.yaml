@@ -58,6 +58,7 @@ services:
     #   resources:
     #     reservations:
     #       devices: [{ driver: nvidia, count: all, capabilities: [gpu] }]
+    # shm_size: 8gb   # rounds.processes > 1 on GPUs: nccl's processes share memory
 
   robot:
     build: { context: .., dockerfile: deploy/containers/edge.Dockerfile }

@@ -59,6 +59,8 @@ rounds:
   distill:                             # a student channel's round (channel_teacher; trainer/distillation.py)
     label_weight: 0.5                  # a labelled beam's target: half the label, half the teacher
     reg_threshold: 0.5                 # the teacher's offsets teach where it is this sure and no label is
+  processes: 1                         # >1: the training step as a torchrun DDP job (trainer/round_job.py); CUDA: one GPU each
+  threads_per_process: null            # null: the CPU cores shared out between them
 rollout:                               # staged rollout (trainer/rollout.py): off while both of the next two are empty
   canary_robots: []                    # robots that run a new version first ...
   canary_fraction: 0.0                 # ... and this share of the channel's robots (at least one, by a hash of the name)

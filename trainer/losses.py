@@ -9,12 +9,17 @@ batch has none of them.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Literal, NamedTuple
 
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 
 ClsLossKind = Literal["bce", "huber"]
+
+MaskedMean = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""(per-point values, mask of the points that count) -> scalar mean: ``masked_mean``, or
+a data-parallel shard's mean over the whole batch (``trainer.parallel``)."""
 
 
 class DetectionLoss(NamedTuple):
@@ -45,8 +50,19 @@ def _huberised_nll(logits: torch.Tensor, tau: float) -> torch.Tensor:
     return torch.where(p > 1.0 / tau, -F.logsigmoid(logits), tangent)
 
 
+def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``values`` where ``mask``; 0 (with a graph) where nothing is."""
+    # Sum over a count clamped to 1 instead of boolean indexing: no host sync, and 0 for
+    # an empty mask where indexing would give NaN.
+    return torch.where(mask, values, 0.0).sum() / mask.sum().clamp(min=1)
+
+
 def cls_loss(
-    logits: torch.Tensor, target: torch.Tensor, kind: ClsLossKind = "bce", tau: float = 5.0
+    logits: torch.Tensor,
+    target: torch.Tensor,
+    kind: ClsLossKind = "bce",
+    tau: float = 5.0,
+    mean: MaskedMean = masked_mean,
 ) -> torch.Tensor:
     """Mean classification loss over points with target >= 0.
 
@@ -63,10 +79,15 @@ def cls_loss(
         per_point = partially_huberised_bce(logits, soft, tau)
     else:
         raise ValueError(f"unknown cls loss kind {kind!r}; expected 'bce' or 'huber'")
-    return _masked_mean(per_point, valid)
+    return mean(per_point, valid)
 
 
-def reg_loss(pred: torch.Tensor, target: torch.Tensor, cls_target: torch.Tensor) -> torch.Tensor:
+def reg_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    cls_target: torch.Tensor,
+    mean: MaskedMean = masked_mean,
+) -> torch.Tensor:
     """Mean Euclidean error of the canonical offsets over points with cls target 1 or -1.
 
     pred, target (B, N, 2); cls_target (B, N).
@@ -77,7 +98,7 @@ def reg_loss(pred: torch.Tensor, target: torch.Tensor, cls_target: torch.Tensor)
     # Targets of unsupervised points are arbitrary (even NaN); zero them before the norm,
     # whose backward is 0 (not NaN) at a zero error.
     error = torch.where(supervised.unsqueeze(-1), pred - target, 0.0)  # (B, N, 2)
-    return _masked_mean(torch.linalg.vector_norm(error, dim=-1), supervised)
+    return mean(torch.linalg.vector_norm(error, dim=-1), supervised)
 
 
 def detection_loss(
@@ -89,6 +110,7 @@ def detection_loss(
     tau: float = 5.0,
     cls_weight: float = 1.0,
     soft_target: torch.Tensor | None = None,
+    mean: MaskedMean = masked_mean,
 ) -> DetectionLoss:
     """SPEC 6 total loss: reg + cls_weight * cls (cls_weight 1 - w for mixup's clean step).
 
@@ -97,15 +119,9 @@ def detection_loss(
     cls_target in the cls loss (whose codes still decide the regression).
     """
     target = cls_target if soft_target is None else soft_target
-    cls = cls_loss(cls_logits.squeeze(-1), target, kind, tau)
-    regression = reg_loss(reg, reg_target, cls_target)
+    cls = cls_loss(cls_logits.squeeze(-1), target, kind, tau, mean)
+    regression = reg_loss(reg, reg_target, cls_target, mean)
     return DetectionLoss(total=regression + cls_weight * cls, cls=cls, reg=regression)
-
-
-def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    # Sum over a count clamped to 1 instead of boolean indexing: no host sync, and 0 for
-    # an empty mask where indexing would give NaN.
-    return torch.where(mask, values, 0.0).sum() / mask.sum().clamp(min=1)
 
 
 def _check_same_shape(a: torch.Tensor, b: torch.Tensor, name_a: str, name_b: str) -> None:

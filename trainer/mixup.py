@@ -2,8 +2,9 @@
 
 Randomness comes from an explicit ``np.random.Generator``, as everywhere in the project:
 torch.distributions samples only from the global torch generator, and the B partners and
-B lambdas per batch are too few for sampling on the host to cost anything. Give each
-DDP rank its own generator (e.g. seeded with seed + rank).
+B lambdas per batch are too few for sampling on the host to cost anything. Under DDP every
+process draws the same partners and lambdas for the whole batch and mixes its own rows
+(``trainer.parallel``), so a scan's partner may be another process's.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from trainer.losses import reg_loss
+from trainer.parallel import Replica
 
 IGNORED = -2.0  # SPEC 5 code for "no cls and no reg loss", as the release marks mixed points
 
@@ -108,22 +110,29 @@ def mixup_step(
     cls_loss_fn: ClsLossFn,
     rng: np.random.Generator,
     config: MixupConfig | None = None,
+    replica: Replica | None = None,
 ) -> MixupStepLosses:
     """One training iteration of the paper: two optimizer steps, in this order.
 
     l1 = reg + (1 - w) cls on the clean batch, then l2 = w cls on a mixed copy of it
     (two steps rather than one sum so only one batch's activations are alive at a time).
-    The learning rate is the caller's to set before the call.
+    The learning rate is the caller's to set before the call. With a ``replica``, the
+    network runs on its rows of the whole ``batch``, and ``cls_loss_fn`` must take the
+    replica's mean (``trainer.parallel``).
     """
     config = config or MixupConfig()
-    logits, reg = model(batch.cutouts)  # (B, N, 1), (B, N, 2)
-    cls = cls_loss_fn(logits.squeeze(-1), batch.cls_loss_target)
-    regression = reg_loss(reg, batch.reg_target, batch.cls_target)
+    replica = replica or Replica()
+    clean = replica.take(batch)
+    logits, reg = model(clean.cutouts)  # (b, N, 1), (b, N, 2): this process's b rows
+    cls = cls_loss_fn(logits.squeeze(-1), clean.cls_loss_target)
+    regression = reg_loss(reg, clean.reg_target, clean.cls_target, replica.masked_mean)
     _descend(optimizer, regression + (1.0 - config.w) * cls)
 
+    # The whole batch is mixed: a scan's partner may be in another process's rows.
     mixed = mix_batch(batch.cutouts, batch.cls_loss_target, rng, config.alpha)
-    mixed_logits, mixed_reg = model(mixed.cutouts)
-    mixed_cls = cls_loss_fn(mixed_logits.squeeze(-1), mixed.cls_target)
+    rows = replica.rows(len(batch.cutouts))
+    mixed_logits, mixed_reg = model(mixed.cutouts[rows])
+    mixed_cls = cls_loss_fn(mixed_logits.squeeze(-1), mixed.cls_target[rows])
     # The zero term keeps the reg head in the graph: DDP requires every parameter to get a
     # gradient, and a zero gradient (not None) is also what the release's optimizer saw.
     _descend(optimizer, config.w * mixed_cls + 0.0 * mixed_reg.sum())

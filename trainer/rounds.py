@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import shutil
 import time
 from collections.abc import Callable, Collection, Mapping, Sequence
@@ -53,8 +54,9 @@ from trainer.gate import (
 from trainer.losses import ClsLossKind
 from trainer.registry import ActiveChangedError, ChannelRegistry, DataWindow, ModelRegistry
 from trainer.rollout import RolloutConfig, choose_canaries
+from trainer.round_job import train_in_job
 from trainer.schedule import TrainSchedule
-from trainer.spool import SpooledFrame
+from trainer.spool import SpooledFrame, recordings
 from trainer.train import StepLog, TrainConfig, train
 
 _log = logging.getLogger(__name__)
@@ -115,6 +117,21 @@ class RoundConfig(BaseModel):
         DistillConfig(), description="how a student channel's teacher teaches (channel_teacher)"
     )
     seed: int = Field(0, ge=0)
+    processes: int = Field(
+        1,
+        ge=1,
+        description="training processes per round; more than 1: a torchrun job of DDP "
+        "processes (trainer.round_job), gloo on the CPU, nccl with one GPU each on CUDA",
+    )
+    threads_per_process: int | None = Field(
+        None, ge=1, description="torch threads of each process; None: the CPU cores shared out"
+    )
+
+    def threads(self) -> int:
+        """Torch threads of each training process of a torchrun job."""
+        if self.threads_per_process is not None:
+            return self.threads_per_process
+        return max(1, (os.cpu_count() or 1) // self.processes)
 
 
 class InsufficientDataError(Exception):
@@ -136,6 +153,19 @@ def resolve_device(device: str) -> str:
     return device
 
 
+def check_processes(config: RoundConfig, device: str) -> None:
+    """ValueError if a round's processes cannot run on ``device``: on CUDA each needs a GPU."""
+    if config.processes > 1 and torch.device(device).type == "cuda":
+        if torch.device(device).index is not None:
+            raise ValueError(
+                f"rounds.processes {config.processes} take GPUs 0..{config.processes - 1}: "
+                f"set device to cuda or auto, not {device}"
+            )
+        gpus = torch.cuda.device_count()
+        if config.processes > gpus:
+            raise ValueError(f"rounds.processes {config.processes} needs as many GPUs, not {gpus}")
+
+
 @dataclass(frozen=True)
 class RoundPlan:
     """The data of one round."""
@@ -144,6 +174,7 @@ class RoundPlan:
     evidence: list[EvidenceSet]
     window: DataWindow
     left_out: list[str]
+    train_frames: list[SpooledFrame]  # what ``train`` was grouped from, in order
 
 
 def plan_round(
@@ -168,26 +199,9 @@ def plan_round(
         val_source=split.evidence[0].source,
         val_sets=tuple(s.name for s in split.evidence),
     )
-    return RoundPlan(recordings(split.train), split.evidence, data_window, split.left_out)
-
-
-def recordings(frames: Sequence[SpooledFrame]) -> list[Recording]:
-    """One recording per robot boot and rig, in time order."""
-    groups: dict[tuple[str, str, str], list[SpooledFrame]] = {}
-    for f in frames:
-        groups.setdefault((f.robot, f.boot, f.rig.model_dump_json()), []).append(f)
-    out = []
-    for (robot, boot, _), group in groups.items():
-        group.sort(key=lambda f: f.frame.scan.stamp_ns)
-        out.append(
-            Recording(
-                name=f"{robot}/{boot}",
-                frames=[f.frame for f in group],
-                rig=group[0].rig,
-                source={"robot": robot, "boot": boot},
-            )
-        )
-    return out
+    return RoundPlan(
+        recordings(split.train), split.evidence, data_window, split.left_out, list(split.train)
+    )
 
 
 @dataclass(frozen=True)
@@ -327,6 +341,7 @@ class ChannelTrainer:
         self.workdir = Path(workdir)
         self.trainer = trainer
         self.device = resolve_device(device)
+        check_processes(config, self.device)
         self._events = events or (lambda kind, payload: None)
         self._progress = progress or (lambda message: None)
         self._progress_interval_s = progress_interval_s
@@ -486,7 +501,7 @@ class ChannelTrainer:
         should_stop: Callable[[], bool],
         report: RoundReporter,
     ) -> tuple[list[StepLog], Path, Manifest]:
-        def check_stop(step: int, model: torch.nn.Module) -> None:
+        def check_stop(step: int, model: torch.nn.Module | None) -> None:
             if should_stop():
                 raise RoundAbandonedError(
                     f"stopping at step {step} of a {self.registry.channel} round"
@@ -501,15 +516,29 @@ class ChannelTrainer:
         )
         carrying = f", carrying {rounds_before} refused round(s)" if carried else ""
         distilling = f", distilling {teacher.describe()}" if teacher else ""
-        result = train(
-            config,
-            plan.train,
-            command=f"trainer-service {self.trainer}: round on {self.registry.channel} "
-            f"from version {parent}{carrying}{distilling}",
-            progress=False,
-            on_step=check_stop,
-            on_progress=report.training,
+        command = (
+            f"trainer-service {self.trainer}: round on {self.registry.channel} "
+            f"from version {parent}{carrying}{distilling}"
         )
+        if self.config.processes > 1:
+            result = train_in_job(
+                config,
+                plan.train_frames,
+                processes=self.config.processes,
+                threads=self.config.threads(),
+                command=f"{command}, {self.config.processes} DDP processes",
+                check_stop=lambda: check_stop(0, None),
+                on_progress=report.training,
+            )
+        else:
+            result = train(
+                config,
+                plan.train,
+                command=command,
+                progress=False,
+                on_step=check_stop,
+                on_progress=report.training,
+            )
         manifest = result.manifest
         if teacher is not None:
             training = dict(manifest.training)

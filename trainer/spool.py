@@ -27,7 +27,7 @@ import re
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,6 +57,7 @@ from common.data.ros.topics import TopicMapping
 from common.data.runlog import EVENT_VERSION, TOPIC_EVENTS, RunLog
 from common.data.sensors import Rig
 from common.wire.messages import BootId, Keyframe, RobotName
+from trainer.dataset import Recording
 
 _log = logging.getLogger(__name__)
 
@@ -309,6 +310,25 @@ class Spool:
                 len(self._seen),
                 duplicates,
             )
+
+
+def recordings(frames: Sequence[SpooledFrame]) -> list[Recording]:
+    """One recording per robot boot and rig, in time order."""
+    groups: dict[tuple[str, str, str], list[SpooledFrame]] = {}
+    for f in frames:
+        groups.setdefault((f.robot, f.boot, f.rig.model_dump_json()), []).append(f)
+    out = []
+    for (robot, boot, _), group in groups.items():
+        group.sort(key=lambda f: f.frame.scan.stamp_ns)
+        out.append(
+            Recording(
+                name=f"{robot}/{boot}",
+                frames=[f.frame for f in group],
+                rig=group[0].rig,
+                source={"robot": robot, "boot": boot},
+            )
+        )
+    return out
 
 
 def spool_files(directory: Path) -> Iterator[Path]:

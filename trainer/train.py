@@ -6,7 +6,8 @@ fine-tuning on what it just recorded would) and by (seed, step) for sampling, au
 and mixup, so a resumed run draws exactly what the uninterrupted run would, with no numpy
 state to carry. Torch draws the initial weights and dropout masks from its default
 generator (dropout takes no generator argument): it is seeded once per process and its
-state travels in the resume file.
+state travels in the resume file. A DDP run (``trainer.parallel``) draws the same numpy
+streams in every process; its processes other than rank 0 draw dropout masks of their own.
 
 The resume file (``resume.safetensors`` in the output directory) holds the model and
 optimizer tensors and torch's generator state as safetensors, and everything else (step,
@@ -70,6 +71,7 @@ from trainer.dataset import (
 from trainer.distillation import DistillConfig, teacher_outputs
 from trainer.losses import ClsLossKind, cls_loss, detection_loss
 from trainer.mixup import MixupConfig, TrainBatch, mixup_step
+from trainer.parallel import Replica, local_batchnorm
 from trainer.propagation import PropagationParams
 from trainer.schedule import TrainSchedule, fractional_epoch, make_optimizer, set_learning_rate
 
@@ -312,28 +314,38 @@ def train_step(
     lr: float,
     schedule: TrainSchedule,
     rng: np.random.Generator,
+    replica: Replica | None = None,
 ) -> StepLosses:
     """One iteration at learning rate lr: forward, loss, backward, update (two updates with
-    mixup). Everything it depends on is an argument, bar torch's dropout generator."""
+    mixup). Everything it depends on is an argument, bar torch's dropout generator. With a
+    ``replica`` of a DDP run, ``model`` is the DDP network and ``batch`` the whole batch,
+    of which this process runs its rows; the losses are the whole batch's."""
+    replica = replica or Replica()
     set_learning_rate(optimizer, lr)
     if schedule.mixup is not None:
-        cls_fn = partial(cls_loss, kind=schedule.cls_loss, tau=schedule.huber_tau)
-        mixed = mixup_step(model, batch, optimizer, cls_fn, rng, schedule.mixup)
-        return StepLosses(mixed.reg + mixed.cls, mixed.cls, mixed.reg)
-    output = model(batch.cutouts)
+        cls_fn = partial(
+            cls_loss, kind=schedule.cls_loss, tau=schedule.huber_tau, mean=replica.masked_mean
+        )
+        mixed = mixup_step(model, batch, optimizer, cls_fn, rng, schedule.mixup, replica)
+        parts = torch.stack([mixed.reg + mixed.cls, mixed.cls, mixed.reg])
+        return StepLosses(*replica.average(parts))
+    clean = replica.take(batch)
+    output = model(clean.cutouts)
     loss = detection_loss(
         output.cls_logits,
         output.reg,
-        batch.cls_target,
-        batch.reg_target,
+        clean.cls_target,
+        clean.reg_target,
         schedule.cls_loss,
         schedule.huber_tau,
-        soft_target=batch.soft_target,
+        soft_target=clean.soft_target,
+        mean=replica.masked_mean,
     )
     optimizer.zero_grad(set_to_none=True)
     torch.autograd.backward(loss.total)
     optimizer.step()
-    return StepLosses(loss.total.detach(), loss.cls.detach(), loss.reg.detach())
+    parts = torch.stack([loss.total.detach(), loss.cls.detach(), loss.reg.detach()])
+    return StepLosses(*replica.average(parts))
 
 
 class StepLog(NamedTuple):
@@ -361,12 +373,17 @@ def train(
     progress: bool = True,
     on_step: StepCallback | None = None,
     on_progress: ProgressCallback | None = None,
+    replica: Replica | None = None,
 ) -> TrainResult:
     """Train on ``data``, resuming from ``config.out`` when it holds this run's resume file.
 
     ``on_step`` sees the model after every update (to evaluate it as it learns; copy the
     model before changing it); ``on_progress`` gets (updates done, updates planned).
+    ``replica``: this process's part of a DDP run (``trainer.parallel``; every process
+    calls ``train`` with the same arguments). Rank 0 alone writes the resume file and the
+    weights, validates and shows progress; every rank returns the written weights' manifest.
     """
+    replica = replica or Replica()
     check_lidar(data, config.scan_geometry)
     schedule = resolve_schedule(config)
     samples = sample_config(config, schedule)
@@ -393,23 +410,29 @@ def train(
     if resume_path.exists():
         first_step = load_resume(resume_path, model, optimizer, fingerprint)
         log.info("resuming at step %d from %s", first_step, resume_path)
+    network = replica.wrap(model, device)  # (B, N, T, L) rows of this process -> outputs
+    replica.seed_dropout(config.seed, first_step)
 
     history: list[StepLog] = []
     bar = tqdm(
-        range(first_step, last_step), initial=first_step, total=last_step, disable=not progress
+        range(first_step, last_step),
+        initial=first_step,
+        total=last_step,
+        disable=not progress or not replica.leads,
     )
     for step in bar:
         epoch, batch_index = divmod(step, batches_per_epoch)
         lr = schedule.learning_rate(fractional_epoch(epoch, batch_index, batches_per_epoch))
         rng = step_generator(config.seed, step)
         indices = epoch_batches(config.order, config.seed, epoch, streams, schedule.batch_size)
-        batch = dataset.batch(indices[batch_index], rng, device)
-        losses = train_step(model, optimizer, batch, lr, schedule, rng)
+        batch = dataset.batch(indices[batch_index], rng, device)  # the whole batch, every rank
+        losses = train_step(network, optimizer, batch, lr, schedule, rng, replica)
 
         record = StepLog(step, lr, *(float(x) for x in losses))
         history.append(record)
         bar.set_postfix(loss=f"{record.loss:.4f}", lr=f"{lr:.2e}", epoch=epoch)
-        if (step + 1) % config.checkpoint_every == 0 or step + 1 == last_step:
+        checkpoint = (step + 1) % config.checkpoint_every == 0 or step + 1 == last_step
+        if checkpoint and replica.leads:
             save_resume(
                 resume_path, model, optimizer, step + 1, fingerprint, cuda=device.type == "cuda"
             )
@@ -418,13 +441,19 @@ def train(
         if on_progress is not None:
             on_progress(step + 1, last_step)
     bar.close()
+    local_batchnorm(model)
 
-    info = model_info(config, schedule, dataset, parent, last_step, command, val, teacher)
-    if val:
-        info = info.model_copy(update={"metrics": validation_metrics(model, info, val, device)})
     model_dir = config.out / MODEL_DIR
-    manifest = save_weights(model_dir, model, info, overwrite=True)
-    log.info("wrote %s (sha256 %s) %s", model_dir, manifest.sha256[:12], manifest.metrics)
+    if replica.leads:
+        info = model_info(config, schedule, dataset, parent, last_step, command, val, teacher)
+        if val:
+            metrics = validation_metrics(model, info, val, device)
+            info = info.model_copy(update={"metrics": metrics})
+        manifest = save_weights(model_dir, model, info, overwrite=True)
+        log.info("wrote %s (sha256 %s) %s", model_dir, manifest.sha256[:12], manifest.metrics)
+    replica.barrier()
+    if not replica.leads:
+        manifest = read_manifest(model_dir)
     return TrainResult(manifest, model_dir, first_step, history)
 
 

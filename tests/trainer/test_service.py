@@ -513,6 +513,31 @@ def restart_mid_round(service: TrainerService, client: Client, keyframes: list[K
         assert wait_until(lambda: restarted.spool.duplicates == 1, 5.0)
 
 
+def test_a_round_of_two_ddp_processes_publishes_while_the_service_ingests_and_answers(
+    tmp_path: Path, keyframes: list[Keyframe]
+) -> None:
+    port = free_port()
+    ddp = ROUNDS.model_copy(update={"processes": 2, "threads_per_process": 1})
+    config = make_config(tmp_path, port, ddp)
+    job = config.rounds_dir / CHANNEL / "round" / "job.json"
+    with TrainerService(config) as service, client_session(port) as session:
+        client = connect(session)
+        for keyframe in keyframes:
+            client.send(keyframe)
+        assert wait_until(job.exists, 30.0), service.stats()
+        # The job trains in its own processes; the service's threads go on meanwhile.
+        late = dataclasses.replace(keyframes[0], seq=FRAMES)
+        client.send(late)
+        assert wait_until(lambda: FRAMES in client.acked, 10.0)
+        assert [r.ok is not None for r in client.get(keys.model_announce(CHANNEL))] == [True]
+        assert service.results == []  # all of it while the round ran
+        assert wait_until(lambda: len(service.results) == 1, 120.0), service.stats()
+        [result] = service.results
+        assert (result.outcome, result.version, len(result.losses)) == ("published", 2, 2)
+        manifest = service.registry.channel(CHANNEL).manifest(2)
+        assert str(manifest.training["command"]).endswith(", 2 DDP processes")
+
+
 def test_replay_trains_offline_and_a_regressing_candidate_is_rejected(
     tmp_path: Path, trained: Running
 ) -> None:

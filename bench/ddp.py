@@ -98,10 +98,11 @@ def weight_distance(a: TrainResult, b: TrainResult) -> float:
     first, _ = load_weights(a.model_dir)
     second, _ = load_weights(b.model_dir)
     theirs = dict(second.named_parameters())
-    return max(
-        float((p - theirs[name]).abs().max() / p.abs().max().clamp(min=1e-12))
-        for name, p in first.named_parameters()
-    )
+    with torch.no_grad():
+        return max(
+            float((p - theirs[name]).abs().max() / p.abs().max().clamp(min=1e-12))
+            for name, p in first.named_parameters()
+        )
 
 
 def mean_loss_difference(a: TrainResult, b: TrainResult) -> float:

@@ -460,9 +460,12 @@ class TrainerService:
             self._yield_channel(channel, other)
 
     def _yield_channel(self, channel: str, other: str) -> None:
-        """Stop serving ``channel``: no queryable, token, announcement or round for it."""
+        """Stop serving ``channel``: no queryable, token, announcement or round for it, and
+        no count of its new keyframes."""
         self.drops.drop("channel_owned_elsewhere", conflict_problem(channel, other))
         self._undeclare_channel(channel)
+        with self._lock:
+            self._rounds.pop(channel, None)
         self.registry.release(channel)
         self._event("channel_yielded", {"channel": channel, "owner": other})
 
@@ -798,17 +801,20 @@ class TrainerService:
 
     def _due(self, channel: str) -> bool:
         with self._lock:
-            rounds = self._rounds[channel]
-            return round_due(
+            rounds = self._rounds.get(channel)  # None: yielded meanwhile
+            return rounds is not None and round_due(
                 self.config.rounds, rounds.new_frames, time.monotonic() - rounds.last_round
             )
 
     def _run_round(self, channel: str) -> None:
+        with self._lock:
+            rounds = self._rounds.get(channel)
+        if rounds is None:  # yielded since it was due
+            return
         frames = [f for f in self.spool.frames() if self.config.trains_on(channel, f.robot)]
         # The active version's LiDAR wins (an operator may have rolled back to another).
         lidar = self._active_lidar(channel)
         with self._lock:
-            rounds = self._rounds[channel]
             remembered = rounds.lidar
         selection = select_lidar(frames, lidar if lidar is not None else remembered)
         summary = (selection.chosen, dict(selection.skipped))

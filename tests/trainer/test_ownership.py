@@ -212,6 +212,7 @@ def test_two_trainers_that_claimed_a_channel_at_once_leave_it_to_the_smaller_nam
         stack.enter_context(zenoh.open(bus.zenoh_config(bridge)))
         assert wait_until(lambda: t2.served_channels == ("lobby",), WAIT_S), t2.drops.counts()
         assert t2.refused_channels == {"ward": "t1"}
+        assert set(t2.stats()["other_lidar"]) == {"lobby"}  # ward's keyframes count no more
         assert any("channel ward is served by live trainer t1" in p for p in t2.health())
         assert wait_until(lambda: "channel_claimed_elsewhere" in t1.drops.counts(), WAIT_S)
         assert t1.served_channels == ("ward",) and t1.health() == []

@@ -7,17 +7,19 @@ close the job trains to one process.
 Training as the DROW3 demo's rounds train (``deploy/demo-trainer-drow3.yaml``: BCE,
 mixup, lr 3e-4 decaying to 1e-5; 16 cutouts per scan on the CPU, every one on CUDA) from
 the shipped drow-like DROW3 on pseudo-labels of ``--places`` jrdb-like places of 10 s
-(every 4th scan, ``bench.round_recipe``'s), for ``--steps`` updates, three times: one
-process (``--threads`` torch threads, default all cores), the job (``--processes``, the
-cores shared out), and one process again on the same scans with half their ranges one
-float32 ulp longer. That third run's distance from the first is what float32 rounding
-alone does to this training, which is chaotic (a max-pool that ties flips with the last
-bit): the job's distance from one process is to be read against it. Dropout is off in all
-three (the weights are the shipped ones; dropout has none), since the job's processes
-draw their own masks. Updates/s are timed from the first update to the last, so the
-job's start (torchrun, imports, its frames read back) is reported apart; every process of
-the job takes part in every update, on its share of each batch. Each model is scored on
-the demo's held-out places (AP0.5, SPEC 7).
+(every 4th scan, ``bench.round_recipe``'s), for ``--steps`` updates, four times: one
+process (``--threads`` torch threads, default all cores); the job (``--processes``, the
+cores shared out); one process again on the same scans with half their ranges one float32
+ulp longer; and one process through the job's code path (synchronised batch norms inside
+DDP, over a process group of one). The third run's distance from the first is what
+float32 rounding alone does to this training, which is chaotic (a max-pool that ties
+flips with the last bit); the fourth's is what the job's other rounding does (its batch
+norms' kernel is not torch's), and the job's distance from the fourth is what splitting
+the batch does. Dropout is off in all four (the weights are the shipped ones; dropout has
+none), since the job's processes draw their own masks. Updates/s are timed from the
+first update to the last, so the job's start (torchrun, imports, its frames read back) is
+reported apart; every process of the job takes part in every update, on its share of each
+batch. Each model is scored on the demo's held-out places (AP0.5, SPEC 7).
 
 ``--check`` (``make gpu-check``) exits 1 unless CUDA is there (for ``--device cuda``),
 the first update's loss agrees to 1e-4 and the job's AP0.5 is within 3 points of one
@@ -32,16 +34,19 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 from bench.curve_models import drow3_config
 from bench.round_recipe import SHIPPED, TRAIN_SEED, held_out_ap05, places
 from common.machine import cpu_features
 from common.perception.models import ArchConfig
 from common.perception.weights import ModelInfo, load_weights, save_weights
+from trainer.parallel import Replica
 from trainer.round_job import train_in_job
 from trainer.rounds import CPU_CUTOUTS_PER_SCAN
 from trainer.spool import SpooledFrame, recordings
@@ -89,6 +94,27 @@ def round_config(init: Path, out: Path, device: str, steps: int, frames: int) ->
     arch = ArchConfig.of("drow3", dropout=0.0)
     update = {"arch": arch, "device": device, "cutouts_per_scan": cutouts, "out": out}
     return drow3_config(init, steps, frames).model_copy(update=update)
+
+
+@dataclass(frozen=True)
+class JobsPathAlone(Replica):
+    """One process through the job's code path (synchronised batch norms inside DDP, loss
+    means through the process group): what the job computes, less the split."""
+
+    @property
+    def alone(self) -> bool:
+        return False
+
+
+def train_as_a_job_alone(config: TrainConfig, frames: list[SpooledFrame]) -> TrainResult:
+    """``train`` as a job of one process would run it, in this process."""
+    store = config.out.with_name(f"{config.out.name}.store")  # the one process's rendezvous
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=0, world_size=1)
+    try:
+        replica = JobsPathAlone(0, 1, dist.GroupMember.WORLD)
+        return train(config, recordings(frames), progress=False, replica=replica)
+    finally:
+        dist.destroy_process_group()
 
 
 def weight_distance(a: TrainResult, b: TrainResult) -> float:
@@ -158,10 +184,16 @@ def main(argv: list[str] | None = None) -> int:
             recordings(one_ulp_longer(frames)),
             progress=False,
         )
+        same_path = train_as_a_job_alone(config.model_copy(update={"out": root / "same"}), frames)
         ap = {name: held_out_ap05(r.model_dir) for name, r in [("one", one), ("job", job)]}
         ap["start"] = held_out_ap05(init)
         ap["nudged"] = held_out_ap05(nudged.model_dir)
-        distance = {"job": weight_distance(one, job), "nudged": weight_distance(one, nudged)}
+        distance = {
+            "job": weight_distance(one, job),
+            "nudged": weight_distance(one, nudged),
+            "same_path": weight_distance(one, same_path),
+            "split": weight_distance(same_path, job),
+        }
 
     rate_one, rate_job = clock_one.updates_per_s(), clock_job.updates_per_s()
     backend = "nccl" if cuda else "gloo"
@@ -176,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"first update's loss, job vs one process: relative difference {first_loss:.1e}")
     print(
         "largest relative parameter difference from one process: "
-        f"job {distance['job']:.3g}, one ulp {distance['nudged']:.3g}"
+        f"job {distance['job']:.3g}, one ulp {distance['nudged']:.3g}, one process on the "
+        f"job's code path {distance['same_path']:.3g}; job from that: {distance['split']:.3g}"
     )
     print(
         "mean relative loss difference per update: "

@@ -187,6 +187,8 @@ def edge_problems(
     ``detect_idle_s``: since the detector loop last turned (once per scan, and after each
     wait of at most 0.1 s for one: a loop stuck in a detector call stops turning)."""
     problems = thread_problems(deaths, stopping)
+    if stopping:
+        return problems  # the stop ends the detector loop and the source: not a fault
     if source_done:
         problems.append("the source is exhausted: nothing more to detect")
     elif detect_idle_s > stuck_after_s:

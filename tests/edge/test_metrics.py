@@ -8,6 +8,8 @@ import threading
 from functools import partial
 from pathlib import Path
 
+import pytest
+
 from common.data.sensors import Rig
 from common.metrics_server import MetricsConfig
 from common.perception.weights import ScanGeometry
@@ -17,6 +19,7 @@ from common.wire.messages import ServiceStatus
 from edge.agent import EdgeAgent
 from edge.config import SourceConfig
 from edge.main import open_source
+from edge.metrics import edge_problems
 from edge.sources import Source, SourceFrame
 from tests.edge.stub_trainer import Keys, StubTrainer, edge_config
 from tests.edge.tiny_models import tiny_model
@@ -76,6 +79,20 @@ def test_the_metrics_are_what_the_agent_did_and_count_a_refused_version(
     assert (told.role, told.name, told.versions) == ("edge", "r1", {"test": None})
     assert told.counters["keyframes_acked"] == 4 and told.counters["refusals"] == 1
     assert not told.healthy and "the source is exhausted" in told.problems[0]
+
+
+@pytest.mark.parametrize(
+    ("stopping", "problems"),
+    [(True, ["stopping"]), (False, ["the source is exhausted: nothing more to detect"])],
+)
+def test_a_stopping_agent_is_unhealthy_for_its_stop_alone(
+    stopping: bool, problems: list[str]
+) -> None:
+    # A stop ends the detector loop and the source: neither is a problem of its own then.
+    found = edge_problems(
+        deaths={}, stopping=stopping, source_done=True, detect_idle_s=60.0, stuck_after_s=10.0
+    )
+    assert found == problems
 
 
 class BreakableSource(Source):

@@ -140,7 +140,9 @@ class SyncedBatchNorm1d(nn.BatchNorm1d):
 
     The same parameters and buffers as the module it replaces (a state dict loads either
     way), and the same formulas: normalised by the biased variance, running variance
-    updated with the unbiased one, the variance in two passes.
+    updated with the unbiased one, the variance in two passes. It rounds otherwise than
+    torch's kernel, so in float32 a run through it drifts from a run through torch's as any
+    two roundings of this chaotic training do (``bench.ddp`` measures it).
     """
 
     def __init__(self, like: nn.BatchNorm1d, replica: Replica) -> None:

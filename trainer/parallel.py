@@ -24,6 +24,7 @@ take part in several runs), and its one-process default needs none.
 from __future__ import annotations
 
 import inspect
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -146,12 +147,8 @@ class SyncedBatchNorm1d(nn.BatchNorm1d):
     """
 
     def __init__(self, like: nn.BatchNorm1d, replica: Replica) -> None:
-        super().__init__(
-            like.num_features, like.eps, like.momentum, like.affine, like.track_running_stats
-        )
-        self.to(**_placement(like))
-        self.load_state_dict(like.state_dict())
-        self.train(like.training)
+        super().__init__(*_arguments(like))
+        _take_over(like, self)
         self.replica = replica
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -246,34 +243,45 @@ def _channel_shape(x: torch.Tensor) -> tuple[int, ...]:
     return (1, -1, *(1,) * (x.ndim - 2))
 
 
-def _placement(module: nn.BatchNorm1d) -> dict[str, Any]:
-    """The device and dtype of a batch norm's tensors, for a replacement to match."""
-    tensor = module.weight if module.affine else module.running_mean
-    return {} if tensor is None else {"device": tensor.device, "dtype": tensor.dtype}
+def _arguments(module: nn.BatchNorm1d) -> tuple[int, float, float | None, bool, bool]:
+    """What a batch norm was built with."""
+    return (
+        module.num_features,
+        module.eps,
+        module.momentum,
+        module.affine,
+        module.track_running_stats,
+    )
+
+
+def _take_over(old: nn.BatchNorm1d, new: nn.BatchNorm1d) -> nn.BatchNorm1d:
+    """``new``, built with ``old``'s arguments, with its tensors, device, dtype and mode."""
+    tensor = old.weight if old.affine else old.running_mean
+    if tensor is not None:
+        new.to(device=tensor.device, dtype=tensor.dtype)
+    new.load_state_dict(old.state_dict())
+    new.train(old.training)
+    return new
+
+
+def _swap(model: nn.Module, kind: type[nn.Module], make: Callable[[Any], nn.Module]) -> None:
+    """Replace every module of exactly the type ``kind`` in ``model`` by ``make(it)``."""
+    for name, child in model.named_children():
+        if type(child) is kind:
+            setattr(model, name, make(child))
+        else:
+            _swap(child, kind, make)
 
 
 def synchronise_batchnorm(model: nn.Module, replica: Replica) -> None:
     """Replace every BatchNorm1d of ``model`` by a ``SyncedBatchNorm1d`` (in place)."""
-    for name, child in model.named_children():
-        if isinstance(child, nn.BatchNorm1d) and not isinstance(child, SyncedBatchNorm1d):
-            setattr(model, name, SyncedBatchNorm1d(child, replica))
-        else:
-            synchronise_batchnorm(child, replica)
+    _swap(model, nn.BatchNorm1d, lambda plain: SyncedBatchNorm1d(plain, replica))
 
 
 def local_batchnorm(model: nn.Module) -> None:
     """Undo ``synchronise_batchnorm`` (in place): plain modules to save, copy and fold."""
-    for name, child in model.named_children():
-        if isinstance(child, SyncedBatchNorm1d):
-            plain = nn.BatchNorm1d(
-                child.num_features,
-                child.eps,
-                child.momentum,
-                child.affine,
-                child.track_running_stats,
-            ).to(**_placement(child))
-            plain.load_state_dict(child.state_dict())
-            plain.train(child.training)
-            setattr(model, name, plain)
-        else:
-            local_batchnorm(child)
+    _swap(model, SyncedBatchNorm1d, _plain)
+
+
+def _plain(synced: SyncedBatchNorm1d) -> nn.BatchNorm1d:
+    return _take_over(synced, nn.BatchNorm1d(*_arguments(synced)))

@@ -52,7 +52,6 @@ from trainer.train import MODEL_DIR, ProgressCallback, StepLog, TrainConfig, Tra
 
 _log = logging.getLogger(__name__)
 
-JOB_FORMAT = 1
 JOB_FILE = "job.json"
 FRAMES_DIR = "frames"
 HISTORY_FILE = "history.json"
@@ -70,11 +69,9 @@ class TrainJob(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    format: int = JOB_FORMAT
     config: TrainConfig
     frames: tuple[tuple[str, str, int], ...] = Field(description="(robot, boot, seq), in order")
     command: str = ""
-    threads: int = Field(1, ge=1, description="torch threads per process")
 
 
 class JobFailedError(RuntimeError):
@@ -122,9 +119,7 @@ def train_in_job(
     is raised."""
     directory = config.out
     directory.mkdir(parents=True, exist_ok=True)
-    job = TrainJob(
-        config=config, frames=tuple(f.key for f in frames), command=command, threads=threads
-    )
+    job = TrainJob(config=config, frames=tuple(f.key for f in frames), command=command)
     write_job(directory, frames, job)
     code = _launch(directory, processes, threads, check_stop, on_progress, poll_s)
     if code != 0:
@@ -157,6 +152,7 @@ def _launch(
         "trainer.round_job",
         str(directory),
     ]
+    # Each process's torch threads (torchrun would set 1 where it is unset).
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     with (
         (directory / LOG_FILE).open("wb") as log_file,
@@ -220,7 +216,6 @@ def _tail(path: Path, lines: int = 20) -> str:
 def run_process(directory: Path) -> int:
     """One process of the job (torchrun's environment names its rank); its exit status."""
     job = TrainJob.model_validate_json((directory / JOB_FILE).read_bytes())
-    torch.set_num_threads(job.threads)
     device = job.config.device
     if torch.device(device).type == "cuda":
         device = f"cuda:{int(os.environ['LOCAL_RANK'])}"

@@ -170,17 +170,16 @@ def check_processes(config: RoundConfig, device: str) -> None:
 class RoundPlan:
     """The data of one round."""
 
-    train: list[Recording]
+    train: list[SpooledFrame]  # in the window's order
     evidence: list[EvidenceSet]
     window: DataWindow
     left_out: list[str]
-    train_frames: list[SpooledFrame]  # what ``train`` was grouped from, in order
 
 
 def plan_round(
     frames: Sequence[SpooledFrame], config: RoundConfig, canary: Sequence[Recording] = ()
 ) -> RoundPlan:
-    """Split the newest window into training recordings and evidence sets (pure)."""
+    """Split the newest window into training frames and evidence sets (pure)."""
     window = list(frames)[-config.window_frames :] if config.window_frames else list(frames)
     split: Split = split_window(window, config.gate, canary)
     if not split.train:
@@ -199,9 +198,7 @@ def plan_round(
         val_source=split.evidence[0].source,
         val_sets=tuple(s.name for s in split.evidence),
     )
-    return RoundPlan(
-        recordings(split.train), split.evidence, data_window, split.left_out, list(split.train)
-    )
+    return RoundPlan(list(split.train), split.evidence, data_window, split.left_out)
 
 
 @dataclass(frozen=True)
@@ -501,11 +498,9 @@ class ChannelTrainer:
         should_stop: Callable[[], bool],
         report: RoundReporter,
     ) -> tuple[list[StepLog], Path, Manifest]:
-        def check_stop(step: int, model: torch.nn.Module | None) -> None:
+        def check_stop(where: str) -> None:
             if should_stop():
-                raise RoundAbandonedError(
-                    f"stopping at step {step} of a {self.registry.channel} round"
-                )
+                raise RoundAbandonedError(f"stopping {where} of a {self.registry.channel} round")
 
         init = carried.model_dir if carried else self.registry.version_dir(parent)
         # The candidate is for the LiDAR of its frames (train() refuses others).
@@ -523,20 +518,20 @@ class ChannelTrainer:
         if self.config.processes > 1:
             result = train_in_job(
                 config,
-                plan.train_frames,
+                plan.train,
                 processes=self.config.processes,
                 threads=self.config.threads(),
                 command=f"{command}, {self.config.processes} DDP processes",
-                check_stop=lambda: check_stop(0, None),
+                check_stop=lambda: check_stop("in the training job"),
                 on_progress=report.training,
             )
         else:
             result = train(
                 config,
-                plan.train,
+                recordings(plan.train),
                 command=command,
                 progress=False,
-                on_step=check_stop,
+                on_step=lambda step, model: check_stop(f"at step {step}"),
                 on_progress=report.training,
             )
         manifest = result.manifest

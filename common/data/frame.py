@@ -6,6 +6,7 @@ on-disk and on-wire encodings live in ``common.data.dataset`` and ``common.wire.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -36,6 +37,86 @@ class Scan:
         """(N,) bool: beams that returned a usable range."""
         r = self.ranges
         return np.isfinite(r) & (r >= self.range_min) & (r <= self.range_max) & (r > 0)
+
+
+# A keyframe's history (ScanHistory) holds at most this many scans: a model's num_scans is
+# at most 64 (common.perception.weights), the newest scan being the frame's own.
+MAX_HISTORY_SCANS = 63
+HISTORY_STEP_M = 0.001  # a history range's resolution: a LiDAR's noise is centimetres
+_NO_RETURN_CODE = 0
+_MAX_CODE = np.iinfo(np.uint16).max
+
+
+@dataclass(frozen=True)
+class ScanHistory:
+    """The scans just before a frame's, of the same LiDAR and beam layout, oldest first,
+    kept as a keyframe carries them: each range in whole millimetres (``HISTORY_STEP_M``),
+    code 0 for a beam without a usable return, returns beyond 65.535 m clipped there.
+
+    A multi-scan model (DR-SPAAM, DROW3 with T > 1) trains and is validated on a frame
+    together with these, at the LiDAR's own rate, not on the keyframes before it.
+    """
+
+    stamps_ns: np.ndarray  # (H,) int64, increasing, all before the frame's scan
+    codes: np.ndarray  # (H, N) uint16, range / HISTORY_STEP_M rounded; 0: no return
+
+    def __post_init__(self) -> None:
+        stamps, codes = self.stamps_ns, self.codes
+        if stamps.dtype != np.int64 or stamps.ndim != 1:
+            raise ValueError(
+                f"history stamps must be (H,) int64, got {stamps.dtype} {stamps.shape}"
+            )
+        if codes.dtype != np.uint16 or codes.shape[:1] != stamps.shape or codes.ndim != 2:
+            raise ValueError(
+                f"history codes must be (H, N) uint16 for {len(stamps)} stamps, got "
+                f"{codes.dtype} {codes.shape}"
+            )
+        if not 1 <= len(stamps) <= MAX_HISTORY_SCANS:
+            raise ValueError(f"a history holds 1 to {MAX_HISTORY_SCANS} scans, got {len(stamps)}")
+        if (np.diff(stamps) <= 0).any() or stamps[0] < 0:
+            raise ValueError("history stamps must be >= 0 and increasing")
+
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    @property
+    def beams(self) -> int:
+        return int(self.codes.shape[1])
+
+    @classmethod
+    def of(cls, scans: Sequence[Scan]) -> ScanHistory:
+        """The history of these scans (oldest first)."""
+        codes = np.stack([_range_codes(s) for s in scans])  # (H, N)
+        return cls(np.array([s.stamp_ns for s in scans], dtype=np.int64), codes)
+
+    def newest(self, count: int) -> ScanHistory:
+        """The newest ``count`` scans of this history (all of it when it holds fewer)."""
+        return (
+            self
+            if count >= len(self)
+            else ScanHistory(self.stamps_ns[-count:], self.codes[-count:])
+        )
+
+    def scans(self, like: Scan) -> list[Scan]:
+        """The scans, oldest first, with the geometry of ``like`` (the frame's scan) and NaN
+        where a beam had no usable return."""
+        if self.beams != len(like.ranges):
+            raise ValueError(f"a history of {self.beams} beams for a scan of {len(like.ranges)}")
+        ranges = np.where(
+            self.codes == _NO_RETURN_CODE, np.nan, self.codes.astype(np.float32) * HISTORY_STEP_M
+        ).astype(np.float32)  # (H, N)
+        return [
+            replace(like, stamp_ns=int(stamp), ranges=r)
+            for stamp, r in zip(self.stamps_ns, ranges, strict=True)
+        ]
+
+
+def _range_codes(scan: Scan) -> np.ndarray:
+    """(N,) uint16 codes of a scan's ranges (``ScanHistory``)."""
+    valid = scan.valid()
+    r = np.where(valid, scan.ranges, 0.0).astype(np.float64)
+    codes = np.clip(np.rint(r / HISTORY_STEP_M), 1, _MAX_CODE)
+    return np.where(valid, codes, _NO_RETURN_CODE).astype(np.uint16)
 
 
 @dataclass(frozen=True)
@@ -96,6 +177,17 @@ class Frame:
     boxes: tuple[CameraBoxes, ...] = ()
     odometry: Odometry | None = None
     truth: GroundTruth | None = None
+    history: ScanHistory | None = None  # the scans before this one, on a keyframe
+
+    def __post_init__(self) -> None:
+        h = self.history
+        if h is not None and (
+            h.beams != len(self.scan.ranges) or h.stamps_ns[-1] >= self.scan.stamp_ns
+        ):
+            raise ValueError(
+                f"a history of {h.beams} beams up to {int(h.stamps_ns[-1])} ns does not precede "
+                f"the scan of {len(self.scan.ranges)} beams at {self.scan.stamp_ns} ns"
+            )
 
     @property
     def has_truth(self) -> bool:

@@ -10,6 +10,7 @@ source:
   speed: 1.0
   seconds: null        # the simulated robot runs until stopped
 keyframe_hz: 2.0
+keyframe_history: null # earlier scans each keyframe carries; null: the running model's num_scans - 1
 zenoh:
   config_file: deploy/zenoh-peer-loopback.json5
   listen: [tcp/127.0.0.1:0]            # the trainer listens on 7447; the edge connects to it

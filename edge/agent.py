@@ -42,7 +42,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Literal, Self
@@ -51,7 +51,7 @@ import numpy as np
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from common.data.frame import Frame, Scan
+from common.data.frame import MAX_HISTORY_SCANS, Frame, Scan, history_before
 from common.data.runlog import RunLog
 from common.data.sensors import LidarSpec, Rig
 from common.metrics_server import MetricsServer, own_registry
@@ -217,6 +217,8 @@ class EdgeAgent:
         # The LiDAR's latest scans: what an int8 version is calibrated on here.
         self._recent_scans: deque[Scan] = deque(maxlen=config.int8_calibration_scans)
         self._recent_scans_lock = threading.Lock()
+        # The scans a keyframe's history is taken from (the source thread's alone).
+        self._earlier_scans: deque[Scan] = deque(maxlen=MAX_HISTORY_SCANS)
         self._handoff: LatestSlot[Handover] = LatestSlot()
         self._acks: BoundedQueue[bytes] = BoundedQueue(ACK_INBOX_SIZE)
         self._status_queries: BoundedQueue[zenoh.Query] = BoundedQueue(STATUS_INBOX_SIZE)
@@ -556,6 +558,7 @@ class EdgeAgent:
             self._recorder.frame(item)
         if self._decimator.due(frame.scan.stamp_ns):
             self._queue_keyframe(item)
+        self._earlier_scans.append(frame.scan)
 
     def _publish_frame(self, frame: Frame) -> None:
         robot = self.config.robot
@@ -571,9 +574,11 @@ class EdgeAgent:
             self._drops.drop("keyframe_uncalibrated", item.uplink_problem)
             return
         seq = self._keyframe_seq
+        history = history_before(item.frame.scan, self._earlier_scans, self._history_scans())
         try:
-            payload = Keyframe(self.config.robot, self.boot, seq, item.rig, item.frame).encode()
-        except MessageError as err:
+            frame = replace(item.frame, history=history)
+            payload = Keyframe(self.config.robot, self.boot, seq, item.rig, frame).encode()
+        except ValueError as err:  # MessageError among them
             self._drops.drop("keyframe_invalid", str(err))
             return
         self._keyframe_seq += 1
@@ -582,6 +587,14 @@ class EdgeAgent:
         if evicted is not None:
             boot, old = evicted
             self._drops.drop("outbox_full", f"keyframe {boot}/{old} never acknowledged")
+
+    def _history_scans(self) -> int:
+        """How many earlier scans a keyframe carries: the config's, else what the running
+        model takes beside the newest (a version swap changes it from the next keyframe)."""
+        if self.config.keyframe_history is not None:
+            return self.config.keyframe_history
+        running = self._running  # one read: the detect thread swaps it
+        return 0 if running is None else running.manifest.num_scans - 1
 
     # ------------------------------------------------------------ detect thread
 

@@ -12,6 +12,7 @@ from typing import Any, Literal, Self
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.config import deep_merge
+from common.data.frame import MAX_HISTORY_SCANS
 from common.data.retention import GIB, RetentionConfig
 from common.data.ros.messages import RosDistro
 from common.data.ros.scans import PERSON_CLASSES
@@ -274,6 +275,15 @@ class EdgeConfig(BaseModel):
     source: SourceConfig = SourceConfig()
     ros2: Ros2Config = Ros2Config()
     keyframe_hz: float = Field(default=2.0, gt=0.0, le=100.0, description="in sensor time")
+    keyframe_history: int | None = Field(
+        default=None,
+        ge=0,
+        le=MAX_HISTORY_SCANS,
+        description="scans before each keyframe's that travel with it, so that a multi-scan "
+        "model (DR-SPAAM, DROW3 with T > 1) trains on the LiDAR's own rate; None: what the "
+        "running model takes (its num_scans - 1); set it where the channel trains a "
+        "multi-scan teacher for a one-scan edge model",
+    )
     zenoh: ZenohSettings = ZenohSettings()
     cache_dir: Path = Path("var/edge/models")
     keep_versions: int = Field(default=3, ge=1)

@@ -37,6 +37,7 @@ from experiments.paper import (
     estimate_seconds,
     plan_for,
     plan_rows,
+    trains,
     with_real_data,
 )
 from experiments.paper_report import ExperimentRecord, write_report
@@ -65,6 +66,13 @@ class PaperConfig(BaseModel):
         "measured 15x slower), torch's default at full scale (a GPU box's CPU evaluates)",
     )
     seed: int = Field(1, ge=0, description="training seed (the data's seeds are the plan's)")
+    seeds: int = Field(
+        1,
+        ge=1,
+        le=20,
+        description="runs per training row, with seeds seed, seed + 1, ...: the tables give "
+        "mean ± sd (one seed per row is not a result); rows that do not train run once",
+    )
     only: tuple[str, ...] | None = Field(None, description="run these rows, reuse the rest")
     dry_run: bool = False
     drow: Path | None = Field(None, description="DROW-data: pre-train on DROW's train split")
@@ -94,6 +102,8 @@ class PaperConfig(BaseModel):
             words += ["--threads", str(self.threads)]
         if self.seed != 1:
             words += ["--seed", str(self.seed)]
+        if self.seeds != 1:
+            words += ["--seeds", str(self.seeds)]
         if self.drow is not None:
             words += ["--drow", str(self.drow)]
         if self.jrdb is not None:
@@ -135,7 +145,10 @@ def register(subparsers: Any) -> None:
     paper.add_argument(
         "--threads", type=int, help="torch threads (default 1, full scale: 0 = torch's choice)"
     )
-    paper.add_argument("--seed", type=int, help="training seed")
+    paper.add_argument("--seed", type=int, help="training seed (the first, with --seeds)")
+    paper.add_argument(
+        "--seeds", type=int, help="runs per training row (seeds SEED, SEED+1, ...): mean ± sd"
+    )
     paper.add_argument("--only", nargs="+", metavar="ROW", help="row ids to run")
     paper.add_argument("--drow", type=Path, help="DROW-data directory: pre-train on DROW")
     paper.add_argument("--jrdb", type=Path, help="JRDB root (with train_dataset/): its splits")
@@ -157,6 +170,7 @@ def _run(args: argparse.Namespace) -> int:
         "device": args.device,
         "threads": args.threads,
         "seed": args.seed,
+        "seeds": args.seeds,
         "only": args.only,
         "dry_run": args.dry_run,
         "drow": args.drow,
@@ -187,26 +201,33 @@ def _run_paper(config: PaperConfig) -> ExperimentRecord:
     # The shipped model learnt the simulated drow-like robot: with DROW, pre-train on DROW.
     if pretrained is None and config.drow is None and DEFAULT_PRETRAINED.exists():
         pretrained = DEFAULT_PRETRAINED
-    experiment = Experiment(
-        plan, config.out_dir, pretrained=pretrained, device=config.device, seed=config.seed
-    )
+    experiments = [
+        Experiment(plan, config.out_dir, pretrained=pretrained, device=config.device, seed=seed)
+        for seed in range(config.seed, config.seed + config.seeds)
+    ]
+    experiment = experiments[0]
     rows = plan_rows(plan)
     check_row_ids(rows, config.only or ())
     _announce(experiment, rows, config)
-    results: dict[str, RowResult] = {}
+    results: dict[str, list[RowResult]] = {}
 
     def record() -> ExperimentRecord:
-        return _record(experiment, rows, results, config, time.perf_counter() - started)
+        return _record(experiments, rows, results, config, time.perf_counter() - started)
 
     if config.dry_run:
         return record()
 
     def on_result(result: RowResult) -> None:
-        results[result.row.id] = result
+        results.setdefault(result.row.id, []).append(result)
         if not result.cached:  # a long run's report grows row by row
             write_report(config.out_dir, record())
 
-    experiment.run_rows(rows, only=config.only, on_result=on_result)
+    # Every row with the first seed, then the training rows again with each other seed: an
+    # interrupted run still has whole tables of its first seeds.
+    for later in experiments:
+        own = rows if later is experiment else [r for r in rows if trains(r.run)]
+        only = None if config.only is None else [r.id for r in own if r.id in config.only]
+        later.run_rows(own, only=only, on_result=on_result)
     final = record()
     write_report(config.out_dir, final)
     print(f"wrote {config.out_dir / 'report.md'} in {final.wall_s / 60:.1f} min")
@@ -221,7 +242,8 @@ def _announce(experiment: Experiment, rows: Sequence[Row], config: PaperConfig) 
         pending = [r for r in pending if r.id in config.only]
     whole = estimate_seconds(plan, rows, pretrain=experiment.pretrains)
     left = estimate_seconds(plan, pending, pretrain=experiment.pretraining_pending())
-    print(f"experiment paper, scale {plan.scale}: {len(rows)} rows, {len(pending)} to run")
+    seeds = f", {config.seeds} seeds per training row" if config.seeds > 1 else ""
+    print(f"experiment paper, scale {plan.scale}: {len(rows)} rows, {len(pending)} to run{seeds}")
     for row in rows:
         state = "to run" if row in pending else "cached or skipped"
         print(f"  {row.id:<28} {state:<18} {row.label}")
@@ -230,25 +252,32 @@ def _announce(experiment: Experiment, rows: Sequence[Row], config: PaperConfig) 
         print(f"  {stage:<14} {seconds:7.0f}  (left: {left.get(stage, 0.0):.0f})")
     total, remaining = sum(whole.values()), sum(left.values())
     print(f"  {'total':<14} {total:7.0f}  = {total / 60:.0f} min (left: {remaining / 60:.0f} min)")
+    if config.seeds > 1:
+        print(f"  each further seed runs the training rows again ({config.seeds - 1} more)")
 
 
 def _record(
-    experiment: Experiment,
+    experiments: Sequence[Experiment],
     rows: Sequence[Row],
-    results: dict[str, RowResult],
+    results: dict[str, list[RowResult]],
     config: PaperConfig,
     wall_s: float,
 ) -> ExperimentRecord:
+    experiment = experiments[0]
     plan = experiment.plan
+    stages: dict[str, float] = {}
+    for each in experiments:
+        for stage, seconds in each.stages.items():
+            stages[stage] = stages.get(stage, 0.0) + seconds
     return ExperimentRecord(
         plan=plan,
         command=config.command(),
-        seed=config.seed,
+        seeds=tuple(e.seed for e in experiments),
         machine=machine_description(config.device),
         pretrained=_pretrained_description(experiment),
         data=[_data_description(experiment, role, spec) for role, spec in _splits(plan)],
-        rows=[(row, results.get(row.id)) for row in rows],
-        stages_s=dict(experiment.stages),
+        rows=[(row, tuple(results.get(row.id, ()))) for row in rows],
+        stages_s=stages,
         estimate_s=estimate_seconds(plan, rows, pretrain=experiment.pretrains),
         wall_s=wall_s,
         deviations=deviations(plan),

@@ -287,6 +287,11 @@ RunSpec = Annotated[
 ]
 
 
+def trains(run: RunSpec) -> bool:
+    """Whether a run trains, so that its result depends on the training seed."""
+    return isinstance(run, TrainRun | OnlineRun)
+
+
 class Row(BaseModel):
     """One cell group of the paper's tables: a line, for one architecture, and its run."""
 
@@ -542,6 +547,7 @@ class RowResult:
     wall_s: dict[str, float]
     directory: Path
     cached: bool
+    seed: int  # the training seed (of the experiment, for a row that does not train)
 
 
 def snapshot_model(model: torch.nn.Module, manifest: Manifest) -> LoadedModel:
@@ -721,7 +727,7 @@ class Experiment:
             inputs["budget"] = plan.model_dump(
                 mode="json", include={"epochs", "dr_spaam_epochs", "max_steps", "cutouts_per_scan"}
             )
-        if isinstance(run, TrainRun | OnlineRun):
+        if trains(run):
             inputs["seed"] = self.seed
         if isinstance(run, PretrainedRun | OnlineRun) or (
             isinstance(run, TrainRun) and run.fine_tune
@@ -741,7 +747,8 @@ class Experiment:
         stored = json.loads(path.read_text())
         if stored.get("key") != self.cache_key(row.run):
             return None
-        return RowResult(row, stored["key"], stored["metrics"], stored["wall_s"], directory, True)
+        metrics, wall_s = stored["metrics"], stored["wall_s"]
+        return RowResult(row, stored["key"], metrics, wall_s, directory, True, self.seed)
 
     def run(self, row: Row) -> RowResult:
         """The row's result: cached, or computed and cached."""
@@ -756,7 +763,7 @@ class Experiment:
         key = self.cache_key(row.run)
         stored = {"key": key, "run": row.run.model_dump(mode="json"), "metrics": metrics}
         _write_json(directory / RESULT_FILE, {**stored, "wall_s": wall})
-        return RowResult(row, key, metrics, wall, directory, False)
+        return RowResult(row, key, metrics, wall, directory, False, self.seed)
 
     def _compute(self, run: RunSpec, directory: Path) -> tuple[dict[str, Any], dict[str, float]]:
         started = time.perf_counter()

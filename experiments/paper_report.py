@@ -72,29 +72,95 @@ GT_LINES = ("II.gt", "II.gt_ft")
 
 @dataclass(frozen=True)
 class ExperimentRecord:
-    """Everything the report shows: the plan, each row's result, and how it was made."""
+    """Everything the report shows: the plan, each row's results (one per training seed;
+    one for a row that does not train; none yet), and how it was made."""
 
     plan: ExperimentPlan
     command: str
-    seed: int
+    seeds: tuple[int, ...]
     machine: Mapping[str, str]
     pretrained: Mapping[str, Any]
     data: Sequence[Mapping[str, Any]]
-    rows: Sequence[tuple[Row, RowResult | None]]
+    rows: Sequence[tuple[Row, Sequence[RowResult]]]
     stages_s: Mapping[str, float]
     estimate_s: Mapping[str, float]
     wall_s: float
     deviations: Sequence[str] = field(default_factory=tuple)
 
+    def results(self, line: str, arch: ArchName = "drow3") -> Sequence[RowResult]:
+        for row, results in self.rows:
+            if row.line == line and row.arch == arch and results:
+                return results
+        return ()
+
     def metrics(self, line: str, arch: ArchName = "drow3") -> Mapping[str, Any] | None:
-        for row, result in self.rows:
-            if row.line == line and row.arch == arch and result is not None:
-                return result.metrics
-        return None
+        """The line's metrics, each number the mean over its seeds."""
+        return mean_metrics(self.results(line, arch))
 
     def ap05(self, line: str) -> float | None:
         found = self.metrics(line)
         return None if found is None else _number(found.get("AP0.5"))
+
+
+def mean_metrics(results: Sequence[RowResult]) -> dict[str, Any] | None:
+    """The seeds' metrics: the mean of each number, the first seed's other values."""
+    if not results:
+        return None
+    merged = dict(results[0].metrics)
+    for key in merged:
+        values = [_number(r.metrics.get(key)) for r in results]
+        if all(v is not None for v in values) and not isinstance(merged[key], bool):
+            merged[key] = sum(v for v in values if v is not None) / len(values)
+    return merged
+
+
+def spread(values: Sequence[float | None]) -> float | None:
+    """The sample standard deviation of the seeds' values (None for fewer than 2)."""
+    found = [v for v in values if v is not None]
+    if len(found) < 2 or len(found) < len(values):
+        return None
+    mean = sum(found) / len(found)
+    return math.sqrt(sum((v - mean) ** 2 for v in found) / (len(found) - 1))
+
+
+def mean_and_sd(values: Sequence[float | None]) -> str:
+    """ "35.3", or "35.3 ± 1.2" over several seeds."""
+    found = [v for v in values if v is not None]
+    if not found or len(found) < len(values):
+        return "—"
+    sd = spread(found)
+    mean = sum(found) / len(found)
+    return f"{mean:.1f}" if sd is None else f"{mean:.1f} ± {sd:.1f}"
+
+
+class Difference(NamedTuple):
+    """The mean of a - b over paired seeds, its standard error (None for one seed)."""
+
+    mean: float
+    se: float | None
+    seeds: int
+
+
+def paired_difference(
+    a: Sequence[RowResult], b: Sequence[RowResult], key: str
+) -> Difference | None:
+    """``key`` of a minus b over the seeds both ran: pairing by seed takes out the share of
+    the noise that the seed's draws (order, batches) put in both."""
+    by_seed = {r.seed: _number(r.metrics.get(key)) for r in b}
+    differences = []
+    for r in a:
+        x, y = _number(r.metrics.get(key)), by_seed.get(r.seed)
+        if x is not None and y is not None:
+            differences.append(x - y)
+    if not differences:
+        return None
+    sd = spread(differences)
+    se = None if sd is None else sd / math.sqrt(len(differences))
+    return Difference(sum(differences) / len(differences), se, len(differences))
+
+
+def _cell(results: Sequence[RowResult], key: str) -> str:
+    return mean_and_sd([_number(r.metrics.get(key)) for r in results])
 
 
 class Figure(NamedTuple):
@@ -111,7 +177,7 @@ class Figure(NamedTuple):
 def write_report(out: Path, record: ExperimentRecord) -> None:
     """report.md, results.json and the online fine-tuning curve in ``out``."""
     figures = check_figures(record)
-    if any(r.table == "V-D" and res is not None for r, res in record.rows):
+    if any(r.table == "V-D" and results for r, results in record.rows):
         plot_online(record, out / FIGURE_ONLINE)
     replace_file(out / REPORT_FILE, render_markdown(record, figures).encode())
     replace_file(out / RESULTS_FILE, json.dumps(results_json(record, figures), indent=2).encode())
@@ -121,7 +187,7 @@ def results_json(record: ExperimentRecord, figures: Sequence[Figure]) -> dict[st
     return {
         "scale": record.plan.scale,
         "command": record.command,
-        "seed": record.seed,
+        "seeds": list(record.seeds),
         "machine": dict(record.machine),
         "plan": record.plan.model_dump(mode="json"),
         "pretrained": dict(record.pretrained),
@@ -135,16 +201,19 @@ def results_json(record: ExperimentRecord, figures: Sequence[Figure]) -> dict[st
                 "arch": row.arch,
                 "run": row.run.model_dump(mode="json"),
                 "paper": PAPER.get((row.line, row.arch)),
-                "result": None
-                if result is None
-                else {
-                    "metrics": result.metrics,
-                    "wall_s": result.wall_s,
-                    "cached": result.cached,
-                    "directory": str(result.directory),
-                },
+                "mean": mean_metrics(results),
+                "results": [
+                    {
+                        "seed": result.seed,
+                        "metrics": result.metrics,
+                        "wall_s": result.wall_s,
+                        "cached": result.cached,
+                        "directory": str(result.directory),
+                    }
+                    for result in results
+                ],
             }
-            for row, result in record.rows
+            for row, results in record.rows
         ],
         "figures": [f._asdict() for f in figures],
         "stages_s": dict(record.stages_s),
@@ -168,6 +237,7 @@ def check_figures(record: ExperimentRecord) -> list[Figure]:
     best_pseudo = _best(record, PSEUDO_LINES)
     best_gt = _best(record, GT_LINES)
     bce, huber = record.ap05("IV.bce"), record.ap05("IV.huber")
+    loss = paired_difference(record.results("IV.huber"), record.results("IV.bce"), "AP0.5")
     gain = None if pretrained is None or best_pseudo is None else best_pseudo[1] - pretrained
     gap = None if best_pseudo is None or best_gt is None else best_gt[1] - best_pseudo[1]
     kind_detector = (
@@ -216,15 +286,14 @@ def check_figures(record: ExperimentRecord) -> list[Figure]:
         Figure(
             "Huberised >= BCE",
             "Huber AP0.5 >= BCE AP0.5 (Table IV)",
-            "—" if bce is None or huber is None else f"{huber:.1f} vs {bce:.1f}",
+            "—" if bce is None or huber is None else f"{huber:.1f} vs {bce:.1f}{_uncertain(loss)}",
             "79.0 vs 77.3",
             None if bce is None or huber is None else huber >= bce,
             ""
             if bce is None or huber is None or huber >= bce
-            else "Missed: one seed per row; the partially Huberised loss caps the gradient "
+            else f"Missed{_by_how_much(loss)}; the partially Huberised loss caps the gradient "
             "of confidently wrong labels, which matters once training has run long enough "
-            f"to fit them ({budget} here), and at this scale the two differ by about run-"
-            "to-run noise.",
+            f"to fit them ({budget} here).",
         ),
         Figure(
             "Gap to ground-truth training",
@@ -242,6 +311,25 @@ def check_figures(record: ExperimentRecord) -> list[Figure]:
             "the camera sees well).",
         ),
     ]
+
+
+def _uncertain(difference: Difference | None) -> str:
+    """ "; difference +1.2 ± 0.8 (standard error ...)", empty for one seed."""
+    if difference is None or difference.se is None:
+        return ""
+    return (
+        f"; difference {difference.mean:+.1f} ± {difference.se:.1f} (standard error over "
+        f"{difference.seeds} paired seeds)"
+    )
+
+
+def _by_how_much(difference: Difference | None) -> str:
+    if difference is None or difference.se is None:
+        return ": one seed per row, so the two differ by an unknown share of run-to-run noise"
+    within = abs(difference.mean) <= 2 * difference.se
+    return f" by {-difference.mean:.1f} points over {difference.seeds} seeds, " + (
+        "within two standard errors: not resolved" if within else "more than two standard errors"
+    )
 
 
 def _best(record: ExperimentRecord, lines: Sequence[str]) -> tuple[str, float] | None:
@@ -354,7 +442,7 @@ def _setup(record: ExperimentRecord) -> str:
         "## Setup",
         f"Machine: {machine}.",
         f"Pre-trained model: {pretrained}.",
-        f"Training: {budget}; seed {record.seed}.",
+        f"Training: {budget}; {_seeds_text(record.seeds)}.",
         data,
     ]
     if record.deviations:
@@ -362,12 +450,21 @@ def _setup(record: ExperimentRecord) -> str:
     return "\n\n".join(lines)
 
 
+def _seeds_text(seeds: Sequence[int]) -> str:
+    if len(seeds) == 1:
+        return f"seed {seeds[0]}"
+    return (
+        f"seeds {', '.join(map(str, seeds))}: each training row is the mean ± sample sd over "
+        "them (the data are the same; the seed draws the initial order, batches and mixup)"
+    )
+
+
 def _table_one(record: ExperimentRecord) -> str:
     rows = []
-    for row, result in record.rows:
+    for row, results in record.rows:
         if row.table != "I":
             continue
-        m = {} if result is None else result.metrics
+        m = mean_metrics(results) or {}
         paper = PAPER.get((row.line, row.arch))
         rows.append(
             [
@@ -410,13 +507,10 @@ def _ap_table(
     for line, label in lines.items():
         cells = [label]
         for arch in archs:
-            m = record.metrics(line, arch) or {}
+            results = record.results(line, arch)
             paper = PAPER.get((line, arch))
             cells += [
-                _fmt(_number(m.get("AP0.3"))),
-                _fmt(_number(m.get("AP0.5"))),
-                _fmt(_number(m.get("peak_F1"))),
-                _fmt(_number(m.get("EER"))),
+                *(_cell(results, key) for key in ("AP0.3", "AP0.5", "peak_F1", "EER")),
                 "—" if paper is None else f"{paper[0]:.1f}",
                 "—" if paper is None else f"{paper[1]:.1f}",
             ]
@@ -424,21 +518,29 @@ def _ap_table(
     return f"## {title}\n\n{note}\n\n{_markdown_table(header, body)}"
 
 
+def online_curves(record: ExperimentRecord) -> dict[str, dict[int, list[float | None]]]:
+    """Per V-D line, each evaluated update's AP0.5 of every seed."""
+    curves: dict[str, dict[int, list[float | None]]] = {}
+    for row, results in record.rows:
+        if row.table != "V-D":
+            continue
+        for result in results:
+            for point in result.metrics["curve"]:
+                at = curves.setdefault(row.line, {}).setdefault(point["updates"], [])
+                at.append(_number(point.get("AP0.5")))
+    return curves
+
+
 def _online(record: ExperimentRecord) -> str:
-    curves = {
-        row.line: result.metrics["curve"]
-        for row, result in record.rows
-        if row.table == "V-D" and result is not None
-    }
+    curves = online_curves(record)
     labels = {row.line: row.label for row, _ in record.rows if row.table == "V-D"}
-    updates = sorted({point["updates"] for curve in curves.values() for point in curve})
-    by_line = {
-        line: {p["updates"]: _number(p.get("AP0.5")) for p in curve}
-        for line, curve in curves.items()
-    }
+    updates = sorted({u for curve in curves.values() for u in curve})
     table = _markdown_table(
         ["updates", *(f"AP0.5, {labels[line]}" for line in labels)],
-        [[str(u), *(_fmt(by_line.get(line, {}).get(u)) for line in labels)] for u in updates],
+        [
+            [str(u), *(mean_and_sd(curves.get(line, {}).get(u, [])) for line in labels)]
+            for u in updates
+        ],
     )
     plan = record.plan
     return (
@@ -452,13 +554,10 @@ def _online(record: ExperimentRecord) -> str:
 
 def _budget(record: ExperimentRecord) -> str:
     rows = []
-    for row, result in record.rows:
+    for row, results in record.rows:
         if row.table != "budget":
             continue
-        m = {} if result is None else result.metrics
-        rows.append(
-            [row.label, *(_fmt(_number(m.get(k))) for k in ("AP0.3", "AP0.5", "peak_F1", "EER"))]
-        )
+        rows.append([row.label, *(_cell(results, k) for k in ("AP0.3", "AP0.5", "peak_F1", "EER"))])
     table = _markdown_table(["DROW3 on budget-robot", "AP0.3", "AP0.5", "peak F1", "EER"], rows)
     return (
         "## budget-robot: a forward pinhole camera (not in the paper)\n\n"
@@ -483,12 +582,13 @@ def _figures(figures: Sequence[Figure]) -> str:
 
 def _timings(record: ExperimentRecord) -> str:
     rows = [[stage, f"{seconds:.0f}"] for stage, seconds in record.stages_s.items()]
-    for row, result in record.rows:
-        if result is None:
+    for row, results in record.rows:
+        if not results:
             rows.append([row.id, "not run"])
-            continue
-        spent = " + ".join(f"{k} {v:.0f}" for k, v in result.wall_s.items())
-        rows.append([row.id, spent + (" (cached)" if result.cached else "")])
+        for result in results:
+            spent = " + ".join(f"{k} {v:.0f}" for k, v in result.wall_s.items())
+            seed = f" (seed {result.seed})" if len(results) > 1 else ""
+            rows.append([row.id + seed, spent + (" (cached)" if result.cached else "")])
     estimate = sum(record.estimate_s.values())
     return (
         "## Wall time per stage (s)\n\n"
@@ -529,13 +629,20 @@ def plot_online(record: ExperimentRecord, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4))
     start: float | None = None
-    for row, result in record.rows:
-        if row.table != "V-D" or result is None:
-            continue
-        points = [(p["updates"], _number(p.get("AP0.5"))) for p in result.metrics["curve"]]
-        xs = [u for u, ap in points if ap is not None]
-        ys = [ap for _, ap in points if ap is not None]
-        ax.plot(xs, ys, marker="o", label=row.label)
+    labels = {row.line: row.label for row, _ in record.rows if row.table == "V-D"}
+    for line, curve in online_curves(record).items():
+        points = [
+            (u, sum(aps) / len(aps), spread(aps))
+            for u, values in sorted(curve.items())
+            if (aps := [v for v in values if v is not None])
+        ]
+        xs, ys = [u for u, _, _ in points], [m for _, m, _ in points]
+        (drawn,) = ax.plot(xs, ys, marker="o", label=labels[line])
+        sds = [sd for _, _, sd in points]
+        if all(sd is not None for sd in sds):
+            low = [m - (sd or 0.0) for m, sd in zip(ys, sds, strict=True)]
+            high = [m + (sd or 0.0) for m, sd in zip(ys, sds, strict=True)]
+            ax.fill_between(xs, low, high, color=drawn.get_color(), alpha=0.2, lw=0)
         start = ys[0] if xs and xs[0] == 0 else start
     if start is not None:
         ax.axhline(start, color="gray", ls="--", lw=0.75, label="pre-trained")

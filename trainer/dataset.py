@@ -10,7 +10,10 @@ are reversed and targets are built for mirrored positions, which is what
 
 Targets are precomputed per frame (a few kB each); cutouts are cut per sample
 (about 2 ms for a 1091-beam scan, 16 ms for ten), which keeps memory flat for DR-SPAAM's
-ten-scan sequences and lets augmentation act on the scans.
+ten-scan sequences and lets augmentation act on the scans. A multi-scan model's T - 1
+earlier scans are a keyframe's own history where the edge sent one (``Frame.history``: the
+LiDAR's rate), else the recording's earlier frames (right for a recording of every scan,
+seconds apart for keyframes without history).
 
 ``cutouts_per_scan`` deviates from the paper, which trains on every point of a scan: it
 keeps a balanced sample of K points per scan (up to half positives) so that DROW3 trains
@@ -187,6 +190,9 @@ class Stream:
     cls: np.ndarray  # (F, N) int8 target codes
     reg: np.ndarray  # (F, N, 2) float32 canonical offsets
     soft: np.ndarray | None = None  # (F, N) float32 cls targets, distilled from a teacher
+    # Per frame, the network view (H, N) of the scans its keyframe carried before it
+    # (``Frame.history``), or None: a multi-scan model's T - 1 earlier scans come from there.
+    earlier: tuple[np.ndarray | None, ...] | None = None
 
     @property
     def beams(self) -> int:
@@ -225,6 +231,9 @@ def prepare_stream(
         cls, soft, reg = distilled_targets(
             cls, reg, teacher.prob, teacher.reg, distill or DistillConfig()
         )
+    earlier = None
+    if config.num_scans > 1 and any(f.history is not None for f in frames):
+        earlier = tuple(earlier_view(f, config.num_scans - 1, config) for f in frames)
     return Stream(
         name=recording.name,
         source=recording.source,
@@ -233,7 +242,18 @@ def prepare_stream(
         cls=cls,
         reg=reg,
         soft=soft,
+        earlier=earlier,
     )
+
+
+def earlier_view(frame: Frame, count: int, config: SampleConfig) -> np.ndarray | None:
+    """The network view (H, N) of the newest ``count`` scans of the frame's history, oldest
+    first; None without one."""
+    if frame.history is None:
+        return None
+    scans = frame.history.newest(count).scans(frame.scan)
+    padding = config.cutout.padding_val
+    return np.stack([network_view(s, config.beam_order, padding)[0] for s in scans])
 
 
 def recording_labels(
@@ -345,9 +365,7 @@ class TrainingSet:
         stream_id, frame = self._index[index]
         stream = self.streams[stream_id]
         p = self.config
-        # Oldest first; at the start of a stream the first scan repeats, as the release does.
-        history = np.maximum(np.arange(frame - p.num_scans + 1, frame + 1), 0)  # (T,)
-        scans, cls, reg = stream.ranges[history], stream.cls[frame], stream.reg[frame]
+        scans, cls, reg = self._scans(stream, frame), stream.cls[frame], stream.reg[frame]
         soft = None if stream.soft is None else stream.soft[frame]
         if p.flip and rng.random() < FLIP_PROBABILITY:
             scans, cls, reg, soft = mirror(scans, cls, reg, soft)
@@ -358,6 +376,18 @@ class TrainingSet:
         return Sample(
             cutouts[points], cls[points], reg[points], None if soft is None else soft[points]
         )
+
+    def _scans(self, stream: Stream, frame: int) -> np.ndarray:
+        """(T, N) the frame's scan and the T - 1 before it, oldest first: its keyframe's own
+        history (the LiDAR's rate) where it has one, else the stream's earlier frames. Where
+        there are fewer, the oldest repeats, as the release does at a stream's start."""
+        t = self.config.num_scans
+        earlier = None if stream.earlier is None else stream.earlier[frame]
+        if earlier is None:
+            history = np.maximum(np.arange(frame - t + 1, frame + 1), 0)  # (T,)
+            return stream.ranges[history]
+        scans = np.concatenate([earlier, stream.ranges[frame : frame + 1]])  # (H + 1, N)
+        return scans[np.maximum(np.arange(len(scans) - t, len(scans)), 0)]  # (T, N)
 
     def _ranges_sample(
         self,

@@ -4,12 +4,14 @@ Each robot and boot gets its own rotating run log, ``DIR/ROBOT/BOOT-YYYYmmddTHHM
 (``common.data.runlog``): dataset files, since a robot's rig may differ between boots, that
 replay like any recording (``read_frames``, ``trainer-service --replay``). After each frame
 an ``/events`` record of kind ``keyframe`` names it: ``{robot, boot, seq, boxes: [[camera,
-stamp_ns]], odometry: stamp_ns | null}``. A restarted trainer reads those records back to
-know which ``(robot, boot, seq)`` it holds, and rebuilds exactly the frames it received
-from the stamps they name (re-pairing boxes by time could pair them differently). Files a
-crash cut short (``.mcap.part``) are salvaged up to their last complete chunk; a frame lost
-with its chunk was never acknowledged, so the edge sends it again. A finished file whose bytes
-went bad on disk is read record by record, and only its damaged chunks are lost.
+stamp_ns]], odometry: stamp_ns | null, history: scans}`` (a frame's history, the scans
+before it for multi-scan models, is on ``/scan/history``). A restarted trainer reads those
+records back to know which ``(robot, boot, seq)`` it holds, and rebuilds exactly the frames
+it received from the stamps they name (re-pairing boxes by time could pair them
+differently). Files a crash cut short (``.mcap.part``) are salvaged up to their last
+complete chunk; a frame lost with its chunk was never acknowledged, so the edge sends it
+again. A finished file whose bytes went bad on disk is read record by record, and only its
+damaged chunks are lost.
 
 A failed write or fsync (a full or failing disk) is a crash of that one file: the file is
 closed where it stands and left as a ``.part`` (``RunLog.close_unfinished``), and the frames
@@ -36,6 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from common.data.dataset import (
     TOPIC_ODOM,
+    TOPIC_SCAN_HISTORY,
     TOPIC_SCAN_RAW,
     TOPIC_TRUTH_PEOPLE,
     DatasetError,
@@ -46,10 +49,19 @@ from common.data.dataset import (
     decode_boxes,
     decode_odometry,
     decode_people_truth,
+    decode_scan_history,
     decode_scan_raw,
     open_dataset,
 )
-from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
+from common.data.frame import (
+    BoxTruth,
+    CameraBoxes,
+    Frame,
+    GroundTruth,
+    Odometry,
+    Scan,
+    ScanHistory,
+)
 from common.data.mcaplog import iter_messages
 from common.data.recording import detect_format, read_recording
 from common.data.retention import RetentionConfig, expired, remove, stat_files
@@ -105,6 +117,7 @@ class KeyframeRecord(BaseModel):
     seq: int = Field(ge=0)
     boxes: tuple[tuple[str, int], ...]  # (camera, stamp_ns) of each paired CameraBoxes
     odometry: int | None  # stamp_ns
+    history: int = Field(0, ge=0)  # scans of the frame's history (0: none)
 
     @classmethod
     def of(cls, keyframe: Keyframe) -> KeyframeRecord:
@@ -115,6 +128,7 @@ class KeyframeRecord(BaseModel):
             seq=keyframe.seq,
             boxes=tuple((b.camera, b.stamp_ns) for b in frame.boxes),
             odometry=None if frame.odometry is None else frame.odometry.stamp_ns,
+            history=0 if frame.history is None else len(frame.history),
         )
 
 
@@ -342,16 +356,19 @@ class _SpoolFileParts:
     def __init__(self, rig: Rig) -> None:
         self.rig = rig
         self.scans: dict[int, Scan] = {}
+        self.histories: dict[int, ScanHistory] = {}  # by the keyframe's scan stamp
         self.truths: dict[int, GroundTruth] = {}
         self.boxes: dict[tuple[str, int], CameraBoxes] = {}
         self.box_truths: dict[tuple[str, int], BoxTruth] = {}
         self.odometry: dict[int, Odometry] = {}
 
-    def add(self, topic: str, data: bytes) -> None:
+    def add(self, topic: str, data: bytes, log_time_ns: int) -> None:
         """Decode a dataset message (PayloadError if it does not decode)."""
         if topic == TOPIC_SCAN_RAW:
             scan = decode_scan_raw(data, self.rig.lidar.frame_id)
             self.scans[scan.stamp_ns] = scan
+        elif topic == TOPIC_SCAN_HISTORY:
+            self.histories[log_time_ns] = decode_scan_history(data, self.rig.lidar.beams)
         elif topic == TOPIC_TRUTH_PEOPLE:
             truth = decode_people_truth(data)
             self.truths[truth.stamp_ns] = truth
@@ -368,7 +385,7 @@ class _SpoolFileParts:
                     self.box_truths[(camera, stamp_ns)] = box_truth
 
     def frame(self, stamp_ns: int, record: KeyframeRecord) -> Frame | None:
-        """The frame a record names, if its scan and boxes are in the file."""
+        """The frame a record names, if its scan and boxes (and history) are in the file."""
         scan = self.scans.pop(stamp_ns, None)
         if scan is None:
             return None
@@ -380,7 +397,13 @@ class _SpoolFileParts:
             truth = self.box_truths.get((camera, box_stamp))
             boxes.append(found if truth is None else _with_truth(found, truth))
         odometry = None if record.odometry is None else self.odometry.get(record.odometry)
-        return Frame(scan, tuple(boxes), odometry, self.truths.pop(stamp_ns, None))
+        people, history = self.truths.pop(stamp_ns, None), self.histories.pop(stamp_ns, None)
+        if record.history != (0 if history is None else len(history)):
+            return None
+        try:
+            return Frame(scan, tuple(boxes), odometry, people, history)
+        except ValueError:  # a history that does not precede its scan: not what was received
+            return None
 
 
 def _with_truth(boxes: CameraBoxes, truth: BoxTruth) -> CameraBoxes:
@@ -405,7 +428,7 @@ def _read_spool_file(path: Path, *, skip_damaged: bool) -> list[SpooledFrame]:
     for message in iter_messages(path, skip_damaged=skip_damaged):
         try:
             if message.topic != TOPIC_EVENTS:
-                parts.add(message.topic, message.data)
+                parts.add(message.topic, message.data, message.log_time_ns)
                 continue
             record = _keyframe_record(message.data)
         except (PayloadError, ValueError) as err:

@@ -7,6 +7,7 @@ topic                        schema                       message encoding      
 ===========================  ===========================  =====================  ==========
 /scan                        foxglove.LaserScan           protobuf               for viewing
 /scan/raw                    rangeteach.ScanRaw           rangeteach.binary      for training
+/scan/history                rangeteach.ScanHistory       rangeteach.binary      keyframes only
 /camera/{name}/boxes         rangeteach.CameraBoxes       json (jsonschema)      detector boxes
 /camera/{name}/annotations   foxglove.ImageAnnotations    json (jsonschema)      optional view
 /odom                        rangeteach.Odometry          json (jsonschema)
@@ -25,6 +26,9 @@ encoding ``rangeteach.binary``: a 48-byte little-endian header ``<HHIqdddd`` (ve
 header size = 48, beams, stamp_ns, angle_min, angle_increment, range_min, range_max)
 followed by ``beams`` float32 ranges.
 Its schema, encoding ``rangeteach.layout``, is a JSON document of that layout.
+``/scan/history`` (a trainer's spool: a keyframe's ``Frame.history``, logged at the
+keyframe's stamp) is a header ``<HHI`` (version = 1, scans H, beams N), H int64 stamps and
+H x N uint16 ranges in whole millimetres, 0 for no return.
 
 Every JSON payload carries a version ``v`` (now 1); decoders reject any other.
 """
@@ -47,7 +51,16 @@ import numpy as np
 import orjson
 from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan as FoxgloveLaserScan
 
-from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
+from common.data.frame import (
+    MAX_HISTORY_SCANS,
+    BoxTruth,
+    CameraBoxes,
+    Frame,
+    GroundTruth,
+    Odometry,
+    Scan,
+    ScanHistory,
+)
 from common.data.mcaplog import ChannelInfo, McapLog, McapWriter, SchemaSpec
 from common.data.mcaplog import DatasetError as DatasetError  # re-exported: readers catch it here
 from common.data.protobuf import PROTOBUF_ENCODING, protobuf_schema
@@ -64,6 +77,7 @@ DATASET_METADATA = "rangeteach.dataset"
 
 TOPIC_SCAN = "/scan"
 TOPIC_SCAN_RAW = "/scan/raw"
+TOPIC_SCAN_HISTORY = "/scan/history"
 TOPIC_ODOM = "/odom"
 TOPIC_TRUTH_PEOPLE = "/truth/people"
 
@@ -83,6 +97,9 @@ _RAW_FIELDS = (
     ("range_max", "float64"),
 )
 _RAW_VERSION = 1
+_HISTORY_HEADER = struct.Struct("<HHI")  # version, scans, beams
+_HISTORY_FIELDS = (("version", "uint16"), ("scans", "uint16"), ("beams", "uint32"))
+_HISTORY_VERSION = 1
 _LINE_LOOP = 2  # foxglove.PointsAnnotationType
 
 
@@ -270,6 +287,24 @@ SCAN_RAW_SCHEMA = SchemaSpec(
         option=orjson.OPT_INDENT_2,
     ),
 )
+SCAN_HISTORY_SCHEMA = SchemaSpec(
+    "rangeteach.ScanHistory",
+    RAW_SCHEMA_ENCODING,
+    orjson.dumps(
+        {
+            "title": "rangeteach.ScanHistory",
+            "description": "the scans before a keyframe's, oldest first, of its LiDAR",
+            "byte_order": "little",
+            "struct": _HISTORY_HEADER.format,
+            "header": [{"name": n, "type": t} for n, t in _HISTORY_FIELDS],
+            "body": [
+                {"name": "stamps_ns", "type": "int64", "count": "scans"},
+                {"name": "ranges_mm", "type": "uint16", "count": "scans * beams", "no_return": 0},
+            ],
+        },
+        option=orjson.OPT_INDENT_2,
+    ),
+)
 
 
 # ---------------------------------------------------------------- payloads
@@ -362,6 +397,34 @@ def decode_scan_raw(data: bytes, frame_id: str) -> Scan:
             raise ValueError(f"{len(data)} bytes do not hold {beams} beams")
         ranges = np.frombuffer(data, dtype="<f4", count=beams, offset=header_bytes)
         return Scan(stamp, frame_id, a_min, a_inc, r_min, r_max, ranges.astype(np.float32))
+
+
+def encode_scan_history(history: ScanHistory) -> bytes:
+    header = _HISTORY_HEADER.pack(_HISTORY_VERSION, len(history), history.beams)
+    stamps = np.ascontiguousarray(history.stamps_ns, dtype="<i8")  # (H,)
+    return header + stamps.tobytes() + np.ascontiguousarray(history.codes, dtype="<u2").tobytes()
+
+
+def decode_scan_history(data: bytes, beams: int) -> ScanHistory:
+    """The history of a keyframe whose scan has ``beams`` beams (PayloadError otherwise)."""
+    with _decoding(SCAN_HISTORY_SCHEMA.name):
+        version, count, found_beams = _HISTORY_HEADER.unpack_from(data)
+        if version != _HISTORY_VERSION:
+            raise PayloadError(
+                f"{SCAN_HISTORY_SCHEMA.name}: unsupported version {version} "
+                f"(knows {_HISTORY_VERSION})"
+            )
+        if found_beams != beams or not 1 <= count <= MAX_HISTORY_SCANS:
+            raise ValueError(
+                f"{count} scans of {found_beams} beams: expected 1 to {MAX_HISTORY_SCANS} of "
+                f"{beams}"
+            )
+        start = _HISTORY_HEADER.size
+        if len(data) != start + count * (8 + 2 * beams):
+            raise ValueError(f"{len(data)} bytes do not hold {count} scans of {beams} beams")
+        stamps = np.frombuffer(data, dtype="<i8", count=count, offset=start)
+        codes = np.frombuffer(data, dtype="<u2", count=count * beams, offset=start + 8 * count)
+        return ScanHistory(stamps.astype(np.int64), codes.reshape(count, beams).astype(np.uint16))
 
 
 def encode_scan_view(scan: Scan) -> bytes:
@@ -602,6 +665,15 @@ class DatasetWriter:
             )
         self._write(self._scan_raw, scan.stamp_ns, encode_scan_raw(scan))
         self._write(self._scan_view, scan.stamp_ns, encode_scan_view(scan))
+
+    def write_history(self, stamp_ns: int, history: ScanHistory) -> None:
+        """The history of the keyframe at ``stamp_ns`` (its scan's stamp)."""
+        if history.beams != self.rig.lidar.beams:
+            raise ValueError(
+                f"a history of {history.beams} beams for the rig's {self.rig.lidar.beams}"
+            )
+        channel = self._mcap.channel(TOPIC_SCAN_HISTORY, RAW_ENCODING, SCAN_HISTORY_SCHEMA)
+        self._write(channel, stamp_ns, encode_scan_history(history))
 
     def write_boxes(self, boxes: CameraBoxes) -> None:
         """The boxes, their annotations view, and their truth when ``boxes.truth`` is set."""

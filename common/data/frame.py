@@ -111,6 +111,30 @@ class ScanHistory:
         ]
 
 
+def history_before(scan: Scan, recent: Sequence[Scan], count: int) -> ScanHistory | None:
+    """The history of ``scan``: the newest ``count`` of ``recent`` (oldest first) before it
+    in an unbroken run of its LiDAR's layout (frame, beams, angles); None when there are none
+    or ``count`` is 0."""
+    run: list[Scan] = []
+    for earlier in reversed(recent):
+        if len(run) == count or not _same_layout(earlier, scan):
+            break
+        if earlier.stamp_ns < (run[-1] if run else scan).stamp_ns:
+            run.append(earlier)
+        else:
+            break  # time went back (a replayed source restarting): an older run is another
+    return ScanHistory.of(run[::-1]) if run else None
+
+
+def _same_layout(a: Scan, b: Scan) -> bool:
+    return (a.frame_id, len(a.ranges), a.angle_min, a.angle_increment) == (
+        b.frame_id,
+        len(b.ranges),
+        b.angle_min,
+        b.angle_increment,
+    )
+
+
 def _range_codes(scan: Scan) -> np.ndarray:
     """(N,) uint16 codes of a scan's ranges (``ScanHistory``)."""
     valid = scan.valid()

@@ -419,13 +419,15 @@ class RunLog:
             return None if self._segment is None else self._segment.mcap.part_path
 
     def write_frame(self, frame: Frame) -> None:
-        """Scan, boxes (with truth), odometry and truth; boxes and odometry shared with an
-        earlier frame of this segment are written once."""
+        """Scan (and a keyframe's history), boxes (with truth), odometry and truth; boxes and
+        odometry shared with an earlier frame of this segment are written once."""
         with self._lock:
             segment = self._open()
             if segment.dataset is None:
                 raise ValueError("this run log has no rig: call set_rig before write_frame")
             segment.dataset.write_scan(frame.scan)
+            if frame.history is not None:
+                segment.dataset.write_history(frame.scan.stamp_ns, frame.history)
             for boxes in frame.boxes:
                 if segment.recent.first_time(f"boxes/{boxes.camera}", boxes.stamp_ns):
                     segment.dataset.write_boxes(boxes)

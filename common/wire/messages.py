@@ -53,11 +53,13 @@ from common.data.dataset import (
     decode_boxes,
     decode_odometry,
     decode_people_truth,
+    decode_scan_history,
     decode_scan_raw,
     encode_box_truth,
     encode_boxes,
     encode_odometry,
     encode_people_truth,
+    encode_scan_history,
     encode_scan_raw,
 )
 from common.data.frame import CameraBoxes, Frame, GroundTruth, Scan
@@ -537,12 +539,18 @@ class Keyframe:
     """One frame uplinked to the trainer: scan, paired boxes, odometry, calibration.
 
     ``(robot, boot, seq)`` is unique forever (``boot`` is random per edge start), so the
-    trainer dedupes resends by it. ``frame.truth`` is set only by the simulator.
+    trainer dedupes resends by it. ``frame.truth`` is set only by the simulator;
+    ``frame.history`` (the scans before this one, for multi-scan models) only where the edge
+    sends one.
     Wire layout: b"RTKF", u16 version, u32 header length, JSON header
-    ``{robot, boot, seq, rig, boxes: [{boxes, truth}], odometry, truth}``, ScanRaw bytes.
+    ``{robot, boot, seq, rig, boxes: [{boxes, truth}], odometry, truth}``, then in version 1
+    the ScanRaw bytes (the rest); version 2 added the history: u32 ScanRaw length, the ScanRaw
+    bytes, then the ScanHistory bytes (``common.data.dataset``; the rest, empty when none).
+    Version 1 reads as a keyframe without history.
     """
 
-    ENCODING: ClassVar[str] = _encoding(_BINARY, "Keyframe")
+    VERSION: ClassVar[int] = 2
+    ENCODING: ClassVar[str] = _encoding(_BINARY, "Keyframe", VERSION)
 
     robot: str
     boot: str
@@ -583,14 +591,18 @@ class Keyframe:
                 if frame.truth is None
                 else orjson.Fragment(encode_people_truth(frame.truth)),
             }
-            scan_raw = encode_scan_raw(frame.scan)
-            return _frame_binary(_KEYFRAME_MAGIC, orjson.dumps(header), scan_raw)
+            history = b"" if frame.history is None else encode_scan_history(frame.history)
+            rest = _length_prefixed(encode_scan_raw(frame.scan)) + history
+            return _frame_binary(_KEYFRAME_MAGIC, orjson.dumps(header), rest, self.VERSION)
 
     @classmethod
     def decode(cls, data: bytes, *, rigs: RigCache | None = None) -> Self:
         """Pass a ``RigCache`` when decoding a stream (validating a rig can take ms)."""
         with _decoding("Keyframe"):
-            head, scan_raw = _unframe_binary(data, _KEYFRAME_MAGIC)
+            version, head, scan_raw = _unframe_versioned(data, _KEYFRAME_MAGIC, cls.VERSION)
+            history = b""
+            if version >= 2:
+                scan_raw, history = _split_length_prefixed(scan_raw, "scan", MAX_SIGNED_BODY_BYTES)
             obj = orjson.loads(head)
             if not isinstance(obj, dict):
                 raise MessageError("header is not a JSON object")
@@ -600,6 +612,7 @@ class Keyframe:
                 raise MessageError("boxes must be a list")
             frame = Frame(
                 scan=decode_scan_raw(scan_raw, rig.lidar.frame_id),
+                history=decode_scan_history(history, rig.lidar.beams) if history else None,
                 boxes=tuple(_boxes_from_entry(entry) for entry in obj["boxes"]),
                 odometry=None
                 if obj["odometry"] is None

@@ -18,6 +18,7 @@ from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 import zenoh
@@ -366,7 +367,12 @@ def test_keyframes_are_uplinked_at_the_configured_rate_and_resent_until_acked(
 ) -> None:
     source_config = SourceConfig(preset="budget-robot", seed=2, seconds=3.0, speed=3.0)
     config = edge_config(
-        tmp_path, zenoh_link, signing_keys, source=source_config, ack_timeout_s=0.3
+        tmp_path,
+        zenoh_link,
+        signing_keys,
+        source=source_config,
+        ack_timeout_s=0.3,
+        keyframe_history=3,
     )
     with (
         open_source(config.source) as source,
@@ -396,6 +402,13 @@ def test_keyframes_are_uplinked_at_the_configured_rate_and_resent_until_acked(
     assert any(k.frame.boxes for k in first.values()) and all(k.frame.truth for k in first.values())
     assert (stats.keyframes, stats.keyframes_acked) == (6, 6)
     assert stats.keyframes_resent >= 6 and stats.keyframes_evicted == 0
+    # Each carries the 3 scans before it (the first scan of the run has none before it).
+    assert first[0].frame.history is None
+    for seq in range(1, 6):
+        history = first[seq].frame.history
+        assert history is not None and len(history) == 3
+        spacing = np.diff([*history.stamps_ns, stamps[seq]])
+        assert (spacing == spacing[0]).all() and spacing[0] == 100_000_000  # 10 Hz, no gap
     assert stats.frames_read == 30 and stats.scans_without_model == stats.scans_taken
 
 

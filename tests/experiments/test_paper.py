@@ -15,11 +15,13 @@ from common.perception.models import ArchConfig
 from common.perception.weights import ModelInfo, save_weights
 from experiments.paper import (
     Experiment,
+    RowResult,
     TrainRun,
     estimate_seconds,
     plan_for,
     plan_rows,
 )
+from experiments.paper_report import mean_metrics, paired_difference, spread
 
 TABLE_HEADERS = (
     "## Table I",
@@ -45,7 +47,7 @@ def run_tiny(out: Path) -> tuple[float, dict[str, Any]]:
     return time.perf_counter() - started, json.loads((out / "results.json").read_text())
 
 
-def test_tiny_scale_fills_every_table_and_reruns_from_the_cache(
+def test_tiny_scale_fills_every_table_reruns_from_the_cache_and_adds_seeds(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # No models/ here: the experiment pre-trains its own DROW3 on drow-like, as documented.
@@ -59,12 +61,12 @@ def test_tiny_scale_fills_every_table_and_reruns_from_the_cache(
     assert "rangeteach experiment paper --scale tiny" in report
     expected = {row.id for row in plan_rows(plan_for("tiny"))}
     assert {row["id"] for row in first["rows"]} == expected
-    assert all(row["result"] is not None for row in first["rows"])
+    assert all(len(row["results"]) == 1 for row in first["rows"])
     for name in ("fig3_distances.png", "online_finetuning.png"):
         assert (out / name).read_bytes().startswith(b"\x89PNG")
     assert "pretraining" in first["stages_s"]
 
-    by_id = {row["id"]: row["result"] for row in first["rows"]}
+    by_id = {row["id"]: row["results"][0] for row in first["rows"]}
     assert 0.0 <= by_id["I.detector"]["metrics"]["TPR"] <= 100.0
     assert math.isfinite(by_id["II.pretrained.drow3"]["metrics"]["AP0.5"])
     curve = by_id["V-D.shuffle"]["metrics"]["curve"]
@@ -74,11 +76,52 @@ def test_tiny_scale_fills_every_table_and_reruns_from_the_cache(
     assert {f["name"] for f in first["figures"]} >= {"Pseudo-label TPR", "Huberised >= BCE"}
 
     again_s, again = run_tiny(out)
-    assert all(row["result"]["cached"] for row in again["rows"])
-    assert [r["result"]["metrics"] for r in again["rows"]] == [
-        r["result"]["metrics"] for r in first["rows"]
+    assert all(row["results"][0]["cached"] for row in again["rows"])
+    assert [r["results"][0]["metrics"] for r in again["rows"]] == [
+        r["results"][0]["metrics"] for r in first["rows"]
     ]
     assert again_s < first_s / 4
+
+    # A second seed runs the training rows asked for again; the first seed's come from the
+    # cache, and a row that trains nothing runs once.
+    seeded = ["I.detector", "IV.bce.drow3", "IV.huber.drow3"]
+    argv = ["--log-level", "WARNING", "experiment", "paper", "--scale", "tiny", "--out", str(out)]
+    assert main([*argv, "--seeds", "2", "--only", *seeded]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["seeds"] == [1, 2]
+    rows = {r["id"]: r for r in results["rows"]}
+    assert [r["seed"] for r in rows["I.detector"]["results"]] == [1]
+    assert [r["seed"] for r in rows["II.gt.drow3"]["results"]] == [1]  # not asked for
+    for row in ("IV.bce.drow3", "IV.huber.drow3"):
+        assert [(r["seed"], r["cached"]) for r in rows[row]["results"]] == [(1, True), (2, False)]
+    aps = [r["metrics"]["AP0.5"] for r in rows["IV.huber.drow3"]["results"]]
+    assert aps[0] != aps[1]  # another seed, another run
+    assert rows["IV.huber.drow3"]["mean"]["AP0.5"] == pytest.approx(sum(aps) / 2)
+    report = (out / "report.md").read_text()
+    assert "seeds 1, 2: each training row is the mean ± sample sd" in report
+    [huber_line] = [line for line in report.splitlines() if line.startswith("| Partially")]
+    assert huber_line.count("±") == 4  # AP0.3, AP0.5, peak F1, EER
+    [figure] = [f for f in results["figures"] if f["name"] == "Huberised >= BCE"]
+    assert "over 2 paired seeds" in figure["ours"]
+
+
+def test_a_paired_difference_cancels_what_both_rows_of_a_seed_share() -> None:
+    def results(row_id: str, aps: list[float]) -> list[RowResult]:
+        row = next(r for r in plan_rows(plan_for("tiny")) if r.id == row_id)
+        return [
+            RowResult(row, "k", {"AP0.5": ap}, {}, Path("."), True, seed)
+            for seed, ap in enumerate(aps, start=1)
+        ]
+
+    huber = results("IV.huber.drow3", [30.0, 40.0, 50.0])
+    bce = results("IV.bce.drow3", [29.0, 38.0, 47.0])  # differences 1, 2, 3
+    difference = paired_difference(huber, bce, "AP0.5")
+    assert difference is not None and difference.seeds == 3
+    assert difference.mean == pytest.approx(2.0)
+    assert difference.se == pytest.approx(1.0 / math.sqrt(3))  # their sd 1 over sqrt(3)
+    assert spread([30.0, 40.0, 50.0]) == pytest.approx(10.0)  # unpaired: noise dominates
+    assert paired_difference(huber[:1], bce, "AP0.5") == (1.0, None, 1)
+    assert mean_metrics(huber) == {"AP0.5": pytest.approx(40.0)}
 
 
 # ---------------------------------------------------------------- the plan

@@ -54,7 +54,7 @@ def test_tiny_plan_runs_on_the_datasets(
     plan = with_real_data(plan_for("tiny"), drow=drow, jrdb=jrdb, limit=5)
     assert isinstance(plan.jrdb.test, DatasetSpec) and isinstance(plan.pretrain_data, DatasetSpec)
     assert {r["id"] for r in results["rows"]} == {r.id for r in plan_rows(plan)}
-    by_id = {r["id"]: r["result"] for r in results["rows"]}
+    by_id = {r["id"]: r["results"][0] for r in results["rows"] if r["results"]}
     done = {i for i, r in by_id.items() if r is not None}
     assert done == {*ROWS, "IV.bce.drow3"}  # tiny's IV.bce is II.pseudo_ft's run
     assert by_id["II.pretrained.drow3"]["metrics"]["frames"] == 5  # held-out sequence, 5 frames

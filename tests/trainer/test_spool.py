@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from common.data.dataset import DatasetError, DatasetWriter, open_dataset
-from common.data.frame import Frame
+from common.data.frame import Frame, history_before
 from common.data.mcaplog import MAGIC, iter_messages
 from common.data.retention import RetentionConfig
 from common.sim.scenarios import drow_like
@@ -74,6 +75,32 @@ def test_a_synced_frame_reads_back_from_disk_while_the_file_is_open(
         assert got.rig == want.rig
         assert_same_frame(got.frame, want.frame)
     spool.close()
+
+
+def test_a_keyframes_history_is_spooled_and_reloaded_with_it(tmp_path: Path) -> None:
+    preset = drow_like()
+    frames = simulate_frames(preset, seed=4, seconds=1.0)
+    scans = [f.scan for f in frames]
+    sent = []
+    for seq, i in enumerate((6, 9, 12)):
+        history = None if seq == 1 else history_before(scans[i], scans[:i], 4)
+        frame = dataclasses.replace(frames[i], history=history)
+        sent.append(Keyframe(ROBOT, "boot-h", seq, preset.rig, frame))
+    spool = Spool(tmp_path)
+    for keyframe in sent:
+        spool.add(keyframe)
+    spool.close()
+    restarted = Spool(tmp_path)
+    back = sorted(restarted.frames(), key=lambda f: f.seq)
+    restarted.close()
+    assert [f.seq for f in back] == [0, 1, 2]
+    assert back[1].frame.history is None
+    for got, want in ((back[0], sent[0]), (back[2], sent[2])):
+        assert_same_frame(got.frame, want.frame)
+        g, w = got.frame.history, want.frame.history
+        assert g is not None and w is not None and len(g) == 4
+        np.testing.assert_array_equal(g.stamps_ns, w.stamps_ns)
+        np.testing.assert_array_equal(g.codes, w.codes)
 
 
 CRASHING_WRITER = """

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.data.frame import Frame
+from common.data.frame import Frame, history_before
 from common.data.geometry import polar_to_xy
 from common.perception.detection import vote_positions
 from common.perception.detector import to_scan_frame
@@ -175,6 +175,37 @@ def test_sequences_repeat_the_first_scan_and_crops_are_consecutive(
     np.testing.assert_array_equal(sample.cutouts[:, 0], sample.cutouts[:, 9])  # frame 0 x10
     later = dataset.sample(11, np.random.default_rng(0))
     assert not np.array_equal(later.cutouts[:, 0], later.cutouts[:, 9])
+
+
+def test_a_keyframe_with_history_trains_on_the_lidars_rate_not_on_earlier_keyframes(
+    jrdb_train: Recording,
+) -> None:
+    config = SampleConfig(num_scans=3, labels="gt", crop_points=None, flip=False)
+    every = Recording("every", jrdb_train.frames[:40], jrdb_train.rig)
+    scans = [f.scan for f in every.frames]
+    picked = (16, 24, 32)  # 2 Hz keyframes of a 15 Hz LiDAR; the last without history
+    keyframes = [
+        dataclasses.replace(
+            every.frames[i], history=history_before(scans[i], scans[:i], 5) if i < 32 else None
+        )
+        for i in picked
+    ]
+    sparse = Recording("keyframes", keyframes, jrdb_train.rig)
+    full_set = TrainingSet([prepare_stream(every, config)], config)
+    sparse_set = TrainingSet([prepare_stream(sparse, config)], config)
+    full_index = {int(f): i for i, f in enumerate(np.flatnonzero(full_set.streams[0].trainable()))}
+
+    def cutouts(dataset: TrainingSet, index: int) -> np.ndarray:
+        return dataset.sample(index, np.random.default_rng(0)).cutouts  # (K, T, L)
+
+    with_history = cutouts(sparse_set, 1)
+    np.testing.assert_array_equal(with_history[:, -1], cutouts(full_set, full_index[24])[:, -1])
+    # The two scans before it are the LiDAR's, to the millimetre its history carries (which
+    # moves a cutout's value by about 0.001, or more where a window's edge falls on a step).
+    gap = np.abs(with_history - cutouts(full_set, full_index[24]))
+    assert np.mean(gap > 2e-3) < 0.01  # 0.003
+    without = cutouts(sparse_set, 2)  # the keyframes 16 and 24 before it, a second apart
+    assert np.mean(np.abs(without - cutouts(full_set, full_index[32])) > 2e-3) > 0.2  # 0.46
 
 
 def test_frames_without_ground_truth_are_refused_for_gt_labels(jrdb_train: Recording) -> None:

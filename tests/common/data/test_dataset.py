@@ -31,7 +31,16 @@ from common.data.dataset import (
     open_dataset,
     read_frames,
 )
-from common.data.frame import BoxTruth, CameraBoxes, Frame, GroundTruth, Odometry, Scan
+from common.data.frame import (
+    BoxTruth,
+    CameraBoxes,
+    Frame,
+    GroundTruth,
+    Odometry,
+    Scan,
+    ScanHistory,
+    history_before,
+)
 from common.data.mcaplog import (
     McapLog,
     McapWriter,
@@ -471,3 +480,34 @@ def test_causal_pairing_never_uses_a_later_box(tmp_path: Path) -> None:
     assert tight.boxes == ()
     assert causal.odometry is None and causal.truth is None
     assert "/camera/pano/annotations" not in open_dataset(writer.path).topics
+
+
+def lidar_scan(stamp_ns: int, beams: int = 4, ranges: list[float] | None = None) -> Scan:
+    values = np.array(ranges or [1.0] * beams, dtype=np.float32)
+    return Scan(stamp_ns, "laser", -1.0, 0.5, 0.1, 80.0, values)
+
+
+def test_a_history_is_the_unbroken_run_of_the_same_lidar_before_a_scan() -> None:
+    earlier = [lidar_scan(t) for t in (1, 2, 3, 4)]
+    history = history_before(lidar_scan(5), earlier, 2)
+    assert history is not None and history.stamps_ns.tolist() == [3, 4]
+    assert history_before(lidar_scan(5), earlier, 0) is None
+    assert history_before(lidar_scan(5), [], 3) is None
+    # Another beam layout, or time going back (a replay starting over), ends the run.
+    other = [lidar_scan(1), lidar_scan(2, beams=5), lidar_scan(3), lidar_scan(9), lidar_scan(4)]
+    history = history_before(lidar_scan(5), other, 9)
+    assert history is not None and history.stamps_ns.tolist() == [4]
+    short = history_before(lidar_scan(5), other[:3], 9)
+    assert short is not None and short.stamps_ns.tolist() == [3]
+
+
+def test_a_history_keeps_ranges_to_the_millimetre_and_no_returns_as_none() -> None:
+    scan = lidar_scan(1, ranges=[1.2344, float("nan"), 0.05, 70.0])  # 0.05 < range_min
+    [back] = ScanHistory.of([scan]).scans(lidar_scan(2))
+    assert back.stamp_ns == 1 and back.ranges[0] == pytest.approx(1.234, abs=1e-6)
+    assert np.isnan(back.ranges[1:3]).all()
+    assert back.ranges[3] == pytest.approx(65.535)  # the farthest a code holds
+    with pytest.raises(ValueError, match="a history of 4 beams"):
+        ScanHistory.of([scan]).scans(lidar_scan(2, beams=5))
+    with pytest.raises(ValueError, match="increasing"):
+        ScanHistory.of([lidar_scan(2), lidar_scan(2)])

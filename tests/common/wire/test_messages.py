@@ -17,7 +17,7 @@ import pytest
 import zenoh
 
 from common.data.dataset import encode_boxes, encode_scan_raw
-from common.data.frame import CameraBoxes, Frame, GroundTruth, Scan
+from common.data.frame import CameraBoxes, Frame, GroundTruth, Scan, history_before
 from common.data.sensors import Rig
 from common.sim.scenarios import preset
 from common.sim.simulation import simulate_frames
@@ -108,6 +108,12 @@ def assert_frames_equal(a: Frame, b: Frame) -> None:
         np.testing.assert_array_equal(a.truth.ids, b.truth.ids)
         np.testing.assert_array_equal(a.truth.xy, b.truth.xy)
         np.testing.assert_array_equal(a.truth.num_points, b.truth.num_points)
+
+
+def with_history(frames: list[Frame], frame: Frame, count: int) -> Frame:
+    """``frame`` carrying the ``count`` scans before it, as the edge sends a keyframe."""
+    earlier = [f.scan for f in frames if f.scan.stamp_ns < frame.scan.stamp_ns]
+    return dataclasses.replace(frame, history=history_before(frame.scan, earlier, count))
 
 
 def some_scan() -> Scan:
@@ -281,6 +287,62 @@ def test_keyframe_round_trip_with_truth(which: str, request: pytest.FixtureReque
     back = Keyframe.decode(message.encode())
     assert (back.robot, back.boot, back.seq, back.rig) == ("r1", "b00t", 41, rig)
     assert_frames_equal(frame, back.frame)
+
+
+def test_a_keyframe_carries_the_scans_before_it_to_the_millimetre(
+    jrdb: tuple[Rig, list[Frame]],
+) -> None:
+    rig, frames = jrdb
+    frame = with_history(frames, frames[12], 9)
+    assert frame.history is not None and len(frame.history) == 9
+    back = Keyframe.decode(Keyframe("r1", "b", 3, rig, frame).encode()).frame
+    assert_frames_equal(frame, back)
+    assert back.history is not None
+    np.testing.assert_array_equal(back.history.stamps_ns, [f.scan.stamp_ns for f in frames[3:12]])
+    np.testing.assert_array_equal(back.history.codes, frame.history.codes)
+    for sent, got in zip(frames[3:12], back.history.scans(back.scan), strict=True):
+        valid = sent.scan.valid()
+        assert valid.sum() > 500 and np.isnan(got.ranges[~valid]).all()
+        np.testing.assert_allclose(got.ranges[valid], sent.scan.ranges[valid], atol=5.1e-4)
+    assert not np.array_equal(back.history.codes[-1], back.history.codes[0])  # people move
+
+
+def test_a_version_1_keyframe_still_reads_as_one_without_history(
+    jrdb: tuple[Rig, list[Frame]],
+) -> None:
+    rig, frames = jrdb
+    frame = busiest(frames)
+    v2 = Keyframe("r1", "b", 3, rig, frame).encode()
+    (header_length,) = struct.unpack_from("<I", v2, 6)
+    end = 10 + header_length
+    v1 = b"RTKF\x01\x00" + v2[6:end] + v2[end + 4 :]  # the ScanRaw bytes without their length
+    back = Keyframe.decode(v1).frame
+    assert back.history is None
+    assert_frames_equal(frame, back)
+    with pytest.raises(MessageError, match="ScanRaw"):
+        Keyframe.decode(b"RTKF\x01\x00" + v2[6:])  # a version 2 body read as version 1
+
+
+def test_a_history_that_does_not_fit_its_keyframe_is_refused(
+    jrdb: tuple[Rig, list[Frame]], budget: tuple[Rig, list[Frame]]
+) -> None:
+    rig, frames = jrdb
+    frame = with_history(frames, frames[5], 3)
+    assert frame.history is not None
+    with pytest.raises(ValueError, match="does not precede"):
+        dataclasses.replace(frames[2], history=frame.history)  # stamps after the scan
+    other = with_history(budget[1], budget[1][5], 3).history
+    with pytest.raises(ValueError, match="does not precede"):
+        dataclasses.replace(frame, history=other)  # 400 beams for a scan of 1091
+    v2 = Keyframe("r1", "b", 3, rig, frame).encode()
+    with pytest.raises(MessageError, match="bytes do not hold"):
+        Keyframe.decode(v2[:-1])
+    (header_length,) = struct.unpack_from("<I", v2, 6)
+    history_at = 10 + header_length + 4 + struct.unpack_from("<I", v2, 10 + header_length)[0]
+    lying = bytearray(v2)
+    struct.pack_into("<H", lying, history_at + 2, 64)  # more scans than a history may hold
+    with pytest.raises(MessageError, match="1 to 63"):
+        Keyframe.decode(bytes(lying))
 
 
 def test_keyframe_of_a_real_robot_has_no_truth(jrdb: tuple[Rig, list[Frame]]) -> None:
@@ -754,7 +816,8 @@ def test_every_decoder_survives_garbage_truncation_and_bit_flips(
 ) -> None:
     rig, frames = jrdb
     rng = random.Random(5)
-    for name, (decode, valid) in decoders(rig, busiest(frames)).items():
+    frame = with_history(frames, busiest(frames), 2)
+    for name, (decode, valid) in decoders(rig, frame).items():
         decode(valid)
         garbage = [rng.randbytes(rng.randrange(0, 300)) for _ in range(150)]
         truncated = [valid[: rng.randrange(0, len(valid))] for _ in range(100)]
@@ -806,8 +869,8 @@ def test_binary_messages_refuse_other_magics_and_versions(jrdb: tuple[Rig, list[
         Keyframe.decode(bundle)
     with pytest.raises(MessageError, match="magic"):
         WeightsBundle.decode(keyframe)
-    with pytest.raises(MessageError, match="version 2"):
-        Keyframe.decode(keyframe[:4] + b"\x02\x00" + keyframe[6:])
+    with pytest.raises(MessageError, match="version 3"):
+        Keyframe.decode(keyframe[:4] + b"\x03\x00" + keyframe[6:])
     with pytest.raises(MessageError, match="truncated"):
         WeightsBundle.decode(bundle[:7] + b"\xff" + bundle[8:])
     with pytest.raises(MessageError, match="ScanMsg"):

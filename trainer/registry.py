@@ -3,8 +3,8 @@
 Layout, per channel, under ``ROOT/CHANNEL/``::
 
     versions/000001/{model.safetensors, manifest.json}   signed; written as .tmp-000001, renamed
-                    {model.onnx, onnx.json}           DROW3's and the student's, where the
-                                                      onnx extra is installed
+                    {model.onnx, onnx.json}           one-scan DROW3's and the student's,
+                                                      where the onnx extra is installed
     state.json     {active, pins, next_version, activation, active_by_operator, staged,
                    recalled}, replaced atomically
     audit.jsonl    one AuditEntry per line: every activation, rollback, pin and unpin, every
@@ -41,8 +41,9 @@ Each manifest names its channel and version (``training.registry``) and carries 
 window, the validation metrics, the parent version and the trainer's Ed25519 signature, so
 a bundle cannot be replayed under another version or channel. Storing a version exports
 its network to ONNX (``common.perception.onnx_backend``) and the manifest names that file's
-sha256 (``Manifest.onnx``), so the signature covers it too; DR-SPAAM has no ONNX path, and
-without the ``onnx`` extra (torch's exporter needs it) versions carry no ONNX file (logged).
+sha256 (``Manifest.onnx``), so the signature covers it too; DR-SPAAM and DROW3 over T > 1
+scans have no ONNX path, and without the ``onnx`` extra (torch's exporter needs it)
+versions carry no ONNX file (logged).
 """
 
 from __future__ import annotations
@@ -493,10 +494,12 @@ class ChannelRegistry:
             return None
         try:
             network, _ = load_weights_bytes(manifest.model_dump_json().encode(), weights)
-            return export_onnx(network, manifest.cutout.num_cutout_pts)
+            return export_onnx(
+                network, manifest.cutout.num_cutout_pts, num_scans=manifest.num_scans
+            )
         except WeightsError as err:
             raise RegistryOpError(f"{self.channel}: weights that cannot be stored: {err}") from err
-        except OnnxError as err:  # DR-SPAAM: no ONNX path
+        except OnnxError as err:  # DR-SPAAM, DROW3 over T > 1 scans: no ONNX path
             _log.info("%s: the version carries no ONNX file: %s", self.channel, err)
             return None
 

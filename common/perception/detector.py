@@ -3,8 +3,11 @@
 It applies SPEC section 1 on the way in: no-returns become the padding value, beams are
 fed in the order the model was trained with, any ``angle_min`` works (the scan is
 re-centred on 0, which cutouts and the network cannot see: they are rotation
-invariant). DR-SPAAM's memory is kept across calls and reset when the scan geometry or
-the model changes. ``swap`` installs new weights between two calls without a pause.
+invariant). What a model sees of earlier scans is kept across calls and reset when the
+scan geometry or the model changes: DR-SPAAM's memory, and a stateless model over T > 1
+scans (DROW3) the last T - 1 scans, which it takes with the newest as training did. A
+keyframe's history (``Frame.history``, ``Detector.frame_outputs``) stands in for the scans
+the detector did not see. ``swap`` installs new weights between two calls without a pause.
 
 Networks take either a cutout per beam (DROW3, DR-SPAAM) or the scan's ranges (the
 student, ``LoadedModel.network_input``); post-processing is the same for all.
@@ -13,6 +16,7 @@ student, ``LoadedModel.network_input``); post-processing is the same for all.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple, Protocol
@@ -20,7 +24,7 @@ from typing import Literal, NamedTuple, Protocol
 import numpy as np
 import torch
 
-from common.data.frame import Scan
+from common.data.frame import Frame, Scan
 from common.machine import CpuFeatures, cpu_features
 from common.perception.cutout import CutoutParams, sanitize_ranges, scans_to_cutout_torch
 from common.perception.detection import postprocess
@@ -30,7 +34,14 @@ from common.perception.models import DROW3, DRSPAAM, Network, Student
 from common.perception.models.checkpoints import DRSPAAMParams, NetworkInput
 from common.perception.models.fast import compile_for_inference
 from common.perception.models.student_fast import FastStudent
-from common.perception.onnx_backend import OnnxError, export_onnx, has_onnx, onnx_step, read_onnx
+from common.perception.onnx_backend import (
+    OnnxError,
+    check_onnx_path,
+    export_onnx,
+    has_onnx,
+    onnx_step,
+    read_onnx,
+)
 from common.perception.weights import (
     ANGLE_TOLERANCE,
     BeamOrder,
@@ -66,13 +77,14 @@ class BeamOutputs(NamedTuple):
 
 
 class Runner(Protocol):
-    """Runs a network on one scan's input; DR-SPAAM runners carry an explicit state."""
+    """Runs a network on one call's input; DR-SPAAM runners carry an explicit state."""
 
     def __call__(
         self, x: torch.Tensor, state: torch.Tensor | None, /
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """cutouts (N, L) or ranges (N,) -> cls_prob (N,), reg (N, 2), new state (None when
-        stateless)."""
+        """One scan's cutouts (N, L), the cutouts (N, T, L) of T scans oldest first (a
+        stateless model over T > 1 scans), or ranges (N,) -> cls_prob (N,), reg (N, 2), new
+        state (None when stateless)."""
         ...
 
 
@@ -86,10 +98,23 @@ class LoadedModel:
     version: str
     panoramic_only: bool = False  # DR-SPAAM with wrapped attention needs a 360-degree scan
     network_input: NetworkInput = "cutouts"  # the student takes the padded ranges (N,)
+    num_scans: int = 1  # T of the manifest: the newest scan and T - 1 before it
+    recurrent: bool = False  # DR-SPAAM: one scan a call, the runner's state carries the rest
+
+    @property
+    def scans_per_call(self) -> int:
+        """Scans the runner takes at once: T for a stateless model, 1 for a recurrent one."""
+        return 1 if self.recurrent else self.num_scans
+
+    @property
+    def sees_earlier_scans(self) -> bool:
+        """Whether its outputs on a scan depend on the scans before it."""
+        return self.recurrent or self.num_scans > 1
 
 
 class StreamKey(NamedTuple):
-    """What must stay the same for DR-SPAAM's memory to stay meaningful."""
+    """What must stay the same for what a detector keeps of earlier scans to stay
+    meaningful."""
 
     beams: int
     angle_min: float
@@ -166,13 +191,23 @@ def model_input(
     network_input: NetworkInput,
     device: torch.device | str = "cpu",
 ) -> torch.Tensor:
-    """What the network takes for one scan's ``network_view``: the ranges (N,) (the
-    student) or a cutout per beam (N, L)."""
-    r_t = torch.from_numpy(ranges).to(device)  # (N,)
+    """What the network takes for one scan's ``network_view`` ranges (N,): the ranges (N,)
+    (the student) or a cutout per beam (N, L); for the views (T, N) of T scans of a stream,
+    oldest first, their cutouts (N, T, L)."""
+    r_t = torch.from_numpy(ranges).to(device)  # (N,) or (T, N)
     if network_input == "ranges":
         return r_t
     phi_t = torch.from_numpy(phi).to(device)  # (N,)
-    return scans_to_cutout_torch(r_t.unsqueeze(0), phi_t, **cutout.model_dump())[:, 0]  # (N, L)
+    if r_t.dim() == 1:
+        return scans_to_cutout_torch(r_t.unsqueeze(0), phi_t, **cutout.model_dump())[:, 0]
+    return scans_to_cutout_torch(r_t, phi_t, **cutout.model_dump())  # (N, T, L)
+
+
+def stacked_views(views: Sequence[np.ndarray], count: int) -> np.ndarray:
+    """The newest ``count`` of a stream's network views (N,), oldest first, as (T, N): at a
+    stream's start the oldest there is repeats, as training does (``TrainingSet.sample``)."""
+    newest = list(views[-count:])
+    return np.stack([newest[0]] * (count - len(newest)) + newest)  # (T, N)
 
 
 def to_scan_frame(xy_net: np.ndarray, beam_order: BeamOrder, offset: float) -> np.ndarray:
@@ -184,8 +219,50 @@ def to_scan_frame(xy_net: np.ndarray, beam_order: BeamOrder, offset: float) -> n
     return (xy @ np.array([[c, s], [-s, c]])).astype(np.float32)
 
 
+class StreamState(NamedTuple):
+    """What a detector keeps of a stream's earlier scans, for one model and scan layout."""
+
+    model: LoadedModel
+    key: StreamKey
+    memory: torch.Tensor | None  # the runner's state: DR-SPAAM's memory
+    views: tuple[np.ndarray, ...]  # network-view ranges (N,) of the last T - 1 scans, oldest first
+
+
+def advanced(state: StreamState, memory: torch.Tensor | None, view: np.ndarray) -> StreamState:
+    """``state`` after one more scan, its view (N,) and the runner's new memory: the last
+    T - 1 views stay where the model takes T scans a call."""
+    earlier = state.model.scans_per_call - 1
+    views = (*state.views, view)[-earlier:] if earlier > 0 else ()
+    return state._replace(memory=memory, views=views)
+
+
+def history_to_replay(model: LoadedModel, frame: Frame) -> list[Scan] | None:
+    """The scans of ``frame``'s history that ``model`` sees before the frame's own, oldest
+    first (the newest T - 1: what it was trained on); None when the frame has no history or
+    the model sees one scan only, whose outputs a history cannot change."""
+    if frame.history is None or not model.sees_earlier_scans:
+        return None
+    earlier = model.num_scans - 1
+    return [] if earlier == 0 else frame.history.newest(earlier).scans(frame.scan)
+
+
+def scan_detections(out: BeamOutputs, stamp_ns: int, min_dist: float) -> ScanDetections:
+    """People in one scan's outputs: NMS, then back to the scan's beam order and frame."""
+    xy_net, scores, mask = postprocess(out.ranges, out.phi, out.prob, out.reg, min_dist)
+    if out.beam_order == "cw":
+        mask = mask[::-1].copy()
+    return ScanDetections(
+        stamp_ns=stamp_ns,
+        xy=to_scan_frame(np.asarray(xy_net), out.beam_order, out.offset),
+        scores=np.asarray(scores, dtype=np.float32),
+        instance_mask=mask,
+        model_version=out.version,
+    )
+
+
 class Detector:
-    """Stateful per sensor stream: feed it the scans of one LiDAR in order."""
+    """Stateful per sensor stream: feed it the scans of one LiDAR in order (or keyframes
+    that carry their history, ``frame_outputs``)."""
 
     def __init__(
         self,
@@ -199,7 +276,7 @@ class Detector:
         self._expected = expected
         self._min_dist = min_dist
         self._device = torch.device(device)
-        self._state: tuple[LoadedModel, StreamKey, torch.Tensor] | None = None
+        self._stream: StreamState | None = None
 
     @property
     def model(self) -> LoadedModel:
@@ -210,41 +287,50 @@ class Detector:
         self._model = model
 
     def reset(self) -> None:
-        """Forget DR-SPAAM's memory (e.g. after a gap in the scan stream)."""
-        self._state = None
+        """Forget the earlier scans (DR-SPAAM's memory, a multi-scan model's last scans),
+        e.g. after a gap in the scan stream."""
+        self._stream = None
 
     def __call__(self, scan: Scan) -> ScanDetections:
-        out = self.outputs(scan)
-        xy_net, scores, mask = postprocess(out.ranges, out.phi, out.prob, out.reg, self._min_dist)
-        if out.beam_order == "cw":
-            mask = mask[::-1].copy()
-        return ScanDetections(
-            stamp_ns=scan.stamp_ns,
-            xy=to_scan_frame(np.asarray(xy_net), out.beam_order, out.offset),
-            scores=np.asarray(scores, dtype=np.float32),
-            instance_mask=mask,
-            model_version=out.version,
-        )
+        return scan_detections(self.outputs(scan), scan.stamp_ns, self._min_dist)
+
+    def detect_frame(self, frame: Frame) -> ScanDetections:
+        """The people in a frame's scan, seen after its history (``frame_outputs``)."""
+        return scan_detections(self.frame_outputs(frame), frame.scan.stamp_ns, self._min_dist)
 
     def outputs(self, scan: Scan) -> BeamOutputs:
         """The network's per-beam outputs for ``scan``, before NMS (what a teacher gives a
-        student to learn from); advances DR-SPAAM's memory as a detection does."""
-        model = self._model  # read once: a concurrent swap takes effect at the next scan
-        check_scan(scan, self._expected)
-        key = StreamKey.of(scan)
-        if model.panoramic_only and not key.is_full_circle:
-            raise ScanError(
-                f"model {model.version} attends across the 0/360 seam and needs a 360-degree "
-                f"scan; got {key.beams} beams over "
-                f"{math.degrees(key.beams * key.angle_increment):.1f} degrees"
-            )
+        student to learn from); advances what is kept of the stream as a detection does."""
+        return self._step(self._model, scan)  # read once: a swap takes effect at the next scan
+
+    def frame_outputs(self, frame: Frame) -> BeamOutputs:
+        """``outputs`` of a frame's scan as a detector fed every scan at the LiDAR's rate
+        sees it. Where the frame carries a history (a keyframe) and the model sees earlier
+        scans (DR-SPAAM, DROW3 over T > 1), the stream starts over on the history's newest
+        T - 1 scans: DR-SPAAM runs on each, a stateless model keeps their views. Otherwise
+        just ``outputs``, after the frames fed before."""
+        model = self._model  # read once, as in ``outputs``
+        history = history_to_replay(model, frame)
+        if history is not None:
+            self.reset()
+            for scan in history:
+                if model.recurrent:
+                    self._step(model, scan)
+                else:
+                    self._keep_view(model, scan)
+        return self._step(model, frame.scan)
+
+    def _step(self, model: LoadedModel, scan: Scan) -> BeamOutputs:
+        key = self._checked_key(model, scan)
         p = model.cutout
         ranges, phi, offset = network_view(scan, model.beam_order, p.padding_val)
-        x = model_input(ranges, phi, p, model.network_input, self._device)
-        state = self._carried_state(model, key)
+        state = self._kept(model, key)
+        count = model.scans_per_call
+        scans = ranges if count == 1 else stacked_views((*state.views, ranges), count)
+        x = model_input(scans, phi, p, model.network_input, self._device)
         with torch.inference_mode():
-            prob, reg, new_state = model.runner(x, state)
-        self._state = None if new_state is None else (model, key, new_state)
+            prob, reg, memory = model.runner(x, state.memory)
+        self._stream = advanced(state, memory, ranges)
         return BeamOutputs(
             ranges=ranges,
             phi=phi,
@@ -255,27 +341,48 @@ class Detector:
             version=model.version,
         )
 
-    def _carried_state(self, model: LoadedModel, key: StreamKey) -> torch.Tensor | None:
-        if self._state is None:
-            return None
-        state_model, state_key, state = self._state
-        if state_model is not model or state_key != key:
-            return None  # memory of other weights or another sensor layout means nothing
+    def _keep_view(self, model: LoadedModel, scan: Scan) -> None:
+        """Keep a scan's view for a stateless multi-scan model's next calls, run nothing."""
+        key = self._checked_key(model, scan)
+        ranges, _, _ = network_view(scan, model.beam_order, model.cutout.padding_val)
+        self._stream = advanced(self._kept(model, key), None, ranges)
+
+    def _checked_key(self, model: LoadedModel, scan: Scan) -> StreamKey:
+        check_scan(scan, self._expected)
+        key = StreamKey.of(scan)
+        if model.panoramic_only and not key.is_full_circle:
+            raise ScanError(
+                f"model {model.version} attends across the 0/360 seam and needs a 360-degree "
+                f"scan; got {key.beams} beams over "
+                f"{math.degrees(key.beams * key.angle_increment):.1f} degrees"
+            )
+        return key
+
+    def _kept(self, model: LoadedModel, key: StreamKey) -> StreamState:
+        """What was kept of this model's stream of scans of this layout, else nothing."""
+        state = self._stream
+        if state is None or state.model is not model or state.key != key:
+            # What other weights or another sensor layout saw means nothing.
+            return StreamState(model, key, None, ())
         return state
 
 
 def eager_runner(network: torch.nn.Module) -> Runner:
-    """The plain fp32 path: DROW3 on (1, N, 1, L); DR-SPAAM stepping its memory; the
-    student on the ranges (1, N)."""
+    """The plain fp32 path: DROW3 on one scan's cutouts (N, L) or T scans' (N, T, L);
+    DR-SPAAM stepping its memory; the student on the ranges (N,)."""
     network.eval()
 
     def run(
         x: torch.Tensor, state: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         if isinstance(network, DRSPAAM):
-            out = network.step(x.unsqueeze(0), state)
+            out = network.step(x.unsqueeze(0), state)  # (1, N, L)
             return out.cls_logits[0, :, 0].sigmoid(), out.reg[0], out.memory
-        res = network(x.unsqueeze(0) if isinstance(network, Student) else x[None, :, None, :])
+        if isinstance(network, Student):
+            batch = x.unsqueeze(0)  # (1, N)
+        else:
+            batch = x[None] if x.dim() == 3 else x[None, :, None, :]  # (1, N, T, L)
+        res = network(batch)
         return res.cls_logits[0, :, 0].sigmoid(), res.reg[0], None
 
     return run
@@ -286,6 +393,11 @@ def loaded_model(
 ) -> LoadedModel:
     """A LoadedModel fed as its manifest says; the plain fp32 runner unless one is given."""
     arch = manifest.arch.root
+    if manifest.arch.network_input == "ranges" and manifest.num_scans != 1:
+        raise ValueError(
+            f"a network over the ranges takes one scan, the manifest says num_scans "
+            f"{manifest.num_scans}"
+        )
     return LoadedModel(
         runner=runner if runner is not None else eager_runner(network),
         cutout=manifest.cutout,
@@ -293,6 +405,8 @@ def loaded_model(
         version=version,
         panoramic_only=isinstance(arch, DRSPAAMParams) and arch.panoramic_scan,
         network_input=manifest.arch.network_input,
+        num_scans=manifest.num_scans,
+        recurrent=isinstance(arch, DRSPAAMParams),
     )
 
 
@@ -323,7 +437,8 @@ def inference_dtype(
 
 
 def fast_runner(network: torch.nn.Module, dtype: torch.dtype) -> Runner:
-    """The fast path (common/perception/models/fast.py; student_fast.py) as a Runner."""
+    """The fast path (common/perception/models/fast.py; student_fast.py) as a Runner: DROW3
+    takes one scan's cutouts (N, L) or T scans' (N, T, L), DR-SPAAM one scan's."""
     if isinstance(network, Student):
         student = FastStudent(network.eval(), dtype)
 
@@ -364,6 +479,8 @@ def load_model(
     ``onnx-int8`` its ``model.int8.onnx`` (``common.perception.int8``), which must exist.
     """
     network, manifest = load_weights(directory, expected_sha256=expected_sha256)
+    if precision in ONNX_PRECISIONS:
+        check_onnx_path(network, manifest.num_scans)  # before naming files it cannot use
     onnx_model = None
     if precision == "onnx-int8":
         onnx_model = read_int8(directory, manifest)
@@ -394,13 +511,8 @@ def prepare_model(
     dev = torch.device(device)
     network = network.to(dev).eval()
     runner: Runner | None
-    if precision == "onnx-int8" and onnx_model is None:
-        raise OnnxError(
-            "precision onnx-int8 needs the model's int8 file (a weights directory quantised "
-            f"with `{INT8_REMEDY}`); weights alone cannot be calibrated here"
-        )
     if precision in ONNX_PRECISIONS:
-        runner = onnx_runner(network, dev, onnx_model, manifest.cutout.num_cutout_pts)
+        runner = onnx_runner(network, dev, onnx_model, manifest, int8=precision == "onnx-int8")
     else:
         dtype = inference_dtype(precision, dev)
         runner = None if dtype is None else fast_runner(network, dtype)
@@ -408,12 +520,25 @@ def prepare_model(
 
 
 def onnx_runner(
-    network: torch.nn.Module, device: torch.device, model: bytes | None, cutout_points: int
+    network: torch.nn.Module,
+    device: torch.device,
+    model: bytes | None,
+    manifest: Manifest,
+    *,
+    int8: bool = False,
 ) -> Runner:
-    """ONNX Runtime's CPU session of ``model`` (or of ``network`` exported) as a Runner."""
+    """ONNX Runtime's CPU session of ``model`` (or of ``network`` exported; never for
+    ``int8``, whose file is calibrated on scans) as a Runner."""
     if device.type != "cpu":
         raise ValueError(f"precision onnx runs on the CPU, not {device}")
     if not isinstance(network, DROW3 | DRSPAAM | Student):
         raise TypeError(f"no ONNX path for {type(network).__name__}")
     net: Network = network
+    check_onnx_path(net, manifest.num_scans)  # a file of the weights alone may predate T > 1
+    if int8 and model is None:
+        raise OnnxError(
+            "precision onnx-int8 needs the model's int8 file (a weights directory quantised "
+            f"with `{INT8_REMEDY}`); weights alone cannot be calibrated here"
+        )
+    cutout_points = manifest.cutout.num_cutout_pts
     return onnx_step(model if model is not None else export_onnx(net, cutout_points))

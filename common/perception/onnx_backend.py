@@ -7,6 +7,9 @@ count is a dynamic axis named ``beams``, so one file serves any LiDAR the model 
 cutouts, beam order and NMS stay in ``common.perception.detector`` as for the other
 backends. DR-SPAAM is not exported: its step carries a memory whose shape the facade
 resets with the scan layout, which an ONNX graph would have to take as a second input.
+Nor is a DROW3 whose manifest says ``num_scans`` T > 1: it takes T scans' cutouts at once,
+and a file of that graph would have to say which T it was traced for; the facade runs it
+on the other paths (``check_onnx_path``).
 
 Opset ``OPSET`` (17: onnxruntime 1.16 and later, TensorRT 8.6 and OpenVINO 2023 read it).
 The export uses torch's TorchScript-based exporter (``dynamo=False``): the torch.export
@@ -38,7 +41,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 from torch import nn
 
 from common.atomicfile import replace_file
-from common.perception.models import DRSPAAM, Network, Student
+from common.perception.models import DROW3, DRSPAAM, Network, Student
 from common.perception.weights import Manifest, Sha256, load_weights, verify_onnx
 
 OPSET = 17
@@ -93,13 +96,25 @@ def input_name(network: Network) -> Literal["cutouts", "ranges"]:
     return "ranges" if isinstance(network, Student) else "cutouts"
 
 
-def export_onnx(network: Network, cutout_points: int = 56) -> bytes:
-    """The ONNX model (bytes) of ``network``'s per-scan step, beams dynamic."""
+def check_onnx_path(network: Network, num_scans: int) -> None:
+    """OnnxError where the ONNX file, the network on one scan's input, is not the model its
+    manifest describes (``num_scans``): DR-SPAAM, and DROW3 over T > 1 scans."""
     if isinstance(network, DRSPAAM):
         raise OnnxError(
             "DR-SPAAM has no ONNX path: its step carries a memory across scans; "
             "run it with precision auto/fp32/bf16"
         )
+    if isinstance(network, DROW3) and num_scans > 1:
+        raise OnnxError(
+            f"DROW3 over num_scans {num_scans} has no ONNX path: the ONNX file takes one "
+            "scan's cutouts; run it with precision eager (or auto/fp32/bf16)"
+        )
+
+
+def export_onnx(network: Network, cutout_points: int = 56, *, num_scans: int = 1) -> bytes:
+    """The ONNX model (bytes) of ``network``'s per-scan step, beams dynamic; OnnxError where
+    that is not the model of ``num_scans`` scans (``check_onnx_path``)."""
+    check_onnx_path(network, num_scans)
     name = input_name(network)
     shape = (EXAMPLE_BEAMS,) if name == "ranges" else (EXAMPLE_BEAMS, cutout_points)
     example = torch.rand(shape) * 10.0
@@ -128,7 +143,7 @@ def write_onnx(directory: Path | str) -> OnnxInfo:
     """Export the verified weights in ``directory`` to ``model.onnx`` + ``onnx.json``."""
     directory = Path(directory)
     network, manifest = load_weights(directory)
-    data = export_onnx(network, manifest.cutout.num_cutout_pts)
+    data = export_onnx(network, manifest.cutout.num_cutout_pts, num_scans=manifest.num_scans)
     info = OnnxInfo(
         weights_sha256=manifest.sha256,
         onnx_sha256=hashlib.sha256(data).hexdigest(),

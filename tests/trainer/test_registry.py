@@ -374,6 +374,11 @@ def test_dr_spaam_versions_and_trainers_without_the_onnx_extra_carry_no_onnx_fil
     assert seeded.files(version).onnx is None and seeded.manifest(version).onnx is None
     assert not (seeded.version_dir(version) / ONNX_FILE).exists()
     assert "DR-SPAAM has no ONNX path" in caplog.text
+    drow3 = tmp_path / "drow3-over-two-scans"
+    arch = ArchConfig.of("drow3")
+    save_weights(drow3, arch.build(), ModelInfo(arch=arch, num_scans=2, beam_order="cw"))
+    assert seeded.files(add(seeded, drow3)).onnx is None
+    assert "DROW3 over num_scans 2 has no ONNX path" in caplog.text
 
     monkeypatch.setitem(sys.modules, "onnx", None)  # as if the extra were not installed
     version = add(seeded, models[1])

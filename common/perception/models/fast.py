@@ -229,7 +229,7 @@ def as_sequence(cutouts: torch.Tensor) -> torch.Tensor:
 
 
 class FastDROW3:
-    """DROW3 on one scan's cutouts: (N, L) or (N, T, L) -> (cls_prob (N,), reg (N, 2))."""
+    """DROW3 on one scan's cutouts (N, L) or T scans' (N, T, L) -> cls_prob (N,), reg (N, 2)."""
 
     def __init__(self, model: DROW3, dtype: torch.dtype = torch.bfloat16) -> None:
         # DROW3 has no cutout length of its own: the release's 56 only picks the kernels.

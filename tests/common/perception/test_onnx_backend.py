@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from common.cli import main
-from common.perception.detector import Detector, load_model
+from common.perception.detector import Detector, Precision, load_model, prepare_model
 from common.perception.models import DROW3, DRSPAAM, ArchConfig
 from common.perception.onnx_backend import (
     ONNX_FILE,
@@ -71,6 +71,28 @@ def test_drow3_onnx_equals_eager_for_two_beam_counts() -> None:
 def test_dr_spaam_is_refused_with_the_reason() -> None:
     with pytest.raises(OnnxError, match="memory"):
         export_onnx(DRSPAAM())
+
+
+def test_drow3_over_several_scans_is_refused_naming_the_remedy(tmp_path: Path) -> None:
+    """The file is the network on one scan: never run where the manifest says T > 1, not
+    even a file exported from these weights before; auto takes the fast path."""
+    torch.manual_seed(0)
+    network = DROW3().eval()
+    directory = tmp_path / "m"
+    info = ModelInfo(arch=ArchConfig.of("drow3"), num_scans=2, beam_order="cw")
+    manifest = save_weights(directory, network, info)
+    refusal = "DROW3 over num_scans 2 has no ONNX path.*precision eager"
+    with pytest.raises(OnnxError, match=refusal):
+        write_onnx(directory)
+    with pytest.raises(OnnxError, match=refusal):
+        export_onnx(network, num_scans=2)
+    precisions: tuple[Precision, ...] = ("onnx", "onnx-int8")
+    for precision in precisions:
+        with pytest.raises(OnnxError, match=refusal):
+            load_model(directory, precision=precision)
+        with pytest.raises(OnnxError, match=refusal):  # refused before the file is read
+            prepare_model(network, manifest, precision=precision, onnx_model=b"a T = 1 file")
+    assert load_model(directory, precision="auto").num_scans == 2
 
 
 def test_the_cli_exports_and_the_facade_runs_the_file(tmp_path: Path) -> None:

@@ -1,9 +1,10 @@
 """Distillation: a student learns from a teacher's per-beam outputs as well as from labels.
 
 The teacher (DROW3 or DR-SPAAM, adapted on the robot's pseudo-labels) is run once over
-every training frame as the edge runs it (``Detector.outputs``: its person probability
-and canonical offsets for every beam, before NMS; DR-SPAAM's memory carried along each
-recording). Those become the student's targets beside the labels (``distilled_targets``):
+every training frame as the edge runs it (``Detector.frame_outputs``: its person
+probability and canonical offsets for every beam, before NMS; a multi-scan teacher sees a
+keyframe after its history, a frame without one after the recording's frames before
+it). Those become the student's targets beside the labels (``distilled_targets``):
 
 - classification, a soft target for every beam: where a label says person or background,
   ``label_weight`` of the label plus the rest of the teacher's probability; everywhere
@@ -73,13 +74,15 @@ def teacher_outputs(
     device: str = "cpu",
     check: Callable[[], None] = lambda: None,
 ) -> TeacherOutputs:
-    """The teacher on one recording's frames in time order (one detector: DR-SPAAM's memory
-    runs along them). ``check`` runs before each frame; what it raises ends the run."""
+    """The teacher on one recording's frames in time order (one detector): a multi-scan
+    teacher sees each keyframe after its history, T inferences a keyframe for DR-SPAAM
+    (``Detector.frame_outputs``), and frames without one after those before them.
+    ``check`` runs before each frame; what it raises ends the run."""
     detector = Detector(teacher, device=device)
     probs, regs = [], []
     for frame in frames:
         check()
-        prob, reg = to_beam_order(detector.outputs(frame.scan), order)
+        prob, reg = to_beam_order(detector.frame_outputs(frame), order)
         probs.append(prob)
         regs.append(reg)
     return TeacherOutputs(np.stack(probs).astype(np.float32), np.stack(regs).astype(np.float32))

@@ -88,7 +88,7 @@ class GateConfig(BaseModel):
 @dataclass(frozen=True)
 class ValFrame:
     """A frame to validate on, with the stream (robot and boot, or canary recording) whose
-    order a multi-scan detector's memory follows."""
+    order a multi-scan detector follows where a frame carries no history."""
 
     stream: tuple[str, str]
     frame: Frame
@@ -255,9 +255,11 @@ def detect(
     precision: Precision,
     check: Callable[[], None] = lambda: None,
 ) -> list[FrameDetections]:
-    """A version's detections on each frame, run as the edge runs it: one detector per
-    stream, each stream's scans in time order (DR-SPAAM keeps memory across them).
-    ``check`` runs before each frame; what it raises ends the run (a service stopping)."""
+    """A version's detections on each frame, as the edge's detector sees it running on
+    every scan: one detector per stream, each stream's frames in time order, a frame with a
+    history seen after it (``Detector.detect_frame``; DR-SPAAM then runs T times a
+    keyframe), one without after the stream's frames before it. ``check`` runs before each
+    frame; what it raises ends the run (a service stopping)."""
     model = load_model(model_dir, precision=precision, device=device)
     order = sorted(
         range(len(frames)), key=lambda i: (frames[i].stream, frames[i].frame.scan.stamp_ns)
@@ -267,7 +269,7 @@ def detect(
     for i in order:
         check()
         detector = detectors.setdefault(frames[i].stream, Detector(model, device=device))
-        detections = detector(frames[i].frame.scan)
+        detections = detector.detect_frame(frames[i].frame)
         found[i] = (detections.xy, detections.scores)
     return [found[i] for i in range(len(frames))]
 

@@ -515,7 +515,8 @@ def validation_metrics(
     device: torch.device | str = "cpu",
 ) -> dict[str, float]:
     """AP0.3, AP0.5, peak F1 and EER of ``model`` as the edge would run it (a copy through
-    the project format and the detector facade, a fresh detector per recording)."""
+    the project format and the detector facade, a fresh detector per recording, a keyframe
+    seen after its history)."""
     manifest = parse_manifest(weights_to_bytes(model, info).manifest)
     # The fast path the edge runs: validation is ~6x cheaper and measures what deploys.
     loaded = prepare_model(copy.deepcopy(model), manifest, version="validation", device=device)
@@ -524,7 +525,7 @@ def validation_metrics(
     for recording in recordings:
         detector = Detector(loaded, device=device)
         for frame in recording.frames:
-            found = detector(frame.scan)
+            found = detector.detect_frame(frame)
             if frame.truth is not None:
                 detections.append((found.xy, found.scores))
                 truths.append(frame.truth)

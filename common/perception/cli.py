@@ -60,8 +60,9 @@ from common.perception.weights import (
 EVAL_DESCRIPTION = """\
 ``rangeteach eval``: a model's AP0.3, AP0.5, peak F1 and EER on recorded datasets.
 
-Every file is one sensor stream: it gets a fresh detector (DR-SPAAM's memory never
-crosses files). People count as ground truth when the LiDAR sees them (SPEC 7).
+Every file is one sensor stream: it gets a fresh detector (what a multi-scan model keeps
+of earlier scans never crosses files; a keyframe is seen after its history). People count
+as ground truth when the LiDAR sees them (SPEC 7).
 """
 
 log = logging.getLogger("rangeteach.eval")
@@ -74,7 +75,7 @@ def detect_frames(
     detector = Detector(model)
     detections, truths = [], []
     for frame in frames:
-        out = detector(frame.scan)
+        out = detector.detect_frame(frame)
         if frame.truth is not None:
             detections.append((out.xy, out.scores))
             truths.append(frame.truth)

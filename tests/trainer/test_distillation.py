@@ -3,6 +3,7 @@ learns them (trainer.distillation, TrainConfig.teacher, --teacher)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 import torch
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
+from common.data.frame import Frame
 from common.perception.detection import vote_positions
 from common.perception.detector import Detector, load_model, to_scan_frame
 from common.perception.models import ArchConfig, Student
@@ -18,6 +20,7 @@ from common.sim.export import write_sequence
 from common.sim.scenarios import drow_like, jrdb_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
 from common.wire.signing import write_keypair
+from tests.common.perception.test_multi_scan import DROW3_ARCH, keyframe, loaded, scans
 from tests.trainer.places import jrdb_file, trainer_parser
 from trainer import service_main
 from trainer.dataset import Recording, SampleConfig, TrainingSet, prepare_stream
@@ -104,6 +107,24 @@ def test_streams_take_the_teachers_outputs_beyond_the_labels(
     assert batch.soft_target is not None and batch.soft_target.shape == (2, 1091)
     with pytest.raises(ValueError, match="do not fit"):
         prepare_stream(jrdb, RANGES, teacher._replace(prob=teacher.prob[:1], reg=teacher.reg[:1]))
+
+
+def test_a_multi_scan_teacher_sees_each_keyframe_after_its_history() -> None:
+    """DROW3 over two scans: a keyframe's outputs (here in the other beam order) take its
+    history's newest scan, not the frame fed before it."""
+    torch.manual_seed(0)
+    net = DROW3_ARCH.build().eval()
+    model = loaded(net, DROW3_ARCH, num_scans=2)
+    first, key = Frame(scans(1, first_bearing=-0.3)[0]), keyframe(scans(3, first_bearing=0.2))
+    out = teacher_outputs(model, [first, key], "ccw")
+    assert key.history is not None
+    detector = Detector(model)
+    for scan in [*key.history.newest(1).scans(key.scan), key.scan]:
+        want = to_beam_order(detector.outputs(scan), "ccw")
+    np.testing.assert_allclose(out.prob[1], want[0], atol=1e-6)
+    np.testing.assert_allclose(out.reg[1], want[1], atol=1e-6)
+    without = teacher_outputs(model, [first, replace(key, history=None)], "ccw")
+    assert np.abs(out.prob[1] - without.prob[1]).max() > 1e-3
 
 
 def mean_gap(student_dir: Path, teacher_dir: Path, jrdb: Recording) -> float:

@@ -8,21 +8,28 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from common.cli import main
-from common.data.frame import VISIBLE_MIN_POINTS
+from common.data.frame import VISIBLE_MIN_POINTS, Frame
 from common.perception.comparison import FrameDetections, PairedComparison
+from common.perception.detector import Detector, load_model
+from common.perception.models import ArchConfig
+from common.perception.weights import ModelInfo, save_weights
 from common.sim.export import write_sequence
 from common.sim.scenarios import budget_robot
 from common.sim.simulation import SequenceSimulator
 from common.wire.messages import RoundProgress
+from tests.common.perception.test_multi_scan import keyframe, scans
 from tests.trainer.places import GAP_S, PRESET
 from trainer.canary import add_canary, load_canary, remove_canary
 from trainer.gate import (
     EvidenceSet,
     GateConfig,
+    ValFrame,
     compare,
+    detect,
     judge,
     scored_detections,
     split_window,
@@ -244,3 +251,29 @@ def test_a_service_stopping_mid_validation_ends_the_round_before_the_next_frame(
         trainer.run(two_places, should_stop=lambda: any(p.phase == "validating" for p in phases))
     assert [p.phase for p in phases][-1] == "validating" and phases[-1].step == 0
     assert registry.versions() == [1]
+
+
+def test_detect_sees_a_keyframe_after_its_history(tmp_path: Path) -> None:
+    """DR-SPAAM on a stream's keyframes: each seen as at the LiDAR's rate, after its
+    history, not after the keyframe before it."""
+    arch = ArchConfig.of("dr_spaam", window_size=7)
+    torch.manual_seed(0)
+    model_dir = tmp_path / "dr-spaam"
+    save_weights(model_dir, arch.build(), ModelInfo(arch=arch, num_scans=2, beam_order="cw"))
+    rig = budget_robot().rig
+    stream = scans(3, first_bearing=0.2)
+    first, key = Frame(scans(1, first_bearing=-0.3)[0]), keyframe(stream)
+    frames = [ValFrame(("r1", "b1"), f, rig) for f in (first, key)]
+    (_, _), (xy, scores) = detect(model_dir, frames, device="cpu", precision="eager")
+
+    model = load_model(model_dir, precision="eager")
+    assert key.history is not None
+    want = Detector(model)
+    for scan in key.history.newest(1).scans(key.scan):
+        want(scan)
+    expected = want(key.scan)
+    np.testing.assert_allclose(scores, expected.scores, atol=1e-6)
+    np.testing.assert_allclose(xy, expected.xy, atol=1e-5)
+    after_first = Detector(model)
+    after_first(first.scan)
+    assert np.abs(after_first(key.scan).scores[:3] - scores[:3]).max() > 1e-4

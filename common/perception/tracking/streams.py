@@ -45,7 +45,7 @@ def track_stream(
     tracker = Tracker(params)
     flagger = StaticFlagger(static)
     for frame in frames:
-        found = detector(frame.scan)
+        found = detector.detect_frame(frame)
         tracks = tracker.step(frame.scan.stamp_ns, found.xy, found.scores, pose_of(frame.odometry))
         flags = flagger.step(tracks, frame, rig)
         yield TrackedScan(frame, found.xy, found.scores, tracks, flags, flagger.history)

@@ -90,12 +90,12 @@ class ScanHistory:
         return cls(np.array([s.stamp_ns for s in scans], dtype=np.int64), codes)
 
     def newest(self, count: int) -> ScanHistory:
-        """The newest ``count`` scans of this history (all of it when it holds fewer)."""
-        return (
-            self
-            if count >= len(self)
-            else ScanHistory(self.stamps_ns[-count:], self.codes[-count:])
-        )
+        """The newest ``count`` >= 1 scans of this history (all of it when it holds fewer)."""
+        if count < 1:
+            raise ValueError(f"the newest {count} scans of a history: ask for at least 1")
+        if count >= len(self):
+            return self
+        return ScanHistory(self.stamps_ns[-count:], self.codes[-count:])
 
     def scans(self, like: Scan) -> list[Scan]:
         """The scans, oldest first, with the geometry of ``like`` (the frame's scan) and NaN

@@ -511,3 +511,7 @@ def test_a_history_keeps_ranges_to_the_millimetre_and_no_returns_as_none() -> No
         ScanHistory.of([scan]).scans(lidar_scan(2, beams=5))
     with pytest.raises(ValueError, match="increasing"):
         ScanHistory.of([lidar_scan(2), lidar_scan(2)])
+    history = ScanHistory.of([lidar_scan(t) for t in (1, 2, 3)])
+    assert history.newest(2).stamps_ns.tolist() == [2, 3] and history.newest(5) is history
+    with pytest.raises(ValueError, match="at least 1"):
+        history.newest(0)  # a slice [-0:] would be all of it

@@ -267,6 +267,11 @@ class TrainRun(BaseModel):
     arch: ArchName = "drow3"
     labels: LabelSource = "pseudo"
     fine_tune: bool = Field(False, description="start from the pre-trained model")
+    recipe: Literal["paper", "gentle"] = Field(
+        "paper",
+        description="paper: the architecture's schedule over the plan's epochs (DROW3: lr "
+        "1e-3); gentle: TrainSchedule.gentle_finetune, as the demo's rounds fine-tune",
+    )
     loss: ClsLossKind = "bce"
     mixup: bool = False
     corrections: LabelCorrections = LabelCorrections()
@@ -358,6 +363,11 @@ def _offline_rows(arch: ArchName, robust_fine_tune: bool) -> list[Row]:
     ]
 
 
+# The budget robot's rows fine-tune as a robot's rounds do: a few hundred pseudo-labels in a
+# 90-degree view, and DROW3's lr 1e-3 unlearns the rest of the scan before it learns them.
+GENTLE_BUDGET_RUN = TrainRun(split="budget", fine_tune=True, recipe="gentle", mixup=True)
+
+
 def _row(table: Table, line: str, label: str, run: RunSpec) -> Row:
     """A row whose table line has one architecture (DROW3)."""
     return Row(id=line, table=table, line=line, label=label, run=run)
@@ -409,21 +419,27 @@ def plan_rows(plan: ExperimentPlan) -> list[Row]:
         ),
         _row(
             "budget",
+            "budget.pseudo_ft_lr1e-3",
+            "Fine-tuned on pseudo-labels with DROW3's lr 1e-3 (the tables above)",
+            TrainRun(split="budget", fine_tune=True),
+        ),
+        _row(
+            "budget",
             "budget.pseudo_ft",
             "Fine-tuned on pseudo-labels, unseen points ignored (ours)",
-            TrainRun(split="budget", fine_tune=True),
+            GENTLE_BUDGET_RUN,
         ),
         _row(
             "budget",
             "budget.pseudo_ft_release",
             "Fine-tuned on pseudo-labels, unseen points negative (release)",
-            TrainRun(split="budget", fine_tune=True, unseen_negative=True),
+            GENTLE_BUDGET_RUN.model_copy(update={"unseen_negative": True}),
         ),
         _row(
             "budget",
             "budget.gt_ft",
             "Fine-tuned on ground truth (upper bound)",
-            TrainRun(split="budget", fine_tune=True, labels="gt"),
+            GENTLE_BUDGET_RUN.model_copy(update={"labels": "gt"}),
         ),
     ]
     return rows
@@ -709,7 +725,10 @@ class Experiment:
     def cache_key(self, run: RunSpec) -> str:
         """sha256 of everything that decides the run's result."""
         plan = self.plan
-        inputs: dict[str, Any] = {"format": CACHE_FORMAT, "run": run.model_dump(mode="json")}
+        fields = run.model_dump(mode="json")
+        if isinstance(run, TrainRun) and run.recipe == "paper":
+            del fields["recipe"]  # as before the field existed: those runs stay cached
+        inputs: dict[str, Any] = {"format": CACHE_FORMAT, "run": fields}
         if isinstance(run, OnlineRun):
             inputs["data"] = plan.jrdb.model_dump(mode="json")
             inputs["online"] = plan.model_dump(
@@ -797,6 +816,7 @@ class Experiment:
             labels=run.labels,
             loss=run.loss,
             mixup=run.mixup,
+            schedule=TrainSchedule.gentle_finetune() if run.recipe == "gentle" else None,
             init=self.pretrained_model() if run.fine_tune else None,
             seed=self.seed,
             device=self.device,

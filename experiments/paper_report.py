@@ -176,7 +176,7 @@ class Figure(NamedTuple):
 
 def write_report(out: Path, record: ExperimentRecord) -> None:
     """report.md, results.json and the online fine-tuning curve in ``out``."""
-    figures = check_figures(record)
+    figures = [*check_figures(record), *budget_figures(record)]
     if any(r.table == "V-D" and results for r, results in record.rows):
         plot_online(record, out / FIGURE_ONLINE)
     replace_file(out / REPORT_FILE, render_markdown(record, figures).encode())
@@ -309,6 +309,37 @@ def check_figures(record: ExperimentRecord) -> list[Figure]:
             else "Missed: Table III shows how much of the gap is label noise (the corrected "
             "rows) and how much is fewer labelled points (pseudo-labels cover only people "
             "the camera sees well).",
+        ),
+    ]
+
+
+def budget_figures(record: ExperimentRecord) -> list[Figure]:
+    """The budget robot's: pseudo-label fine-tuning must gain, and the unseen-points rule
+    must beat the release's (one forward camera: most of the scan is never seen)."""
+    pretrained, ours = record.ap05("budget.pretrained"), record.ap05("budget.pseudo_ft")
+    release = record.ap05("budget.pseudo_ft_release")
+    gain = None if pretrained is None or ours is None else ours - pretrained
+    rule = paired_difference(
+        record.results("budget.pseudo_ft"), record.results("budget.pseudo_ft_release"), "AP0.5"
+    )
+    return [
+        Figure(
+            "budget-robot: pseudo-label fine-tuning >= pre-trained + 3",
+            ">= +3.0 AP0.5",
+            "—" if gain is None else f"{gain:+.1f} ({ours:.1f} vs {pretrained:.1f})",
+            "—",
+            None if gain is None else gain >= 3.0,
+            "",
+        ),
+        Figure(
+            "budget-robot: unseen points ignored >= negative (release)",
+            "ours AP0.5 >= release AP0.5",
+            "—"
+            if ours is None or release is None
+            else f"{ours:.1f} vs {release:.1f}" + _uncertain(rule),
+            "—",
+            None if ours is None or release is None else ours >= release,
+            "",
         ),
     ]
 
@@ -577,7 +608,8 @@ def _figures(figures: Sequence[Figure]) -> str:
         [[f.name, f.target, f.ours, f.paper, verdict(f.passed)] for f in figures],
     )
     notes = [f"- {f.name}: {f.note}" for f in figures if f.note]
-    return "\n\n".join(["## Figures (jrdb-like, DROW3, AP0.5)", table, "\n".join(notes)])
+    title = "## Figures (DROW3, AP0.5; jrdb-like unless named)"
+    return "\n\n".join([title, table, "\n".join(notes)])
 
 
 def _timings(record: ExperimentRecord) -> str:

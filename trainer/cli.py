@@ -56,6 +56,7 @@ SCHEDULES = {
     "drow3": TrainSchedule.drow3,
     "dr_spaam": TrainSchedule.dr_spaam,
     "online_finetune": TrainSchedule.online_finetune,
+    "gentle_finetune": TrainSchedule.gentle_finetune,
 }
 HISTOGRAM_BIN = 0.5  # m
 HISTOGRAM_RANGE = 20.0  # m, where pseudo-labels end (SPEC 5)

@@ -82,6 +82,13 @@ class TrainSchedule(BaseModel):
         """Paper V-D: one pass over new data from a pretrained DROW3, constant lr 5e-5."""
         return cls(epochs=1, lr0=5e-5, lr1=5e-5, decay_start_epoch=0, cls_loss="huber")
 
+    @classmethod
+    def gentle_finetune(cls, epochs: int = 1) -> TrainSchedule:
+        """A pre-trained DROW3 fine-tuned on pseudo-labels as the demo's rounds are: lr 3e-4
+        decaying to 1e-5 over ``epochs`` from the first update, BCE with mixup (measured with
+        bench.round_recipe; on the budget robot, DROW3's own lr 1e-3 lost half its AP0.5)."""
+        return cls(epochs=epochs, lr0=3e-4, lr1=1e-5, decay_start_epoch=0, mixup=MixupConfig())
+
     def learning_rate(self, epoch: float) -> float:
         return learning_rate(
             epoch, lr0=self.lr0, lr1=self.lr1, e0=self.decay_start_epoch, e1=self.epochs

@@ -109,9 +109,7 @@ def finetune_config(
 
 def drow3_config(init: Path, steps: int, frames: int) -> TrainConfig:
     """The trainer's round recipe (``bench.round_recipe``'s defaults)."""
-    schedule = TrainSchedule.online_finetune().model_copy(
-        update={"lr0": 3e-4, "lr1": 1e-5, "epochs": passes(steps, frames, BATCH)}
-    )
+    schedule = TrainSchedule.gentle_finetune(passes(steps, frames, BATCH))
     return finetune_config(
         "drow3", schedule, init, TRAIN_SEED + 1, steps, mixup=True, cutouts_per_scan=16
     )

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import torch
 
+from bench.curve_models import BATCH, finetune_config, passes
 from bench.round_recipe import places
 from common.data.frame import Frame
 from common.machine import cpu_features
@@ -66,7 +67,6 @@ class RoundPoint:
 SHIPPED = Path("models/drow3-drow-like/model")
 ROBOT = "bench-robot"
 PLACE_GAP_S = 1.0  # sensor time between two places' keyframes
-BATCH = 8
 # deploy/demo-trainer-drow3.yaml's gate: places change every few seconds here.
 GATE = GateConfig(holdout_fraction=0.2, guard_s=1.0, block_s=0.5)
 
@@ -96,21 +96,9 @@ def round_config(
     args: argparse.Namespace, init: Path, frames: int, out: Path, seed: int
 ) -> TrainConfig:
     """The trainer's round recipe, its decay ending at ``--steps``."""
-    passes = max(1, round(args.steps * BATCH / frames))
-    schedule = TrainSchedule.online_finetune().model_copy(
-        update={"lr0": 3e-4, "lr1": 1e-5, "epochs": passes}
-    )
-    return TrainConfig(
-        labels="pseudo",
-        loss="bce",
-        mixup=True,
-        schedule=schedule,
-        init=init,
-        seed=seed,
-        max_steps=args.steps,
-        cutouts_per_scan=16,
-        checkpoint_every=10**9,
-        out=out,
+    schedule = TrainSchedule.gentle_finetune(passes(args.steps, frames, BATCH))
+    return finetune_config(
+        "drow3", schedule, init, seed, args.steps, mixup=True, cutouts_per_scan=16, out=out
     )
 
 

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CODE := common edge trainer experiments demo bench tests
 
-.PHONY: demo test lint imports typecheck pytest faults fuzz locks bench-fleet bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe bench-ddp gpu-check experiment-small clean
+.PHONY: demo test lint imports typecheck pytest faults fuzz locks bench-fleet bench-sim bench-inference bench-student bench-curve bench-ros2 bench-round-recipe bench-gated-online bench-ddp gpu-check experiment-small clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -74,6 +74,10 @@ bench-curve: $(STAMP)
 
 bench-round-recipe: $(STAMP)
 	$(BIN)/python -m bench.round_recipe
+
+# Online rounds behind the gate: the running version's held-out AP0.5 per round.
+bench-gated-online: $(STAMP)
+	$(BIN)/python -m bench.gated_online --rounds 5 --plot docs/gated-online.png
 
 # A round's training step as a torchrun job of 2 gloo processes against one process.
 bench-ddp: $(STAMP)

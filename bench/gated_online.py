@@ -112,7 +112,12 @@ def gate_verdict(candidate: Path, running: Path, window: list[SpooledFrame]) -> 
             for m in (candidate, running)
         )
         comparisons[evidence.name] = (evidence.source, compare(evidence, new, old, GATE))
-    return judge(comparisons, GATE)
+    verdict = judge(comparisons, GATE)
+    if split.left_out:  # what the trainer's round logs; with no set left it would wait
+        verdict = dataclasses.replace(
+            verdict, reason=f"{verdict.reason}; {'; '.join(split.left_out)}"
+        )
+    return verdict
 
 
 def held_out_ap05(model_dir: Path, count: int) -> float:

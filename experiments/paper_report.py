@@ -329,7 +329,7 @@ def budget_figures(record: ExperimentRecord) -> list[Figure]:
             "—" if gain is None else f"{gain:+.1f} ({ours:.1f} vs {pretrained:.1f})",
             "—",
             None if gain is None else gain >= 3.0,
-            "",
+            "" if gain is None or gain >= 3.0 else _missed_gain(record, 3.0 - gain),
         ),
         Figure(
             "budget-robot: unseen points ignored >= negative (release)",
@@ -342,6 +342,17 @@ def budget_figures(record: ExperimentRecord) -> list[Figure]:
             "",
         ),
     ]
+
+
+def _missed_gain(record: ExperimentRecord, short: float) -> str:
+    results = record.results("budget.pseudo_ft")
+    sd = spread([_number(r.metrics.get("AP0.5")) for r in results])
+    if sd is None:
+        return f"Missed by {short:.1f}, on one seed."
+    return (
+        f"Missed by {short:.1f} on the mean of {len(results)} seeds whose AP0.5 spreads by "
+        f"{sd:.1f} (sd)."
+    )
 
 
 def _uncertain(difference: Difference | None) -> str:

@@ -31,14 +31,9 @@ from pathlib import Path
 import torch
 
 from bench.curve_models import BATCH, finetune_config, passes
-from bench.round_recipe import places
+from bench.round_recipe import HELD_OUT, held_out_ap05, places
 from common.data.frame import Frame
 from common.machine import cpu_features
-from common.perception.cli import detect_frames
-from common.perception.detector import load_model
-from common.perception.evaluation import ap_report
-from common.sim.scenarios import jrdb_like
-from common.sim.simulation import simulate_frames
 from trainer.gate import (
     GateConfig,
     Verdict,
@@ -120,15 +115,10 @@ def gate_verdict(candidate: Path, running: Path, window: list[SpooledFrame]) -> 
     return verdict
 
 
-def held_out_ap05(model_dir: Path, count: int) -> float:
-    """AP0.5 (SPEC 7) on ``count`` held-out jrdb-like places (seed 1000, 2 s, 1 scan/s)."""
-    model, preset = load_model(model_dir), jrdb_like()
-    detections, truths = [], []
-    for i in range(count):
-        d, t = detect_frames(model, simulate_frames(preset, 1000, 2.0, sequence=i)[::15])
-        detections += d
-        truths += t
-    return 100.0 * ap_report(detections, truths)["AP0.5"]
+def held_out(count: int) -> tuple[int, int, float, int]:
+    """``count`` of the demo's held-out places (seed 1000, 2 s, one scan a second)."""
+    seed, _, seconds, every = HELD_OUT
+    return (seed, count, seconds, every)
 
 
 def main() -> None:
@@ -147,7 +137,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"machine: {cpu_features().describe()}")
-    start = held_out_ap05(args.init, args.held_out)
+    start = held_out_ap05(args.init, held_out=held_out(args.held_out))
     print(f"round 0: {args.init}: held-out AP0.5 {start:.1f}")
     gated, ungated = args.init, args.init
     points = [RoundPoint(0, start, None, start, "")]
@@ -163,14 +153,14 @@ def main() -> None:
             round_config(args, gated, len(train_frames), out / "gated", seed), data, progress=False
         ).model_dir
         verdict = gate_verdict(candidate, gated, window)
-        candidate_ap = held_out_ap05(candidate, args.held_out)
+        candidate_ap = held_out_ap05(candidate, held_out=held_out(args.held_out))
         if verdict.passed:
             gated = candidate
         ungated_ap = None
         if args.ungated:
             config = round_config(args, ungated, len(train_frames), out / "ungated", seed)
             ungated = train(config, data, progress=False).model_dir
-            ungated_ap = held_out_ap05(ungated, args.held_out)
+            ungated_ap = held_out_ap05(ungated, held_out=held_out(args.held_out))
         point = RoundPoint(
             index + 1,
             candidate_ap if verdict.passed else points[-1].running,

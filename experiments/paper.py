@@ -363,8 +363,8 @@ def _offline_rows(arch: ArchName, robust_fine_tune: bool) -> list[Row]:
     ]
 
 
-# The budget robot's rows fine-tune as a robot's rounds do: a few hundred pseudo-labels in a
-# 90-degree view, and DROW3's lr 1e-3 unlearns the rest of the scan before it learns them.
+# The budget robot's rows fine-tune as a robot's rounds do: on a few hundred pseudo-labels
+# of one 90-degree view, 225 updates at DROW3's lr 1e-3 unlearn more than they teach (README).
 GENTLE_BUDGET_RUN = TrainRun(split="budget", fine_tune=True, recipe="gentle", mixup=True)
 
 

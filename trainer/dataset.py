@@ -48,7 +48,7 @@ from common.data.recording import read_recording
 from common.data.ros.topics import TopicMapping
 from common.data.sensors import Rig
 from common.perception.cutout import CutoutParams, scans_to_cutout
-from common.perception.detector import StreamKey, network_view
+from common.perception.detector import StreamKey, network_view, stacked_views
 from common.perception.models.checkpoints import NetworkInput
 from common.perception.pseudo_labels import PseudoLabelParams, PseudoLabels, pseudo_labels_for_frame
 from common.perception.weights import BeamOrder
@@ -384,10 +384,8 @@ class TrainingSet:
         t = self.config.num_scans
         earlier = None if stream.earlier is None else stream.earlier[frame]
         if earlier is None:
-            history = np.maximum(np.arange(frame - t + 1, frame + 1), 0)  # (T,)
-            return stream.ranges[history]
-        scans = np.concatenate([earlier, stream.ranges[frame : frame + 1]])  # (H + 1, N)
-        return scans[np.maximum(np.arange(len(scans) - t, len(scans)), 0)]  # (T, N)
+            earlier = stream.ranges[max(0, frame - t + 1) : frame]  # (H, N)
+        return stacked_views([*earlier, stream.ranges[frame]], t)  # (T, N)
 
     def _ranges_sample(
         self,

@@ -205,7 +205,8 @@ def model_input(
 
 def stacked_views(views: Sequence[np.ndarray], count: int) -> np.ndarray:
     """The newest ``count`` of a stream's network views (N,), oldest first, as (T, N): at a
-    stream's start the oldest there is repeats, as training does (``TrainingSet.sample``)."""
+    stream's start the oldest there is repeats, as the release does; training stacks its
+    samples with this too (``TrainingSet.sample``)."""
     newest = list(views[-count:])
     return np.stack([newest[0]] * (count - len(newest)) + newest)  # (T, N)
 

@@ -176,8 +176,8 @@ def plan_for(scale: Scale) -> ExperimentPlan:
         return ExperimentPlan(
             scale=scale,
             pretrain_data=drow_pretrain_data(1, 1.0),
-            jrdb=jrdb_split(train=(2, 0.6), test=(1, 0.4)),
-            budget=budget_split(train=(2, 0.6), test=(4, 0.6)),
+            jrdb=jrdb_split(train=(2, 0.6), test=(1, 0.2)),
+            budget=budget_split(train=(2, 0.6), test=(4, 0.3)),
             epochs=1,
             max_steps=2,
             cutouts_per_scan=8,

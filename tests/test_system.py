@@ -47,7 +47,9 @@ from trainer.rounds import RoundConfig
 from trainer.service import TrainerService
 from trainer.service_config import TrainerServiceConfig
 
-INIT_MODEL = Path(__file__).resolve().parents[1] / "models" / "drow3-drow-like" / "model"
+# The shipped student, as in `make demo`: the loop is the same for DROW3 (its rounds:
+# tests/trainer/test_service.py), at a tenth of the CPU time a scan.
+INIT_MODEL = Path(__file__).resolve().parents[1] / "models" / "student-drow-like" / "model"
 CHANNEL = "fleet"
 ROBOTS = ("r1", "r2", "r2-late")  # every robot of these tests, each with its own key
 REFUSALS = ("refused", "fetch_failed", "fallback", "probation_refused", "rolled_back_collapse")

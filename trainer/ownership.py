@@ -11,8 +11,9 @@ only then, so a query reaches the owner and nobody else.
   left to serve is a failed start (``ChannelConflictError``, exit 2: a restart repeats it).
 - Two trainers that start together both see nobody. Each then hears the other's token
   (a liveliness subscriber) and a fixed rule settles it: the lexically smaller trainer name
-  keeps the channel, the other **yields** it (stops serving it, a health problem). This is
-  a tie-break of an operator's mistake (one channel in two configs), not an election.
+  keeps the channel, the other **yields** it (stops serving it, ends a round of it at the
+  next step without publishing, a health problem). This is a tie-break of an operator's
+  mistake (one channel in two configs), not an election.
 - A token that goes away hands nothing over: the registry lives on its owner's disk, and
   a stand-by taking a channel over would serve another history (a partition would make two
   owners). Failover is a restart of the owner, or an operator moving the channel (and its

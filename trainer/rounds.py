@@ -309,7 +309,8 @@ def active_teacher(registry: ModelRegistry, channel: str | None) -> TeacherVersi
 
 
 class RoundAbandonedError(Exception):
-    """The service is stopping: the round ends at a step boundary, nothing is published."""
+    """The service is stopping, or gave the channel up: the round ends at a step boundary,
+    nothing is published."""
 
 
 class ChannelTrainer:

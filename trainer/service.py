@@ -829,7 +829,7 @@ class TrainerService:
         if not repeated:
             report_selection(channel, selection, self._event)
         try:
-            result = rounds.trainer.run(selection.frames, self._stop.is_set)
+            result = rounds.trainer.run(selection.frames, partial(self._round_ends, channel))
         except InsufficientDataError as err:
             with self._lock:
                 rounds.new_frames += counted  # still new; wait for more
@@ -838,8 +838,13 @@ class TrainerService:
                 logging.DEBUG if repeated else logging.INFO, "%s: round postponed: %s", channel, err
             )
             return
-        except RoundAbandonedError:
-            raise
+        except RoundAbandonedError as err:
+            if self._stop.is_set():
+                raise
+            # Yielded to another trainer mid-round: its version would be served by nobody.
+            _log.info("%s: round abandoned: %s", channel, err)
+            self._event("round_abandoned", {"channel": channel, "reason": "channel yielded"})
+            return
         except Exception as err:  # a round must never take the service down
             _log.exception("%s: round failed", channel)
             self._event("round_failed", {"channel": channel, "reason": repr(err)})
@@ -854,6 +859,11 @@ class TrainerService:
             rounds.postponed = None
         if result.outcome == "published":
             self._announce_now.set()
+
+    def _round_ends(self, channel: str) -> bool:
+        """A running round stops at its next step: the service is stopping, or another
+        trainer took the channel over."""
+        return self._stop.is_set() or not self._ownership.serves(channel)
 
     # ------------------------------------------------------------ announcements
 

@@ -10,18 +10,25 @@ topology), in-process trainers that never train.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import ExitStack
 from pathlib import Path
 
+import orjson
 import pytest
 import zenoh
 
+from common.data.mcaplog import iter_messages
+from common.data.runlog import TOPIC_EVENTS
 from common.perception.weights import read_manifest
+from common.sim.scenarios import drow_like
+from common.sim.simulation import simulate_frames
 from common.wire import bus, keys
 from common.wire.bus import ZenohSettings
 from common.wire.messages import (
     Announce,
+    Keyframe,
     RegistryReply,
     RegistryRequest,
     SignedMessage,
@@ -30,6 +37,7 @@ from common.wire.messages import (
 from common.wire.registry_client import RegistryQueryError, query_registry
 from common.wire.signing import write_keypair
 from tests.hermetic import ZenohRouter, endpoint, free_port, hermetic, wait_until
+from trainer.gate import GateConfig
 from trainer.ownership import (
     ChannelConflictError,
     ChannelOwnership,
@@ -42,6 +50,11 @@ from trainer.service import TrainerService
 from trainer.service_config import TrainerServiceConfig
 
 INIT_MODEL = Path(__file__).resolve().parents[2] / "models" / "drow3-drow-like" / "model"
+FRAMES = 24  # a round's worth
+# Publish whatever the steps did: the gate is tests/trainer/test_gate.py's.
+LENIENT = GateConfig(
+    guard_s=0.0, min_frames=4, min_people=1, block_s=0.2, tolerance=1.0, margin=1.0
+)
 NO_ROUNDS = RoundConfig(min_new_frames=10**6, min_frames=10**6)
 WAIT_S = 30.0  # generous: a shared CI box
 
@@ -94,6 +107,19 @@ class Heard:
 def owner_tokens(session: zenoh.Session) -> set[str]:
     replies = session.liveliness().get(keys.ALL_CHANNEL_OWNERS, timeout=5.0)
     return {str(r.ok.key_expr) for r in replies if r.ok is not None}
+
+
+def weights_replies(session: zenoh.Session, channel: str) -> list[zenoh.Reply]:
+    """The replies to a get of version 1's weights, asked again while the only reply is a
+    timeout, until WAIT_S passes."""
+    deadline = time.monotonic() + WAIT_S
+    while True:
+        replies = list(session.get(keys.model_weights(channel, 1), timeout=5.0))
+        timed_out = all(
+            r.err is not None and r.err.payload.to_bytes() == b"Timeout" for r in replies
+        )
+        if not (replies and timed_out) or time.monotonic() >= deadline:
+            return replies
 
 
 def listing_by(session: zenoh.Session, channel: str) -> str | None:
@@ -151,9 +177,10 @@ def test_two_trainers_meet_through_a_router_and_each_serves_only_its_own_channel
     # Each channel's registry is answered by its owner alone (no error from the other).
     assert wait_until(lambda: listing_by(operator, "a") == "t1", WAIT_S)
     assert listing_by(operator, "b") == "t2"
-    # An edge of each channel gets its weights from its owner only.
+    # An edge of each channel gets its weights from its owner only (asking again, as an
+    # edge does, where a loaded box let a first ask time out).
     for channel, owner in (("a", t1), ("b", t2)):
-        replies = list(operator.get(keys.model_weights(channel, 1), timeout=5.0))
+        replies = weights_replies(operator, channel)
         assert len(replies) == 1 and replies[0].ok is not None
         bundle = WeightsBundle.decode(replies[0].ok.payload.to_bytes())
         assert bundle.manifest == owner.registry.channel(channel).files(1).manifest_bytes
@@ -227,6 +254,47 @@ def test_two_trainers_that_claimed_a_channel_at_once_leave_it_to_the_smaller_nam
             lambda: heard.latest("ward") is not None and bool(heard.trainers("lobby"))
         )
         assert heard.trainers("ward") == {"t1"}
+
+
+def test_a_trainer_that_yields_a_channel_mid_round_ends_the_round_and_publishes_nothing(
+    tmp_path: Path, fleet: tuple[ExitStack, ZenohSettings]
+) -> None:
+    stack, link = fleet
+    endless = RoundConfig(
+        min_new_frames=FRAMES, min_frames=FRAMES, passes=10_000, batch_size=4, gate=LENIENT
+    )
+    config = trainer_config(tmp_path / "t1", "t1", ("ward", "lobby"), link).model_copy(
+        update={
+            "rounds": endless,
+            "unsigned_robots": ("*",),
+            "truth_robots": ("r1",),
+            "channel_robots": {"lobby": ("r2",)},  # lobby gets no round here
+        }
+    )
+    t1 = stack.enter_context(TrainerService(config))
+    ward = t1.registry.channel("ward")
+    robot = stack.enter_context(bus.open_session(link))
+    preset = drow_like()
+    frames = simulate_frames(preset, seed=5, seconds=6.0)[::3][:FRAMES]
+    for seq, frame in enumerate(frames):
+        keyframe = Keyframe("r1", "boot1", seq, preset.rig, frame)
+        bus.put(robot, keys.robot_frames("r1"), keyframe.encode(), Keyframe.ENCODING, bulk=True)
+    assert wait_until(lambda: t1.round_channel == "ward", WAIT_S), t1.stats()
+    # A trainer of a smaller name claims ward (it started behind a partition): t1 yields.
+    claim = robot.liveliness().declare_token(keys.channel_owner("ward", "t0"))
+    assert wait_until(lambda: t1.served_channels == ("lobby",), WAIT_S)
+    assert wait_until(lambda: t1.round_channel is None, WAIT_S)  # not 10,000 passes later
+    assert t1.results == [] and ward.versions() == [1]
+    assert not t1.died.is_set()  # its rounds go on, for lobby
+    claim.undeclare()  # type: ignore[no-untyped-call]  # unannotated in zenoh 1.10
+    t1.stop()
+    events = [
+        orjson.loads(m.data)
+        for path in config.log_dir.glob("*.mcap")
+        for m in iter_messages(path, [TOPIC_EVENTS])
+    ]
+    abandoned = [e["payload"] for e in events if e["kind"] == "round_abandoned"]
+    assert abandoned == [{"channel": "ward", "reason": "channel yielded"}]
 
 
 def test_a_restarted_trainer_serves_its_channels_again_from_its_disk(

@@ -26,6 +26,7 @@ Runtime picks its kernels from the CPU itself and ignores these).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import shutil
 import time
@@ -99,17 +100,19 @@ def variant_specs(
 
 def with_int8(directory: Path, cache: Path, scans: Sequence[Scan]) -> Path:
     """A copy of ``directory``'s weights with its ONNX and int8 files, cached by the
-    weights' sha256 (the given directory is left as it is)."""
+    weights' sha256 and the int8 recipe (the given directory is left as it is)."""
     manifest = read_manifest(directory)
-    out = cache / f"int8-{manifest.sha256[:16]}"
+    where = f"simulated jrdb-like places, seed {CALIBRATION_SEED}"
+    recipe = Int8Recipe(calibration=where, scans=len(scans))
+    key = hashlib.sha256(f"{manifest.sha256} {recipe.model_dump_json()}".encode()).hexdigest()
+    out = cache / f"int8-{key[:16]}"
     if (out / INT8_FILE).exists():
         return out
     out.mkdir(parents=True, exist_ok=True)
     for name in (MANIFEST_FILE, WEIGHTS_FILE):
         shutil.copyfile(directory / name, out / name)
     write_onnx(out)
-    where = f"simulated jrdb-like places, seed {CALIBRATION_SEED}"
-    quantize_directory(out, scans, Int8Recipe(calibration=where, scans=len(scans)))
+    quantize_directory(out, scans, recipe)
     return out
 
 

@@ -295,7 +295,11 @@ def register_export_onnx(actions: Any, simulated: ScanSource | None = None) -> N
         help="recordings whose scans calibrate int8 (default: simulated jrdb-like places)",
     )
     exp.add_argument("--calibration-scans", type=int, default=CALIBRATION_SCANS)
-    exp.add_argument("--reduce-range", action="store_true", help="7-bit weights (x86 without VNNI)")
+    exp.add_argument(
+        "--full-range",
+        action="store_true",
+        help="8-bit weights, only for CPUs with VNNI (default 7-bit: AVX2 kernels saturate)",
+    )
     exp.set_defaults(run=partial(_run_export_onnx, simulated=simulated))
 
 
@@ -306,7 +310,7 @@ def _run_export_onnx(args: argparse.Namespace, simulated: ScanSource | None) -> 
     written: dict[str, Any] = {"out": str(args.model / ONNX_FILE), **info.model_dump(mode="json")}
     if args.int8:
         scans, where = calibration_scans(args.calibration, args.calibration_scans, simulated)
-        recipe = Int8Recipe(calibration=where, scans=len(scans), reduce_range=args.reduce_range)
+        recipe = Int8Recipe(calibration=where, scans=len(scans), reduce_range=not args.full_range)
         int8 = quantize_directory(args.model, scans, recipe)
         written["int8"] = {"out": str(args.model / INT8_FILE), **int8.model_dump(mode="json")}
     print(json.dumps(written))

@@ -69,9 +69,10 @@ class Int8Recipe(BaseModel):
     )
     seed: int = Field(0, ge=0, description="of the cutout sample")
     reduce_range: bool = Field(
-        False,
+        True,
         description="7-bit weights: ONNX Runtime's advice for uint8 x int8 on x86 CPUs "
-        "without VNNI, whose AVX2 kernels can saturate",
+        "without VNNI, whose AVX2 kernels can saturate (DROW3 on an AVX2 EPYC: 17.7 AP0.5 "
+        "with 8-bit weights, 22.8 with 7-bit, fp32 22.2; the students unchanged)",
     )
     format: str = "QDQ"
     ops: tuple[str, ...] = QUANTISED_OPS

@@ -75,6 +75,29 @@ def test_drow3_int8_is_close_to_fp32() -> None:
     assert mean < INT8_MEAN_TOLERANCE and p99 < INT8_P99_TOLERANCE, (mean, p99)
 
 
+def weight_codes(model: bytes) -> np.ndarray:
+    """Every int8 weight code of a QDQ model's initialisers."""
+    import onnx
+    from onnx import numpy_helper
+
+    tensors = onnx.load_from_string(model).graph.initializer
+    codes = [
+        numpy_helper.to_array(t).ravel() for t in tensors if t.data_type == onnx.TensorProto.INT8
+    ]
+    return np.concatenate(codes)
+
+
+def test_weights_take_7_bits_unless_every_cpu_running_the_file_has_vnni() -> None:
+    # 8-bit weights saturate the u8 x s8 AVX2 kernels of CPUs without VNNI (README, "int8").
+    fp32 = export_onnx(trained_like(seed=1))
+    inputs = [student_ranges(300, seed) for seed in range(4)]
+    assert RECIPE.reduce_range
+    seven = weight_codes(quantize_onnx(fp32, inputs, RECIPE))
+    full = RECIPE.model_copy(update={"reduce_range": False})
+    eight = weight_codes(quantize_onnx(fp32, inputs, full))
+    assert np.abs(seven.astype(int)).max() <= 64 < np.abs(eight.astype(int)).max()
+
+
 def test_the_tolerance_catches_a_wrong_calibration() -> None:
     # The same student calibrated on ranges a hundredth of the real ones: its activations
     # clip, and the check above fails.
@@ -104,6 +127,7 @@ def test_the_cli_quantises_and_the_facade_runs_the_int8_file(quantised: Path) ->
     info = json.loads((quantised / INT8_INFO_FILE).read_text())
     assert info["weights_sha256"] == read_manifest(quantised).sha256
     assert info["recipe"]["scans"] == 3 and info["recipe"]["ops"] == ["Conv"]
+    assert info["recipe"]["reduce_range"] is True  # --full-range not given
     assert "jrdb-like" in info["recipe"]["calibration"]
 
     int8, fp32 = (load_model(quantised, precision=p) for p in ("onnx-int8", "onnx"))
@@ -148,3 +172,13 @@ def test_the_cli_says_what_is_wrong_with_a_bad_calibration_count(tmp_path: Path)
     args = ["models", "export-onnx", str(directory), "--int8", "--calibration-scans", "0"]
     assert main(args) == 2
     assert not (directory / INT8_FILE).exists()
+
+
+def test_the_cli_keeps_8_bit_weights_when_told_to(tmp_path: Path) -> None:
+    directory = tmp_path / "m"
+    save_weights(directory, trained_like(), ModelInfo(arch=TINY, beam_order="cw"))
+    args = ["models", "export-onnx", str(directory), "--int8", "--calibration-scans", "2"]
+    assert main([*args, "--full-range"]) == 0
+    info = json.loads((directory / INT8_INFO_FILE).read_text())
+    assert info["recipe"]["reduce_range"] is False
+    assert np.abs(weight_codes((directory / INT8_FILE).read_bytes()).astype(int)).max() > 64

@@ -728,6 +728,8 @@ class Experiment:
         fields = run.model_dump(mode="json")
         if isinstance(run, TrainRun) and run.recipe == "paper":
             del fields["recipe"]  # as before the field existed: those runs stay cached
+        elif isinstance(run, TrainRun):  # a named recipe is the schedule it names now
+            fields["schedule"] = TrainSchedule.gentle_finetune().model_dump(mode="json")
         inputs: dict[str, Any] = {"format": CACHE_FORMAT, "run": fields}
         if isinstance(run, OnlineRun):
             inputs["data"] = plan.jrdb.model_dump(mode="json")

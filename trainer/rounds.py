@@ -92,6 +92,13 @@ class RoundConfig(BaseModel):
     )
     passes: int = Field(1, ge=1, description="passes over the window (max_steps caps them)")
     batch_size: int | None = Field(None, ge=1, description="None: the schedule's 8")
+    weight_average: float | None = Field(
+        None,
+        gt=0.0,
+        lt=1.0,
+        description="the candidate is the moving average of the round's weights with this "
+        "decay (trainer.averaging); None: its last weights",
+    )
     cutouts_per_scan: int | Literal["auto"] | None = Field(
         "auto", description="DROW3 cutouts per scan; auto: 16 on CPU, all on CUDA"
     )
@@ -569,6 +576,7 @@ class ChannelTrainer:
         updates["epochs"] = c.passes
         if c.batch_size is not None:
             updates["batch_size"] = c.batch_size
+        updates["weight_average"] = c.weight_average
         schedule = TrainSchedule.model_validate({**base.model_dump(), **updates})
         drow3 = not isinstance(active.arch.root, DRSPAAMParams)
         cutouts = c.cutouts_per_scan

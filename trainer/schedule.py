@@ -10,6 +10,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from trainer.losses import ClsLossKind
 from trainer.mixup import MixupConfig
 
+# A short run's weights average over about its last hundred updates (trainer.averaging).
+GENTLE_WEIGHT_AVERAGE = 0.99
+
 
 def make_optimizer(params: Iterable[torch.nn.Parameter], lr: float = 1e-3) -> torch.optim.Adam:
     """Adam with amsgrad, otherwise torch defaults, as the release trains."""
@@ -62,6 +65,9 @@ class TrainSchedule(BaseModel):
     cls_loss: ClsLossKind = "bce"
     huber_tau: float = Field(5.0, gt=1)
     mixup: MixupConfig | None = None
+    weight_average: float | None = Field(
+        None, gt=0, lt=1, description="decay of the weights' moving average (trainer.averaging)"
+    )
 
     @model_validator(mode="after")
     def _decay_inside_training(self) -> TrainSchedule:
@@ -84,10 +90,20 @@ class TrainSchedule(BaseModel):
 
     @classmethod
     def gentle_finetune(cls, epochs: int = 1) -> TrainSchedule:
-        """A pre-trained DROW3 fine-tuned on pseudo-labels as the demo's rounds are: lr 3e-4
-        decaying to 1e-5 over ``epochs`` from the first update, BCE with mixup (measured with
-        bench.round_recipe; on the budget robot, DROW3's own lr 1e-3 lost half its AP0.5)."""
-        return cls(epochs=epochs, lr0=3e-4, lr1=1e-5, decay_start_epoch=0, mixup=MixupConfig())
+        """A pre-trained DROW3 fine-tuned on a few hundred pseudo-labels: lr 3e-4 decaying to
+        1e-5 over ``epochs`` from the first update, BCE with mixup, as the demo's rounds
+        (measured with bench.round_recipe; on the budget robot, DROW3's own lr 1e-3 lost half
+        its AP0.5), and the weights' moving average at decay 0.99 as the result (on the
+        budget robot, five seeds: 26.5 ± 5.1 AP0.5 from the last weights, 31.0 ± 3.0 from
+        the average: README)."""
+        return cls(
+            epochs=epochs,
+            lr0=3e-4,
+            lr1=1e-5,
+            decay_start_epoch=0,
+            mixup=MixupConfig(),
+            weight_average=GENTLE_WEIGHT_AVERAGE,
+        )
 
     def learning_rate(self, epoch: float) -> float:
         return learning_rate(

@@ -59,6 +59,7 @@ from common.perception.weights import (
     save_weights,
     weights_to_bytes,
 )
+from trainer.averaging import WeightAverage
 from trainer.corrections import LabelCorrections
 from trainer.dataset import (
     LabelSource,
@@ -407,8 +408,11 @@ def train(
     resume_path = config.out / RESUME_FILE
     fingerprint = run_fingerprint(config, dataset, teacher.sha256 if teacher else None)
     first_step = 0
+    average = (
+        None if schedule.weight_average is None else WeightAverage(model, schedule.weight_average)
+    )
     if resume_path.exists():
-        first_step = load_resume(resume_path, model, optimizer, fingerprint)
+        first_step = load_resume(resume_path, model, optimizer, fingerprint, average)
         log.info("resuming at step %d from %s", first_step, resume_path)
     network = replica.wrap(model, device)  # (B, N, T, L) rows of this process -> outputs
     replica.seed_dropout(config.seed, first_step)
@@ -427,6 +431,8 @@ def train(
         indices = epoch_batches(config.order, config.seed, epoch, streams, schedule.batch_size)
         batch = dataset.batch(indices[batch_index], rng, device)  # the whole batch, every rank
         losses = train_step(network, optimizer, batch, lr, schedule, rng, replica)
+        if average is not None:
+            average.update(model)
 
         record = StepLog(step, lr, *(float(x) for x in losses))
         history.append(record)
@@ -434,13 +440,21 @@ def train(
         checkpoint = (step + 1) % config.checkpoint_every == 0 or step + 1 == last_step
         if checkpoint and replica.leads:
             save_resume(
-                resume_path, model, optimizer, step + 1, fingerprint, cuda=device.type == "cuda"
+                resume_path,
+                model,
+                optimizer,
+                step + 1,
+                fingerprint,
+                cuda=device.type == "cuda",
+                average=average,
             )
         if on_step is not None:
             on_step(step + 1, model)
         if on_progress is not None:
             on_progress(step + 1, last_step)
     bar.close()
+    if average is not None:
+        average.load_into(model)  # the run's weights are the average
     local_batchnorm(model)
 
     model_dir = config.out / MODEL_DIR
@@ -559,9 +573,12 @@ def save_resume(
     fingerprint: str,
     *,
     cuda: bool = False,
+    average: WeightAverage | None = None,
 ) -> None:
     """Write the resume file atomically: a crash leaves the previous one intact."""
     tensors = {f"model/{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    if average is not None:
+        tensors.update(average.tensors())
     optim = optimizer.state_dict()
     scalars: dict[str, dict[str, Any]] = {}
     for param, state in optim["state"].items():
@@ -586,9 +603,14 @@ def save_resume(
 
 
 def load_resume(
-    path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, fingerprint: str
+    path: Path,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    fingerprint: str,
+    average: WeightAverage | None = None,
 ) -> int:
-    """Restore model, optimizer and torch's generators from a resume file; its step."""
+    """Restore model, optimizer, the weight average and torch's generators from a resume
+    file; its step."""
     with safe_open(str(path), framework="pt", device="cpu") as f:
         meta = json.loads((f.metadata() or {}).get("resume", "{}"))
         tensors = {key: f.get_tensor(key) for key in f.keys()}  # noqa: SIM118 (not a dict)
@@ -600,6 +622,8 @@ def load_resume(
             "another output directory"
         )
     model.load_state_dict(_with_prefix(tensors, "model/"), strict=True)
+    if average is not None:
+        average.restore(tensors)
     state: dict[int, dict[str, Any]] = {}
     for key, value in _with_prefix(tensors, "optimizer/").items():
         param, name = key.split("/", 1)

@@ -24,6 +24,7 @@ from common.sim.export import write_sequence
 from common.sim.scenarios import Preset, budget_robot, jrdb_like
 from common.sim.simulation import SequenceSimulator, simulate_frames
 from trainer import cli
+from trainer.averaging import WeightAverage
 from trainer.dataset import (
     Recording,
     SampleConfig,
@@ -284,9 +285,14 @@ def test_training_lowers_the_loss_and_raises_ap(
     assert trained.manifest.scan_geometry is None  # not asked to be tied to one LiDAR
 
 
-def run_for(out: Path, steps: int, data: Recording) -> TrainResult:
+def run_for(
+    out: Path, steps: int, data: Recording, weight_average: float | None = None
+) -> TrainResult:
+    schedule = TrainSchedule(
+        batch_size=2, epochs=2, decay_start_epoch=0, weight_average=weight_average
+    )
     config = TrainConfig(
-        schedule=TrainSchedule(batch_size=2, epochs=2, decay_start_epoch=0),
+        schedule=schedule,
         cutouts_per_scan=8,
         mixup=True,
         flip=True,
@@ -297,19 +303,55 @@ def run_for(out: Path, steps: int, data: Recording) -> TrainResult:
     return train(config, [data], progress=False)
 
 
+@pytest.mark.parametrize("weight_average", [None, 0.5])
 def test_resume_continues_at_the_step_and_matches_an_uninterrupted_run(
-    tmp_path: Path, jrdb_train: Recording
+    tmp_path: Path, jrdb_train: Recording, weight_average: float | None
 ) -> None:
     data = Recording("few", jrdb_train.frames[:6], jrdb_train.rig)
-    straight = run_for(tmp_path / "straight", 5, data)
-    run_for(tmp_path / "resumed", 3, data)
-    resumed = run_for(tmp_path / "resumed", 5, data)
+    straight = run_for(tmp_path / "straight", 5, data, weight_average)
+    run_for(tmp_path / "resumed", 3, data, weight_average)
+    resumed = run_for(tmp_path / "resumed", 5, data, weight_average)
     assert resumed.first_step == 3 and [s.step for s in resumed.history] == [3, 4]
     assert [s.loss for s in resumed.history] == [s.loss for s in straight.history[3:]]
     a, _ = load_weights(straight.model_dir)
     b, _ = load_weights(resumed.model_dir)
     for key, value in a.state_dict().items():
         assert torch.equal(value, b.state_dict()[key]), key
+
+
+def test_a_weight_averaged_run_writes_the_average_not_its_last_weights(
+    tmp_path: Path, jrdb_train: Recording
+) -> None:
+    data = Recording("few", jrdb_train.frames[:6], jrdb_train.rig)
+    averaged = run_for(tmp_path / "averaged", 4, data, weight_average=0.5)
+    last = run_for(tmp_path / "last", 4, data)
+    assert [s.loss for s in averaged.history] == [s.loss for s in last.history]  # same steps
+    a, manifest = load_weights(averaged.model_dir)
+    b, _ = load_weights(last.model_dir)
+    weights = "head.weight" if "head.weight" in a.state_dict() else next(iter(a.state_dict()))
+    assert not torch.equal(a.state_dict()[weights], b.state_dict()[weights])
+    schedule = manifest.training["schedule"]
+    assert isinstance(schedule, dict) and schedule["weight_average"] == 0.5
+
+
+def test_the_average_moves_a_share_of_the_way_and_copies_counts() -> None:
+    network = torch.nn.BatchNorm1d(2)
+    average = WeightAverage(network, decay=0.75)
+    with torch.no_grad():
+        network.weight.fill_(5.0)  # from 1
+    network.num_batches_tracked.fill_(3)  # type: ignore[union-attr]  # set: track_running_stats
+    average.update(network)
+    assert torch.allclose(average.state["weight"], torch.full((2,), 2.0))  # 1 + 0.25 * 4
+    assert int(average.state["num_batches_tracked"]) == 3
+    average.update(network)
+    assert torch.allclose(average.state["weight"], torch.full((2,), 2.75))
+    restored = WeightAverage(torch.nn.BatchNorm1d(2), decay=0.75)
+    restored.restore(average.tensors())
+    assert torch.equal(restored.state["weight"], average.state["weight"])
+    with pytest.raises(ValueError, match="no weight average"):
+        restored.restore({"model/weight": torch.zeros(2)})
+    with pytest.raises(ValueError, match="decay"):
+        WeightAverage(network, decay=1.0)
 
 
 def test_a_run_for_one_lidar_records_it_and_refuses_other_lidars(

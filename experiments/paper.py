@@ -363,8 +363,9 @@ def _offline_rows(arch: ArchName, robust_fine_tune: bool) -> list[Row]:
     ]
 
 
-# The budget robot's rows fine-tune as a robot's rounds do: on a few hundred pseudo-labels
-# of one 90-degree view, 225 updates at DROW3's lr 1e-3 unlearn more than they teach (README).
+# The budget robot's rows fine-tune gently: on a few hundred pseudo-labels of one 90-degree
+# view, 225 updates at DROW3's lr 1e-3 unlearn more than they teach, and the last weights of
+# a short run vary by seed far more than their average does (README).
 GENTLE_BUDGET_RUN = TrainRun(split="budget", fine_tune=True, recipe="gentle", mixup=True)
 
 

@@ -369,6 +369,11 @@ def _offline_rows(arch: ArchName, robust_fine_tune: bool) -> list[Row]:
 GENTLE_BUDGET_RUN = TrainRun(split="budget", fine_tune=True, recipe="gentle", mixup=True)
 
 
+def recipe_schedule(run: TrainRun) -> TrainSchedule | None:
+    """The schedule a row's recipe names; None: the architecture's (the ``paper`` recipe)."""
+    return TrainSchedule.gentle_finetune() if run.recipe == "gentle" else None
+
+
 def _row(table: Table, line: str, label: str, run: RunSpec) -> Row:
     """A row whose table line has one architecture (DROW3)."""
     return Row(id=line, table=table, line=line, label=label, run=run)
@@ -727,10 +732,12 @@ class Experiment:
         """sha256 of everything that decides the run's result."""
         plan = self.plan
         fields = run.model_dump(mode="json")
-        if isinstance(run, TrainRun) and run.recipe == "paper":
-            del fields["recipe"]  # as before the field existed: those runs stay cached
-        elif isinstance(run, TrainRun):  # a named recipe is the schedule it names now
-            fields["schedule"] = TrainSchedule.gentle_finetune().model_dump(mode="json")
+        if isinstance(run, TrainRun):
+            schedule = recipe_schedule(run)
+            if schedule is None:
+                del fields["recipe"]  # as before the field existed: those runs stay cached
+            else:  # a named recipe is the schedule it names now
+                fields["schedule"] = schedule.model_dump(mode="json")
         inputs: dict[str, Any] = {"format": CACHE_FORMAT, "run": fields}
         if isinstance(run, OnlineRun):
             inputs["data"] = plan.jrdb.model_dump(mode="json")
@@ -819,7 +826,7 @@ class Experiment:
             labels=run.labels,
             loss=run.loss,
             mixup=run.mixup,
-            schedule=TrainSchedule.gentle_finetune() if run.recipe == "gentle" else None,
+            schedule=recipe_schedule(run),
             init=self.pretrained_model() if run.fine_tune else None,
             seed=self.seed,
             device=self.device,

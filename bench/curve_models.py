@@ -108,7 +108,8 @@ def finetune_config(
 
 
 def drow3_config(init: Path, steps: int, frames: int) -> TrainConfig:
-    """The trainer's round recipe (``bench.round_recipe``'s defaults)."""
+    """The trainer's round recipe (``bench.round_recipe``'s defaults), the result the weights'
+    moving average (``TrainSchedule.gentle_finetune``; rounds average only when configured)."""
     schedule = TrainSchedule.gentle_finetune(passes(steps, frames, BATCH))
     return finetune_config(
         "drow3", schedule, init, TRAIN_SEED + 1, steps, mixup=True, cutouts_per_scan=16

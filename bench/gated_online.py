@@ -90,7 +90,8 @@ def window_of(round_index: int, args: argparse.Namespace, start_ns: int) -> list
 def round_config(
     args: argparse.Namespace, init: Path, frames: int, out: Path, seed: int
 ) -> TrainConfig:
-    """The trainer's round recipe, its decay ending at ``--steps``."""
+    """The trainer's round recipe, its decay ending at ``--steps``, the result the weights'
+    moving average (``TrainSchedule.gentle_finetune``)."""
     schedule = TrainSchedule.gentle_finetune(passes(args.steps, frames, BATCH))
     return finetune_config(
         "drow3", schedule, init, seed, args.steps, mixup=True, cutouts_per_scan=16, out=out

@@ -12,8 +12,10 @@ the processes' output). Progress comes on stdout from rank 0, one
 
 Each process runs ``python -m trainer.round_job DIRECTORY``: gloo on the CPU, nccl on
 CUDA with process ``LOCAL_RANK`` on GPU ``LOCAL_RANK``. Stopping the service stops the
-job (SIGTERM to its process group, then SIGKILL); a trainer killed outright leaves its
-job to systemd, which stops the unit's whole control group.
+job (SIGTERM to its process group, then SIGKILL). A trainer killed outright (SIGKILL, the
+OOM killer) cannot stop it, but its end closes the pipe of the job's stdout: rank 0's next
+progress line fails, and torchrun stops the other processes (within one update; under
+systemd the unit's control group goes too).
 """
 
 from __future__ import annotations

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -18,6 +22,7 @@ from trainer.spool import SpooledFrame, recordings
 from trainer.train import TrainConfig, train
 
 STEPS = 4
+TRAINER = Path(__file__).with_name("job_parent.py")
 
 
 @pytest.fixture(scope="module")
@@ -106,6 +111,27 @@ def test_a_stop_ends_every_process_of_the_job(tmp_path: Path, frames: list[Spool
             on_progress=lambda step, steps: started.append(step),
         )
     assert started and started[-1] < 10_000
+    assert job_processes(directory) == []
+    assert not (directory / "model").exists()
+
+
+def test_a_job_whose_trainer_is_killed_outright_ends_by_itself(tmp_path: Path) -> None:
+    directory = tmp_path / "job"
+    with subprocess.Popen(
+        [sys.executable, str(TRAINER), str(directory)],
+        stdout=subprocess.PIPE,
+        env={**os.environ, "PYTHONPATH": str(Path.cwd())},
+    ) as trainer:
+        assert trainer.stdout is not None
+        try:
+            assert trainer.stdout.readline() == b"started\n"  # the job is training
+            job = set(job_processes(directory)) - {trainer.pid}
+            assert len(job) == 3  # torchrun and its two ranks
+        finally:
+            trainer.send_signal(signal.SIGKILL)  # no handler runs, nothing stops the job
+    deadline = time.monotonic() + 120  # a bound on the wait, not a figure: one update
+    while job_processes(directory) and time.monotonic() < deadline:
+        time.sleep(0.2)
     assert job_processes(directory) == []
     assert not (directory / "model").exists()
 

@@ -68,6 +68,13 @@ PAPER_GT_GAP = 3.9  # AP0.5 points: 3D annotations 82.9 vs partially Huberised 7
 # Rows trained on pseudo-labels as they come (no correction from the truth).
 PSEUDO_LINES = ("II.pseudo", "II.pseudo_ft", "IV.bce", "IV.bce_mixup", "IV.huber", "IV.huber_mixup")
 GT_LINES = ("II.gt", "II.gt_ft")
+# Table IV's two factors, each compared at both levels of the other: (label, a, b) for a - b.
+TABLE_IV_CONTRASTS = (
+    ("Huberised - BCE, without mixup", "IV.huber", "IV.bce"),
+    ("Huberised - BCE, with mixup", "IV.huber_mixup", "IV.bce_mixup"),
+    ("mixup - none, BCE", "IV.bce_mixup", "IV.bce"),
+    ("mixup - none, Huberised", "IV.huber_mixup", "IV.huber"),
+)
 
 
 @dataclass(frozen=True)
@@ -216,6 +223,14 @@ def results_json(record: ExperimentRecord, figures: Sequence[Figure]) -> dict[st
             for row, results in record.rows
         ],
         "figures": [f._asdict() for f in figures],
+        "table_iv_contrasts": [
+            {
+                "contrast": c.label,
+                "AP0.5": None if c.difference is None else c.difference._asdict(),
+                "verdict": c.verdict(),
+            }
+            for c in table_four_contrasts(record)
+        ],
         "stages_s": dict(record.stages_s),
         "estimate_s": dict(record.estimate_s),
         "wall_s": record.wall_s,
@@ -355,6 +370,28 @@ def _missed_gain(record: ExperimentRecord, short: float) -> str:
     )
 
 
+class Contrast(NamedTuple):
+    """Two rows' AP0.5 paired by seed, and what the difference resolves."""
+
+    label: str
+    difference: Difference | None
+
+    def verdict(self) -> str:
+        if self.difference is None:
+            return "not measured"
+        if self.difference.se is None:
+            return "one seed: not resolved"
+        return resolution(self.difference)
+
+
+def table_four_contrasts(record: ExperimentRecord) -> list[Contrast]:
+    """Table IV's loss and mixup, each at both levels of the other (``TABLE_IV_CONTRASTS``)."""
+    return [
+        Contrast(label, paired_difference(record.results(a), record.results(b), "AP0.5"))
+        for label, a, b in TABLE_IV_CONTRASTS
+    ]
+
+
 def _uncertain(difference: Difference | None) -> str:
     """ "; difference +1.2 ± 0.8 (standard error ...)", empty for one seed."""
     if difference is None or difference.se is None:
@@ -365,12 +402,19 @@ def _uncertain(difference: Difference | None) -> str:
     )
 
 
+def resolution(difference: Difference) -> str:
+    """Whether a seeded difference stands out of its noise (two standard errors)."""
+    assert difference.se is not None, "one seed resolves nothing"
+    if abs(difference.mean) <= 2 * difference.se:
+        return "within two standard errors: not resolved"
+    return "more than two standard errors"
+
+
 def _by_how_much(difference: Difference | None) -> str:
     if difference is None or difference.se is None:
         return ": one seed per row, so the two differ by an unknown share of run-to-run noise"
-    within = abs(difference.mean) <= 2 * difference.se
-    return f" by {-difference.mean:.1f} points over {difference.seeds} seeds, " + (
-        "within two standard errors: not resolved" if within else "more than two standard errors"
+    return f" by {-difference.mean:.1f} points over {difference.seeds} seeds, " + resolution(
+        difference
     )
 
 
@@ -439,6 +483,7 @@ def render_markdown(record: ExperimentRecord, figures: Sequence[Figure]) -> str:
             if plan.robust_init == "pretrained"
             else "From scratch, as the paper.",
         ),
+        _contrasts(table_four_contrasts(record)),
         _online(record),
         _budget(record),
         _figures(figures),
@@ -558,6 +603,30 @@ def _ap_table(
             ]
         body.append(cells)
     return f"## {title}\n\n{note}\n\n{_markdown_table(header, body)}"
+
+
+def _contrasts(contrasts: Sequence[Contrast]) -> str:
+    def cell(d: Difference | None) -> str:
+        if d is None:
+            return "—"
+        return f"{d.mean:+.1f}" if d.se is None else f"{d.mean:+.1f} ± {d.se:.1f}"
+
+    table = _markdown_table(
+        ["contrast (AP0.5)", "difference", "seeds", "resolved"],
+        [
+            [
+                c.label,
+                cell(c.difference),
+                str(c.difference.seeds if c.difference else 0),
+                c.verdict(),
+            ]
+            for c in contrasts
+        ],
+    )
+    return (
+        "Table IV's contrasts, paired by seed: the mean difference ± its standard error over "
+        f"the seeds both rows ran (rounds take their loss and mixup from these).\n\n{table}"
+    )
 
 
 def online_curves(record: ExperimentRecord) -> dict[str, dict[int, list[float | None]]]:

@@ -21,7 +21,13 @@ from experiments.paper import (
     plan_for,
     plan_rows,
 )
-from experiments.paper_report import mean_metrics, paired_difference, spread
+from experiments.paper_report import (
+    ExperimentRecord,
+    mean_metrics,
+    paired_difference,
+    spread,
+    table_four_contrasts,
+)
 
 TABLE_HEADERS = (
     "## Table I",
@@ -103,6 +109,10 @@ def test_tiny_scale_fills_every_table_reruns_from_the_cache_and_adds_seeds(
     assert huber_line.count("±") == 4  # AP0.3, AP0.5, peak F1, EER
     [figure] = [f for f in results["figures"] if f["name"] == "Huberised >= BCE"]
     assert "over 2 paired seeds" in figure["ours"]
+    [loss] = [line for line in report.splitlines() if "| Huberised - BCE, without mixup |" in line]
+    assert "| 2 |" in loss  # the two seeds of both rows, paired
+    contrasts = {c["contrast"]: c for c in results["table_iv_contrasts"]}
+    assert contrasts["mixup - none, BCE"]["verdict"] == "one seed: not resolved"
 
 
 def test_a_paired_difference_cancels_what_both_rows_of_a_seed_share() -> None:
@@ -122,6 +132,39 @@ def test_a_paired_difference_cancels_what_both_rows_of_a_seed_share() -> None:
     assert spread([30.0, 40.0, 50.0]) == pytest.approx(10.0)  # unpaired: noise dominates
     assert paired_difference(huber[:1], bce, "AP0.5") == (1.0, None, 1)
     assert mean_metrics(huber) == {"AP0.5": pytest.approx(40.0)}
+
+
+def test_table_four_contrasts_pair_each_factor_at_both_levels_of_the_other() -> None:
+    plan = plan_for("tiny")
+    aps = {  # seeds 1-3; Huberised is 2 +- 0.6 below BCE with mixup, the rest is noise
+        "IV.bce.drow3": [30.0, 32.0, 28.0],
+        "IV.huber.drow3": [31.0, 30.0, 29.0],
+        "IV.bce_mixup.drow3": [33.0, 35.0, 31.0],
+        "IV.huber_mixup.drow3": [31.0, 32.0, 30.0],
+    }
+    rows = []
+    for row in plan_rows(plan):
+        found = [
+            RowResult(row, "k", {"AP0.5": ap}, {}, Path("."), True, seed)
+            for seed, ap in enumerate(aps.get(row.id, []), start=1)
+        ]
+        rows.append((row, found))
+    record = ExperimentRecord(plan, "", (1, 2, 3), {}, {}, (), rows, {}, {}, 0.0)
+    contrasts = {c.label: c for c in table_four_contrasts(record)}
+    with_mixup = contrasts["Huberised - BCE, with mixup"]
+    assert with_mixup.difference is not None
+    assert with_mixup.difference.mean == pytest.approx(-2.0)
+    assert with_mixup.verdict() == "more than two standard errors"  # se 0.58
+    assert contrasts["Huberised - BCE, without mixup"].verdict() == (
+        "within two standard errors: not resolved"  # +0.0 ± 1.0
+    )
+    bce_mixup = contrasts["mixup - none, BCE"].difference
+    assert bce_mixup is not None and bce_mixup.mean == pytest.approx(3.0)
+    assert bce_mixup.se == pytest.approx(0.0)
+    one_seed = ExperimentRecord(
+        plan, "", (1,), {}, {}, (), [(r, f[:1]) for r, f in rows], {}, {}, 0.0
+    )
+    assert {c.verdict() for c in table_four_contrasts(one_seed)} == {"one seed: not resolved"}
 
 
 # ---------------------------------------------------------------- the plan

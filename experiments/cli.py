@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.config import load_config
 from common.machine import cpu_features
 from common.perception.weights import load_weights
+from experiments.cost import CostModel, estimate_seconds, measure_cost, relative_speed
 from experiments.datasets import DatasetSpec
 from experiments.paper import (
     SCALES,
@@ -34,7 +35,6 @@ from experiments.paper import (
     RowResult,
     Scale,
     check_row_ids,
-    estimate_seconds,
     plan_for,
     plan_rows,
     trains,
@@ -208,11 +208,13 @@ def _run_paper(config: PaperConfig) -> ExperimentRecord:
     experiment = experiments[0]
     rows = plan_rows(plan)
     check_row_ids(rows, config.only or ())
-    _announce(experiment, rows, config)
+    cost = measure_cost()
+    _announce(experiments, rows, config, cost)
     results: dict[str, list[RowResult]] = {}
 
     def record() -> ExperimentRecord:
-        return _record(experiments, rows, results, config, time.perf_counter() - started)
+        elapsed = time.perf_counter() - started
+        return _record(experiments, rows, results, config, cost, elapsed)
 
     if config.dry_run:
         return record()
@@ -234,26 +236,54 @@ def _run_paper(config: PaperConfig) -> ExperimentRecord:
     return final
 
 
-def _announce(experiment: Experiment, rows: Sequence[Row], config: PaperConfig) -> None:
-    """Print the rows to run and the plan's time estimate before starting."""
+def _announce(
+    experiments: Sequence[Experiment], rows: Sequence[Row], config: PaperConfig, cost: CostModel
+) -> None:
+    """Print the rows to run and the time they take on this CPU (``cost``) before starting."""
+    experiment = experiments[0]
     plan = experiment.plan
-    pending = [r for r in rows if experiment.cached(r) is None]
-    if config.only is not None:
-        pending = [r for r in pending if r.id in config.only]
-    whole = estimate_seconds(plan, rows, pretrain=experiment.pretrains)
-    left = estimate_seconds(plan, pending, pretrain=experiment.pretraining_pending())
+    pending = _pending(experiment, rows, config)
+    whole = _estimate(experiments, rows, cost)
+    left = _estimate(experiments, rows, cost, config)
     seeds = f", {config.seeds} seeds per training row" if config.seeds > 1 else ""
     print(f"experiment paper, scale {plan.scale}: {len(rows)} rows, {len(pending)} to run{seeds}")
     for row in rows:
         state = "to run" if row in pending else "cached or skipped"
         print(f"  {row.id:<28} {state:<18} {row.label}")
-    print("estimated wall time on the reference 2-core CPU (s):")
+    print(f"estimated wall time on this CPU, every seed ({relative_speed(cost)}), s:")
     for stage, seconds in whole.items():
         print(f"  {stage:<14} {seconds:7.0f}  (left: {left.get(stage, 0.0):.0f})")
     total, remaining = sum(whole.values()), sum(left.values())
     print(f"  {'total':<14} {total:7.0f}  = {total / 60:.0f} min (left: {remaining / 60:.0f} min)")
-    if config.seeds > 1:
-        print(f"  each further seed runs the training rows again ({config.seeds - 1} more)")
+
+
+def _estimate(
+    experiments: Sequence[Experiment],
+    rows: Sequence[Row],
+    cost: CostModel,
+    pending: PaperConfig | None = None,
+) -> dict[str, float]:
+    """Seconds per stage of every row of the first seed and the training rows of the
+    others; with ``pending``, only of the runs not cached that its ``--only`` asks for."""
+    estimate: dict[str, float] = {}
+    for index, experiment in enumerate(experiments):
+        own = rows if index == 0 else [r for r in rows if trains(r.run)]
+        if pending is not None:
+            own = _pending(experiment, own, pending)
+        pretrain = index == 0 and (
+            experiment.pretraining_pending() if pending is not None else experiment.pretrains
+        )
+        for stage, seconds in estimate_seconds(
+            experiment.plan, own, pretrain=pretrain, cost=cost
+        ).items():
+            estimate[stage] = estimate.get(stage, 0.0) + seconds
+    return estimate
+
+
+def _pending(experiment: Experiment, rows: Sequence[Row], config: PaperConfig) -> list[Row]:
+    """Of ``rows``, those ``experiment`` has not cached and ``--only`` asks for."""
+    pending = [r for r in rows if experiment.cached(r) is None]
+    return pending if config.only is None else [r for r in pending if r.id in config.only]
 
 
 def _record(
@@ -261,6 +291,7 @@ def _record(
     rows: Sequence[Row],
     results: dict[str, list[RowResult]],
     config: PaperConfig,
+    cost: CostModel,
     wall_s: float,
 ) -> ExperimentRecord:
     experiment = experiments[0]
@@ -278,7 +309,7 @@ def _record(
         data=[_data_description(experiment, role, spec) for role, spec in _splits(plan)],
         rows=[(row, tuple(results.get(row.id, ()))) for row in rows],
         stages_s=stages,
-        estimate_s=estimate_seconds(plan, rows, pretrain=experiment.pretrains),
+        estimate_s=_estimate(experiments, rows, cost),
         wall_s=wall_s,
         deviations=deviations(plan),
     )

@@ -6,7 +6,8 @@ sequences of other seeds with the project's evaluation (``common.perception.cli.
 as ``rangeteach eval`` runs it). A plan fixes the data and the training budget:
 
 - ``tiny``: a handful of frames and steps that exercises every table (the tests);
-- ``small``: what a 2-core CPU does in under an hour: DROW3 on a balanced sample of
+- ``small``: under an hour of one seed on the 2-core AMX CPU it was sized for (about four
+  hours on an AVX2-only one; ``experiments.cost``): DROW3 on a balanced sample of
   cutouts per scan (``trainer.dataset``), two epochs over a few minutes of data;
 - ``full``: the paper's recipe for a GPU: every cutout, 40 epochs for DROW3, and
   DR-SPAAM rows (20 epochs, from scratch only: nothing pre-trains a DR-SPAAM here).
@@ -27,7 +28,6 @@ import copy
 import hashlib
 import json
 import logging
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -451,109 +451,8 @@ def plan_rows(plan: ExperimentPlan) -> list[Row]:
     return rows
 
 
-# ---------------------------------------------------------------- cost model
-
-
-class CostModel(BaseModel):
-    """Seconds per unit of work on the 2-core CPU the plans were sized for, one torch
-    thread (measured with 30-step runs and 150-frame evaluations; +-20 % between runs)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    sim_per_frame: float = 0.0045  # simulate and write one frame
-    labels_per_frame: float = 0.001  # pseudo-labels and targets of one frame
-    load_per_frame: float = 0.0004  # read one frame back from MCAP
-    step_fixed: float = 0.01  # one DROW3 batch of 8: cutouts of 8 scans, the update
-    step_per_cutout: float = 0.002  # ... plus this per cutout in the batch (fwd + bwd)
-    eval_per_beam: float = 0.00008  # fast inference + NMS, per beam of a test scan
-    run_fixed: float = 1.5  # per run: model load and save, fast-path preparation
-
-    def step_s(self, cutouts_per_scan: int | None, beams: int, batch_size: int) -> float:
-        cutouts = batch_size * (cutouts_per_scan or beams)
-        return self.step_fixed * batch_size / 8 + self.step_per_cutout * cutouts
-
-    def eval_s(self, spec: Data) -> float:
-        return self.run_fixed + spec.frames() * (self.eval_per_beam * spec.beams())
-
-
-REFERENCE_CPU = CostModel()
-
-
-def steps_per_run(epochs: int, frames: int, batch_size: int, max_steps: int | None) -> int:
-    steps = epochs * math.ceil(frames / batch_size)
-    return min(steps, max_steps or steps)
-
-
-def estimate_seconds(
-    plan: ExperimentPlan, rows: Sequence[Row], *, pretrain: bool, cost: CostModel = REFERENCE_CPU
-) -> dict[str, float]:
-    """Expected wall time per stage (data, pretraining, each table) on the reference CPU."""
-    estimate: dict[str, float] = {}
-
-    def add(stage: str, seconds: float) -> None:
-        estimate[stage] = estimate.get(stage, 0.0) + seconds
-
-    specs = {plan.jrdb.train, plan.jrdb.test, plan.budget.train, plan.budget.test}
-    if pretrain:
-        specs.add(plan.pretrain_data)
-        add("pretraining", _train_s(plan, plan.pretrain_data, "drow3", cost, pretrain=True))
-    add("data", sum(s.frames() * _data_cost(s, cost) for s in specs))
-    seen: set[str] = set()
-    for row in rows:
-        key = row.run.model_dump_json()
-        if key in seen:
-            continue
-        seen.add(key)
-        add(f"Table {row.table}", _row_s(plan, row, cost))
-    return estimate
-
-
-def _data_cost(spec: Data, cost: CostModel) -> float:
-    """Seconds per frame to make a split's data: simulate it, or read it."""
-    return cost.sim_per_frame if isinstance(spec, DataSpec) else cost.load_per_frame
-
-
-def _split(plan: ExperimentPlan, split: Split) -> SplitData:
+def split_data(plan: ExperimentPlan, split: Split) -> SplitData:
     return plan.jrdb if split == "jrdb" else plan.budget
-
-
-def _row_s(plan: ExperimentPlan, row: Row, cost: CostModel) -> float:
-    run = row.run
-    if isinstance(run, LabelStatsRun):
-        spec = _split(plan, run.split).train
-        return spec.frames() * (cost.labels_per_frame + cost.load_per_frame)
-    if isinstance(run, PretrainedRun):
-        return cost.eval_s(_split(plan, run.split).test)
-    if isinstance(run, TrainRun):
-        data = _split(plan, run.split)
-        factor = 2.0 if run.mixup else 1.0  # two updates per step
-        return factor * _train_s(plan, data.train, run.arch, cost) + cost.eval_s(data.test)
-    test = plan.jrdb.test
-    if isinstance(test, DataSpec):
-        online_s = cost.eval_s(test.model_copy(update={"sequences": plan.online_test_sequences}))
-    else:  # a dataset's sequences differ in length: scale by their share
-        online_s = cost.eval_s(test) * min(1.0, plan.online_test_sequences / test.sequences)
-    batch = TrainSchedule.online_finetune().batch_size
-    steps = steps_per_run(1, plan.jrdb.train.frames(), batch, plan.online_updates)
-    step = cost.step_s(plan.cutouts_per_scan, plan.jrdb.train.beams(), batch)
-    prepare = plan.jrdb.train.frames() * (cost.labels_per_frame + cost.load_per_frame)
-    return prepare + steps * step + (1 + len(plan.online_eval_at)) * online_s
-
-
-def _train_s(
-    plan: ExperimentPlan, spec: Data, arch: ArchName, cost: CostModel, pretrain: bool = False
-) -> float:
-    recipe = TrainSchedule.drow3() if arch == "drow3" else TrainSchedule.dr_spaam()
-    if pretrain:
-        epochs, cutouts = plan.pretrain_epochs, plan.pretrain_cutouts_per_scan
-    elif arch == "drow3":
-        epochs, cutouts = plan.epochs, plan.cutouts_per_scan
-    else:  # DR-SPAAM: every cutout of T scans of a crop
-        epochs, cutouts = plan.dr_spaam_epochs or recipe.epochs, None
-    steps = steps_per_run(epochs, spec.frames(), recipe.batch_size, plan.max_steps)
-    beams = min(spec.beams(), recipe.crop_points or spec.beams()) * recipe.num_scans
-    prepare = spec.frames() * (cost.labels_per_frame + cost.load_per_frame)
-    return cost.run_fixed + prepare + steps * cost.step_s(cutouts, beams, recipe.batch_size)
 
 
 # ---------------------------------------------------------------- running
@@ -751,7 +650,7 @@ class Experiment:
                 },
             )
         else:
-            inputs["data"] = _split(plan, run.split).model_dump(mode="json")
+            inputs["data"] = split_data(plan, run.split).model_dump(mode="json")
         if isinstance(run, TrainRun):
             inputs["budget"] = plan.model_dump(
                 mode="json", include={"epochs", "dr_spaam_epochs", "max_steps", "cutouts_per_scan"}
@@ -800,14 +699,14 @@ class Experiment:
             return self._label_stats(run), {"total": time.perf_counter() - started}
         if isinstance(run, PretrainedRun):
             model = load_model(self.pretrained_model())
-            metrics = self.evaluate(model, _split(self.plan, run.split).test)
+            metrics = self.evaluate(model, split_data(self.plan, run.split).test)
             return metrics, {"eval": time.perf_counter() - started}
         if isinstance(run, TrainRun):
             return self._train_and_evaluate(run, directory)
         return self._online(run, directory)
 
     def _label_stats(self, run: LabelStatsRun) -> dict[str, Any]:
-        recordings = self.recordings(_split(self.plan, run.split).train)
+        recordings = self.recordings(split_data(self.plan, run.split).train)
         params = PseudoLabelParams(unseen_negative=run.unseen_negative)
         stats = label_stats(recordings, truth_boxes=run.truth_boxes, label_params=params)
         if run.figure is not None:
@@ -819,7 +718,7 @@ class Experiment:
         """The training run of a row (the pre-trained model is made if it is needed)."""
         plan = self.plan
         drow3 = run.arch == "drow3"
-        lidar = self.lidar(_split(plan, run.split).train)
+        lidar = self.lidar(split_data(plan, run.split).train)
         panoramic = StreamKey(lidar.beams, lidar.angle_min, lidar.angle_increment).is_full_circle
         return TrainConfig(
             arch=release_arch(run.arch, panoramic),
@@ -841,7 +740,7 @@ class Experiment:
     def _train_and_evaluate(
         self, run: TrainRun, directory: Path
     ) -> tuple[dict[str, Any], dict[str, float]]:
-        split = _split(self.plan, run.split)
+        split = split_data(self.plan, run.split)
         config = self.train_config(run, directory)
         started = time.perf_counter()
         result = train(config, self.recordings(split.train), progress=self.progress)

@@ -704,8 +704,9 @@ def _timings(record: ExperimentRecord) -> str:
     estimate = sum(record.estimate_s.values())
     return (
         "## Wall time per stage (s)\n\n"
-        f"This invocation: {record.wall_s:.0f} s; the plan's estimate on the reference 2-core "
-        f"CPU: {estimate:.0f} s. Cached rows show the time of the run that made them; rows "
+        f"This invocation: {record.wall_s:.0f} s; the estimate of every row and seed on this "
+        f"CPU (`experiments.cost`, measured as it started): {estimate:.0f} s. Cached rows show "
+        "the time of the run that made them; rows "
         "that are the same run show it once per row.\n\n"
         + _markdown_table(["stage or row", "seconds"], rows)
     )

@@ -13,11 +13,11 @@ import pytest
 from common.cli import main
 from common.perception.models import ArchConfig
 from common.perception.weights import ModelInfo, save_weights
+from experiments.cost import REFERENCE_CPU, estimate_seconds, measure_cost
 from experiments.paper import (
     Experiment,
     RowResult,
     TrainRun,
-    estimate_seconds,
     plan_for,
     plan_rows,
 )
@@ -191,9 +191,24 @@ def test_full_scale_rows_make_valid_training_runs(tmp_path: Path) -> None:
 
 
 def test_small_scale_fits_the_cpu_budget() -> None:
-    plan = plan_for("small")
+    plan = plan_for("small")  # on the reference CPU it was sized for
     minutes = sum(estimate_seconds(plan, plan_rows(plan), pretrain=False).values()) / 60
     assert 30.0 <= minutes <= 60.0
+
+
+def test_the_estimate_on_this_cpu_scales_inference_and_training_by_what_it_measures() -> None:
+    measured = measure_cost()
+    assert measured.eval_per_beam > 0.0
+    ratio = measured.step_per_cutout / REFERENCE_CPU.step_per_cutout
+    assert measured.step_fixed == pytest.approx(REFERENCE_CPU.step_fixed * ratio)
+    assert measured.sim_per_frame == REFERENCE_CPU.sim_per_frame  # not measured: kept
+    plan = plan_for("small")
+    rows = [r for r in plan_rows(plan) if r.id == "II.gt.drow3"]
+    slower = measured.model_copy(update={"eval_per_beam": 2 * measured.eval_per_beam})
+    base = estimate_seconds(plan, rows, pretrain=False, cost=measured)["Table II"]
+    twice = estimate_seconds(plan, rows, pretrain=False, cost=slower)["Table II"]
+    evaluation = plan.jrdb.test.frames() * plan.jrdb.test.beams() * measured.eval_per_beam
+    assert twice - base == pytest.approx(evaluation)
 
 
 def test_only_rejects_unknown_rows(tmp_path: Path) -> None:

@@ -267,16 +267,19 @@ def _estimate(
     others; with ``pending``, only of the runs not cached that its ``--only`` asks for."""
     estimate: dict[str, float] = {}
     for index, experiment in enumerate(experiments):
-        own = rows if index == 0 else [r for r in rows if trains(r.run)]
+        first = index == 0  # the data and the pre-training are every seed's
+        own = rows if first else [r for r in rows if trains(r.run)]
         if pending is not None:
             own = _pending(experiment, own, pending)
-        pretrain = index == 0 and (
+        pretrain = first and (
             experiment.pretraining_pending() if pending is not None else experiment.pretrains
         )
-        for stage, seconds in estimate_seconds(
-            experiment.plan, own, pretrain=pretrain, cost=cost
-        ).items():
-            estimate[stage] = estimate.get(stage, 0.0) + seconds
+        made = experiment.simulated if pending is not None else (lambda spec: False)
+        seconds = estimate_seconds(
+            experiment.plan, own, pretrain=pretrain, cost=cost, made=made if first else None
+        )
+        for stage, spent in seconds.items():
+            estimate[stage] = estimate.get(stage, 0.0) + spent
     return estimate
 
 

@@ -61,9 +61,15 @@ def steps_per_run(epochs: int, frames: int, batch_size: int, max_steps: int | No
 
 
 def estimate_seconds(
-    plan: ExperimentPlan, rows: Sequence[Row], *, pretrain: bool, cost: CostModel = REFERENCE_CPU
+    plan: ExperimentPlan,
+    rows: Sequence[Row],
+    *,
+    pretrain: bool,
+    cost: CostModel = REFERENCE_CPU,
+    made: Callable[[Data], bool] | None = lambda spec: False,
 ) -> dict[str, float]:
-    """Expected wall time per stage (data, pretraining, each table) on the reference CPU."""
+    """Expected wall time per stage (data, pretraining, each table) at ``cost``'s figures:
+    the data of the splits ``made`` does not say exist, none with ``made`` None."""
     estimate: dict[str, float] = {}
 
     def add(stage: str, seconds: float) -> None:
@@ -73,7 +79,8 @@ def estimate_seconds(
     if pretrain:
         specs.add(plan.pretrain_data)
         add("pretraining", _train_s(plan, plan.pretrain_data, "drow3", cost, pretrain=True))
-    add("data", sum(s.frames() * _data_cost(s, cost) for s in specs))
+    if made is not None:
+        add("data", sum(s.frames() * _data_cost(s, cost) for s in specs if not made(s)))
     seen: set[str] = set()
     for row in rows:
         key = row.run.model_dump_json()

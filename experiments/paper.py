@@ -519,10 +519,14 @@ class Experiment:
 
     # ------------------------------------------------------------ data and pre-training
 
+    def simulated(self, spec: Data) -> bool:
+        """Whether a simulated split's files are all there (a dataset's: False, it is read)."""
+        return isinstance(spec, DataSpec) and all(f.exists() for f in spec.files(self.out / "data"))
+
     def data_files(self, spec: DataSpec) -> list[Path]:
         """The split's MCAP files, simulated first if any is missing."""
         files = spec.files(self.out / "data")
-        if not all(f.exists() for f in files):
+        if not self.simulated(spec):
             started = time.perf_counter()
             stats = run_config(spec.sim_config(self.out / "data"))
             stats_path = spec.directory(self.out / "data") / DATA_STATS_FILE

@@ -267,7 +267,7 @@ def _estimate(
     others; with ``pending``, only of the runs not cached that its ``--only`` asks for."""
     estimate: dict[str, float] = {}
     for index, experiment in enumerate(experiments):
-        first = index == 0  # the data and the pre-training are every seed's
+        first = index == 0  # every seed shares the data and the pre-training: counted once
         own = rows if first else [r for r in rows if trains(r.run)]
         if pending is not None:
             own = _pending(experiment, own, pending)

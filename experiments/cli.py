@@ -274,9 +274,13 @@ def _estimate(
         pretrain = first and (
             experiment.pretraining_pending() if pending is not None else experiment.pretrains
         )
-        made = experiment.simulated if pending is not None else (lambda spec: False)
         seconds = estimate_seconds(
-            experiment.plan, own, pretrain=pretrain, cost=cost, made=made if first else None
+            experiment.plan,
+            own,
+            pretrain=pretrain,
+            cost=cost,
+            data=first,
+            made=experiment.simulated if pending is not None else None,
         )
         for stage, spent in seconds.items():
             estimate[stage] = estimate.get(stage, 0.0) + spent

@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 import torch
 from pydantic import BaseModel, ConfigDict
 
+from common.perception.cutout import CutoutParams
 from common.perception.detector import fast_runner, inference_dtype
 from common.perception.models.checkpoints import ArchName
 from experiments.paper import (
@@ -66,10 +67,11 @@ def estimate_seconds(
     *,
     pretrain: bool,
     cost: CostModel = REFERENCE_CPU,
-    made: Callable[[Data], bool] | None = lambda spec: False,
+    data: bool = True,
+    made: Callable[[Data], bool] | None = None,
 ) -> dict[str, float]:
-    """Expected wall time per stage (data, pretraining, each table) at ``cost``'s figures:
-    the data of the splits ``made`` does not say exist, none with ``made`` None."""
+    """Expected wall time per stage (data, pretraining, each table) at ``cost``'s figures;
+    with ``data``, making the splits that ``made`` (None: none) does not say exist."""
     estimate: dict[str, float] = {}
 
     def add(stage: str, seconds: float) -> None:
@@ -79,8 +81,9 @@ def estimate_seconds(
     if pretrain:
         specs.add(plan.pretrain_data)
         add("pretraining", _train_s(plan, plan.pretrain_data, "drow3", cost, pretrain=True))
-    if made is not None:
-        add("data", sum(s.frames() * _data_cost(s, cost) for s in specs if not made(s)))
+    if data:
+        to_make = [s for s in specs if made is None or not made(s)]
+        add("data", sum(s.frames() * _data_cost(s, cost) for s in to_make))
     seen: set[str] = set()
     for row in rows:
         key = row.run.model_dump_json()
@@ -148,7 +151,7 @@ def measure_cost(reference: CostModel = REFERENCE_CPU) -> CostModel:
     (a few seconds; the other figures, simulation and label making, keep the reference's)."""
     torch.manual_seed(0)
     network = release_arch("drow3", panoramic=True).build()
-    length = 56  # CutoutParams().num_cutout_pts
+    length = CutoutParams().num_cutout_pts  # the evaluation's cutouts
     dtype = inference_dtype("auto", torch.device("cpu"))
     run = fast_runner(network, dtype if dtype is not None else torch.float32)
     scan = torch.rand(MEASURE_BEAMS, length)  # (N, L)

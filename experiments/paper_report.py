@@ -392,13 +392,19 @@ def table_four_contrasts(record: ExperimentRecord) -> list[Contrast]:
     ]
 
 
+def signed(difference: Difference) -> str:
+    """ "+1.2 ± 0.8" (the standard error), or "+1.2" for one seed."""
+    if difference.se is None:
+        return f"{difference.mean:+.1f}"
+    return f"{difference.mean:+.1f} ± {difference.se:.1f}"
+
+
 def _uncertain(difference: Difference | None) -> str:
     """ "; difference +1.2 ± 0.8 (standard error ...)", empty for one seed."""
     if difference is None or difference.se is None:
         return ""
     return (
-        f"; difference {difference.mean:+.1f} ± {difference.se:.1f} (standard error over "
-        f"{difference.seeds} paired seeds)"
+        f"; difference {signed(difference)} (standard error over {difference.seeds} paired seeds)"
     )
 
 
@@ -607,9 +613,7 @@ def _ap_table(
 
 def _contrasts(contrasts: Sequence[Contrast]) -> str:
     def cell(d: Difference | None) -> str:
-        if d is None:
-            return "—"
-        return f"{d.mean:+.1f}" if d.se is None else f"{d.mean:+.1f} ± {d.se:.1f}"
+        return "—" if d is None else signed(d)
 
     table = _markdown_table(
         ["contrast (AP0.5)", "difference", "seeds", "resolved"],

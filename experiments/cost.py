@@ -32,8 +32,9 @@ from trainer.train import release_arch
 
 
 class CostModel(BaseModel):
-    """Seconds per unit of work on the 2-core CPU the plans were sized for, one torch
-    thread (measured with 30-step runs and 150-frame evaluations; +-20 % between runs)."""
+    """Seconds per unit of work, one torch thread. The defaults are the 2-core CPU the plans
+    were sized for (measured with 30-step runs and 150-frame evaluations; +-20 % between
+    runs); ``measure_cost`` replaces the inference and training figures with this CPU's."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 

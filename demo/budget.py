@@ -162,12 +162,14 @@ def measure_speeds(init_model: Path, repeats: int = 3) -> Speeds:
 
 def _training_update(network: torch.nn.Module) -> Callable[[], object]:
     """A round's update: forward, backward and Adam twice (mixup's two steps) on a batch of
-    8 scans x 16 cutouts, or of 8 whole 1091-beam scans for a network over the ranges (the
-    student); random inputs cost what real ones do."""
+    8 scans x 16 cutouts, or of 8 whole 1091-beam scans for a network over the polar scan
+    (the student); random inputs cost what real ones do."""
     network.train()
     optimizer = torch.optim.Adam(network.parameters(), lr=1e-5, amsgrad=True)
     if isinstance(network, Student):
-        cutouts = 1.0 + 10.0 * torch.rand(BATCH, SCAN_BEAMS)  # (B, N) ranges
+        ranges = 1.0 + 10.0 * torch.rand(BATCH, SCAN_BEAMS)  # (B, N)
+        bearings = torch.linspace(-math.pi, math.pi, SCAN_BEAMS).expand_as(ranges)
+        cutouts = torch.stack([ranges, bearings], dim=1)  # (B, 2, N)
     else:
         num_pts = int(getattr(network, "num_pts", 56))
         cutouts = torch.randn(BATCH, CUTOUTS_PER_SCAN, 1, num_pts)  # (B, N, T, L)

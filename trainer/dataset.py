@@ -20,8 +20,9 @@ keeps a balanced sample of K points per scan (up to half positives) so that DROW
 on a CPU in minutes. Positives are then over-represented, which shifts scores but not
 their order, and so not the AP.
 
-A network over the whole scan (the student, ``network_input="ranges"``) takes the padded
-ranges (N,) of the newest scan instead of cutouts, and every beam's target: there
+A network over the whole scan (the student, ``network_input="polar"``) takes the newest
+scan in polar form (2, N), its padded ranges and their bearings, instead of cutouts, and
+every beam's target: there
 ``cutouts_per_scan`` keeps the same balanced K points in the loss and marks the others
 IGNORED, since the network still needs the whole scan around them.
 
@@ -88,7 +89,7 @@ class SampleConfig(BaseModel):
     )
     flip: bool = Field(False, description="mirror half of the samples left-right")
     network_input: NetworkInput = Field(
-        "cutouts", description="what the network takes: cutouts, or the ranges (the student)"
+        "cutouts", description="what the network takes: cutouts, or the polar scan (the student)"
     )
     cutout: CutoutParams = CutoutParams()
     targets: TargetParams = TargetParams()
@@ -107,8 +108,8 @@ class SampleConfig(BaseModel):
             raise ValueError("label corrections apply to pseudo-labels only")
         if self.propagate and self.labels != "pseudo":
             raise ValueError("propagation carries pseudo-labels only")
-        if self.network_input == "ranges" and self.num_scans != 1:
-            raise ValueError("a network over the ranges takes one scan (num_scans 1)")
+        if self.network_input == "polar" and self.num_scans != 1:
+            raise ValueError("a network over the polar scan takes one scan (num_scans 1)")
         return self
 
 
@@ -288,7 +289,7 @@ def recording_targets(
 
 
 class Sample(NamedTuple):
-    cutouts: np.ndarray  # (K, T, L) float32; network_input "ranges": the ranges (K,)
+    cutouts: np.ndarray  # (K, T, L) float32; network_input "polar": ranges, bearings (2, K)
     cls: np.ndarray  # (K,) int8
     reg: np.ndarray  # (K, 2) float32
     soft: np.ndarray | None = None  # (K,) float32 distilled cls targets
@@ -369,8 +370,8 @@ class TrainingSet:
         soft = None if stream.soft is None else stream.soft[frame]
         if p.flip and rng.random() < FLIP_PROBABILITY:
             scans, cls, reg, soft = mirror(scans, cls, reg, soft)
-        if p.network_input == "ranges":
-            return self._ranges_sample(scans[-1], cls, reg, soft, rng)
+        if p.network_input == "polar":
+            return self._polar_sample(scans[-1], stream.phi, cls, reg, soft, rng)
         cutouts = scans_to_cutout(scans, stream.phi, **p.cutout.model_dump())  # (N, T, L)
         points = self._choose_points(cls, rng)
         return Sample(
@@ -387,21 +388,23 @@ class TrainingSet:
             earlier = stream.ranges[max(0, frame - t + 1) : frame]  # (H, N)
         return stacked_views([*earlier, stream.ranges[frame]], t)  # (T, N)
 
-    def _ranges_sample(
+    def _polar_sample(
         self,
         ranges: np.ndarray,
+        phi: np.ndarray,
         cls: np.ndarray,
         reg: np.ndarray,
         soft: np.ndarray | None,
         rng: np.random.Generator,
     ) -> Sample:
-        """The newest scan's ranges (K,) (a crop of K consecutive beams, or all), with the
-        loss on a balanced sample of its points when cutouts_per_scan is set."""
+        """The newest scan in polar form (2, K) (a crop of K consecutive beams, or all),
+        with the loss on a balanced sample of its points when cutouts_per_scan is set.
+        A mirrored scan keeps its bearings: they are symmetric about 0."""
         n, p = len(cls), self.config
         if p.crop_points is not None and p.crop_points < n:
             start = int(rng.integers(0, n - p.crop_points + 1))
             crop = slice(start, start + p.crop_points)
-            ranges, cls, reg = ranges[crop], cls[crop], reg[crop]
+            ranges, phi, cls, reg = ranges[crop], phi[crop], cls[crop], reg[crop]
             soft = None if soft is None else soft[crop]
         if p.cutouts_per_scan is not None:
             chosen = balanced_points(cls, min(p.cutouts_per_scan, len(cls)), rng)
@@ -413,7 +416,7 @@ class TrainingSet:
                 kept_soft[chosen] = soft[chosen]
                 soft = kept_soft
         return Sample(
-            np.ascontiguousarray(ranges),
+            np.stack([ranges, phi]).astype(np.float32),
             cls,
             np.ascontiguousarray(reg),
             None if soft is None else np.ascontiguousarray(soft),

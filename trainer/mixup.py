@@ -36,7 +36,7 @@ class MixupConfig(BaseModel):
 
 
 class TrainBatch(NamedTuple):
-    cutouts: torch.Tensor  # (B, N, T, L); a network over the ranges (the student): (B, N)
+    cutouts: torch.Tensor  # (B, N, T, L); a network over the polar scan (the student): (B, 2, N)
     cls_target: torch.Tensor  # (B, N) codes 1, 0, -1, -2
     reg_target: torch.Tensor  # (B, N, 2)
     # (B, N) soft cls targets in [0, 1] or IGNORED, distilled from a teacher: the cls loss
@@ -49,7 +49,7 @@ class TrainBatch(NamedTuple):
 
 
 class MixedBatch(NamedTuple):
-    cutouts: torch.Tensor  # (B, N, T, L) or (B, N): lam * own + (1 - lam) * partner's
+    cutouts: torch.Tensor  # (B, N, T, L) or (B, 2, N): lam * own + (1 - lam) * partner's
     cls_target: torch.Tensor  # (B, N) soft in [0, 1], IGNORED where invalid
     valid: torch.Tensor  # (B, N) bool, cls target >= 0 in both scans
     lam: torch.Tensor  # (B,) weight of each scan's own data
@@ -88,7 +88,8 @@ def mix_batch(
     lam = torch.as_tensor(
         rng.beta(alpha, alpha, size=cutouts.shape[0]), dtype=cutouts.dtype, device=device
     )  # (B,)
-    lam_x = lam.view(-1, *(1,) * (cutouts.ndim - 1))  # (B, 1, 1, 1) or (B, 1) for ranges
+    # (B, 1, 1, 1), or (B, 1, 1) for polar scans: of one LiDAR, their bearings mix to themselves
+    lam_x = lam.view(-1, *(1,) * (cutouts.ndim - 1))
     mixed_cutouts = lam_x * cutouts + (1.0 - lam_x) * cutouts.index_select(0, partner)
     target = cls_target.to(cutouts.dtype)  # (B, N)
     lam_t = lam.view(-1, 1)

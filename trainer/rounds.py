@@ -582,7 +582,7 @@ class ChannelTrainer:
         cutouts = c.cutouts_per_scan
         if cutouts == "auto":
             cutouts = CPU_CUTOUTS_PER_SCAN if self.device == "cpu" else None
-        if teacher is not None and active.arch.network_input == "ranges":
+        if teacher is not None and active.arch.network_input == "polar":
             cutouts = None  # a whole-scan network costs the same for every beam it learns
         return TrainConfig(
             arch=active.arch,

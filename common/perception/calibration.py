@@ -21,7 +21,7 @@ CUTOUTS_PER_CALIBRATION_SCAN = 64
 
 
 def calibration_inputs(manifest: Manifest, scans: Sequence[Scan]) -> list[np.ndarray]:
-    """The network's input for each scan: ranges (N,) or cutouts (N, L)."""
+    """The network's input for each scan: the polar scan (2, N) or cutouts (N, L)."""
     p = manifest.cutout
     inputs = []
     for scan in scans:

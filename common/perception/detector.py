@@ -9,8 +9,9 @@ scans (DROW3) the last T - 1 scans, which it takes with the newest as training d
 keyframe's history (``Frame.history``, ``Detector.frame_outputs``) stands in for the scans
 the detector did not see. ``swap`` installs new weights between two calls without a pause.
 
-Networks take either a cutout per beam (DROW3, DR-SPAAM) or the scan's ranges (the
-student, ``LoadedModel.network_input``); post-processing is the same for all.
+Networks take either a cutout per beam (DROW3, DR-SPAAM) or the scan in polar form, its
+ranges and bearings (the student, ``LoadedModel.network_input``; it uses the bearings'
+step only, so it is rotation invariant too); post-processing is the same for all.
 """
 
 from __future__ import annotations
@@ -83,8 +84,8 @@ class Runner(Protocol):
         self, x: torch.Tensor, state: torch.Tensor | None, /
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """One scan's cutouts (N, L), the cutouts (N, T, L) of T scans oldest first (a
-        stateless model over T > 1 scans), or ranges (N,) -> cls_prob (N,), reg (N, 2), new
-        state (None when stateless)."""
+        stateless model over T > 1 scans), or the polar scan (2, N) -> cls_prob (N,),
+        reg (N, 2), new state (None when stateless)."""
         ...
 
 
@@ -97,7 +98,7 @@ class LoadedModel:
     beam_order: BeamOrder
     version: str
     panoramic_only: bool = False  # DR-SPAAM with wrapped attention needs a 360-degree scan
-    network_input: NetworkInput = "cutouts"  # the student takes the padded ranges (N,)
+    network_input: NetworkInput = "cutouts"  # the student takes the scan in polar form (2, N)
     num_scans: int = 1  # T of the manifest: the newest scan and T - 1 before it
     recurrent: bool = False  # DR-SPAAM: one scan a call, the runner's state carries the rest
 
@@ -191,16 +192,21 @@ def model_input(
     network_input: NetworkInput,
     device: torch.device | str = "cpu",
 ) -> torch.Tensor:
-    """What the network takes for one scan's ``network_view`` ranges (N,): the ranges (N,)
-    (the student) or a cutout per beam (N, L); for the views (T, N) of T scans of a stream,
-    oldest first, their cutouts (N, T, L)."""
+    """What the network takes for one scan's ``network_view`` ranges (N,) at bearings phi
+    (N,): the scan in polar form (2, N) (the student) or a cutout per beam (N, L); for the
+    views (T, N) of T scans of a stream, oldest first, their cutouts (N, T, L)."""
     r_t = torch.from_numpy(ranges).to(device)  # (N,) or (T, N)
-    if network_input == "ranges":
-        return r_t
+    if network_input == "polar":
+        return polar_scan(ranges, phi).to(device)
     phi_t = torch.from_numpy(phi).to(device)  # (N,)
     if r_t.dim() == 1:
         return scans_to_cutout_torch(r_t.unsqueeze(0), phi_t, **cutout.model_dump())[:, 0]
     return scans_to_cutout_torch(r_t, phi_t, **cutout.model_dump())  # (N, T, L)
+
+
+def polar_scan(ranges: np.ndarray, phi: np.ndarray) -> torch.Tensor:
+    """A scan's ranges (N,) and bearings (N,) as the student's input (2, N) float32."""
+    return torch.from_numpy(np.stack([ranges, phi]).astype(np.float32))
 
 
 def stacked_views(views: Sequence[np.ndarray], count: int) -> np.ndarray:
@@ -370,7 +376,7 @@ class Detector:
 
 def eager_runner(network: torch.nn.Module) -> Runner:
     """The plain fp32 path: DROW3 on one scan's cutouts (N, L) or T scans' (N, T, L);
-    DR-SPAAM stepping its memory; the student on the ranges (N,)."""
+    DR-SPAAM stepping its memory; the student on the scan in polar form (2, N)."""
     network.eval()
 
     def run(
@@ -380,7 +386,7 @@ def eager_runner(network: torch.nn.Module) -> Runner:
             out = network.step(x.unsqueeze(0), state)  # (1, N, L)
             return out.cls_logits[0, :, 0].sigmoid(), out.reg[0], out.memory
         if isinstance(network, Student):
-            batch = x.unsqueeze(0)  # (1, N)
+            batch = x.unsqueeze(0)  # (1, 2, N)
         else:
             batch = x[None] if x.dim() == 3 else x[None, :, None, :]  # (1, N, T, L)
         res = network(batch)
@@ -394,9 +400,9 @@ def loaded_model(
 ) -> LoadedModel:
     """A LoadedModel fed as its manifest says; the plain fp32 runner unless one is given."""
     arch = manifest.arch.root
-    if manifest.arch.network_input == "ranges" and manifest.num_scans != 1:
+    if manifest.arch.network_input == "polar" and manifest.num_scans != 1:
         raise ValueError(
-            f"a network over the ranges takes one scan, the manifest says num_scans "
+            f"a network over the polar scan takes one scan, the manifest says num_scans "
             f"{manifest.num_scans}"
         )
     return LoadedModel(
@@ -444,9 +450,9 @@ def fast_runner(network: torch.nn.Module, dtype: torch.dtype) -> Runner:
         student = FastStudent(network.eval(), dtype)
 
         def run_student(
-            ranges: torch.Tensor, state: torch.Tensor | None
+            polar: torch.Tensor, state: torch.Tensor | None
         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-            out = student.step(ranges)
+            out = student.step(polar)
             return out.cls_prob, out.reg, None
 
         return run_student

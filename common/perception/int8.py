@@ -109,7 +109,7 @@ def sample_beams(x: np.ndarray, beams: int | None, rng: np.random.Generator) -> 
 
 def quantize_onnx(fp32: bytes, inputs: Sequence[np.ndarray], recipe: Int8Recipe) -> bytes:
     """The int8 QDQ model (bytes) of the fp32 ONNX model ``fp32``, calibrated on ``inputs``
-    (each what the network takes for one scan: ranges (N,) or cutouts (N, L))."""
+    (each what the network takes for one scan: the polar scan (2, N) or cutouts (N, L))."""
     if not inputs:
         raise OnnxError("int8 calibration needs at least one scan")
     try:
@@ -124,7 +124,7 @@ def quantize_onnx(fp32: bytes, inputs: Sequence[np.ndarray], recipe: Int8Recipe)
         raise OnnxError("int8 needs onnxruntime: pip install 'rangeteach[onnx]'") from exc
     name = onnx_session(fp32, threads=1).get_inputs()[0].name
     rng = np.random.default_rng(recipe.seed)
-    feeds = [x if name == "ranges" else sample_beams(x, recipe.beams_per_scan, rng) for x in inputs]
+    feeds = [x if name == "polar" else sample_beams(x, recipe.beams_per_scan, rng) for x in inputs]
     with tempfile.TemporaryDirectory(prefix="rangeteach-int8-") as tmp:
         source, prepared, out = (Path(tmp) / n for n in ("fp32.onnx", "pre.onnx", "int8.onnx"))
         source.write_bytes(fp32)

@@ -1,9 +1,10 @@
 """A network's per-scan step as ONNX, and running it under ONNX Runtime.
 
 What is exported is the network alone, as the facade calls it for one scan: DROW3 takes
-the scan's cutouts ``cutouts`` (beams, L), the student its ranges ``ranges`` (beams,),
-both return ``cls_prob`` (beams,) (the sigmoid included) and ``reg`` (beams, 2). The beam
-count is a dynamic axis named ``beams``, so one file serves any LiDAR the model is fed;
+the scan's cutouts ``cutouts`` (beams, L), the student the scan in polar form ``polar``
+(2, beams: ranges, bearings), both return ``cls_prob`` (beams,) (the sigmoid included) and
+``reg`` (beams, 2). The beam count is a dynamic axis named ``beams`` (the cutouts' first,
+the polar scan's second), so one file serves any LiDAR the model is fed;
 cutouts, beam order and NMS stay in ``common.perception.detector`` as for the other
 backends. DR-SPAAM is not exported: its step carries a memory whose shape the facade
 resets with the scan layout, which an ONNX graph would have to take as a second input.
@@ -30,6 +31,7 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import io
+import math
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -71,14 +73,14 @@ class OnnxInfo(BaseModel):
     weights_sha256: Sha256  # model.safetensors it was exported from
     onnx_sha256: Sha256
     opset: int
-    input: Literal["cutouts", "ranges"]
+    input: Literal["cutouts", "polar"]
     outputs: tuple[str, ...] = OUTPUT_NAMES
     dynamic_axis: str = BEAMS_AXIS
 
 
 class ScanStep(nn.Module):
-    """The network on one scan as the facade feeds it: (beams, L) cutouts or (beams,)
-    ranges -> cls_prob (beams,), reg (beams, 2)."""
+    """The network on one scan as the facade feeds it: (beams, L) cutouts or the polar
+    scan (2, beams) -> cls_prob (beams,), reg (beams, 2)."""
 
     def __init__(self, network: Network) -> None:
         super().__init__()
@@ -86,14 +88,14 @@ class ScanStep(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if isinstance(self.network, Student):
-            out = self.network(x.unsqueeze(0))  # ranges (1, N)
+            out = self.network(x.unsqueeze(0))  # polar (1, 2, N)
         else:
             out = self.network(x[None, :, None, :])  # cutouts (1, N, 1, L)
         return out.cls_logits[0, :, 0].sigmoid(), out.reg[0]
 
 
-def input_name(network: Network) -> Literal["cutouts", "ranges"]:
-    return "ranges" if isinstance(network, Student) else "cutouts"
+def input_name(network: Network) -> Literal["cutouts", "polar"]:
+    return "polar" if isinstance(network, Student) else "cutouts"
 
 
 def check_onnx_path(network: Network, num_scans: int) -> None:
@@ -116,11 +118,16 @@ def export_onnx(network: Network, cutout_points: int = 56, *, num_scans: int = 1
     that is not the model of ``num_scans`` scans (``check_onnx_path``)."""
     check_onnx_path(network, num_scans)
     name = input_name(network)
-    shape = (EXAMPLE_BEAMS,) if name == "ranges" else (EXAMPLE_BEAMS, cutout_points)
-    example = torch.rand(shape) * 10.0
     step = ScanStep(network).eval()
     buffer = io.BytesIO()
-    axes = {key: {0: BEAMS_AXIS} for key in (name, *OUTPUT_NAMES)}
+    axes = {key: {0: BEAMS_AXIS} for key in OUTPUT_NAMES}
+    if name == "polar":
+        bearings = torch.linspace(-math.pi, math.pi, EXAMPLE_BEAMS)
+        example = torch.stack([torch.rand(EXAMPLE_BEAMS) * 10.0, bearings])  # (2, beams)
+        axes[name] = {1: BEAMS_AXIS}
+    else:
+        example = torch.rand(EXAMPLE_BEAMS, cutout_points) * 10.0  # (beams, L)
+        axes[name] = {0: BEAMS_AXIS}
     with warnings.catch_warnings():
         # The TorchScript exporter announces its deprecation on every call (see above), and
         # that it cannot constant-fold strided slices (the features' are not constants).
@@ -240,8 +247,8 @@ def onnx_step(model: bytes, threads: int | None = None) -> OnnxStep:
     """A facade runner (``common.perception.detector.Runner``) over an ONNX model."""
     session = onnx_session(model, threads)
     inputs = [i.name for i in session.get_inputs()]
-    if len(inputs) != 1 or inputs[0] not in ("cutouts", "ranges"):
-        raise OnnxError(f"expected one input 'cutouts' or 'ranges', the model has {inputs}")
+    if len(inputs) != 1 or inputs[0] not in ("cutouts", "polar"):
+        raise OnnxError(f"expected one input 'cutouts' or 'polar', the model has {inputs}")
     name = inputs[0]
 
     def run(

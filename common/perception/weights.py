@@ -275,6 +275,14 @@ def parse_manifest(data: bytes) -> Manifest:
             f"manifest format_version {version!r} is not supported (this version reads "
             f"{FORMAT_VERSION})"
         )
+    arch = raw.get("arch")
+    if isinstance(arch, dict) and arch.get("arch") == "student" and "window" not in arch:
+        # Written before the student sampled its context at metric offsets: the same
+        # tensors, trained for other features, would load and detect nonsense.
+        raise WeightsError(
+            "a student from before metric context sampling (its arch has no 'window'): "
+            "retrain it with this version"
+        )
     try:
         return Manifest.model_validate(raw)
     except ValidationError as exc:

@@ -36,7 +36,7 @@ from trainer.targets import IGNORED, NEGATIVE, POSITIVE, REGRESSION_ONLY
 from trainer.train import TrainConfig, train
 
 TINY = ArchConfig.of("student", width=4, context=4, stages=3)
-RANGES = SampleConfig(network_input="ranges", labels="pseudo")
+RANGES = SampleConfig(network_input="polar", labels="pseudo")
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from trainer.targets import IGNORED, POSITIVE
 from trainer.train import TrainConfig, train, train_step
 
 TINY = ArchConfig.of("student", width=4, context=4, stages=3)
-RANGES = SampleConfig(network_input="ranges")
+POLAR = SampleConfig(network_input="polar")
 
 
 @pytest.fixture(scope="module")
@@ -31,31 +31,44 @@ def jrdb() -> Recording:
 
 
 def test_samples_are_whole_scans_with_every_beams_target(jrdb: Recording) -> None:
-    dataset = TrainingSet([prepare_stream(jrdb, RANGES)], RANGES)
+    dataset = TrainingSet([prepare_stream(jrdb, POLAR)], POLAR)
     batch = dataset.batch(np.arange(2), np.random.default_rng(0), torch.device("cpu"))
-    assert batch.cutouts.shape == (2, 1091) and batch.cls_target.shape == (2, 1091)
+    assert batch.cutouts.shape == (2, 2, 1091) and batch.cls_target.shape == (2, 1091)
     assert batch.reg_target.shape == (2, 1091, 2)
-    assert float(batch.cutouts.max()) <= 29.99 + 1e-4  # padded ranges, not cutouts
+    ranges, bearings = batch.cutouts[0]
+    assert float(ranges.max()) <= 29.99 + 1e-4  # padded ranges, not cutouts
+    steps = torch.diff(bearings)  # the scan's bearings, ascending by one LiDAR step
+    torch.testing.assert_close(steps, torch.full_like(steps, 2 * np.pi / 1091))
 
 
 def test_a_balanced_sample_keeps_k_beams_in_the_loss_and_ignores_the_rest(
     jrdb: Recording,
 ) -> None:
-    config = SampleConfig(network_input="ranges", cutouts_per_scan=16)
+    config = SampleConfig(network_input="polar", cutouts_per_scan=16)
     stream = prepare_stream(jrdb, config)
     sample = TrainingSet([stream], config).sample(0, np.random.default_rng(0))
-    assert sample.cutouts.shape == (1091,)  # the network still sees the whole scan
+    assert sample.cutouts.shape == (2, 1091)  # the network still sees the whole scan
     assert np.count_nonzero(sample.cls != IGNORED) == 16
     assert np.count_nonzero(sample.cls == POSITIVE) == min(8, np.sum(stream.cls[0] == POSITIVE))
 
 
-def test_a_ranges_network_takes_one_scan() -> None:
+def test_a_crop_keeps_the_bearings_of_its_beams(jrdb: Recording) -> None:
+    config = SampleConfig(network_input="polar", crop_points=300)
+    stream = prepare_stream(jrdb, config)
+    sample = TrainingSet([stream], config).sample(0, np.random.default_rng(3))
+    ranges, bearings = sample.cutouts
+    start = int(np.argmin(np.abs(stream.phi - bearings[0])))
+    np.testing.assert_allclose(bearings, stream.phi[start : start + 300], atol=1e-6)
+    np.testing.assert_array_equal(ranges, stream.ranges[0][start : start + 300])
+
+
+def test_a_polar_network_takes_one_scan() -> None:
     with pytest.raises(ValueError, match="one scan"):
-        SampleConfig(network_input="ranges", num_scans=2)
+        SampleConfig(network_input="polar", num_scans=2)
 
 
 def test_the_loss_goes_down_on_a_fixed_batch(jrdb: Recording) -> None:
-    dataset = TrainingSet([prepare_stream(jrdb, RANGES)], RANGES)
+    dataset = TrainingSet([prepare_stream(jrdb, POLAR)], POLAR)
     batch = dataset.batch(np.arange(4), np.random.default_rng(0), torch.device("cpu"))
     torch.manual_seed(0)
     model = TINY.build().train()

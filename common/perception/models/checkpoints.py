@@ -29,8 +29,8 @@ RELEASE_ARCH_NAMES: tuple[ArchName, ...] = ("drow3", "dr_spaam")  # the paper re
 Network = DROW3 | DRSPAAM | Student
 CutoutNetwork = DROW3 | DRSPAAM  # the release's networks, fed a cutout per beam
 # What a network takes per scan: DROW3 and DR-SPAAM a cutout per beam, the student the
-# scan's ranges themselves.
-NetworkInput = Literal["cutouts", "ranges"]
+# scan itself in polar form (ranges and bearings).
+NetworkInput = Literal["cutouts", "polar"]
 
 # Keys only DR-SPAAM (the student) has: they tell the architectures apart in a state_dict.
 DR_SPAAM_MARKER = "gate.conv.0.weight"
@@ -88,6 +88,9 @@ class StudentParams(BaseModel):
     context: int = Field(default=8, ge=1, le=64, description="neighbours each side, beams")
     stages: int = Field(default=4, ge=1, le=MAX_STAGES, description="stride-2 levels")
     depth_clip: float = Field(default=1.0, gt=0.0, description="m, relative depths clip here")
+    window: float = Field(
+        default=1.0, gt=0.0, le=10.0, description="m across the ray the context points span"
+    )
 
 
 ArchParams = DROW3Params | DRSPAAMParams | StudentParams
@@ -116,7 +119,7 @@ class ArchConfig(RootModel[Annotated[ArchParams, Field(discriminator="arch")]]):
 
     @property
     def network_input(self) -> NetworkInput:
-        return "ranges" if isinstance(self.root, StudentParams) else "cutouts"
+        return "polar" if isinstance(self.root, StudentParams) else "cutouts"
 
     def build(self) -> Network:
         """A freshly initialised network (training mode, as torch builds it)."""

@@ -22,7 +22,7 @@ from torch import nn
 
 from common.perception.models.blocks import LEAKY_SLOPE
 from common.perception.models.fast import fold_batchnorm
-from common.perception.models.student import RANGE_SCALE, Student
+from common.perception.models.student import Student, beam_features
 
 
 class StudentStep(NamedTuple):
@@ -56,12 +56,13 @@ class GemmUnit:
 
 
 class FastStudent:
-    """``Student`` for one scan at a time: ranges (N,) -> StudentStep."""
+    """``Student`` for one scan at a time: polar (2, N) -> StudentStep."""
 
     def __init__(self, student: Student, dtype: torch.dtype = torch.float32) -> None:
         student = student.eval()
         self.dtype = dtype
         self.context = student.context
+        self.window = student.window
         self.depth_clip = student.depth_clip
         self.stem = [GemmUnit(u, dtype) for u in student.stem.children()]
         self.down = [
@@ -74,19 +75,14 @@ class FastStudent:
         self.head_bias = torch.zeros(3) if head.bias is None else head.bias.detach()
         self.head_bias = self.head_bias.to(dtype).clone()  # (3,)
 
-    def features(self, ranges: torch.Tensor) -> torch.Tensor:
-        """(N,) -> (N, 2 * context + 1): ``student.beam_features``, channels-last."""
-        c = self.context
-        padded = F.pad(ranges[None, None], (c, c), mode="replicate")[0, 0]  # (N + 2c,)
-        n = ranges.shape[0]
-        neighbours = torch.stack(
-            [padded[k : k + n] for k in range(2 * c + 1) if k != c], dim=1
-        )  # (N, 2c)
-        depth = (neighbours - ranges[:, None]).clamp_(-self.depth_clip, self.depth_clip)
-        return torch.cat([depth / self.depth_clip, ranges[:, None] / RANGE_SCALE], dim=1)
+    def features(self, polar: torch.Tensor) -> torch.Tensor:
+        """(2, N) -> (N, 2 * context + 1): ``student.beam_features``, channels-last."""
+        features = beam_features(polar[None], self.context, self.window, self.depth_clip)
+        return features[0].T  # (N, F)
 
-    def step(self, ranges: torch.Tensor) -> StudentStep:
-        x = self.features(ranges.float()).to(self.dtype)  # (N, F)
+    def step(self, polar: torch.Tensor) -> StudentStep:
+        """polar (2, N): a scan's ranges and bearings."""
+        x = self.features(polar.float()).to(self.dtype)  # (N, F)
         for unit in self.stem:
             x = unit(x)
         levels = [x]  # (N, w)

@@ -41,8 +41,11 @@ INT8_P99_TOLERANCE = 0.1
 RECIPE = Int8Recipe(calibration="test inputs", scans=8)
 
 
-def student_ranges(beams: int, seed: int) -> np.ndarray:
-    return (np.random.default_rng(seed).random(beams) * 12 + 0.3).astype(np.float32)  # (N,) m
+def student_scan(beams: int, seed: int, range_scale: float = 1.0) -> np.ndarray:
+    """(2, N): random ranges (m, times ``range_scale``) at bearings over 360 degrees."""
+    ranges = (np.random.default_rng(seed).random(beams) * 12 + 0.3) * range_scale
+    bearings = np.linspace(-np.pi, np.pi, beams, endpoint=False)
+    return np.stack([ranges, bearings]).astype(np.float32)
 
 
 def prob_errors(int8: bytes | Runner, fp32: bytes | Runner, x: torch.Tensor) -> tuple[float, float]:
@@ -55,12 +58,12 @@ def prob_errors(int8: bytes | Runner, fp32: bytes | Runner, x: torch.Tensor) -> 
 
 def test_student_int8_is_quantised_and_close_to_fp32() -> None:
     fp32 = export_onnx(trained_like(seed=1))
-    int8 = quantize_onnx(fp32, [student_ranges(300, seed) for seed in range(8)], RECIPE)
+    int8 = quantize_onnx(fp32, [student_scan(300, seed) for seed in range(8)], RECIPE)
     ops = quantised_ops(int8)
     assert ops.get("QuantizeLinear", 0) > 0 and ops.get("DequantizeLinear", 0) > 0
     assert quantised_ops(fp32) == {}
     for beams in (1091, 450):  # the beam axis stays dynamic
-        mean, p99 = prob_errors(int8, fp32, torch.from_numpy(student_ranges(beams, 100)))
+        mean, p99 = prob_errors(int8, fp32, torch.from_numpy(student_scan(beams, 100)))
         assert mean < INT8_MEAN_TOLERANCE and p99 < INT8_P99_TOLERANCE, (mean, p99)
 
 
@@ -90,7 +93,7 @@ def weight_codes(model: bytes) -> np.ndarray:
 def test_weights_take_7_bits_unless_every_cpu_running_the_file_has_vnni() -> None:
     # 8-bit weights saturate the u8 x s8 AVX2 kernels of CPUs without VNNI (README, "int8").
     fp32 = export_onnx(trained_like(seed=1))
-    inputs = [student_ranges(300, seed) for seed in range(4)]
+    inputs = [student_scan(300, seed) for seed in range(4)]
     assert RECIPE.reduce_range
     seven = weight_codes(quantize_onnx(fp32, inputs, RECIPE))
     full = RECIPE.model_copy(update={"reduce_range": False})
@@ -102,8 +105,8 @@ def test_the_tolerance_catches_a_wrong_calibration() -> None:
     # The same student calibrated on ranges a hundredth of the real ones: its activations
     # clip, and the check above fails.
     fp32 = export_onnx(trained_like(seed=1))
-    wrong = quantize_onnx(fp32, [student_ranges(300, s) / 100 for s in range(8)], RECIPE)
-    mean, p99 = prob_errors(wrong, fp32, torch.from_numpy(student_ranges(1091, 100)))
+    wrong = quantize_onnx(fp32, [student_scan(300, s, range_scale=0.01) for s in range(8)], RECIPE)
+    mean, p99 = prob_errors(wrong, fp32, torch.from_numpy(student_scan(1091, 100)))
     assert mean > INT8_MEAN_TOLERANCE or p99 > INT8_P99_TOLERANCE, (mean, p99)
 
 
@@ -135,7 +138,7 @@ def test_the_cli_quantises_and_the_facade_runs_the_int8_file(quantised: Path) ->
     found = Detector(int8)(scan)
     assert len(found.scores) > 0 and found.instance_mask.shape == (540,)
     ranges, phi, _ = network_view(scan, int8.beam_order, int8.cutout.padding_val)
-    x = model_input(ranges, phi, int8.cutout, int8.network_input)  # (N,)
+    x = model_input(ranges, phi, int8.cutout, int8.network_input)  # (2, N)
     mean, p99 = prob_errors(int8.runner, fp32.runner, x)
     assert mean < INT8_MEAN_TOLERANCE and p99 < INT8_P99_TOLERANCE, (mean, p99)
 

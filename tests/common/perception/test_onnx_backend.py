@@ -32,25 +32,28 @@ from common.perception.weights import (
     read_manifest,
     save_weights,
 )
-from tests.common.perception.test_student import TINY, room_scan, trained_like
+from tests.common.perception.test_student import TINY, polar, room_scan, trained_like
 
 # Probabilities and offsets (m): float32 kernels of two libraries summing in other orders.
 ONNX_TOLERANCE = 1e-4
+# The student's offsets (m): its metric sampling takes atan of two libraries, whose last bit
+# moves a sample along random ranges that jump up to 12 m from one beam to the next.
+STUDENT_REG_TOLERANCE = 1e-3
 
 
 def test_student_onnx_equals_eager_for_two_beam_counts() -> None:
     network = trained_like()
     step = onnx_step(export_onnx(network))
     for beams in (1091, 450):  # the beam axis is dynamic: neither is the trace's 101
-        ranges = torch.rand(beams) * 15 + 0.3
-        prob, reg, state = step(ranges, None)
+        scan = polar(torch.rand(1, beams) * 15 + 0.3)[0]  # (2, N)
+        prob, reg, state = step(scan, None)
         with torch.no_grad():
-            eager = network(ranges[None])
+            eager = network(scan[None])
         assert prob.shape == (beams,) and reg.shape == (beams, 2) and state is None
         torch.testing.assert_close(
             prob, eager.cls_logits[0, :, 0].sigmoid(), rtol=0, atol=ONNX_TOLERANCE
         )
-        torch.testing.assert_close(reg, eager.reg[0], rtol=0, atol=ONNX_TOLERANCE)
+        torch.testing.assert_close(reg, eager.reg[0], rtol=0, atol=STUDENT_REG_TOLERANCE)
 
 
 def test_drow3_onnx_equals_eager_for_two_beam_counts() -> None:
@@ -100,7 +103,7 @@ def test_the_cli_exports_and_the_facade_runs_the_file(tmp_path: Path) -> None:
     save_weights(directory, trained_like(), ModelInfo(arch=TINY, beam_order="cw"))
     assert main(["models", "export-onnx", str(directory)]) == 0
     info = json.loads((directory / ONNX_INFO_FILE).read_text())
-    assert info["opset"] == 17 and info["dynamic_axis"] == "beams" and info["input"] == "ranges"
+    assert info["opset"] == 17 and info["dynamic_axis"] == "beams" and info["input"] == "polar"
     assert info["weights_sha256"] == read_manifest(directory).sha256
 
     scan = room_scan(540)
@@ -170,7 +173,7 @@ def test_a_file_other_than_the_one_the_manifest_names_is_refused(exported: Path)
         update={"onnx": OnnxFile(sha256=hashlib.sha256(data).hexdigest(), opset=OPSET)}
     )
     files = onnx_files(named, data)
-    assert files[ONNX_FILE] == data and json.loads(files[ONNX_INFO_FILE])["input"] == "ranges"
+    assert files[ONNX_FILE] == data and json.loads(files[ONNX_INFO_FILE])["input"] == "polar"
     assert read_onnx(exported, named) == data
     with pytest.raises(WeightsError, match="ONNX sha256"):
         onnx_files(named, data + b"\x00")

@@ -3,6 +3,7 @@ fast path; a tiny width throughout so each test takes well under a second."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -55,6 +56,15 @@ def room_scan(beams: int, person_bearing: float = 1.0) -> Scan:
     return Scan(1, "laser", -math.pi, inc, 0.05, 30.0, ranges.astype(np.float32))
 
 
+def polar(ranges: torch.Tensor, increment: float | None = None) -> torch.Tensor:
+    """Ranges (B, N) -> the student's input (B, 2, N), bearings centred on 0 at
+    ``increment`` (default: N beams over 360 degrees)."""
+    n = ranges.shape[-1]
+    step = 2 * math.pi / n if increment is None else increment
+    bearings = (torch.arange(n, dtype=torch.float32) - (n - 1) / 2) * step
+    return torch.stack([ranges, bearings.expand_as(ranges)], dim=1)
+
+
 def save(directory: Path, network: Student, arch: ArchConfig = TINY) -> Path:
     save_weights(directory, network, ModelInfo(arch=arch, beam_order="cw"))
     return directory
@@ -70,13 +80,14 @@ def test_the_manifest_builds_the_student_and_the_weights_round_trip(tmp_path: Pa
         "context": 4,
         "stages": 2,
         "depth_clip": 1.0,
+        "window": 1.0,
     }
-    assert manifest.arch.network_input == "ranges"
+    assert manifest.arch.network_input == "polar"
     loaded, _ = load_weights(directory)
     assert isinstance(loaded, Student)
-    ranges = torch.rand(3, 200) * 10
+    scans = polar(torch.rand(3, 200) * 10)
     with torch.no_grad():
-        torch.testing.assert_close(loaded(ranges).reg, network(ranges).reg, rtol=0, atol=0)
+        torch.testing.assert_close(loaded(scans).reg, network(scans).reg, rtol=0, atol=0)
     assert guess_arch(network.state_dict()) == "student"
 
 
@@ -88,32 +99,62 @@ def test_weights_of_another_width_are_refused(tmp_path: Path) -> None:
         load_weights(directory)
 
 
+def test_a_student_from_before_metric_sampling_is_refused(tmp_path: Path) -> None:
+    directory = save(tmp_path / "m", trained_like())
+    manifest = json.loads((directory / "manifest.json").read_text())
+    del manifest["arch"]["window"]
+    (directory / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(WeightsError, match="before metric context sampling"):
+        load_weights(directory)
+
+
 def test_outputs_are_per_beam_for_any_beam_count() -> None:
     network = trained_like()
     for beams in (450, 1091, 7):  # odd counts round up at every stride-2 level and back
-        out = network(torch.rand(2, beams) * 10)
+        out = network(polar(torch.rand(2, beams) * 10))
         assert out.cls_logits.shape == (2, beams, 1) and out.reg.shape == (2, beams, 2)
 
 
-def test_features_clip_depth_and_see_a_leg_edge() -> None:
-    ranges = torch.tensor([[5.0, 5.0, 2.0, 5.0, 5.0, 25.0]])  # a leg at beam 2, a far gap
-    features = beam_features(ranges, context=1, depth_clip=1.0)  # (1, 3, 6)
-    left, right, own = features[0]
-    assert left[2] == 1.0 and right[2] == 1.0  # both neighbours 3 m behind: clipped to 1 m
-    assert left[3] == -1.0 and right[1] == -1.0  # the leg in front of its neighbours
-    assert right[4] == 1.0  # the 20 m jump clips like a 1 m one
-    assert left[0] == 0.0  # the scan's end repeats its beam: no fake edge
-    torch.testing.assert_close(own, ranges[0] / 10.0)
+def edge_scene(distance: float, increment: float, behind: float) -> torch.Tensor:
+    """(1, 2, N): a surface ``distance`` m away, ``behind`` m further beyond 0.3 m either
+    side of the ray of the middle beam (a 0.6 m wide object seen face on)."""
+    n = 401
+    bearings = (torch.arange(n, dtype=torch.float32) - n // 2) * increment
+    ranges = torch.full((n,), distance)
+    ranges[bearings.abs() > math.atan(0.3 / distance)] += behind
+    return torch.stack([ranges, bearings])[None]
+
+
+@pytest.mark.parametrize("increment_deg", [0.5, 1 / 3])
+@pytest.mark.parametrize("distance", [1.0, 4.0])
+def test_the_context_is_sampled_at_metric_offsets(distance: float, increment_deg: float) -> None:
+    scene = edge_scene(distance, math.radians(increment_deg), behind=0.5)
+    features = beam_features(scene, context=4, window=1.0, depth_clip=1.0)  # (1, 9, 401)
+    depth, own = features[0, :8, 200], features[0, 8, 200]
+    # Offsets -0.5 .. 0.5 m: the two outer ones each side lie beyond the 0.3 m edge, at
+    # every range and beam spacing (a fixed count of beams would see 4x less at 4 m).
+    expected = torch.tensor([0.5, 0.5, 0, 0, 0, 0, 0.5, 0.5])
+    torch.testing.assert_close(depth, expected, rtol=0, atol=1e-6)
+    torch.testing.assert_close(own, torch.tensor(distance / 10.0))
+
+
+def test_features_clip_depth_and_take_the_end_beam_beyond_the_scan() -> None:
+    scene = edge_scene(2.0, math.radians(0.5), behind=20.0)
+    features = beam_features(scene, context=4, window=1.0, depth_clip=1.0)
+    assert features[0, 7, 200] == 1.0  # a 20 m gap clips like a 1 m one
+    flat = polar(torch.full((1, 50), 5.0), math.radians(0.5))
+    ends = beam_features(flat, context=4, window=1.0, depth_clip=1.0)[0, :8][:, [0, -1]]
+    assert torch.all(ends == 0.0)  # past the ends the end beam repeats: no fake edge
 
 
 def test_the_fast_path_matches_eager() -> None:
     network = trained_like(ArchConfig.of("student", width=8, context=3, stages=3), seed=1)
     fast = FastStudent(network)
     for beams in (1091, 450):
-        ranges = torch.rand(beams) * 15 + 0.3
+        scan = polar(torch.rand(1, beams) * 15 + 0.3)[0]  # (2, N)
         with torch.no_grad():
-            eager = network(ranges[None])
-        out = fast.step(ranges)
+            eager = network(scan[None])
+        out = fast.step(scan)
         torch.testing.assert_close(
             out.cls_prob, eager.cls_logits[0, :, 0].sigmoid(), rtol=0, atol=1e-5
         )
@@ -124,7 +165,7 @@ def test_the_fast_path_matches_eager() -> None:
 def test_the_facade_detects_with_the_student(tmp_path: Path, precision: str) -> None:
     directory = save(tmp_path / "m", trained_like())
     model = load_model(directory, precision=precision)  # type: ignore[arg-type]
-    assert model.network_input == "ranges"
+    assert model.network_input == "polar"
     scan = room_scan(720)
     found = Detector(model)(scan)
     reference = Detector(load_model(directory, precision="eager"))(scan)

@@ -141,7 +141,8 @@ def student_config(width: int, teacher: Path | None, steps: int, frames: int) ->
     gains on the demo's hundreds of places, but on this round's six places the weights
     overfit and lose what the shipped student knew; most of what a round gives the student
     on a new LiDAR is its BatchNorm statistics, which adapt at any lr (README, "The curve":
-    14.3 held-out AP0.5 with the demo's recipe, 19.5 with this one).
+    14.3 held-out AP0.5 with the demo's recipe, 19.5 with this one, both for the student of
+    the beam-offset context; the metric one scores 17.3 with this one).
     """
     init = shipped_student(width)
     if init is not None:

@@ -49,7 +49,7 @@ from common.data.recording import read_recording
 from common.data.ros.topics import TopicMapping
 from common.data.sensors import Rig
 from common.perception.cutout import CutoutParams, scans_to_cutout
-from common.perception.detector import StreamKey, network_view, stacked_views
+from common.perception.detector import StreamKey, network_view, polar_scan, stacked_views
 from common.perception.models.checkpoints import NetworkInput
 from common.perception.pseudo_labels import PseudoLabelParams, PseudoLabels, pseudo_labels_for_frame
 from common.perception.weights import BeamOrder
@@ -416,7 +416,7 @@ class TrainingSet:
                 kept_soft[chosen] = soft[chosen]
                 soft = kept_soft
         return Sample(
-            np.stack([ranges, phi]).astype(np.float32),
+            polar_scan(ranges, phi),
             cls,
             np.ascontiguousarray(reg),
             None if soft is None else np.ascontiguousarray(soft),

@@ -195,18 +195,19 @@ def model_input(
     """What the network takes for one scan's ``network_view`` ranges (N,) at bearings phi
     (N,): the scan in polar form (2, N) (the student) or a cutout per beam (N, L); for the
     views (T, N) of T scans of a stream, oldest first, their cutouts (N, T, L)."""
-    r_t = torch.from_numpy(ranges).to(device)  # (N,) or (T, N)
     if network_input == "polar":
-        return polar_scan(ranges, phi).to(device)
+        return torch.from_numpy(polar_scan(ranges, phi)).to(device)
+    r_t = torch.from_numpy(ranges).to(device)  # (N,) or (T, N)
     phi_t = torch.from_numpy(phi).to(device)  # (N,)
     if r_t.dim() == 1:
         return scans_to_cutout_torch(r_t.unsqueeze(0), phi_t, **cutout.model_dump())[:, 0]
     return scans_to_cutout_torch(r_t, phi_t, **cutout.model_dump())  # (N, T, L)
 
 
-def polar_scan(ranges: np.ndarray, phi: np.ndarray) -> torch.Tensor:
-    """A scan's ranges (N,) and bearings (N,) as the student's input (2, N) float32."""
-    return torch.from_numpy(np.stack([ranges, phi]).astype(np.float32))
+def polar_scan(ranges: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """A scan's ranges (N,) and bearings (N,) as the student's input (2, N) float32: the
+    facade's and training's one layout of it."""
+    return np.stack([ranges, phi]).astype(np.float32)
 
 
 def stacked_views(views: Sequence[np.ndarray], count: int) -> np.ndarray:

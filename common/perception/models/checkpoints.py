@@ -85,7 +85,7 @@ class StudentParams(BaseModel):
 
     arch: Literal["student"] = "student"
     width: int = Field(default=16, ge=4, le=256)
-    context: int = Field(default=8, ge=1, le=64, description="neighbours each side, beams")
+    context: int = Field(default=8, ge=1, le=64, description="points sampled each side of the ray")
     stages: int = Field(default=4, ge=1, le=MAX_STAGES, description="stride-2 levels")
     depth_clip: float = Field(default=1.0, gt=0.0, description="m, relative depths clip here")
     window: float = Field(
@@ -128,7 +128,11 @@ class ArchConfig(RootModel[Annotated[ArchParams, Field(discriminator="arch")]]):
             return DROW3(dropout=p.dropout)
         if isinstance(p, StudentParams):
             return Student(
-                width=p.width, context=p.context, stages=p.stages, depth_clip=p.depth_clip
+                width=p.width,
+                context=p.context,
+                stages=p.stages,
+                depth_clip=p.depth_clip,
+                window=p.window,
             )
         return DRSPAAM(
             dropout=p.dropout,

@@ -91,6 +91,15 @@ def test_the_manifest_builds_the_student_and_the_weights_round_trip(tmp_path: Pa
     assert guess_arch(network.state_dict()) == "student"
 
 
+def test_the_manifest_window_builds_the_student_it_names(tmp_path: Path) -> None:
+    arch = ArchConfig.of("student", width=4, context=4, stages=2, window=0.6)
+    network = arch.build()
+    assert isinstance(network, Student) and network.window == 0.6
+    save(tmp_path / "m", trained_like(arch), arch)
+    loaded, _ = load_weights(tmp_path / "m")
+    assert isinstance(loaded, Student) and loaded.window == 0.6
+
+
 def test_weights_of_another_width_are_refused(tmp_path: Path) -> None:
     directory = save(tmp_path / "m", trained_like())
     manifest = (directory / "manifest.json").read_text()

@@ -6,8 +6,8 @@ DR-SPAAM starts from the shipped DROW3's layers (the two share their convolution
 heads; the attention starts fresh) and fine-tunes on the same pseudo-labels; each student
 width trains on them distilled from the adapted DROW3 (``trainer.distillation``), starting
 from the shipped student where its width is the shipped one's (16, as a student channel
-starts from it; gently: lr 3e-5, no mixup) and from scratch otherwise: ``student_config``
-is the one place that decides how.
+starts from it; gently: its batch norms frozen, lr 1e-4, no mixup) and from scratch
+otherwise: ``student_config`` is the one place that decides how.
 
 Every model lands in ``CACHE/<role>-<key>/model`` where ``key`` hashes the training
 config, the data's description and the code that trains and simulates
@@ -30,6 +30,7 @@ from common.perception.models import DRSPAAM, ArchConfig
 from common.perception.models.checkpoints import ArchName
 from common.perception.weights import ModelInfo, load_weights, save_weights
 from trainer.dataset import Recording
+from trainer.distillation import DistillConfig
 from trainer.schedule import TrainSchedule
 from trainer.train import MODEL_DIR, TrainConfig, release_arch, train
 
@@ -131,26 +132,39 @@ def shipped_student(width: int) -> Path | None:
     return SHIPPED_STUDENT if shipped == ArchConfig.of("student", width=width) else None
 
 
+# The round's recipe for the shipped student (bench.curve_models probes, README "The curve").
+STUDENT_ROUND = {"lr0": 1e-4, "lr1": 1e-5, "freeze_batchnorm": True}
+STUDENT_LABEL_WEIGHT = 0.75
+
+
 def student_config(width: int, teacher: Path | None, steps: int, frames: int) -> TrainConfig:
     """A student of ``width`` on the round's pseudo-labels, distilled from ``teacher``
     (``None``: the pseudo-labels alone): from the shipped student of that width (every
-    beam, BCE, lr 3e-5 decaying to 1e-5, no mixup), otherwise from scratch on the release's
+    beam, BCE, lr 1e-4 decaying to 1e-5, no mixup, its batch norms frozen, a labelled
+    beam's target three quarters the label), otherwise from scratch on the release's
     schedule. The one place the students are made.
 
-    Not the demo's round recipe (lr 1e-3 with mixup, deploy/demo-trainer.yaml): that one
-    gains on the demo's hundreds of places, but on this round's six places the weights
-    overfit and lose what the shipped student knew; most of what a round gives the student
-    on a new LiDAR is its BatchNorm statistics, which adapt at any lr (README, "The curve":
-    14.3 held-out AP0.5 with the demo's recipe, 19.5 with this one, both for the student of
-    the beam-offset context; the metric one scores 17.3 with this one).
+    Frozen batch norms because six places of a new LiDAR estimate the statistics of the
+    metric-context student worse than its drow-like pre-training did: on the curve's 110
+    held-out frames they alone (lr 1e-8) take it from 18.3 to 14.1 AP0.5, and frozen the
+    round scores 20.6 where it scored 17.3 (on 20 other held-out places 29.7 against
+    27.6). Not the demo's round recipe (lr 1e-3 with mixup, deploy/demo-trainer.yaml),
+    which gains on the demo's hundreds of places but overfits these six (README).
     """
     init = shipped_student(width)
     if init is not None:
         schedule = TrainSchedule.online_finetune().model_copy(
-            update={"lr0": 3e-5, "lr1": 1e-5, "epochs": passes(steps, frames, BATCH)}
+            update={**STUDENT_ROUND, "epochs": passes(steps, frames, BATCH)}
         )
         return finetune_config(
-            "student", schedule, init, TRAIN_SEED + 3, steps, mixup=False, teacher=teacher
+            "student",
+            schedule,
+            init,
+            TRAIN_SEED + 3,
+            steps,
+            mixup=False,
+            teacher=teacher,
+            distill=DistillConfig(label_weight=STUDENT_LABEL_WEIGHT),
         ).model_copy(update={"arch": ArchConfig.of("student", width=width)})
     return TrainConfig(
         arch=ArchConfig.of("student", width=width),

@@ -75,7 +75,12 @@ def round_config(args: argparse.Namespace, init: Path, frames: int, index: int) 
     """The trainer's round recipe: passes sized so that the decay ends at ``--steps``."""
     passes = max(1, round(args.steps * BATCH / frames))
     schedule = TrainSchedule.online_finetune().model_copy(
-        update={"lr0": args.lr, "lr1": args.lr_final, "epochs": passes}
+        update={
+            "lr0": args.lr,
+            "lr1": args.lr_final,
+            "epochs": passes,
+            "freeze_batchnorm": args.freeze_batchnorm,
+        }
     )
     return TrainConfig(
         arch=load_weights(init)[1].arch,
@@ -101,6 +106,12 @@ def main() -> None:
     parser.add_argument("--mixup", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--steps", type=int, default=85, help="updates per round")
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument(
+        "--freeze-batchnorm",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="batch norms keep the initial model's statistics (rounds.freeze_batchnorm)",
+    )
     parser.add_argument("--places", type=int, default=10, help="new places per round")
     parser.add_argument("--place-seconds", type=float, default=10.0, help="sensor time of each")
     parser.add_argument("--seed", type=int, default=TRAIN_SEED, help="places and sampling")

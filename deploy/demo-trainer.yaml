@@ -6,11 +6,13 @@ rounds:
   # The channel is the shipped student (models/student-drow-like), which the edge runs on
   # every scan. Measured on held-out places (`python -m bench.round_recipe --init
   # models/student-drow-like/model --cutouts-per-scan 0 --lr L --steps S`, two rounds on
-  # 380 keyframes each, 2-core AMD EPYC, AVX2): from 20.4 AP0.5, lr 1e-3 over 144 updates
-  # gains +6.3 in one round and +12.3 in two; lr 3e-3 +6.4 / +11.8; lr 3e-4 over 85
-  # updates +4.2 / +7.6; the loss on a balanced 16 beams per scan (DROW3's CPU recipe)
-  # +6.5 / +5.2. A whole scan costs the student the same for every beam, so all learn.
-  # DROW3's recipe: deploy/demo-trainer-drow3.yaml.
+  # 380 keyframes each, 2-core AMD EPYC, AVX2): the metric-context student, from 23.1
+  # AP0.5, lr 1e-3 over 144 updates 33.9 after one round and 33.4 after two; with
+  # --freeze-batchnorm 31.6 / 34.9, no better, so here (ten new places a round) its batch
+  # norms adapt. The beam-offset student before it, from 20.4: lr 1e-3 +6.3 / +12.3; lr
+  # 3e-3 +6.4 / +11.8; lr 3e-4 over 85 updates +4.2 / +7.6; the loss on a balanced 16 beams
+  # per scan (DROW3's CPU recipe) +6.5 / +5.2. A whole scan costs the student the same for
+  # every beam, so all learn. DROW3's recipe: deploy/demo-trainer-drow3.yaml.
   lr: 1.0e-3
   lr_final: 1.0e-5          # decaying over the round's passes
   loss: bce

@@ -38,6 +38,7 @@ rounds:
   cutouts_per_scan: auto               # DROW3 on CPU: 16 per scan; CUDA: all
   loss: bce                            # huber: the paper's; it learned a new LiDAR slower here (README)
   mixup: true
+  freeze_batchnorm: false              # true: batch norms keep the active version's statistics (a student on few places)
   propagate: false                     # true: tracks carry camera-confirmed people out of view (README)
   gate:                                # trainer/gate.py: what validates, what must hold
     holdout_fraction: 0.25             # each robot's newest quarter of the window validates
@@ -66,6 +67,8 @@ rollout:                               # staged rollout (trainer/rollout.py): of
   canary_fraction: 0.0                 # ... and this share of the channel's robots (at least one, by a hash of the name)
   min_healthy_robot_minutes: 60.0      # canaries' time running it while alive that promotes it to every robot
   halt_failures: 1                     # canaries' refusals or rollbacks of it that halt it (they go back to the active one)
+channel_rounds: {}                     # channel -> the rounds fields that differ, e.g. a student channel's
+                                       # {site-a-student: {lr: 1.0e-4, mixup: false, freeze_batchnorm: true}}
 channel_rollout: {}                    # channel -> its own rollout settings, in place of the above
 announce_interval_s: 2.0
 owner_query_timeout_s: 3.0             # at start, the wait for other trainers' rt/alive/channels/* tokens

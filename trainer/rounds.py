@@ -107,6 +107,9 @@ class RoundConfig(BaseModel):
     # (README: Table IV at small scale, bench.round_recipe, the demo).
     loss: ClsLossKind = Field("bce", description="cls loss: bce, or the paper's huber")
     mixup: bool = True
+    freeze_batchnorm: bool = Field(
+        False, description="batch norms keep the active version's statistics (TrainSchedule)"
+    )
     propagate: bool = Field(
         False, description="tracks carry camera-confirmed people out of view (trainer.propagation)"
     )
@@ -577,6 +580,7 @@ class ChannelTrainer:
         if c.batch_size is not None:
             updates["batch_size"] = c.batch_size
         updates["weight_average"] = c.weight_average
+        updates["freeze_batchnorm"] = c.freeze_batchnorm
         schedule = TrainSchedule.model_validate({**base.model_dump(), **updates})
         drow3 = not isinstance(active.arch.root, DRSPAAMParams)
         cutouts = c.cutouts_per_scan

@@ -68,6 +68,11 @@ class TrainSchedule(BaseModel):
     weight_average: float | None = Field(
         None, gt=0, lt=1, description="decay of the weights' moving average (trainer.averaging)"
     )
+    freeze_batchnorm: bool = Field(
+        False,
+        description="batch norms normalise with their running statistics and keep them "
+        "(their scale and shift still learn): fine-tuning on a few places",
+    )
 
     @model_validator(mode="after")
     def _decay_inside_training(self) -> TrainSchedule:

@@ -368,7 +368,7 @@ class TrainerService:
         lidar = self._active_lidar(channel)
         trainer = ChannelTrainer(
             self.registry.channel(channel),
-            config.rounds,
+            config.rounds_of(channel),
             workdir=config.rounds_dir,
             trainer=config.name,
             device=config.device,
@@ -803,7 +803,9 @@ class TrainerService:
         with self._lock:
             rounds = self._rounds.get(channel)  # None: yielded meanwhile
             return rounds is not None and round_due(
-                self.config.rounds, rounds.new_frames, time.monotonic() - rounds.last_round
+                self.config.rounds_of(channel),
+                rounds.new_frames,
+                time.monotonic() - rounds.last_round,
             )
 
     def _run_round(self, channel: str) -> None:

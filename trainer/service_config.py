@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Annotated, Self
+from typing import Annotated, Any, Self
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from common.data.retention import RetentionConfig
 from common.metrics_server import MetricsConfig
@@ -127,6 +127,11 @@ class TrainerServiceConfig(BaseModel):
     )
     zenoh: ZenohSettings = ZenohSettings()
     rounds: RoundConfig = RoundConfig()
+    channel_rounds: dict[ChannelName, dict[str, Any]] = Field(
+        default_factory=dict,
+        description="a channel's round settings that differ from `rounds` (top-level fields; "
+        "a student channel's recipe, say)",
+    )
     rollout: RolloutConfig = Field(
         default=RolloutConfig(),
         description="staged rollout of published versions (trainer.rollout); off by default",
@@ -173,6 +178,7 @@ class TrainerServiceConfig(BaseModel):
         per_channel: dict[str, Iterable[str]] = {
             "channel_robots": self.channel_robots,
             "channel_rollout": self.channel_rollout,
+            "channel_rounds": self.channel_rounds,
             "channel_init_model": self.channel_init_model,
             "channel_teacher": [*self.channel_teacher, *self.channel_teacher.values()],
         }
@@ -182,6 +188,11 @@ class TrainerServiceConfig(BaseModel):
                 raise ValueError(f"{field} names channels not served: {sorted(unknown)}")
         if len(set(self.channels)) != len(self.channels):
             raise ValueError(f"channels repeat: {list(self.channels)}")
+        for channel in self.channel_rounds:
+            try:
+                self.rounds_of(channel)
+            except ValidationError as error:
+                raise ValueError(f"channel_rounds.{channel}: {error}") from error
         for student, teacher in self.channel_teacher.items():
             if teacher == student or teacher in self.channel_teacher:
                 raise ValueError(
@@ -218,6 +229,13 @@ class TrainerServiceConfig(BaseModel):
     @property
     def rounds_dir(self) -> Path:
         return self.data_dir / "rounds"
+
+    def rounds_of(self, channel: str) -> RoundConfig:
+        """``channel``'s rounds: ``rounds`` with what ``channel_rounds`` sets for it."""
+        changed = self.channel_rounds.get(channel)
+        if not changed:
+            return self.rounds
+        return RoundConfig.model_validate({**self.rounds.model_dump(), **changed})
 
     def rollout_of(self, channel: str) -> RolloutConfig:
         """``channel``'s staged rollout: its own if ``channel_rollout`` has one."""

@@ -82,7 +82,7 @@ def replay(
             teacher = config.channel_teacher.get(channel)
             trainer = ChannelTrainer(
                 channel_registry,
-                config.rounds,
+                config.rounds_of(channel),
                 workdir=config.rounds_dir,
                 trainer=config.name,
                 device=config.device,
@@ -94,7 +94,7 @@ def replay(
             active = channel_registry.manifest(channel_registry.active())
             selection = select_lidar(ours, active.scan_geometry)
             report_selection(channel, selection, event)
-            results += replay_rounds(trainer, selection.frames, config.rounds)
+            results += replay_rounds(trainer, selection.frames, config.rounds_of(channel))
     return results
 
 

@@ -365,6 +365,14 @@ class TrainResult:
     history: list[StepLog]  # the steps this call ran
 
 
+def hold_batchnorm(model: torch.nn.Module) -> None:
+    """Put ``model``'s batch norms in eval mode (in place): they normalise with the running
+    statistics they came with and leave them as they are, while the rest trains."""
+    for module in model.modules():
+        if isinstance(module, torch.nn.BatchNorm1d):
+            module.eval()
+
+
 def train(
     config: TrainConfig,
     data: Sequence[Recording],
@@ -415,6 +423,8 @@ def train(
         first_step = load_resume(resume_path, model, optimizer, fingerprint, average)
         log.info("resuming at step %d from %s", first_step, resume_path)
     network = replica.wrap(model, device)  # (B, N, T, L) rows of this process -> outputs
+    if schedule.freeze_batchnorm:
+        hold_batchnorm(model)
     replica.seed_dropout(config.seed, first_step)
 
     history: list[StepLog] = []

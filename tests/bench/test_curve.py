@@ -69,7 +69,9 @@ def test_the_shipped_width_student_fine_tunes_gently_and_other_widths_start_from
         Path("teacher"),
         300,
     )
-    # The demo's lr 1e-3 with mixup lost 5 AP0.5 on this round's six places (README).
-    assert schedule.mixup is None and schedule.lr0 == pytest.approx(3e-5)
+    # The demo's lr 1e-3 with mixup lost 5 AP0.5 on this round's six places, and their
+    # statistics 4 more (README).
+    assert schedule.mixup is None and schedule.lr0 == pytest.approx(1e-4)
     assert schedule.learning_rate(schedule.epochs) == pytest.approx(1e-5)
+    assert schedule.freeze_batchnorm and shipped.distill.label_weight == 0.75
     assert student_config(8, Path("teacher"), steps=300, frames=360).init is None

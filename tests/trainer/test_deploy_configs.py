@@ -44,3 +44,19 @@ def test_the_annotated_example_spells_out_a_staged_rollout_that_is_off() -> None
     assert not site.rollout_of("a").enabled and site.rollout_of("b") == one
     with pytest.raises(ValidationError, match="channel_rollout names channels not served"):
         TrainerServiceConfig(channel_rollout={"x": one})
+
+
+def test_a_channels_round_settings_change_only_what_they_name() -> None:
+    student = {"lr": 1e-4, "freeze_batchnorm": True}
+    site = TrainerServiceConfig(
+        channels=("a", "a-student"),
+        rounds={"lr": 3e-4, "loss": "huber"},
+        channel_rounds={"a-student": student},
+    )
+    assert site.rounds_of("a") == site.rounds and not site.rounds.freeze_batchnorm
+    own = site.rounds_of("a-student")
+    assert (own.lr, own.freeze_batchnorm, own.loss) == (1e-4, True, "huber")
+    with pytest.raises(ValidationError, match="channel_rounds names channels not served"):
+        TrainerServiceConfig(channel_rounds={"x": student})
+    with pytest.raises(ValidationError, match=r"(?s)channel_rounds\.a: .*freeze_batchnorms"):
+        TrainerServiceConfig(channels=("a",), channel_rounds={"a": {"freeze_batchnorms": True}})

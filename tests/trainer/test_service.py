@@ -72,6 +72,7 @@ ROUNDS = RoundConfig(
     loss="huber",  # not the defaults: the manifest shows the round trained as configured
     mixup=False,
     weight_average=0.9,
+    freeze_batchnorm=True,
     gate=LENIENT,
 )
 
@@ -250,7 +251,7 @@ def test_a_round_publishes_a_signed_version_that_clients_fetch_and_verify(
     schedule = manifest.training["schedule"]
     assert isinstance(schedule, dict)
     assert (schedule["cls_loss"], schedule["mixup"]) == ("huber", None)
-    assert schedule["weight_average"] == 0.9
+    assert schedule["weight_average"] == 0.9 and schedule["freeze_batchnorm"] is True
     assert DataWindow.model_validate(manifest.training["data_window"]).robots == (ROBOT,)
     assert manifest.scan_geometry == ScanGeometry.of_lidar(drow_like().rig.lidar)
 

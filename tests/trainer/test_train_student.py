@@ -114,3 +114,33 @@ def test_cli_trains_a_student_of_the_given_width(tmp_path: Path) -> None:
     args = parser.parse_args([*argv[:1], "--arch", "drow3", *argv[3:]])
     with pytest.raises(ValueError, match="student's width"):
         args.run(args)
+
+
+def has_fresh_statistics(norm: torch.nn.BatchNorm1d) -> bool:
+    """Whether ``norm`` still has a new batch norm's running mean 0 and variance 1."""
+    state = norm.state_dict()
+    mean, var = state["running_mean"], state["running_var"]
+    return torch.equal(mean, torch.zeros_like(mean)) and torch.equal(var, torch.ones_like(var))
+
+
+@pytest.mark.parametrize("frozen", [False, True])
+def test_frozen_batch_norms_keep_their_statistics_while_their_scale_learns(
+    jrdb: Recording, tmp_path: Path, frozen: bool
+) -> None:
+    config = TrainConfig(
+        arch=TINY,
+        schedule=TrainSchedule(
+            batch_size=2, epochs=2, decay_start_epoch=0, freeze_batchnorm=frozen
+        ),
+        max_steps=3,
+        out=tmp_path,
+    )
+    result = train(config, [jrdb], progress=False)
+    network, manifest = load_weights(result.model_dir)
+    norms = [m for m in network.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    assert norms
+    kept = [has_fresh_statistics(m) for m in norms]
+    assert all(kept) if frozen else not any(kept)
+    assert not all(torch.equal(m.weight, torch.ones_like(m.weight)) for m in norms)
+    schedule = manifest.training["schedule"]
+    assert isinstance(schedule, dict) and schedule["freeze_batchnorm"] is frozen

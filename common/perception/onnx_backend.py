@@ -54,6 +54,7 @@ OUTPUT_NAMES = ("cls_prob", "reg")
 # The example's beam count in the trace: unlike any other dimension (56 cutout points,
 # 3 head channels), so that no dimension of the graph is mistaken for the dynamic one.
 EXAMPLE_BEAMS = 101
+SPINNING = "session.intra_op.allow_spinning"  # an onnxruntime session option
 
 OnnxStep = Callable[
     [torch.Tensor, torch.Tensor | None], tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]
@@ -236,6 +237,11 @@ def onnx_session(model: bytes, threads: int | None = None) -> Any:
     # As many threads as torch was given, so both backends obey the one knob.
     options.intra_op_num_threads = threads or torch.get_num_threads()
     options.inter_op_num_threads = 1
+    # Idle pool threads sleep instead of spinning: spinning ones took the cores from torch's
+    # threads and from each other (two threads, AVX2 EPYC, the width-16 student: GEMM path
+    # 126 scans/s beside a spinning session, 263 beside a sleeping one; the session itself
+    # 208 and 325), as they would from everything else a robot runs.
+    options.add_session_config_entry(SPINNING, "0")
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     try:
         return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])

@@ -18,9 +18,11 @@ from common.perception.onnx_backend import (
     ONNX_FILE,
     ONNX_INFO_FILE,
     OPSET,
+    SPINNING,
     OnnxError,
     export_onnx,
     onnx_files,
+    onnx_session,
     onnx_step,
     read_onnx,
     write_onnx,
@@ -54,6 +56,12 @@ def test_student_onnx_equals_eager_for_two_beam_counts() -> None:
             prob, eager.cls_logits[0, :, 0].sigmoid(), rtol=0, atol=ONNX_TOLERANCE
         )
         torch.testing.assert_close(reg, eager.reg[0], rtol=0, atol=STUDENT_REG_TOLERANCE)
+
+
+def test_a_session_takes_its_threads_and_its_idle_threads_sleep() -> None:
+    options = onnx_session(export_onnx(trained_like()), threads=2).get_session_options()
+    assert (options.intra_op_num_threads, options.inter_op_num_threads) == (2, 1)
+    assert options.get_session_config_entry(SPINNING) == "0"
 
 
 def test_drow3_onnx_equals_eager_for_two_beam_counts() -> None:

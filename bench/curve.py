@@ -36,6 +36,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 import torch
+from matplotlib.lines import Line2D
 
 from bench.curve_models import RoundSize, round_models
 from bench.timing import WARMUP_SCANS, Variant, rates, run_interleaved
@@ -161,21 +162,33 @@ COLOURS = {"fp32": "tab:blue", "bf16": "tab:green", "onnx": "tab:orange", "onnx-
 
 
 def plot_curve(points: Sequence[Point], path: Path, title: str) -> None:
+    """Colour says the precision (legend), marker the family; each model is named once per
+    panel, beside its slowest point, so that its precisions' points need no labels."""
     fig, axes = plt.subplots(1, len(THREADS), figsize=(6 * len(THREADS), 4.5), sharey=True)
     for ax, t in zip(axes, THREADS, strict=True):
         for p in points:
             marker = MARKERS.get(p.spec.model, "o")
             ax.scatter(p.wall[t], p.ap05, marker=marker, color=COLOURS[p.spec.precision])
+        for model in dict.fromkeys(p.spec.model for p in points):
+            slowest = min((p for p in points if p.spec.model == model), key=lambda p: p.wall[t])
             ax.annotate(
-                p.spec.label,
-                (p.wall[t], p.ap05),
-                fontsize=6,
-                xytext=(3, 3),
+                model,
+                (slowest.wall[t], slowest.ap05),
+                fontsize=7,
+                xytext=(-4, 6),
                 textcoords="offset points",
+                ha="right",
             )
         ax.set_xscale("log")
+        ax.set_xlim(left=0.4 * min(p.wall[t] for p in points))  # room for the leftmost name
         ax.set_xlabel(f"scans/s, {t} core{'s' if t > 1 else ''} (wall clock, whole facade)")
         ax.grid(True, which="both", alpha=0.3)
+    precisions = dict.fromkeys(p.spec.precision for p in points)
+    legend = [
+        Line2D([], [], marker="o", linestyle="", color=COLOURS[precision], label=precision)
+        for precision in precisions
+    ]
+    axes[0].legend(handles=legend, fontsize=7, loc="center left")
     axes[0].set_ylabel("AP0.5, held-out jrdb-like (%)")
     fig.suptitle(title, fontsize=9)
     save_figure(fig, path, dpi=120)

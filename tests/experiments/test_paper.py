@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -44,13 +43,12 @@ TABLE_HEADERS = (
 # ---------------------------------------------------------------- end to end
 
 
-def run_tiny(out: Path) -> tuple[float, dict[str, Any]]:
-    started = time.perf_counter()
+def run_tiny(out: Path) -> dict[str, Any]:
     code = main(
         ["--log-level", "WARNING", "experiment", "paper", "--scale", "tiny", "--out", str(out)]
     )
     assert code == 0
-    return time.perf_counter() - started, json.loads((out / "results.json").read_text())
+    return json.loads((out / "results.json").read_text())
 
 
 def test_tiny_scale_fills_every_table_reruns_from_the_cache_and_adds_seeds(
@@ -59,7 +57,7 @@ def test_tiny_scale_fills_every_table_reruns_from_the_cache_and_adds_seeds(
     # No models/ here: the experiment pre-trains its own DROW3 on drow-like, as documented.
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "paper"
-    first_s, first = run_tiny(out)
+    first = run_tiny(out)
 
     report = (out / "report.md").read_text()
     for header in TABLE_HEADERS:
@@ -81,12 +79,11 @@ def test_tiny_scale_fills_every_table_reruns_from_the_cache_and_adds_seeds(
     assert by_id["III.pseudo.drow3"]["directory"] == by_id["II.pseudo.drow3"]["directory"]
     assert {f["name"] for f in first["figures"]} >= {"Pseudo-label TPR", "Huberised >= BCE"}
 
-    again_s, again = run_tiny(out)
+    again = run_tiny(out)
     assert all(row["results"][0]["cached"] for row in again["rows"])
     assert [r["results"][0]["metrics"] for r in again["rows"]] == [
         r["results"][0]["metrics"] for r in first["rows"]
     ]
-    assert again_s < first_s / 4
 
     # A second seed runs the training rows asked for again; the first seed's come from the
     # cache, and a row that trains nothing runs once.

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -269,17 +268,19 @@ def test_same_seed_same_crowd() -> None:
     assert not np.array_equal(run(11), run(12))
 
 
-def test_thirty_people_step_in_bounded_time() -> None:
+def test_thirty_people_among_obstacles_stay_in_the_room_for_a_minute() -> None:
+    # Its speed is bench.sim_speed's to measure, not a test's.
     circles = [(float(x), float(y), 0.02) for x in range(2, 14, 2) for y in range(2, 10, 3)]
     world = room(16.0, 11.0, circles=circles)
     rng = np.random.default_rng(10)
     crowd = Crowd.spawn(world, CrowdConfig(), 30, rng)
     robot = np.array([8.0, 5.5])
-    start = time.perf_counter()
     for _ in range(450):
         crowd.step(DT, world, rng, robot)
-        crowd.leg_circles(SCAN_HEIGHT)
-    assert time.perf_counter() - start < 5.0
+        legs = crowd.leg_circles(SCAN_HEIGHT)
+    assert all(np.isfinite(part).all() for part in legs)
+    x, y = crowd.position.real, crowd.position.imag
+    assert ((x > 0) & (x < 16.0) & (y > 0) & (y < 11.0)).all()
 
 
 def test_legs_are_thin_at_the_ankle_thicker_at_the_calf_thickest_at_the_thigh() -> None:

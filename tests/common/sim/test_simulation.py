@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -127,10 +125,9 @@ def test_presets_are_not_too_easy(name: PresetName) -> None:
     assert MIN_LIDAR_VISIBLE[name] < visible.mean() < 0.99, "some people should be hidden"
 
 
-def test_crowded_scene_stays_bounded_in_time() -> None:
+def test_a_crowded_scene_gives_every_scan() -> None:
+    # Its speed is bench.sim_speed's to measure, not a test's.
     crowded = jrdb_like().model_copy(update={"people_min": 40, "people_max": 40})
     sim = SequenceSimulator(crowded, 0)
-    started = time.perf_counter()
     scans = sum(isinstance(r, ScanRecord) for r in sim.run(2.0))
     assert scans == 30
-    assert time.perf_counter() - started < 10.0

@@ -10,7 +10,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any, Self
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
 from common.data.retention import RetentionConfig
 from common.metrics_server import MetricsConfig
@@ -132,6 +132,8 @@ class TrainerServiceConfig(BaseModel):
         description="a channel's round settings that differ from `rounds` (top-level fields; "
         "a student channel's recipe, say)",
     )
+    # channel_rounds resolved once, when the config is validated
+    _rounds_of: dict[str, RoundConfig] = PrivateAttr(default_factory=dict)
     rollout: RolloutConfig = Field(
         default=RolloutConfig(),
         description="staged rollout of published versions (trainer.rollout); off by default",
@@ -188,9 +190,11 @@ class TrainerServiceConfig(BaseModel):
                 raise ValueError(f"{field} names channels not served: {sorted(unknown)}")
         if len(set(self.channels)) != len(self.channels):
             raise ValueError(f"channels repeat: {list(self.channels)}")
-        for channel in self.channel_rounds:
-            try:
-                self.rounds_of(channel)
+        for channel, changed in self.channel_rounds.items():
+            try:  # once, here: a round's due check asks for them every second
+                self._rounds_of[channel] = RoundConfig.model_validate(
+                    {**self.rounds.model_dump(), **changed}
+                )
             except ValidationError as error:
                 raise ValueError(f"channel_rounds.{channel}: {error}") from error
         for student, teacher in self.channel_teacher.items():
@@ -232,10 +236,7 @@ class TrainerServiceConfig(BaseModel):
 
     def rounds_of(self, channel: str) -> RoundConfig:
         """``channel``'s rounds: ``rounds`` with what ``channel_rounds`` sets for it."""
-        changed = self.channel_rounds.get(channel)
-        if not changed:
-            return self.rounds
-        return RoundConfig.model_validate({**self.rounds.model_dump(), **changed})
+        return self._rounds_of.get(channel, self.rounds)
 
     def rollout_of(self, channel: str) -> RolloutConfig:
         """``channel``'s staged rollout: its own if ``channel_rollout`` has one."""
